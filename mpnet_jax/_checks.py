@@ -1,0 +1,59 @@
+"""Boundary validation shared by the pure modules.
+
+Checks run only on concrete arrays: under `jit`, `vmap` or `grad` the inputs are
+tracers and value checks (finiteness) are skipped, while static shape checks
+still raise. Every error names the argument, what was seen and what was
+expected, as STYLE.md asks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+  """True when `x` holds actual values (not a tracer)."""
+  return not isinstance(x, jax.core.Tracer)
+
+
+def check_rank(name: str, x, rank: int | Sequence[int]) -> None:
+  """Raises ValueError unless `x.ndim` is `rank` (or one of `rank`)."""
+  ranks = (rank,) if isinstance(rank, int) else tuple(rank)
+  ndim = np.ndim(x)
+  if ndim not in ranks:
+    expected = " or ".join(str(r) for r in ranks)
+    raise ValueError(
+      f"`{name}` must have rank {expected}, got rank {ndim} with shape {np.shape(x)}."
+    )
+
+
+def check_last_dim(name: str, x, dim: int, *, other: str) -> None:
+  """Raises ValueError unless the last axis of `x` has size `dim`."""
+  if np.shape(x)[-1] != dim:
+    raise ValueError(
+      f"`{name}` has last dimension {np.shape(x)[-1]} (shape {np.shape(x)}), but "
+      f"{other} has dimension {dim}; they must match."
+    )
+
+
+def check_finite(name: str, x) -> None:
+  """Raises ValueError when a concrete `x` holds NaN or inf."""
+  if x is None or not is_concrete(x):
+    return
+  arr = np.asarray(x)
+  if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+    bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+    raise ValueError(
+      f"`{name}` must be finite, but {bad} of its {arr.size} entries are NaN or inf."
+    )
+
+
+def check_nonempty(name: str, x, axis: int = 0) -> None:
+  """Raises ValueError when axis `axis` of `x` has size 0."""
+  if np.shape(x)[axis] == 0:
+    raise ValueError(
+      f"`{name}` must not be empty along axis {axis}, got shape {np.shape(x)}."
+    )

@@ -1,0 +1,29 @@
+"""Numerically safe primitives shared by the pure modules."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def safe_sqrt(sq: jax.Array) -> jax.Array:
+  """Square root whose value and gradient are 0 (not NaN) at 0."""
+  positive = sq > 0
+  return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+  """Euclidean norm along `axis` whose gradient at zero is zero instead of NaN."""
+  return safe_sqrt(jnp.sum(jnp.square(x), axis=axis))
+
+
+def previous_real_index(mask: jax.Array) -> jax.Array:
+  """`[T]` index of the latest True entry strictly before each index, or -1.
+
+  For a padded path, segment `i` of the polyline through the real points runs
+  from `points[previous_real_index(mask)[i]]` to `points[i]` wherever `mask[i]`
+  is True and the index is not -1.
+  """
+  idx = jnp.arange(mask.shape[0])
+  last_real = jax.lax.cummax(jnp.where(mask, idx, -1), axis=0)
+  return jnp.concatenate([jnp.full((1,), -1, last_real.dtype), last_real[:-1]])

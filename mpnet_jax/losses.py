@@ -1,0 +1,222 @@
+"""Losses: path-level unsupervised refinement, supervised L2, PNet and ENet.
+
+The refinement loss of a path `P` resampled along a polyharmonic spline, for an
+obstacle cloud `O`, is
+
+    L_adapt(P, O) = sum_i ||p_i - p_{i+1}|| + rho * sum_n sigmoid(-min_m ||p_n - o_m||).
+
+Every distance is computed so that value and gradient stay finite at zero.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from mpnet_jax import _checks, splines
+from mpnet_jax._numerics import previous_real_index, safe_norm, safe_sqrt
+
+
+def path_length(points: jax.typing.ArrayLike, mask: jax.typing.ArrayLike | None = None) -> jax.Array:
+  """Length of the polyline through the real waypoints.
+
+  Args:
+    points: `[T, D]` waypoints.
+    mask: optional `[T]` bool; padded waypoints (False) are skipped, so the
+      length is that of the polyline through the real waypoints in order.
+
+  Returns:
+    `[]` total length.
+  """
+  _checks.check_rank("points", points, 2)
+  points = jnp.asarray(points)
+  if mask is None:
+    return jnp.sum(safe_norm(jnp.diff(points, axis=0)))
+  if jnp.shape(mask) != points.shape[:1]:
+    raise ValueError(
+      f"`mask` has shape {jnp.shape(mask)}, expected {points.shape[:1]} to match "
+      f"`points` of shape {points.shape}."
+    )
+  mask = jnp.asarray(mask, dtype=bool)
+  prev = previous_real_index(mask)
+  seg = safe_norm(points - points[jnp.maximum(prev, 0)])
+  return jnp.sum(jnp.where(mask & (prev >= 0), seg, 0.0))
+
+
+def pairwise_sq_distances(x: jax.Array, y: jax.Array) -> jax.Array:
+  """`[N, M]` squared distances in matmul form, clamped at zero."""
+  sq = (
+    jnp.sum(jnp.square(x), axis=-1)[:, None]
+    + jnp.sum(jnp.square(y), axis=-1)[None, :]
+    - 2.0 * x @ y.T
+  )
+  return jnp.maximum(sq, 0.0)
+
+
+def nearest_distance(
+  points: jax.typing.ArrayLike,
+  cloud: jax.typing.ArrayLike,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+  *,
+  temperature: float | None = None,
+) -> jax.Array:
+  """Distance from each point to the nearest cloud point.
+
+  Args:
+    points: `[N, D]` query points.
+    cloud: `[M, D]` obstacle cloud.
+    cloud_mask: optional `[M]` bool; False marks padded cloud points.
+    temperature: if set, a soft minimum `-T * logsumexp(-d / T)` replaces the
+      hard minimum (smooth, for finite-difference checks).
+
+  Returns:
+    `[N]` distances.
+  """
+  points, cloud = _validate_points_cloud(points, cloud)
+  sq = pairwise_sq_distances(points, cloud)
+  if cloud_mask is not None:
+    if jnp.shape(cloud_mask) != cloud.shape[:1]:
+      raise ValueError(
+        f"`cloud_mask` has shape {jnp.shape(cloud_mask)}, expected {cloud.shape[:1]}."
+      )
+    sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
+  if temperature is None:
+    # Minimum of squared distances first: one square root per point.
+    return safe_sqrt(jnp.min(sq, axis=-1))
+  d = safe_sqrt(jnp.where(jnp.isinf(sq), 1e30, sq))
+  return -temperature * jax.nn.logsumexp(-d / temperature, axis=-1)
+
+
+def collision_term(
+  points: jax.typing.ArrayLike,
+  cloud: jax.typing.ArrayLike,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+  *,
+  temperature: float | None = None,
+) -> jax.Array:
+  """`sum_n sigmoid(-min_m ||p_n - o_m||)`.
+
+  Args:
+    points: `[N, D]` path points.
+    cloud: `[M, D]` obstacle cloud.
+    cloud_mask: optional `[M]` bool for padded clouds.
+    temperature: optional soft-min temperature (see `nearest_distance`).
+
+  Returns:
+    `[]` collision term.
+  """
+  d = nearest_distance(points, cloud, cloud_mask, temperature=temperature)
+  return jnp.sum(jax.nn.sigmoid(-d))
+
+
+def unsupervised_loss(
+  points: jax.typing.ArrayLike,
+  mask: jax.typing.ArrayLike | None,
+  cloud: jax.typing.ArrayLike,
+  *,
+  rho: float,
+  num_points: int,
+  order: int = 2,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+  temperature: float | None = None,
+) -> jax.Array:
+  """`L_adapt`: resampled path length plus `rho` times the collision term.
+
+  Args:
+    points: `[T, D]` rollout points.
+    mask: optional `[T]` bool of real points.
+    cloud: `[M, D]` obstacle cloud.
+    rho: collision weight.
+    num_points: equidistant resampled points the loss is computed on.
+    order: spline order.
+    cloud_mask: optional `[M]` bool for padded clouds.
+    temperature: optional soft-min temperature.
+
+  Returns:
+    `[]` loss.
+  """
+  resampled = splines.resample_path(points, num_points, mask, order)
+  return path_length(resampled) + rho * collision_term(
+    resampled, cloud, cloud_mask, temperature=temperature
+  )
+
+
+def supervised_l2(pred: jax.typing.ArrayLike, target: jax.typing.ArrayLike) -> jax.Array:
+  """`sum_i ||pred_i - target_i||` between equally resampled paths.
+
+  Args:
+    pred: `[N, D]` resampled predicted path.
+    target: `[N, D]` resampled expert path.
+
+  Returns:
+    `[]` summed point-wise Euclidean distance.
+  """
+  _checks.check_rank("pred", pred, 2)
+  if jnp.shape(pred) != jnp.shape(target):
+    raise ValueError(
+      f"`pred` has shape {jnp.shape(pred)} but `target` has shape {jnp.shape(target)}; "
+      "resample both to the same [N, D]."
+    )
+  return jnp.sum(safe_norm(jnp.asarray(pred) - jnp.asarray(target)))
+
+
+def pnet_mse(
+  pred: jax.typing.ArrayLike,
+  target: jax.typing.ArrayLike,
+  weights: jax.typing.ArrayLike | None = None,
+) -> jax.Array:
+  """PNet's next-waypoint mean squared error.
+
+  Args:
+    pred: `[B, D]` predicted next waypoints.
+    target: `[B, D]` expert next waypoints.
+    weights: optional `[B]` sample weights (0 drops padded samples).
+
+  Returns:
+    `[]` mean over samples (and coordinates) of the squared error.
+  """
+  chex.assert_equal_shape([pred, target])
+  sq = jnp.mean(jnp.square(jnp.asarray(pred) - jnp.asarray(target)), axis=-1)
+  if weights is None:
+    return jnp.mean(sq)
+  weights = jnp.asarray(weights, sq.dtype)
+  chex.assert_equal_shape([sq, weights])
+  return jnp.sum(sq * weights) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def enet_loss(
+  reconstruction: jax.typing.ArrayLike,
+  target: jax.typing.ArrayLike,
+  last_encoder_kernel: jax.typing.ArrayLike,
+  *,
+  penalty: float = 1e-3,
+) -> jax.Array:
+  """MPNet's contractive-style autoencoder loss.
+
+  MSE reconstruction plus `penalty` times the squared Frobenius norm of the
+  encoder's last-layer weights, as in MPNet's `loss_function`.
+
+  Args:
+    reconstruction: `[B, F]` decoder output.
+    target: `[B, F]` flattened input clouds.
+    last_encoder_kernel: the encoder's final Dense kernel.
+    penalty: weight of the contractive penalty (1e-3 in MPNet).
+
+  Returns:
+    `[]` loss.
+  """
+  chex.assert_equal_shape([reconstruction, target])
+  mse = jnp.mean(jnp.square(jnp.asarray(reconstruction) - jnp.asarray(target)))
+  return mse + penalty * jnp.sum(jnp.square(last_encoder_kernel))
+
+
+def _validate_points_cloud(points, cloud) -> tuple[jax.Array, jax.Array]:
+  _checks.check_rank("points", points, 2)
+  _checks.check_rank("cloud", cloud, 2)
+  _checks.check_nonempty("cloud", cloud)
+  _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
+  _checks.check_finite("points", points)
+  _checks.check_finite("cloud", cloud)
+  points = jnp.asarray(points)
+  return points, jnp.asarray(cloud, dtype=points.dtype)

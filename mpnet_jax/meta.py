@@ -1,0 +1,397 @@
+"""Model-agnostic meta-learning core: MAML, FOMAML, Meta-SGD, MSL and Reptile.
+
+Everything here is pure and jittable and knows nothing about MPNet. A *task* is
+any pytree. A batch of tasks is a pytree whose leaves share a leading task axis
+`[T, ...]`. The two losses are plain functions:
+
+* `adapt_loss(params, task) -> []`: the inner (adaptation) loss, for MPNet the
+  unsupervised path loss `L_adapt`.
+* `meta_loss(params, task) -> []`: the outer loss evaluated at the adapted
+  parameters, for MPNet the supervised L2 to the expert path `L_meta`.
+
+The inner loop (`adapt`) is a `lax.scan` of `num_steps` updates by an optax
+transformation. `meta_value_and_grad` differentiates the outer loss through it:
+
+* `order=2` is full MAML (the inner `jax.grad` is differentiated again);
+* `order=1` is first-order MAML (inner gradients are `stop_gradient`ed, so
+  d adapted / d params is the identity for plain SGD);
+* `msl_weights` turns on the MAML++ multi-step loss;
+* Meta-SGD passes `inner_tx` as a callable `meta_params -> (theta, tx)`, e.g.
+  `lambda p: (p[0], meta_sgd(p[1]))`, so the learning rates are meta-learned
+  by the same function.
+
+Memory: each task's loss is differentiated on its own, inside a `lax.map` over
+tasks, and the per-task gradients are averaged; the scanned inner step is
+wrapped in `jax.checkpoint`. Peak memory is then that of one task with one inner
+step of activations plus the carried parameters per step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+Params = Any  # A pytree of arrays.
+Task = Any  # A pytree of arrays; batched over a leading task axis when plural.
+LossFn = Callable[[Params, Task], chex.Numeric]
+# Meta-SGD style: maps the meta-parameters to (parameters adapted by the inner
+# loop, inner transformation built from the remaining meta-parameters).
+InnerTxFn = Callable[[Params], tuple[Params, optax.GradientTransformation]]
+
+_TASK_BATCHING = ('map', 'vmap')
+
+
+def _check_num_steps(num_steps: int) -> None:
+  if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)):
+    raise ValueError(f'num_steps must be a Python int, got {num_steps!r}.')
+  if num_steps < 0:
+    raise ValueError(f'num_steps must be >= 0, got {num_steps}.')
+
+
+def _check_inner_tx(inner_tx: Any) -> None:
+  if not isinstance(inner_tx, optax.GradientTransformation):
+    raise ValueError(
+      'inner_tx must be an optax.GradientTransformation, got '
+      f'{type(inner_tx).__name__}.'
+    )
+
+
+def _inner_loop(
+  adapt_loss: LossFn,
+  params: Params,
+  task: Task,
+  inner_tx: optax.GradientTransformation,
+  num_steps: int,
+  *,
+  first_order: bool,
+  checkpoint: bool,
+  step_loss: LossFn | None,
+) -> tuple[Params, jax.Array, jax.Array | None]:
+  """The one inner loop: `num_steps` updates of `params` on `adapt_loss`.
+
+  Args:
+    adapt_loss: `(params, task) -> []` loss whose gradient drives the updates.
+    params: initial parameters.
+    task: one (unbatched) task.
+    inner_tx: transformation turning gradients into updates.
+    num_steps: number of updates.
+    first_order: if True, the inner gradients are `stop_gradient`ed.
+    checkpoint: if True, the scanned step is rematerialised on the backward pass.
+    step_loss: optional `(params, task) -> []` evaluated after every update.
+
+  Returns:
+    `(adapted_params, losses [num_steps], step_losses [num_steps] or None)`;
+    `losses[i]` is `adapt_loss` at the parameters the i-th gradient was taken at.
+  """
+
+  def step(carry, _):
+    p, opt_state = carry
+    loss, grads = jax.value_and_grad(adapt_loss)(p, task)
+    if first_order:
+      grads = jax.lax.stop_gradient(grads)
+    updates, opt_state = inner_tx.update(grads, opt_state, p)
+    p = optax.apply_updates(p, updates)
+    after = None if step_loss is None else step_loss(p, task)
+    return (p, opt_state), (loss, after)
+
+  if checkpoint:
+    step = jax.checkpoint(step, prevent_cse=False)
+  init = (params, inner_tx.init(params))
+  (adapted, _), (losses, step_losses) = jax.lax.scan(step, init, None, length=num_steps)
+  return adapted, losses, step_losses
+
+
+def adapt(
+  adapt_loss: LossFn,
+  params: Params,
+  task: Task,
+  *,
+  inner_tx: optax.GradientTransformation,
+  num_steps: int,
+  checkpoint: bool = True,
+) -> tuple[Params, jax.Array]:
+  """Adapts `params` to one task with `num_steps` updates of `inner_tx`.
+
+  This is the inner loop of every meta-learner here, and also test-time
+  adaptation and the per-task run of Reptile (`jax.vmap` it over tasks). The
+  optimiser state is initialised from `params`.
+
+  Args:
+    adapt_loss: `(params, task) -> []` loss to descend.
+    params: initial parameters, any pytree.
+    task: one task (no leading task axis).
+    inner_tx: an optax transformation, e.g. `optax.sgd(alpha)`,
+      `meta_sgd(alpha)` or `optax.chain(optax.clip_by_global_norm(c), ...)`.
+    num_steps: number of updates (a static Python int >= 0).
+    checkpoint: rematerialise each scanned step on the backward pass, so memory
+      does not grow with `num_steps` beyond the carried parameters.
+
+  Returns:
+    `(adapted_params, losses)` where `losses [num_steps]` holds `adapt_loss`
+    before each update (at the parameters its gradient was taken at).
+  """
+  _check_num_steps(num_steps)
+  _check_inner_tx(inner_tx)
+  adapted, losses, _ = _inner_loop(
+    adapt_loss,
+    params,
+    task,
+    inner_tx,
+    num_steps,
+    first_order=False,
+    checkpoint=checkpoint,
+    step_loss=None,
+  )
+  return adapted, losses
+
+
+def _task_leading_size(tasks: Task) -> int:
+  leaves = jax.tree_util.tree_leaves(tasks)
+  if not leaves:
+    raise ValueError('tasks must have at least one array leaf with a task axis.')
+  sizes = set()
+  for leaf in leaves:
+    shape = np.shape(leaf)
+    if not shape:
+      raise ValueError(
+        f'Every leaf of tasks needs a leading task axis [T, ...]; got a scalar leaf {leaf!r}.'
+      )
+    sizes.add(shape[0])
+  if len(sizes) != 1:
+    raise ValueError(f'Leaves of tasks disagree on the task axis size: {sorted(sizes)}.')
+  (size,) = sizes
+  if size < 1:
+    raise ValueError('tasks has an empty task axis (T=0).')
+  return size
+
+
+def meta_value_and_grad(
+  adapt_loss: LossFn,
+  meta_loss: LossFn,
+  params: Params,
+  tasks: Task,
+  *,
+  inner_tx: optax.GradientTransformation | InnerTxFn,
+  num_steps: int,
+  order: int = 2,
+  msl_weights: chex.Array | None = None,
+  checkpoint: bool = True,
+  task_batching: Literal['map', 'vmap'] = 'map',
+  task_batch_size: int | None = None,
+) -> tuple[jax.Array, Params]:
+  """Meta-loss and its gradient w.r.t. the initial parameters, over tasks.
+
+  For each task, `params` are adapted with `num_steps` updates of `inner_tx`
+  on `adapt_loss` (see `adapt`); the task's outer loss is `meta_loss` at the
+  adapted parameters (or, with `msl_weights`, the weighted sum over steps
+  i = 1..num_steps of `meta_loss` after step i). Loss and gradient are the
+  means over the task axis.
+
+  Meta-SGD: pass `inner_tx` as a callable `meta_params -> (theta, tx)`. Then
+  `params` are the meta-parameters (e.g. `(theta, alpha)`), only `theta` is
+  adapted, and the gradient covers all of `params`, alpha included:
+
+    meta_value_and_grad(..., params=(theta, alpha),
+                        inner_tx=lambda p: (p[0], meta_sgd(p[1])), ...)
+
+  Args:
+    adapt_loss: `(params, task) -> []` inner loss.
+    meta_loss: `(params, task) -> []` outer loss.
+    params: initial parameters (or meta-parameters with a callable `inner_tx`).
+    tasks: pytree whose leaves have a leading task axis `[T, ...]`.
+    inner_tx: an `optax.GradientTransformation` (its state is initialised per
+      task from the parameters), or a callable `params -> (theta, tx)`.
+    num_steps: number of inner updates (static Python int >= 0).
+    order: 2 for full MAML (second order, through the inner `jax.grad`), 1 for
+      first-order MAML (inner gradients under `stop_gradient`).
+    msl_weights: optional `[num_steps]` multi-step-loss weights (see
+      `msl_weights`); None uses only the loss after the final step.
+    checkpoint: wrap the scanned inner step in `jax.checkpoint`.
+    task_batching: 'map' differentiates one task at a time inside `lax.map`
+      (memory of one task); 'vmap' does all tasks at once (faster, T times the
+      memory). Both give the same values.
+    task_batch_size: with 'map', the number of tasks vmapped per map step
+      (`lax.map`'s `batch_size`); None is one task at a time.
+
+  Returns:
+    `(meta_loss [], grads)` with `grads` shaped like `params`.
+
+  Raises:
+    ValueError: on a bad `order`, `num_steps`, `task_batching`, `msl_weights`
+      shape, `inner_tx` or task axis.
+  """
+  if order not in (1, 2):
+    raise ValueError(f'order must be 1 (first-order MAML) or 2 (full MAML), got {order!r}.')
+  _check_num_steps(num_steps)
+  if task_batching not in _TASK_BATCHING:
+    raise ValueError(f'task_batching must be one of {_TASK_BATCHING}, got {task_batching!r}.')
+  if task_batch_size is not None and task_batching != 'map':
+    raise ValueError("task_batch_size only applies to task_batching='map'.")
+  if msl_weights is not None:
+    if num_steps == 0:
+      raise ValueError('msl_weights needs num_steps >= 1, got num_steps=0.')
+    if np.shape(msl_weights) != (num_steps,):
+      raise ValueError(
+        f'msl_weights must have shape [num_steps]=({num_steps},), got {np.shape(msl_weights)}.'
+      )
+  if isinstance(inner_tx, optax.GradientTransformation):
+    split = lambda p: (p, inner_tx)
+  elif callable(inner_tx):
+    split = inner_tx
+  else:
+    raise ValueError(
+      'inner_tx must be an optax.GradientTransformation or a callable '
+      f'params -> (theta, GradientTransformation), got {type(inner_tx).__name__}.'
+    )
+  _task_leading_size(tasks)
+
+  def task_loss(p: Params, task: Task) -> jax.Array:
+    theta, tx = split(p)
+    _check_inner_tx(tx)
+    adapted, _, step_losses = _inner_loop(
+      adapt_loss,
+      theta,
+      task,
+      tx,
+      num_steps,
+      first_order=order == 1,
+      checkpoint=checkpoint,
+      step_loss=None if msl_weights is None else meta_loss,
+    )
+    if msl_weights is None:
+      return meta_loss(adapted, task)
+    chex.assert_shape(step_losses, (num_steps,))
+    return jnp.sum(jnp.asarray(msl_weights, step_losses.dtype) * step_losses)
+
+  task_value_and_grad = lambda task: jax.value_and_grad(task_loss)(params, task)
+  if task_batching == 'map':
+    losses, grads = jax.lax.map(task_value_and_grad, tasks, batch_size=task_batch_size)
+  else:
+    losses, grads = jax.vmap(task_value_and_grad)(tasks)
+  mean = lambda x: jnp.mean(x, axis=0)
+  return mean(losses), jax.tree_util.tree_map(mean, grads)
+
+
+def meta_sgd(alpha: chex.ArrayTree) -> optax.GradientTransformation:
+  """Meta-SGD's inner update, `-alpha * g` leafwise, differentiable in alpha.
+
+  Clipping is composed as usual:
+  `optax.chain(optax.clip_by_global_norm(c), meta_sgd(alpha))`.
+
+  Args:
+    alpha: per-parameter learning rates, a pytree with the structure of the
+      parameters whose leaves broadcast to the matching gradient leaves (full
+      shape for Meta-SGD, a scalar leaf for a per-tensor rate); or a single
+      array leaf (e.g. a scalar) broadcast to every gradient leaf.
+
+  Returns:
+    A GradientTransformation (stateless: `optax.EmptyState`).
+  """
+  single = jax.tree_util.treedef_is_leaf(jax.tree_util.tree_structure(alpha))
+
+  def scale(a, g):
+    a = jnp.asarray(a)
+    if jnp.broadcast_shapes(a.shape, g.shape) != g.shape:
+      raise ValueError(
+        f'meta_sgd alpha leaf of shape {a.shape} does not broadcast to the '
+        f'gradient leaf of shape {g.shape}.'
+      )
+    return (-a * g).astype(g.dtype)
+
+  def init_fn(params):
+    del params
+    return optax.EmptyState()
+
+  def update_fn(updates, state, params=None):
+    del params
+    if single:
+      return jax.tree_util.tree_map(lambda g: scale(alpha, g), updates), state
+    if jax.tree_util.tree_structure(alpha) != jax.tree_util.tree_structure(updates):
+      raise ValueError(
+        'meta_sgd alpha must have the structure of the parameters: got '
+        f'{jax.tree_util.tree_structure(alpha)} vs {jax.tree_util.tree_structure(updates)}.'
+      )
+    return jax.tree_util.tree_map(scale, alpha, updates), state
+
+  return optax.GradientTransformation(init_fn, update_fn)
+
+
+def msl_weights(num_steps: int, epoch: chex.Numeric, msl_epochs: float) -> jax.Array:
+  """MAML++ multi-step-loss weights for one epoch (jnp; `epoch` may be traced).
+
+  All `num_steps` weights start at 1/N. Each non-final weight decays by
+  `1 / (N * msl_epochs)` per epoch down to a floor of `0.03 / N`; the final
+  weight takes the rest, `1 - sum(others)`, so the weights always sum to 1 and
+  after `msl_epochs` epochs sit almost entirely on the last step. This matches
+  `get_per_step_loss_importance_vector` of MAML++ (Antoniou et al., 2019).
+
+  Args:
+    num_steps: number of inner steps N (static Python int >= 1).
+    epoch: current epoch (>= 0); a Python number or a traced scalar.
+    msl_epochs: epochs over which the annealing runs (> 0).
+
+  Returns:
+    `[num_steps]` weights.
+
+  Raises:
+    ValueError: if `num_steps < 1`, `msl_epochs <= 0` or a concrete `epoch < 0`.
+  """
+  if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
+    raise ValueError(f'num_steps must be a Python int >= 1, got {num_steps!r}.')
+  if not np.isscalar(msl_epochs) or not msl_epochs > 0:
+    raise ValueError(f'msl_epochs must be a number > 0, got {msl_epochs!r}.')
+  if isinstance(epoch, (int, float, np.number)) and epoch < 0:
+    raise ValueError(f'epoch must be >= 0, got {epoch!r}.')
+  epoch = jnp.asarray(epoch, dtype=jnp.result_type(float))
+  chex.assert_rank(epoch, 0)
+  decay = 1.0 / num_steps / msl_epochs
+  floor = 0.03 / num_steps
+  non_final = jnp.maximum(1.0 / num_steps - epoch * decay, floor)
+  non_final = jnp.full((num_steps - 1,), non_final)
+  final = 1.0 - jnp.sum(non_final, keepdims=True)
+  return jnp.concatenate([non_final, final])
+
+
+def reptile_update(params: Params, adapted_params: Params, step_size: chex.Numeric) -> Params:
+  """Reptile's outer update `theta + step_size * (mean_T(adapted) - theta)`.
+
+  Args:
+    params: current parameters theta.
+    adapted_params: adapted parameters, the structure of `params` with a
+      leading task axis `[T, ...]` on every leaf (e.g. `jax.vmap(adapt)` out).
+    step_size: outer step size (epsilon in the Reptile paper).
+
+  Returns:
+    The updated parameters, shaped like `params`.
+  """
+  chex.assert_trees_all_equal_structs(params, adapted_params)
+  for p, a in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(adapted_params)):
+    chex.assert_shape(a, (None, *np.shape(p)))
+
+  def update(p, a):
+    return p + step_size * (jnp.mean(a, axis=0) - p)
+
+  return jax.tree_util.tree_map(update, params, adapted_params)
+
+
+def is_finite_tree(tree: chex.ArrayTree) -> jax.Array:
+  """Whether every element of every leaf is finite (no NaN or inf).
+
+  For a training loop to skip a bad meta-step, e.g.
+  `jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new, old)`, or use
+  `optax.apply_if_finite` around the outer optimiser.
+
+  Args:
+    tree: any pytree of arrays (an empty tree counts as finite).
+
+  Returns:
+    A scalar bool array.
+  """
+  leaves = jax.tree_util.tree_leaves(tree)
+  return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in leaves], dtype=bool))

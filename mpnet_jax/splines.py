@@ -1,0 +1,229 @@
+"""Polyharmonic splines and equidistant path resampling.
+
+`interpolate_spline` mirrors TensorFlow Addons' `tfa.image.interpolate_spline`:
+a polyharmonic radial basis interpolant with a linear term, fitted by solving
+
+    [[A, B], [B^T, 0]] [w; v] = [f; 0],   A_ij = phi(||c_i - c_j||),  B = [c, 1].
+
+The kernel phi is r for order 1, r^k log r for even k and r^k for odd k > 1.
+It is written so that both its value and its gradient are finite at r = 0.
+
+`resample_path` fits such a spline through the waypoints of a path, using the
+normalised cumulative chord length as the spline parameter, and returns points
+equally spaced in arc length along the fitted curve. Padded waypoints are
+handled with a fixed-shape system in which masked rows and columns are replaced
+by identity rows, so `jit` and `vmap` see one shape.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from mpnet_jax import _checks
+from mpnet_jax._numerics import previous_real_index, safe_norm
+
+# Squared distances below this are treated as zero by the kernel.
+_R2_EPS = 1e-20
+
+
+def _phi(r2: jax.Array, order: int) -> jax.Array:
+  """Polyharmonic kernel of squared distance `r2`, safe at `r2 = 0`."""
+  positive = r2 > _R2_EPS
+  safe_r2 = jnp.where(positive, r2, 1.0)
+  if order == 1:
+    value = jnp.sqrt(safe_r2)
+  elif order % 2 == 0:
+    # r^k log r = 0.5 * (r^2)^(k/2) * log(r^2).
+    value = 0.5 * safe_r2 ** (order // 2) * jnp.log(safe_r2)
+  else:
+    value = safe_r2 ** (0.5 * order)
+  return jnp.where(positive, value, 0.0)
+
+
+def _cross_squared_distance(x: jax.Array, y: jax.Array) -> jax.Array:
+  """`[B, m, n]` squared distances between `x [B, m, d]` and `y [B, n, d]`."""
+  return jnp.sum(jnp.square(x[:, :, None, :] - y[:, None, :, :]), axis=-1)
+
+
+def _solve(
+  train_points: jax.Array,  # [B, n, d]
+  train_values: jax.Array,  # [B, n, k]
+  order: int,
+  regularization_weight: float,
+  mask: jax.Array | None,  # [B, n] bool or None
+) -> tuple[jax.Array, jax.Array]:
+  """Solves the interpolation system; returns `w [B, n, k]`, `v [B, d+1, k]`."""
+  b, n, d = train_points.shape
+  a = _phi(_cross_squared_distance(train_points, train_points), order)
+  if regularization_weight > 0:
+    a = a + regularization_weight * jnp.eye(n, dtype=a.dtype)
+  lin = jnp.concatenate([train_points, jnp.ones_like(train_points[..., :1])], axis=-1)
+  values = train_values
+  if mask is not None:
+    keep = mask.astype(a.dtype)
+    pair = keep[:, :, None] * keep[:, None, :]
+    eye = jnp.eye(n, dtype=a.dtype)[None]
+    # Padded knots get an identity row and column, a zero linear row and a zero
+    # value: their weight is exactly zero and the real system is untouched.
+    a = a * pair + eye * (1.0 - keep)[:, :, None]
+    lin = lin * keep[:, :, None]
+    values = values * keep[:, :, None]
+  zeros = jnp.zeros((b, d + 1, d + 1), dtype=a.dtype)
+  lhs = jnp.concatenate(
+    [
+      jnp.concatenate([a, lin], axis=2),
+      jnp.concatenate([jnp.swapaxes(lin, 1, 2), zeros], axis=2),
+    ],
+    axis=1,
+  )
+  rhs = jnp.concatenate([values, jnp.zeros((b, d + 1, values.shape[-1]), values.dtype)], axis=1)
+  wv = jnp.linalg.solve(lhs, rhs)
+  return wv[:, :n], wv[:, n:]
+
+
+def _evaluate(
+  query_points: jax.Array,  # [B, m, d]
+  train_points: jax.Array,  # [B, n, d]
+  w: jax.Array,  # [B, n, k]
+  v: jax.Array,  # [B, d+1, k]
+  order: int,
+) -> jax.Array:
+  """Evaluates a fitted spline at `query_points`; returns `[B, m, k]`."""
+  rbf = _phi(_cross_squared_distance(query_points, train_points), order) @ w
+  lin = jnp.concatenate([query_points, jnp.ones_like(query_points[..., :1])], axis=-1)
+  return rbf + lin @ v
+
+
+def _validate_order(order: int) -> None:
+  if not isinstance(order, int) or order < 1:
+    raise ValueError(f"`order` must be a positive integer, got {order!r}.")
+
+
+def interpolate_spline(
+  train_points: jax.typing.ArrayLike,
+  train_values: jax.typing.ArrayLike,
+  query_points: jax.typing.ArrayLike,
+  order: int,
+  regularization_weight: float = 0.0,
+) -> jax.Array:
+  """Polyharmonic spline interpolation with a linear term (TFA semantics).
+
+  Args:
+    train_points: `[B, n, d]` knot locations.
+    train_values: `[B, n, k]` values at the knots.
+    query_points: `[B, m, d]` where to evaluate the interpolant.
+    order: kernel order; phi is r (1), r^k log r (even k), r^k (odd k).
+    regularization_weight: ridge weight added to the kernel matrix diagonal.
+
+  Returns:
+    `[B, m, k]` interpolated values.
+  """
+  _validate_order(order)
+  for name, x in (
+    ("train_points", train_points),
+    ("train_values", train_values),
+    ("query_points", query_points),
+  ):
+    _checks.check_rank(name, x, 3)
+    _checks.check_finite(name, x)
+  train_points = jnp.asarray(train_points)
+  train_values = jnp.asarray(train_values, dtype=train_points.dtype)
+  query_points = jnp.asarray(query_points, dtype=train_points.dtype)
+  if train_values.shape[:2] != train_points.shape[:2]:
+    raise ValueError(
+      f"`train_values` has shape {train_values.shape}, expected [B, n, k] with "
+      f"[B, n] = {train_points.shape[:2]} from `train_points`."
+    )
+  if query_points.shape[0] != train_points.shape[0] or query_points.shape[2] != train_points.shape[2]:
+    raise ValueError(
+      f"`query_points` has shape {query_points.shape}, expected [B, m, d] with "
+      f"B = {train_points.shape[0]} and d = {train_points.shape[2]} from `train_points`."
+    )
+  _checks.check_nonempty("train_points", train_points, axis=1)
+  w, v = _solve(train_points, train_values, order, regularization_weight, None)
+  return _evaluate(query_points, train_points, w, v, order)
+
+
+def resample_path(
+  points: jax.typing.ArrayLike,
+  num_points: int,
+  mask: jax.typing.ArrayLike | None = None,
+  order: int = 2,
+  *,
+  oversample: int = 8,
+  regularization_weight: float = 0.0,
+) -> jax.Array:
+  """Resamples a path equidistantly in arc length along a polyharmonic spline.
+
+  The spline passes through the real waypoints (`mask` True), parameterised by
+  their normalised cumulative chord length. The curve's arc length is measured
+  on `oversample * num_points` dense samples and inverted piecewise linearly to
+  find the parameters of equally spaced points. The first output is exactly the
+  first real waypoint (the start) and the last exactly the last real waypoint
+  (the goal). Differentiable in `points`; works under `jit` and `vmap`.
+
+  Consecutive duplicate waypoints are kept apart by a tiny chord floor, so they
+  do not make the system singular; padded waypoints should still be masked.
+
+  Args:
+    points: `[T, D]` waypoints.
+    num_points: number of output points, at least 2.
+    mask: optional `[T]` bool, True for real waypoints. The first and last real
+      waypoints are the start and the goal. At least two must be real.
+    order: polyharmonic order (2 is the thin-plate spline).
+    oversample: dense samples per output point used to measure arc length.
+    regularization_weight: ridge on the kernel matrix (0 interpolates exactly).
+
+  Returns:
+    `[num_points, D]` points equally spaced in arc length.
+  """
+  _validate_order(order)
+  if not isinstance(num_points, int) or num_points < 2:
+    raise ValueError(f"`num_points` must be an integer >= 2, got {num_points!r}.")
+  _checks.check_rank("points", points, 2)
+  _checks.check_finite("points", points)
+  points = jnp.asarray(points)
+  if not jnp.issubdtype(points.dtype, jnp.floating):
+    points = points.astype(jnp.float32)
+  t_len = points.shape[0]
+  if t_len < 2:
+    raise ValueError(f"`points` must hold at least 2 waypoints, got shape {points.shape}.")
+  if mask is None:
+    mask = jnp.ones((t_len,), dtype=bool)
+  else:
+    if jnp.shape(mask) != (t_len,):
+      raise ValueError(
+        f"`mask` has shape {jnp.shape(mask)}, expected ({t_len},) to match `points` "
+        f"of shape {points.shape}."
+      )
+    if _checks.is_concrete(mask) and int(jnp.sum(jnp.asarray(mask, bool))) < 2:
+      raise ValueError("`mask` must mark at least 2 real waypoints (a start and a goal).")
+    mask = jnp.asarray(mask, dtype=bool)
+  dtype = points.dtype
+  prev = previous_real_index(mask)
+  has_prev = mask & (prev >= 0)
+  first = jnp.argmax(mask)
+  goal_idx = t_len - 1 - jnp.argmax(mask[::-1])
+  chord = jnp.where(has_prev, safe_norm(points - points[jnp.maximum(prev, 0)]), 0.0)
+  # A chord floor keeps coincident real knots at distinct parameters.
+  floor = 1e-4 * jnp.sum(chord) + 1e-8
+  seg = jnp.where(has_prev, jnp.maximum(chord, floor), 0.0)
+  t = jnp.cumsum(seg)
+  t = t / t[-1]
+  t = jnp.where(mask, t, 1.0)
+
+  knots = t[None, :, None]
+  w, v = _solve(knots, points[None], order, regularization_weight, mask[None])
+
+  num_dense = oversample * num_points
+  dense_t = jnp.linspace(0.0, 1.0, num_dense, dtype=dtype)
+  dense = _evaluate(dense_t[None, :, None], knots, w, v, order)[0]
+  arc = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(safe_norm(jnp.diff(dense, axis=0)))])
+  targets = jnp.linspace(0.0, 1.0, num_points, dtype=dtype) * arc[-1]
+  query_t = jnp.interp(targets, arc, dense_t)
+  out = _evaluate(query_t[None, :, None], knots, w, v, order)[0]
+  out = out.at[0].set(points[first]).at[-1].set(points[goal_idx])
+  chex.assert_shape(out, (num_points, points.shape[1]))
+  return out
