@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mpnet_jax import _checks
+
 Params = Any  # A pytree of arrays.
 Task = Any  # A pytree of arrays; batched over a leading task axis when plural.
 LossFn = Callable[[Params, Task], chex.Numeric]
@@ -44,21 +46,20 @@ LossFn = Callable[[Params, Task], chex.Numeric]
 # loop, inner transformation built from the remaining meta-parameters).
 InnerTxFn = Callable[[Params], tuple[Params, optax.GradientTransformation]]
 
-_TASK_BATCHING = ('map', 'vmap')
+_TASK_BATCHING = ("map", "vmap")
 
 
 def _check_num_steps(num_steps: int) -> None:
   if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)):
-    raise ValueError(f'num_steps must be a Python int, got {num_steps!r}.')
+    raise ValueError(f"num_steps must be a Python int, got {num_steps!r}.")
   if num_steps < 0:
-    raise ValueError(f'num_steps must be >= 0, got {num_steps}.')
+    raise ValueError(f"num_steps must be >= 0, got {num_steps}.")
 
 
 def _check_inner_tx(inner_tx: Any) -> None:
   if not isinstance(inner_tx, optax.GradientTransformation):
     raise ValueError(
-      'inner_tx must be an optax.GradientTransformation, got '
-      f'{type(inner_tx).__name__}.'
+      f"inner_tx must be an optax.GradientTransformation, got {type(inner_tx).__name__}."
     )
 
 
@@ -118,9 +119,9 @@ def adapt(
 ) -> tuple[Params, jax.Array]:
   """Adapts `params` to one task with `num_steps` updates of `inner_tx`.
 
-  This is the inner loop of every meta-learner here, and also test-time
-  adaptation and the per-task run of Reptile (`jax.vmap` it over tasks). The
-  optimiser state is initialised from `params`.
+  It runs the same scanned loop that `meta_value_and_grad` differentiates, and
+  serves test-time adaptation and the per-task run of Reptile (`jax.vmap` it
+  over tasks). The optimiser state is initialised from `params`.
 
   Args:
     adapt_loss: `(params, task) -> []` loss to descend.
@@ -154,20 +155,20 @@ def adapt(
 def _task_leading_size(tasks: Task) -> int:
   leaves = jax.tree_util.tree_leaves(tasks)
   if not leaves:
-    raise ValueError('tasks must have at least one array leaf with a task axis.')
+    raise ValueError("tasks must have at least one array leaf with a task axis.")
   sizes = set()
   for leaf in leaves:
     shape = np.shape(leaf)
     if not shape:
       raise ValueError(
-        f'Every leaf of tasks needs a leading task axis [T, ...]; got a scalar leaf {leaf!r}.'
+        f"Every leaf of tasks needs a leading task axis [T, ...]; got a scalar leaf {leaf!r}."
       )
     sizes.add(shape[0])
   if len(sizes) != 1:
-    raise ValueError(f'Leaves of tasks disagree on the task axis size: {sorted(sizes)}.')
+    raise ValueError(f"Leaves of tasks disagree on the task axis size: {sorted(sizes)}.")
   (size,) = sizes
   if size < 1:
-    raise ValueError('tasks has an empty task axis (T=0).')
+    raise ValueError("tasks has an empty task axis (T=0).")
   return size
 
 
@@ -182,7 +183,7 @@ def meta_value_and_grad(
   order: int = 2,
   msl_weights: chex.Array | None = None,
   checkpoint: bool = True,
-  task_batching: Literal['map', 'vmap'] = 'map',
+  task_batching: Literal["map", "vmap"] = "map",
   task_batch_size: int | None = None,
 ) -> tuple[jax.Array, Params]:
   """Meta-loss and its gradient w.r.t. the initial parameters, over tasks.
@@ -227,18 +228,18 @@ def meta_value_and_grad(
       shape, `inner_tx` or task axis.
   """
   if order not in (1, 2):
-    raise ValueError(f'order must be 1 (first-order MAML) or 2 (full MAML), got {order!r}.')
+    raise ValueError(f"order must be 1 (first-order MAML) or 2 (full MAML), got {order!r}.")
   _check_num_steps(num_steps)
   if task_batching not in _TASK_BATCHING:
-    raise ValueError(f'task_batching must be one of {_TASK_BATCHING}, got {task_batching!r}.')
-  if task_batch_size is not None and task_batching != 'map':
+    raise ValueError(f"task_batching must be one of {_TASK_BATCHING}, got {task_batching!r}.")
+  if task_batch_size is not None and task_batching != "map":
     raise ValueError("task_batch_size only applies to task_batching='map'.")
   if msl_weights is not None:
     if num_steps == 0:
-      raise ValueError('msl_weights needs num_steps >= 1, got num_steps=0.')
+      raise ValueError("msl_weights needs num_steps >= 1, got num_steps=0.")
     if np.shape(msl_weights) != (num_steps,):
       raise ValueError(
-        f'msl_weights must have shape [num_steps]=({num_steps},), got {np.shape(msl_weights)}.'
+        f"msl_weights must have shape [num_steps]=({num_steps},), got {np.shape(msl_weights)}."
       )
   if isinstance(inner_tx, optax.GradientTransformation):
     split = lambda p: (p, inner_tx)
@@ -246,8 +247,8 @@ def meta_value_and_grad(
     split = inner_tx
   else:
     raise ValueError(
-      'inner_tx must be an optax.GradientTransformation or a callable '
-      f'params -> (theta, GradientTransformation), got {type(inner_tx).__name__}.'
+      "inner_tx must be an optax.GradientTransformation or a callable "
+      f"params -> (theta, GradientTransformation), got {type(inner_tx).__name__}."
     )
   _task_leading_size(tasks)
 
@@ -270,7 +271,7 @@ def meta_value_and_grad(
     return jnp.sum(jnp.asarray(msl_weights, step_losses.dtype) * step_losses)
 
   task_value_and_grad = lambda task: jax.value_and_grad(task_loss)(params, task)
-  if task_batching == 'map':
+  if task_batching == "map":
     losses, grads = jax.lax.map(task_value_and_grad, tasks, batch_size=task_batch_size)
   else:
     losses, grads = jax.vmap(task_value_and_grad)(tasks)
@@ -299,8 +300,8 @@ def meta_sgd(alpha: chex.ArrayTree) -> optax.GradientTransformation:
     a = jnp.asarray(a)
     if jnp.broadcast_shapes(a.shape, g.shape) != g.shape:
       raise ValueError(
-        f'meta_sgd alpha leaf of shape {a.shape} does not broadcast to the '
-        f'gradient leaf of shape {g.shape}.'
+        f"meta_sgd alpha leaf of shape {a.shape} does not broadcast to the "
+        f"gradient leaf of shape {g.shape}."
       )
     return (-a * g).astype(g.dtype)
 
@@ -314,8 +315,8 @@ def meta_sgd(alpha: chex.ArrayTree) -> optax.GradientTransformation:
       return jax.tree_util.tree_map(lambda g: scale(alpha, g), updates), state
     if jax.tree_util.tree_structure(alpha) != jax.tree_util.tree_structure(updates):
       raise ValueError(
-        'meta_sgd alpha must have the structure of the parameters: got '
-        f'{jax.tree_util.tree_structure(alpha)} vs {jax.tree_util.tree_structure(updates)}.'
+        "meta_sgd alpha must have the structure of the parameters: got "
+        f"{jax.tree_util.tree_structure(alpha)} vs {jax.tree_util.tree_structure(updates)}."
       )
     return jax.tree_util.tree_map(scale, alpha, updates), state
 
@@ -343,11 +344,11 @@ def msl_weights(num_steps: int, epoch: chex.Numeric, msl_epochs: float) -> jax.A
     ValueError: if `num_steps < 1`, `msl_epochs <= 0` or a concrete `epoch < 0`.
   """
   if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
-    raise ValueError(f'num_steps must be a Python int >= 1, got {num_steps!r}.')
+    raise ValueError(f"num_steps must be a Python int >= 1, got {num_steps!r}.")
   if not np.isscalar(msl_epochs) or not msl_epochs > 0:
-    raise ValueError(f'msl_epochs must be a number > 0, got {msl_epochs!r}.')
-  if isinstance(epoch, (int, float, np.number)) and epoch < 0:
-    raise ValueError(f'epoch must be >= 0, got {epoch!r}.')
+    raise ValueError(f"msl_epochs must be a number > 0, got {msl_epochs!r}.")
+  if _checks.is_concrete(epoch) and np.any(np.asarray(epoch) < 0):
+    raise ValueError(f"epoch must be >= 0, got {epoch!r}.")
   epoch = jnp.asarray(epoch, dtype=jnp.result_type(float))
   chex.assert_rank(epoch, 0)
   decay = 1.0 / num_steps / msl_epochs
@@ -370,9 +371,21 @@ def reptile_update(params: Params, adapted_params: Params, step_size: chex.Numer
   Returns:
     The updated parameters, shaped like `params`.
   """
-  chex.assert_trees_all_equal_structs(params, adapted_params)
-  for p, a in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(adapted_params)):
-    chex.assert_shape(a, (None, *np.shape(p)))
+  params_def = jax.tree_util.tree_structure(params)
+  adapted_def = jax.tree_util.tree_structure(adapted_params)
+  if params_def != adapted_def:
+    raise ValueError(
+      f"adapted_params must have the structure of params: got {adapted_def} vs {params_def}."
+    )
+  leaves = zip(
+    jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(adapted_params), strict=True
+  )
+  for p, a in leaves:
+    if np.shape(a)[1:] != np.shape(p) or np.ndim(a) != np.ndim(p) + 1:
+      raise ValueError(
+        "Each adapted_params leaf must be [T, *param.shape]; got a leaf of shape "
+        f"{np.shape(a)} for a parameter of shape {np.shape(p)}."
+      )
 
   def update(p, a):
     return p + step_size * (jnp.mean(a, axis=0) - p)

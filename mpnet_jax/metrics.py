@@ -17,10 +17,12 @@ All functions are pure, take NumPy or JAX arrays and work under `jit`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-from mpnet_jax import _checks
+from mpnet_jax import _checks, losses, splines
 from mpnet_jax._numerics import previous_real_index
 
 
@@ -228,3 +230,83 @@ def path_in_collision(
   starts = points[jnp.where(prev >= 0, prev, first)]
   ends = jnp.where(mask[:, None], points, starts)
   return jnp.any(segments_in_collision(starts, ends, box_centers, box_sizes))
+
+
+class PathMetrics(NamedTuple):
+  """Per-path evaluation measures (the seed's section 4.1.3).
+
+  Attributes:
+    path_length: `[P]` length of the resampled predicted path.
+    l2: `[P]` `sum_i ||pred_i - expert_i||` with both resampled alike.
+    collision_fraction: `[P]` fraction of the dense resample within epsilon of
+      the cloud (`collision_percentage`).
+    exact_collision: `[P]` bool, the dense resample touches a box (exact check
+      of its polyline); False when no boxes are given.
+    reached: `[P]` bool, the rollout reached the goal.
+  """
+
+  path_length: jax.Array  # [P]
+  l2: jax.Array  # [P]
+  collision_fraction: jax.Array  # [P]
+  exact_collision: jax.Array  # [P]
+  reached: jax.Array  # [P]
+
+
+def evaluate_paths(
+  points: jax.typing.ArrayLike,
+  mask: jax.typing.ArrayLike,
+  reached: jax.typing.ArrayLike,
+  expert: jax.typing.ArrayLike,
+  expert_mask: jax.typing.ArrayLike,
+  cloud: jax.typing.ArrayLike,
+  epsilon: jax.typing.ArrayLike,
+  box_centers: jax.typing.ArrayLike | None = None,
+  box_sizes: jax.typing.ArrayLike | None = None,
+  *,
+  num_points_l2: int = 100,
+  num_points_collision: int = 1000,
+  order: int = 2,
+) -> PathMetrics:
+  """Measures a batch of predicted paths of one environment against experts.
+
+  Args:
+    points: `[P, T, D]` predicted waypoints (e.g. rollouts).
+    mask: `[P, T]` bool of real predicted waypoints.
+    reached: `[P]` bool, whether each rollout reached its goal.
+    expert: `[P, W, D]` padded expert paths.
+    expert_mask: `[P, W]` bool of real expert waypoints.
+    cloud: `[M, D]` obstacle cloud.
+    epsilon: `[]` collision distance (see `point_cloud_epsilon`).
+    box_centers: optional `[K, D]` boxes for the exact check.
+    box_sizes: optional `[K, D]`.
+    num_points_l2: equidistant points for length and L2 (both paths alike).
+    num_points_collision: equidistant points for the collision fraction.
+    order: spline order.
+
+  Returns:
+    `PathMetrics` with `[P]` fields.
+  """
+  _checks.check_rank("points", points, 3)
+  _checks.check_rank("expert", expert, 3)
+  if jnp.shape(points)[0] != jnp.shape(expert)[0]:
+    raise ValueError(
+      f"`points` holds {jnp.shape(points)[0]} paths but `expert` holds {jnp.shape(expert)[0]}."
+    )
+  _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
+  _checks.check_last_dim("expert", expert, jnp.shape(cloud)[-1], other="`cloud`")
+  cloud = jnp.asarray(cloud)
+  resample = lambda n: jax.vmap(lambda p, m: splines.resample_path(p, n, m, order))
+  pred = resample(num_points_l2)(points, mask)
+  ref = resample(num_points_l2)(expert, expert_mask)
+  dense = resample(num_points_collision)(points, mask)
+  lengths = jax.vmap(losses.path_length)(pred)
+  l2 = jax.vmap(losses.supervised_l2)(pred, ref)
+  # A few paths at a time: the dense [N, M, D] differences dominate memory.
+  frac = jax.lax.map(lambda d: collision_percentage(d, cloud, epsilon), dense, batch_size=8)
+  if box_centers is None:
+    exact = jnp.zeros(frac.shape, bool)
+  else:
+    exact = jax.lax.map(
+      lambda d: path_in_collision(d, box_centers, box_sizes), dense, batch_size=8
+    )
+  return PathMetrics(lengths, l2, frac, exact, jnp.asarray(reached, bool))

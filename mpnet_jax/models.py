@@ -42,7 +42,7 @@ def _prelu(name: str) -> nn.PReLU:
 
 def _check_sizes(owner: str, field: str, sizes: Sequence[int]) -> None:
   if not all(isinstance(s, numbers.Integral) and s > 0 for s in sizes):
-    raise ValueError(f'{owner}.{field} must be positive ints, got {tuple(sizes)!r}.')
+    raise ValueError(f"{owner}.{field} must be positive ints, got {tuple(sizes)!r}.")
 
 
 class _PReLUMLP(nn.Module):
@@ -63,18 +63,18 @@ class _PReLUMLP(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, out_features: int | None = None) -> jax.Array:
     out = out_features or self.out_features
-    last = f'dense_{len(self.hidden)}'
+    last = f"dense_{len(self.hidden)}"
     if out is None:
-      params = self.variables.get('params', {})
+      params = self.variables.get("params", {})
       if last not in params:
         raise ValueError(
-          'The output size of the layer is unknown: it is set neither by a field nor '
-          'by an argument, and there are no parameters yet to read it from.'
+          "The output size of the layer is unknown: it is set neither by a field nor "
+          "by an argument, and there are no parameters yet to read it from."
         )
-      out = params[last]['kernel'].shape[-1]
+      out = params[last]["kernel"].shape[-1]
     for i, width in enumerate(self.hidden):
-      x = nn.Dense(width, name=f'dense_{i}')(x)
-      x = _prelu(f'prelu_{i}')(x)
+      x = nn.Dense(width, name=f"dense_{i}")(x)
+      x = _prelu(f"prelu_{i}")(x)
     return nn.Dense(out, name=last)(x)
 
 
@@ -116,10 +116,10 @@ class ENet(nn.Module):
   input_dim: int | None = None
 
   def setup(self):
-    _check_sizes('ENet', 'hidden', self.hidden)
-    _check_sizes('ENet', 'latent', (self.latent,))
+    _check_sizes("ENet", "hidden", self.hidden)
+    _check_sizes("ENet", "latent", (self.latent,))
     if self.cloud_rank not in (1, 2):
-      raise ValueError(f'ENet.cloud_rank must be 1 or 2, got {self.cloud_rank!r}.')
+      raise ValueError(f"ENet.cloud_rank must be 1 or 2, got {self.cloud_rank!r}.")
     self.encoder = _PReLUMLP(tuple(self.hidden), self.latent)
     self.decoder = _PReLUMLP(tuple(self.hidden)[::-1], self.input_dim)
 
@@ -127,14 +127,13 @@ class ENet(nn.Module):
     cloud = jnp.asarray(cloud)
     if cloud.ndim < self.cloud_rank:
       raise ValueError(
-        f'ENet input must have rank >= cloud_rank={self.cloud_rank}, got shape '
-        f'{cloud.shape}.'
+        f"ENet input must have rank >= cloud_rank={self.cloud_rank}, got shape {cloud.shape}."
       )
     flat = cloud.reshape(cloud.shape[: cloud.ndim - self.cloud_rank] + (-1,))
     if self.input_dim is not None and flat.shape[-1] != self.input_dim:
       raise ValueError(
-        f'ENet input has {flat.shape[-1]} values per cloud (shape {cloud.shape}), '
-        f'expected input_dim={self.input_dim}.'
+        f"ENet input has {flat.shape[-1]} values per cloud (shape {cloud.shape}), "
+        f"expected input_dim={self.input_dim}."
       )
     return flat
 
@@ -163,7 +162,7 @@ class ENet(nn.Module):
     """
     code = jnp.asarray(code)
     if code.ndim < 1 or code.shape[-1] != self.latent:
-      raise ValueError(f'ENet.decode: code has shape {code.shape}, expected [..., {self.latent}].')
+      raise ValueError(f"ENet.decode: code has shape {code.shape}, expected [..., {self.latent}].")
     return self.decoder(code, out_dim)
 
   def __call__(self, cloud: jax.typing.ArrayLike) -> tuple[jax.Array, jax.Array]:
@@ -218,15 +217,15 @@ def enet_last_encoder_kernel(params: Mapping[str, Any]) -> jax.Array:
     `params['encoder'][f'dense_{len(hidden)}']['kernel']`, `[hidden[-1], latent]`
     (`(128, 28)` for MPNet's 2D ENet). It is PyTorch's `weight` transposed.
   """
-  if 'encoder' not in params and 'params' in params:
-    params = params['params']
-  if 'encoder' not in params:
+  if "encoder" not in params and "params" in params:
+    params = params["params"]
+  if "encoder" not in params:
     raise ValueError(
       f'params must be ENet parameters with an "encoder" entry, got keys {sorted(params)}.'
     )
-  encoder = params['encoder']
-  layers = [int(k.split('_')[1]) for k in encoder if k.startswith('dense_')]
-  return encoder[f'dense_{max(layers)}']['kernel']
+  encoder = params["encoder"]
+  layers = [int(k.split("_")[1]) for k in encoder if k.startswith("dense_")]
+  return encoder[f"dense_{max(layers)}"]["kernel"]
 
 
 class PNet(nn.Module):
@@ -235,7 +234,11 @@ class PNet(nn.Module):
   Every hidden layer is `Dense -> PReLU`, followed by dropout for the first
   `num_dropout_layers` of them; the output layer is a linear `Dense(out_dim)`.
   Parameters are `dense_{i}` and `prelu_{i}` for the hidden layers and `output`
-  for the last one. Dropout draws from the `'dropout'` rng collection.
+  for the last one. Dropout draws from the `'dropout'` rng collection; MPNet
+  keeps it on while planning, for stochastic replanning.
+
+  Usage with the rollout contract:
+  `apply_fn = lambda params, x: pnet.apply({'params': params}, x)`.
 
   Attributes:
     out_dim: the workspace dimension `D`.
@@ -262,24 +265,24 @@ class PNet(nn.Module):
     Returns:
       `[..., D]`, the next waypoint.
     """
-    _check_sizes('PNet', 'hidden', self.hidden)
-    _check_sizes('PNet', 'out_dim', (self.out_dim,))
+    _check_sizes("PNet", "hidden", self.hidden)
+    _check_sizes("PNet", "out_dim", (self.out_dim,))
     if not 0.0 <= self.dropout_rate <= 1.0:
-      raise ValueError(f'PNet.dropout_rate must be in [0, 1], got {self.dropout_rate!r}.')
+      raise ValueError(f"PNet.dropout_rate must be in [0, 1], got {self.dropout_rate!r}.")
     if not 0 <= self.num_dropout_layers <= len(self.hidden):
       raise ValueError(
-        f'PNet.num_dropout_layers must be in [0, {len(self.hidden)}] (len(hidden)), '
-        f'got {self.num_dropout_layers!r}.'
+        f"PNet.num_dropout_layers must be in [0, {len(self.hidden)}] (len(hidden)), "
+        f"got {self.num_dropout_layers!r}."
       )
     x = jnp.asarray(x)
     if x.ndim < 1:
-      raise ValueError(f'PNet input must have rank >= 1, got shape {x.shape}.')
+      raise ValueError(f"PNet input must have rank >= 1, got shape {x.shape}.")
     for i, width in enumerate(self.hidden):
-      x = nn.Dense(width, name=f'dense_{i}')(x)
-      x = _prelu(f'prelu_{i}')(x)
+      x = nn.Dense(width, name=f"dense_{i}")(x)
+      x = _prelu(f"prelu_{i}")(x)
       if i < self.num_dropout_layers:
-        x = nn.Dropout(self.dropout_rate, name=f'dropout_{i}')(x, deterministic=deterministic)
-    return nn.Dense(self.out_dim, name='output')(x)
+        x = nn.Dropout(self.dropout_rate, name=f"dropout_{i}")(x, deterministic=deterministic)
+    return nn.Dense(self.out_dim, name="output")(x)
 
 
 def pnet_default(out_dim: int, **kwargs: Any) -> PNet:
@@ -319,9 +322,9 @@ def positional_encoding(
   if not jnp.issubdtype(x.dtype, jnp.floating):
     x = x.astype(jnp.float32)
   if x.ndim < 1:
-    raise ValueError(f'positional_encoding: x must be [..., D], got shape {x.shape}.')
+    raise ValueError(f"positional_encoding: x must be [..., D], got shape {x.shape}.")
   if num_frequencies < 1:
-    raise ValueError(f'num_frequencies must be >= 1, got {num_frequencies!r}.')
+    raise ValueError(f"num_frequencies must be >= 1, got {num_frequencies!r}.")
   freqs = jnp.pi * 2.0 ** jnp.arange(num_frequencies, dtype=x.dtype)  # [L]
   angles = (scale * x)[..., None] * freqs  # [..., D, L]
   feats = jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1)  # [..., D, L, 2]
@@ -356,22 +359,22 @@ class _PointNet(nn.Module):
     self, encoding: jax.typing.ArrayLike, point: jax.typing.ArrayLike, goal: jax.typing.ArrayLike
   ) -> jax.Array:
     name = type(self).__name__
-    _check_sizes(name, 'hidden', self.hidden)
+    _check_sizes(name, "hidden", self.hidden)
     encoding, point, goal = jnp.asarray(encoding), jnp.asarray(point), jnp.asarray(goal)
-    for arg, a in (('encoding', encoding), ('point', point), ('goal', goal)):
+    for arg, a in (("encoding", encoding), ("point", point), ("goal", goal)):
       if a.ndim < 1:
-        raise ValueError(f'{name}: {arg} must have rank >= 1, got shape {a.shape}.')
+        raise ValueError(f"{name}: {arg} must have rank >= 1, got shape {a.shape}.")
     if point.shape[-1] != goal.shape[-1]:
       raise ValueError(
-        f'{name}: point {point.shape} and goal {goal.shape} must share the last '
-        '(coordinate) dimension.'
+        f"{name}: point {point.shape} and goal {goal.shape} must share the last "
+        "(coordinate) dimension."
       )
     try:
       lead = jnp.broadcast_shapes(encoding.shape[:-1], point.shape[:-1], goal.shape[:-1])
     except ValueError as e:
       raise ValueError(
-        f'{name}: leading shapes of encoding {encoding.shape}, point {point.shape} and '
-        f'goal {goal.shape} do not broadcast.'
+        f"{name}: leading shapes of encoding {encoding.shape}, point {point.shape} and "
+        f"goal {goal.shape} do not broadcast."
       ) from e
     parts = (
       encoding,
@@ -382,9 +385,9 @@ class _PointNet(nn.Module):
 
   def _mlp(self, x: jax.Array) -> jax.Array:
     for i, width in enumerate(self.hidden):
-      x = nn.relu(nn.Dense(width, name=f'dense_{i}')(x))
+      x = nn.relu(nn.Dense(width, name=f"dense_{i}")(x))
     init = nn.initializers.zeros if self.zero_output else nn.initializers.lecun_normal()
-    return nn.Dense(1, kernel_init=init, name='output')(x)[..., 0]
+    return nn.Dense(1, kernel_init=init, name="output")(x)[..., 0]
 
 
 class RNet(_PointNet):
@@ -427,7 +430,8 @@ class CNet(_PointNet):
 
   Input features are `concat(encoding, PE(point), PE(goal))`, then
   `len(hidden)` ReLU layers, a scalar `Dense` and a sigmoid, so the output is
-  in (0, 1) like the analytic cost it is pre-trained to match.
+  in (0, 1) like the analytic cost it is pre-trained to match (in float32 it
+  may round to exactly 0 or 1 for very large logits).
 
   Attributes:
     hidden: hidden widths (default five layers of 256).

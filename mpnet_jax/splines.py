@@ -17,6 +17,8 @@ by identity rows, so `jit` and `vmap` see one shape.
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -142,6 +144,11 @@ def interpolate_spline(
       f"B = {train_points.shape[0]} and d = {train_points.shape[2]} from `train_points`."
     )
   _checks.check_nonempty("train_points", train_points, axis=1)
+  return _interpolate(train_points, train_values, query_points, order, regularization_weight)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _interpolate(train_points, train_values, query_points, order, regularization_weight):
   w, v = _solve(train_points, train_values, order, regularization_weight, None)
   return _evaluate(query_points, train_points, w, v, order)
 
@@ -201,6 +208,20 @@ def resample_path(
     if _checks.is_concrete(mask) and int(jnp.sum(jnp.asarray(mask, bool))) < 2:
       raise ValueError("`mask` must mark at least 2 real waypoints (a start and a goal).")
     mask = jnp.asarray(mask, dtype=bool)
+  return _resample(points, mask, num_points, order, oversample, regularization_weight)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _resample(
+  points: jax.Array,  # [T, D]
+  mask: jax.Array,  # [T] bool
+  num_points: int,
+  order: int,
+  oversample: int,
+  regularization_weight: float,
+) -> jax.Array:
+  """Jitted body of `resample_path` (inlined when called under an outer jit)."""
+  t_len = points.shape[0]
   dtype = points.dtype
   prev = previous_real_index(mask)
   has_prev = mask & (prev >= 0)

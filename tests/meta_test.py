@@ -12,12 +12,8 @@ from jax.flatten_util import ravel_pytree
 
 from mpnet_jax import meta
 
-
-@pytest.fixture(autouse=True)
-def _x64():
-  """Runs every test in float64 and restores the previous setting afterwards."""
-  with jax.enable_x64(True):
-    yield
+# Every test runs in float64 (conftest's fixture restores the setting after).
+pytestmark = pytest.mark.usefixtures("x64")
 
 
 # ---------------------------------------------------------------------------
@@ -38,25 +34,25 @@ def _quadratic_tasks(num_tasks=2, seed=0):
     a.append(m @ m.T + 0.5 * np.eye(DIM))  # SPD, different per task.
     b.append(rng.normal(size=DIM))
     c.append(rng.normal(size=DIM))
-  return {'a': np.stack(a), 'b': np.stack(b), 'c': np.stack(c)}
+  return {"a": np.stack(a), "b": np.stack(b), "c": np.stack(c)}
 
 
 def _quad_adapt(theta, task):
-  return 0.5 * theta @ task['a'] @ theta - task['b'] @ theta
+  return 0.5 * theta @ task["a"] @ theta - task["b"] @ theta
 
 
 def _quad_meta(theta, task):
-  return 0.5 * jnp.sum((theta - task['c']) ** 2)
+  return 0.5 * jnp.sum((theta - task["c"]) ** 2)
 
 
 def _quad_reference(theta0, tasks, lr, num_steps, weights, order):
   """NumPy closed form: loss and gradient, averaged over tasks."""
-  num_tasks = tasks['a'].shape[0]
+  num_tasks = tasks["a"].shape[0]
   if weights is None:
     weights = np.eye(num_steps)[-1]
   total_loss, total_grad = 0.0, np.zeros(DIM)
   for t in range(num_tasks):
-    a, b, c = tasks['a'][t], tasks['b'][t], tasks['c'][t]
+    a, b, c = tasks["a"][t], tasks["b"][t], tasks["c"][t]
     m = np.eye(DIM) - lr * a
     theta, jac = np.array(theta0), np.eye(DIM)
     for i in range(num_steps):
@@ -68,8 +64,8 @@ def _quad_reference(theta0, tasks, lr, num_steps, weights, order):
   return total_loss / num_tasks, total_grad / num_tasks
 
 
-@pytest.mark.parametrize('order', [1, 2])
-@pytest.mark.parametrize('num_steps', [1, 3])
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("num_steps", [1, 3])
 def test_quadratic_matches_closed_form(order, num_steps):
   tasks = _quadratic_tasks()
   theta0 = np.array([0.3, -0.2, 0.5])
@@ -90,6 +86,17 @@ def test_quadratic_matches_closed_form(order, num_steps):
   np.testing.assert_allclose(grad, ref_grad, rtol=1e-10, atol=1e-12)
 
 
+def test_zero_steps_is_plain_multitask_gradient():
+  tasks = _quadratic_tasks(num_tasks=2)
+  theta0 = np.array([0.3, -0.2, 0.5])
+  loss, grad = meta.meta_value_and_grad(
+    _quad_adapt, _quad_meta, theta0, tasks, inner_tx=optax.sgd(0.1), num_steps=0
+  )
+  residual = theta0 - tasks["c"]  # [T, D]
+  np.testing.assert_allclose(loss, np.mean(0.5 * np.sum(residual**2, axis=1)), rtol=1e-12)
+  np.testing.assert_allclose(grad, residual.mean(axis=0), rtol=1e-12)
+
+
 def test_quadratic_one_step_explicit_formula():
   """Spelled-out one-step formulas: (I - aA)^T (theta' - c) and theta' - c."""
   tasks = _quadratic_tasks(num_tasks=2, seed=3)
@@ -97,7 +104,7 @@ def test_quadratic_one_step_explicit_formula():
   lr = 0.05
   second, first = np.zeros(DIM), np.zeros(DIM)
   for t in range(2):
-    a, b, c = tasks['a'][t], tasks['b'][t], tasks['c'][t]
+    a, b, c = tasks["a"][t], tasks["b"][t], tasks["c"][t]
     adapted = theta0 - lr * (a @ theta0 - b)
     second += (np.eye(DIM) - lr * a).T @ (adapted - c) / 2
     first += (adapted - c) / 2
@@ -109,7 +116,7 @@ def test_quadratic_one_step_explicit_formula():
   assert not np.allclose(second, first)  # The two orders differ on this problem.
 
 
-@pytest.mark.parametrize('order', [1, 2])
+@pytest.mark.parametrize("order", [1, 2])
 def test_quadratic_msl_weighted_sum(order):
   tasks = _quadratic_tasks(num_tasks=3, seed=1)
   theta0 = np.array([0.1, 0.4, -0.3])
@@ -156,7 +163,7 @@ def test_quadratic_meta_sgd_closed_form():
   alpha = np.array([0.05, 0.1, 0.15])
   g_theta, g_alpha = np.zeros(DIM), np.zeros(DIM)
   for t in range(2):
-    a, b, c = tasks['a'][t], tasks['b'][t], tasks['c'][t]
+    a, b, c = tasks["a"][t], tasks["b"][t], tasks["c"][t]
     g = a @ theta0 - b
     r = theta0 - alpha * g - c
     g_theta += (np.eye(DIM) - np.diag(alpha) @ a).T @ r / 2
@@ -180,7 +187,7 @@ def test_adapt_matches_closed_form_iterates():
   adapted, losses = meta.adapt(
     _quad_adapt, jnp.asarray(theta0), task, inner_tx=optax.sgd(lr), num_steps=num_steps
   )
-  a, b = task['a'], task['b']
+  a, b = task["a"], task["b"]
   theta, ref_losses = theta0, []
   for _ in range(num_steps):
     ref_losses.append(0.5 * theta @ a @ theta - b @ theta)
@@ -199,16 +206,16 @@ def test_adapt_matches_closed_form_iterates():
 def _mlp_init(seed=0):
   rng = np.random.default_rng(seed)
   return {
-    'w1': jnp.asarray(rng.normal(size=(2, 3)) * 0.8),
-    'b1': jnp.asarray(rng.normal(size=(3,)) * 0.1),
-    'w2': jnp.asarray(rng.normal(size=(3, 1)) * 0.8),
-    'b2': jnp.asarray(rng.normal(size=(1,)) * 0.1),
+    "w1": jnp.asarray(rng.normal(size=(2, 3)) * 0.8),
+    "b1": jnp.asarray(rng.normal(size=(3,)) * 0.1),
+    "w2": jnp.asarray(rng.normal(size=(3, 1)) * 0.8),
+    "b2": jnp.asarray(rng.normal(size=(1,)) * 0.1),
   }
 
 
 def _mlp_apply(params, x):
-  h = jnp.tanh(x @ params['w1'] + params['b1'])
-  return h @ params['w2'] + params['b2']
+  h = jnp.tanh(x @ params["w1"] + params["b1"])
+  return h @ params["w2"] + params["b2"]
 
 
 def _mlp_tasks(num_tasks=2, seed=1):
@@ -217,15 +224,15 @@ def _mlp_tasks(num_tasks=2, seed=1):
   xq = rng.uniform(-1, 1, size=(num_tasks, 5, 2))
   phase = rng.uniform(0, np.pi, size=(num_tasks, 1, 1))
   f = lambda x: np.sin(x[..., :1] * 2 + phase) * x[..., 1:]
-  return {'xs': xs, 'ys': f(xs), 'xq': xq, 'yq': f(xq)}
+  return {"xs": xs, "ys": f(xs), "xq": xq, "yq": f(xq)}
 
 
 def _mlp_adapt(params, task):
-  return jnp.mean((_mlp_apply(params, task['xs']) - task['ys']) ** 2)
+  return jnp.mean((_mlp_apply(params, task["xs"]) - task["ys"]) ** 2)
 
 
 def _mlp_meta(params, task):
-  return jnp.mean((_mlp_apply(params, task['xq']) - task['yq']) ** 2)
+  return jnp.mean((_mlp_apply(params, task["xq"]) - task["yq"]) ** 2)
 
 
 def _reference_adapted(params, task, tx, num_steps):
@@ -238,7 +245,7 @@ def _reference_adapted(params, task, tx, num_steps):
 
 
 def _reference_meta_loss(params, tasks, tx, num_steps):
-  num_tasks = tasks['xs'].shape[0]
+  num_tasks = tasks["xs"].shape[0]
   total = 0.0
   for t in range(num_tasks):
     task = jax.tree_util.tree_map(lambda x, t=t: x[t], tasks)
@@ -259,20 +266,22 @@ def _finite_difference_grad(fn, params, eps=1e-6):
 
 
 _INNER_TXS = {
-  'sgd': lambda: optax.sgd(0.3),
-  'clipped_sgd': lambda: optax.chain(optax.clip_by_global_norm(0.05), optax.sgd(0.3)),
-  'adam': lambda: optax.adam(0.05),
+  "sgd": lambda: optax.sgd(0.3),
+  "clipped_sgd": lambda: optax.chain(optax.clip_by_global_norm(0.05), optax.sgd(0.3)),
+  "adam": lambda: optax.adam(0.05),
 }
 
 
-@pytest.mark.parametrize('tx_name', sorted(_INNER_TXS))
+@pytest.mark.parametrize("tx_name", sorted(_INNER_TXS))
 def test_mlp_second_order_matches_finite_differences(tx_name):
   tx = _INNER_TXS[tx_name]()
   params, tasks, num_steps = _mlp_init(), _mlp_tasks(), 2
   loss, grads = meta.meta_value_and_grad(
     _mlp_adapt, _mlp_meta, params, tasks, inner_tx=tx, num_steps=num_steps, order=2
   )
-  reference = functools.partial(_reference_meta_loss, tasks=tasks, tx=tx, num_steps=num_steps)
+  reference = jax.jit(
+    functools.partial(_reference_meta_loss, tasks=tasks, tx=tx, num_steps=num_steps)
+  )
   np.testing.assert_allclose(loss, reference(params), rtol=1e-10)
   fd = _finite_difference_grad(reference, params)
   chex.assert_trees_all_close(grads, fd, rtol=1e-5, atol=1e-8)
@@ -285,10 +294,11 @@ def test_mlp_first_order_is_grad_at_adapted_params():
   _, grads = meta.meta_value_and_grad(
     _mlp_adapt, _mlp_meta, params, tasks, inner_tx=tx, num_steps=num_steps, order=1
   )
+  reference_adapted = jax.jit(functools.partial(_reference_adapted, tx=tx, num_steps=num_steps))
   expected = []
   for t in range(3):
     task = jax.tree_util.tree_map(lambda x, t=t: x[t], tasks)
-    adapted = _reference_adapted(params, task, tx, num_steps)
+    adapted = reference_adapted(params, task)
     expected.append(jax.grad(_mlp_meta)(adapted, task))
   expected = jax.tree_util.tree_map(lambda *g: sum(g) / 3, *expected)
   chex.assert_trees_all_close(grads, expected, rtol=1e-10, atol=1e-14)
@@ -296,10 +306,10 @@ def test_mlp_first_order_is_grad_at_adapted_params():
   _, second = meta.meta_value_and_grad(
     _mlp_adapt, _mlp_meta, params, tasks, inner_tx=tx, num_steps=num_steps, order=2
   )
-  assert not np.allclose(second['w1'], grads['w1'], rtol=1e-3)
+  assert not np.allclose(second["w1"], grads["w1"], rtol=1e-3)
 
 
-@pytest.mark.parametrize('clip', [False, True])
+@pytest.mark.parametrize("clip", [False, True])
 def test_mlp_meta_sgd_matches_finite_differences(clip):
   theta, tasks, num_steps = _mlp_init(), _mlp_tasks(), 2
   alpha = jax.tree_util.tree_map(
@@ -319,11 +329,11 @@ def test_mlp_meta_sgd_matches_finite_differences(clip):
     inner_tx=lambda p: (p[0], make_tx(p[1])),
     num_steps=num_steps,
   )
-  reference = lambda p: _reference_meta_loss(p[0], tasks, make_tx(p[1]), num_steps)
+  reference = jax.jit(lambda p: _reference_meta_loss(p[0], tasks, make_tx(p[1]), num_steps))
   np.testing.assert_allclose(loss, reference(meta_params), rtol=1e-10)
   fd = _finite_difference_grad(reference, meta_params)
   chex.assert_trees_all_close(grads, fd, rtol=1e-5, atol=1e-8)
-  assert np.abs(np.asarray(grads[1]['w1'])).max() > 1e-4  # alpha gets a real gradient.
+  assert np.abs(np.asarray(grads[1]["w1"])).max() > 1e-4  # alpha gets a real gradient.
 
 
 # ---------------------------------------------------------------------------
@@ -331,7 +341,7 @@ def test_mlp_meta_sgd_matches_finite_differences(clip):
 # ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize('order', [1, 2])
+@pytest.mark.parametrize("order", [1, 2])
 def test_batching_checkpoint_and_jit_agree(order):
   params, tasks = _mlp_init(seed=4), _mlp_tasks(num_tasks=3, seed=5)
   kwargs = dict(
@@ -340,19 +350,17 @@ def test_batching_checkpoint_and_jit_agree(order):
   run = functools.partial(meta.meta_value_and_grad, _mlp_adapt, _mlp_meta, **kwargs)
   base = run(params, tasks)
   variants = {
-    'vmap': run(params, tasks, task_batching='vmap'),
-    'no_checkpoint': run(params, tasks, checkpoint=False),
-    'batch_size_2': run(params, tasks, task_batch_size=2),
-    'jit': jax.jit(run)(params, tasks),
-    'jit_vmap_no_ckpt': jax.jit(functools.partial(run, task_batching='vmap', checkpoint=False))(
-      params, tasks
-    ),
+    "vmap": run(params, tasks, task_batching="vmap"),
+    "jit": jax.jit(run)(params, tasks),
   }
+  if order == 2:  # The costlier variants once.
+    variants["no_checkpoint"] = run(params, tasks, checkpoint=False)
+    variants["batch_size_2"] = run(params, tasks, task_batch_size=2)
   for name, value in variants.items():
     try:
       chex.assert_trees_all_close(value, base, rtol=1e-12, atol=1e-15)
     except AssertionError as e:
-      raise AssertionError(f'variant {name} disagrees') from e
+      raise AssertionError(f"variant {name} disagrees") from e
 
 
 def test_adapt_checkpoint_and_jit_agree():
@@ -361,7 +369,8 @@ def test_adapt_checkpoint_and_jit_agree():
   tx = optax.adam(0.05)
   run = functools.partial(meta.adapt, _mlp_adapt, inner_tx=tx, num_steps=3)
   adapted, losses = run(params, task)
-  chex.assert_trees_all_close(adapted, _reference_adapted(params, task, tx, 3), rtol=1e-12)
+  reference = jax.jit(functools.partial(_reference_adapted, tx=tx, num_steps=3))
+  chex.assert_trees_all_close(adapted, reference(params, task), rtol=1e-12)
   chex.assert_trees_all_close(run(params, task, checkpoint=False), (adapted, losses), rtol=1e-12)
   chex.assert_trees_all_close(jax.jit(run)(params, task), (adapted, losses), rtol=1e-12)
   assert losses[-1] < losses[0]
@@ -373,52 +382,50 @@ def test_adapt_checkpoint_and_jit_agree():
 
 
 def test_meta_sgd_update_is_minus_alpha_g():
-  grads = {'w': jnp.array([[1.0, -2.0], [0.5, 3.0]]), 'b': jnp.array([4.0, -1.0])}
-  alpha = {'w': jnp.array([[0.1, 0.2], [0.3, 0.4]]), 'b': jnp.array([0.5, 0.25])}
+  grads = {"w": jnp.array([[1.0, -2.0], [0.5, 3.0]]), "b": jnp.array([4.0, -1.0])}
+  alpha = {"w": jnp.array([[0.1, 0.2], [0.3, 0.4]]), "b": jnp.array([0.5, 0.25])}
   tx = meta.meta_sgd(alpha)
   state = tx.init(grads)
   assert isinstance(state, optax.EmptyState)
   updates, new_state = tx.update(grads, state)
   assert isinstance(new_state, optax.EmptyState)
-  np.testing.assert_allclose(updates['w'], [[-0.1, 0.4], [-0.15, -1.2]])
-  np.testing.assert_allclose(updates['b'], [-2.0, 0.25])
+  np.testing.assert_allclose(updates["w"], [[-0.1, 0.4], [-0.15, -1.2]])
+  np.testing.assert_allclose(updates["b"], [-2.0, 0.25])
   # A scalar alpha broadcasts to every leaf; a scalar leaf to its tensor.
   updates, _ = meta.meta_sgd(0.5).update(grads, optax.EmptyState())
-  np.testing.assert_allclose(updates['b'], [-2.0, 0.5])
-  updates, _ = meta.meta_sgd({'w': 2.0, 'b': jnp.array([1.0, 0.0])}).update(
+  np.testing.assert_allclose(updates["b"], [-2.0, 0.5])
+  updates, _ = meta.meta_sgd({"w": 2.0, "b": jnp.array([1.0, 0.0])}).update(
     grads, optax.EmptyState()
   )
-  np.testing.assert_allclose(updates['w'], [[-2.0, 4.0], [-1.0, -6.0]])
-  np.testing.assert_allclose(updates['b'], [-4.0, 0.0])
+  np.testing.assert_allclose(updates["w"], [[-2.0, 4.0], [-1.0, -6.0]])
+  np.testing.assert_allclose(updates["b"], [-4.0, 0.0])
 
 
 def test_meta_sgd_grad_wrt_alpha_closed_form():
-  g = {'w': jnp.array([1.0, -2.0, 0.5]), 'b': jnp.array([3.0])}
-  v = {'w': jnp.array([0.3, 0.1, -2.0]), 'b': jnp.array([-1.5])}
-  alpha = {'w': jnp.array([0.1, 0.2, 0.3]), 'b': jnp.array([0.4])}
+  g = {"w": jnp.array([1.0, -2.0, 0.5]), "b": jnp.array([3.0])}
+  v = {"w": jnp.array([0.3, 0.1, -2.0]), "b": jnp.array([-1.5])}
+  alpha = {"w": jnp.array([0.1, 0.2, 0.3]), "b": jnp.array([0.4])}
 
   def objective(a):
     updates, _ = meta.meta_sgd(a).update(g, optax.EmptyState())
-    return sum(jnp.sum(u * w) for u, w in zip(jax.tree.leaves(updates), jax.tree.leaves(v)))
+    pairs = zip(jax.tree.leaves(updates), jax.tree.leaves(v), strict=True)
+    return sum(jnp.sum(u * w) for u, w in pairs)
 
   grad = jax.grad(objective)(alpha)
-  np.testing.assert_allclose(grad['w'], -np.asarray(g['w']) * np.asarray(v['w']))
-  np.testing.assert_allclose(grad['b'], -np.asarray(g['b']) * np.asarray(v['b']))
+  np.testing.assert_allclose(grad["w"], -np.asarray(g["w"]) * np.asarray(v["w"]))
+  np.testing.assert_allclose(grad["b"], -np.asarray(g["b"]) * np.asarray(v["b"]))
   # Scalar alpha: d/da sum(-a g v) = -sum(g v).
   scalar_grad = jax.grad(lambda a: objective(jax.tree.map(lambda _: a, alpha)))(0.2)
-  expected = -sum(float(np.sum(np.asarray(x) * np.asarray(y))) for x, y in zip(
-    jax.tree.leaves(g), jax.tree.leaves(v)))
+  expected = -(np.dot(g["w"], v["w"]) + np.dot(g["b"], v["b"]))
   np.testing.assert_allclose(scalar_grad, expected)
 
 
 def test_meta_sgd_rejects_bad_alpha():
-  grads = {'w': jnp.ones((2, 2))}
-  with pytest.raises(ValueError, match='broadcast'):
-    meta.meta_sgd({'w': jnp.ones((3,))}).update(grads, optax.EmptyState())
-  with pytest.raises(ValueError, match='structure'):
-    meta.meta_sgd({'v': jnp.ones((2, 2)), 'w': jnp.ones((2, 2))}).update(
-      grads, optax.EmptyState()
-    )
+  grads = {"w": jnp.ones((2, 2))}
+  with pytest.raises(ValueError, match="broadcast"):
+    meta.meta_sgd({"w": jnp.ones((3,))}).update(grads, optax.EmptyState())
+  with pytest.raises(ValueError, match="structure"):
+    meta.meta_sgd({"v": jnp.ones((2, 2)), "w": jnp.ones((2, 2))}).update(grads, optax.EmptyState())
 
 
 # ---------------------------------------------------------------------------
@@ -448,7 +455,7 @@ def test_msl_weights_golden_values():
   np.testing.assert_allclose(meta.msl_weights(1, 7, 15), [1.0])
 
 
-@pytest.mark.parametrize('n', [1, 2, 5, 8])
+@pytest.mark.parametrize("n", [1, 2, 5, 8])
 def test_msl_weights_match_reference_and_sum_to_one(n):
   for msl_epochs in (1, 10, 15):
     for epoch in (0, 1, 3, 9, 14, 15, 30):
@@ -466,9 +473,13 @@ def test_msl_weights_jit_traced_epoch():
 
 
 @pytest.mark.parametrize(
-  'args, match',
-  [((0, 0, 15), 'num_steps'), ((5, 0, 0), 'msl_epochs'), ((5, -1, 15), 'epoch'),
-   ((2.0, 0, 15), 'num_steps')],
+  "args, match",
+  [
+    ((0, 0, 15), "num_steps"),
+    ((5, 0, 0), "msl_epochs"),
+    ((5, -1, 15), "epoch"),
+    ((2.0, 0, 15), "num_steps"),
+  ],
 )
 def test_msl_weights_rejects_bad_args(args, match):
   with pytest.raises(ValueError, match=match):
@@ -481,16 +492,16 @@ def test_msl_weights_rejects_bad_args(args, match):
 
 
 def test_reptile_update_formula():
-  params = {'w': jnp.array([[1.0, 2.0]]), 'b': jnp.array(0.5)}
+  params = {"w": jnp.array([[1.0, 2.0]]), "b": jnp.array(0.5)}
   adapted = {
-    'w': jnp.array([[[2.0, 2.0]], [[0.0, 4.0]], [[1.0, 3.0]]]),
-    'b': jnp.array([1.0, 2.0, 0.0]),
+    "w": jnp.array([[[2.0, 2.0]], [[0.0, 4.0]], [[1.0, 3.0]]]),
+    "b": jnp.array([1.0, 2.0, 0.0]),
   }
   new = meta.reptile_update(params, adapted, 0.5)
   # mean w = [[1, 3]], mean b = 1.
-  np.testing.assert_allclose(new['w'], [[1.0, 2.5]])
-  np.testing.assert_allclose(new['b'], 0.75)
-  np.testing.assert_allclose(meta.reptile_update(params, adapted, 1.0)['w'], [[1.0, 3.0]])
+  np.testing.assert_allclose(new["w"], [[1.0, 2.5]])
+  np.testing.assert_allclose(new["b"], 0.75)
+  np.testing.assert_allclose(meta.reptile_update(params, adapted, 1.0)["w"], [[1.0, 3.0]])
 
 
 def test_reptile_with_vmapped_adapt():
@@ -503,23 +514,25 @@ def test_reptile_with_vmapped_adapt():
   for t in range(3):
     theta = np.asarray(theta0)
     for _ in range(2):
-      theta = theta - 0.1 * (tasks['a'][t] @ theta - tasks['b'][t])
+      theta = theta - 0.1 * (tasks["a"][t] @ theta - tasks["b"][t])
     expected += theta / 3
   expected = np.asarray(theta0) + 0.25 * (expected - np.asarray(theta0))
   np.testing.assert_allclose(meta.reptile_update(theta0, adapted, 0.25), expected, rtol=1e-12)
 
 
-def test_reptile_rejects_missing_task_axis():
-  with pytest.raises(AssertionError):
-    meta.reptile_update({'w': jnp.ones((2,))}, {'w': jnp.ones((2,))}, 0.1)
+def test_reptile_rejects_bad_adapted_params():
+  with pytest.raises(ValueError, match="T, "):
+    meta.reptile_update({"w": jnp.ones((2,))}, {"w": jnp.ones((2,))}, 0.1)
+  with pytest.raises(ValueError, match="structure"):
+    meta.reptile_update({"w": jnp.ones((2,))}, {"v": jnp.ones((3, 2))}, 0.1)
 
 
 def test_is_finite_tree():
-  good = {'a': jnp.ones((2, 3)), 'b': (jnp.zeros(()), jnp.arange(3))}
+  good = {"a": jnp.ones((2, 3)), "b": (jnp.zeros(()), jnp.arange(3))}
   assert bool(meta.is_finite_tree(good))
   assert bool(meta.is_finite_tree({}))
   for bad in (jnp.nan, jnp.inf, -jnp.inf):
-    tree = {'a': jnp.ones((2, 3)).at[1, 2].set(bad), 'b': jnp.zeros(())}
+    tree = {"a": jnp.ones((2, 3)).at[1, 2].set(bad), "b": jnp.zeros(())}
     assert not bool(meta.is_finite_tree(tree))
     assert not bool(jax.jit(meta.is_finite_tree)(tree))
   assert bool(jax.jit(meta.is_finite_tree)(good))
@@ -530,29 +543,64 @@ def test_is_finite_tree():
 # ---------------------------------------------------------------------------
 
 
-def _quad_call(**overrides):
-  kwargs = dict(inner_tx=optax.sgd(0.1), num_steps=2)
-  kwargs.update(overrides)
-  tasks = overrides.pop('tasks', None) or _quadratic_tasks()
-  kwargs.pop('tasks', None)
+def _quad_call(tasks=None, **overrides):
+  kwargs = {"inner_tx": optax.sgd(0.1), "num_steps": 2, **overrides}
+  tasks = _quadratic_tasks() if tasks is None else tasks
   return meta.meta_value_and_grad(_quad_adapt, _quad_meta, jnp.zeros(DIM), tasks, **kwargs)
 
 
 @pytest.mark.parametrize(
-  'overrides, match',
+  "overrides, match",
   [
-    (dict(order=3), 'order'),
-    (dict(order=0), 'order'),
-    (dict(task_batching='pmap'), 'task_batching'),
-    (dict(num_steps=-1), 'num_steps'),
-    (dict(num_steps=2.0), 'num_steps'),
-    (dict(msl_weights=jnp.ones(3)), 'msl_weights'),
-    (dict(inner_tx='sgd'), 'inner_tx'),
-    (dict(inner_tx=lambda p: (p, 'sgd')), 'inner_tx'),
-    (dict(task_batching='vmap', task_batch_size=2), 'task_batch_size'),
-    (dict(tasks={'a': np.ones((2, 3, 3)), 'b': np.ones((3, 3)), 'c': np.ones((2, 3))}), 'task axis'),
+    (dict(order=3), "order"),
+    (dict(order=0), "order"),
+    (dict(task_batching="pmap"), "task_batching"),
+    (dict(num_steps=-1), "num_steps"),
+    (dict(num_steps=2.0), "num_steps"),
+    (dict(msl_weights=jnp.ones(3)), "msl_weights"),
+    (dict(inner_tx="sgd"), "inner_tx"),
+    (dict(inner_tx=lambda p: (p, "sgd")), "inner_tx"),
+    (dict(task_batching="vmap", task_batch_size=2), "task_batch_size"),
+    (dict(tasks={"a": np.ones((2, 3, 3)), "b": np.ones((3, 3))}), "task axis"),
+    (dict(tasks={"a": np.ones((2, 3, 3)), "b": np.ones(())}), "task axis"),
   ],
 )
 def test_meta_value_and_grad_rejects_bad_args(overrides, match):
   with pytest.raises(ValueError, match=match):
     _quad_call(**overrides)
+
+
+# ---------------------------------------------------------------------------
+# Memory: XLA's own accounting of the compiled meta-gradient.
+# ---------------------------------------------------------------------------
+
+
+def _temp_bytes(num_tasks, num_steps, **kwargs):
+  width, points = 128, 256
+  rng = np.random.default_rng(0)
+  params = {
+    "w1": jnp.asarray(rng.normal(size=(4, width)) * 0.1),
+    "w2": jnp.asarray(rng.normal(size=(width, width)) * 0.05),
+    "w3": jnp.asarray(rng.normal(size=(width, 1)) * 0.1),
+  }
+  apply = lambda p, x: jnp.tanh(jnp.tanh(x @ p["w1"]) @ p["w2"]) @ p["w3"]
+  loss = lambda p, t: jnp.mean((apply(p, t["x"]) - t["y"]) ** 2)
+  tasks = {"x": jnp.ones((num_tasks, points, 4)), "y": jnp.ones((num_tasks, points, 1))}
+  run = functools.partial(
+    meta.meta_value_and_grad, loss, loss, inner_tx=optax.sgd(0.1), num_steps=num_steps, **kwargs
+  )
+  analysis = jax.jit(run).lower(params, tasks).compile().memory_analysis()
+  if analysis is None:
+    pytest.skip("memory_analysis is not available on this backend")
+  return analysis.temp_size_in_bytes
+
+
+def test_memory_is_bounded_in_tasks_and_steps():
+  base = _temp_bytes(2, 4)
+  # lax.map of per-task value_and_grad: temporaries do not scale with T ...
+  many_tasks = _temp_bytes(8, 4)
+  assert many_tasks < 1.5 * base
+  # ... whereas vmap holds every task's intermediates at once.
+  assert _temp_bytes(8, 4, task_batching="vmap") > 3 * many_tasks
+  # jax.checkpoint on the scanned step keeps only the carried params per step.
+  assert _temp_bytes(2, 4, checkpoint=False) > 2 * base

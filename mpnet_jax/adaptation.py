@@ -1,0 +1,202 @@
+"""Test-time refinement of PNet with the unsupervised path loss ("Adapted PNet").
+
+PNet is rolled out on a batch of start/goal pairs of one environment, each
+rollout is resampled equidistantly along a polyharmonic spline, and the mean of
+
+    L_adapt = path length + rho * sum_n sigmoid(-min_m ||p_n - o_m||)
+
+over the batch is descended for a few steps. No expert path is used, so this
+runs at test time. The inner loop is `mpnet_jax.meta.adapt` (one `lax.scan`),
+the same loop the meta-learners differentiate through.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+
+from mpnet_jax import _checks, losses, meta, splines
+from mpnet_jax import rollout as rollout_lib
+
+Params = Any
+ApplyFn = Callable[[Params, jax.Array], jax.Array]
+
+
+class PathTask(NamedTuple):
+  """One environment's planning problems: the unit of adaptation and meta-learning.
+
+  Attributes:
+    encoding: `[E]` ENet encoding of the obstacle cloud.
+    cloud: `[M, D]` obstacle point cloud.
+    starts: `[P, D]` start points.
+    goals: `[P, D]` goal points.
+    expert: `[P, N, D]` expert paths resampled to `N` equidistant points (used
+      only by supervised meta-losses; `None` at test time).
+  """
+
+  encoding: jax.Array  # [E]
+  cloud: jax.Array  # [M, D]
+  starts: jax.Array  # [P, D]
+  goals: jax.Array  # [P, D]
+  expert: jax.Array | None = None  # [P, N, D]
+
+
+class RolloutSpec(NamedTuple):
+  """Static options of a batch of rollouts and of their resampling.
+
+  Attributes:
+    num_steps: PNet steps per rollout.
+    goal_tolerance: distance at which a prediction reaches the goal.
+    num_points: equidistant points the losses are computed on.
+    order: polyharmonic spline order.
+    remat: `jax.checkpoint` each rollout step (bounds memory under grad).
+  """
+
+  num_steps: int = 50
+  goal_tolerance: float = 1.0
+  num_points: int = 256
+  order: int = 2
+  remat: bool = False
+
+
+class AdaptResult(NamedTuple):
+  """Output of `adapt`.
+
+  Attributes:
+    params: adapted PNet parameters.
+    losses: `[steps + 1]` mean `L_adapt` before each step and after the last.
+  """
+
+  params: Params
+  losses: jax.Array  # [steps + 1]
+
+
+def rollout_batch(
+  apply_fn: ApplyFn, params: Params, task: PathTask, spec: RolloutSpec
+) -> rollout_lib.Rollout:
+  """Rolls PNet out on every start/goal pair of `task` (vmapped).
+
+  Returns:
+    A `Rollout` with `points [P, num_steps + 2, D]`, `mask [P, num_steps + 2]`
+    and `reached [P]`.
+  """
+  fn = lambda s, g: rollout_lib.rollout(
+    apply_fn,
+    params,
+    task.encoding,
+    s,
+    g,
+    num_steps=spec.num_steps,
+    goal_tolerance=spec.goal_tolerance,
+    remat=spec.remat,
+  )
+  return jax.vmap(fn)(task.starts, task.goals)
+
+
+def resample_rollouts(out: rollout_lib.Rollout, num_points: int, order: int = 2) -> jax.Array:
+  """`[P, num_points, D]` equidistant resamples of a batch of rollouts."""
+  return jax.vmap(lambda p, m: splines.resample_path(p, num_points, m, order))(out.points, out.mask)
+
+
+def make_adapt_loss(
+  apply_fn: ApplyFn,
+  spec: RolloutSpec,
+  *,
+  rho: float,
+  temperature: float | None = None,
+  collision_fn: Callable[[Params, PathTask, jax.Array], jax.Array] | None = None,
+) -> Callable[[Params, PathTask], jax.Array]:
+  """Builds `L_adapt(params, task)`, the mean unsupervised loss over the paths.
+
+  Args:
+    apply_fn: `apply_fn(params, x) -> [D]` for PNet.
+    spec: rollout and resampling options.
+    rho: weight of the analytic collision term.
+    temperature: optional soft-min temperature of the collision term.
+    collision_fn: optional extra per-path term `(params, task, resampled [N, D]) -> []`
+      added to the loss (RNet's residual, or CNet's whole term with `rho=0`).
+
+  Returns:
+    A function `(params, task) -> []`.
+  """
+
+  def loss(params: Params, task: PathTask) -> jax.Array:
+    resampled = resample_rollouts(rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order)
+
+    def per_path(path):
+      value = losses.path_length(path)
+      if not (isinstance(rho, (int, float)) and rho == 0):
+        value = value + rho * losses.collision_term(path, task.cloud, temperature=temperature)
+      if collision_fn is not None:
+        value = value + collision_fn(params, task, path)
+      return value
+
+    return jnp.mean(jax.vmap(per_path)(resampled))
+
+  return loss
+
+
+def inner_optimizer(alpha: float, clipnorm: float | None = 25.0) -> optax.GradientTransformation:
+  """The seed's inner optimiser: global-norm clipping then SGD with step `alpha`.
+
+  Args:
+    alpha: SGD step size (1e-4 in the seed).
+    clipnorm: global-norm clip (25 in the seed); `None` or 0 disables it.
+
+  Returns:
+    A GradientTransformation.
+  """
+  sgd = optax.sgd(alpha)
+  return optax.chain(optax.clip_by_global_norm(clipnorm), sgd) if clipnorm else sgd
+
+
+def adapt(
+  params: Params,
+  env: PathTask,
+  starts: jax.typing.ArrayLike,
+  goals: jax.typing.ArrayLike,
+  *,
+  steps: int,
+  rho: float,
+  inner_tx: optax.GradientTransformation,
+  apply_fn: ApplyFn,
+  spec: RolloutSpec = RolloutSpec(),
+  temperature: float | None = None,
+) -> AdaptResult:
+  """Refines PNet on one environment with `steps` steps of `L_adapt`.
+
+  Pure and jittable (close over the keyword options), and `vmap`pable over
+  environments (`env`, `starts`, `goals` with a leading axis).
+
+  Args:
+    params: PNet parameters.
+    env: the environment; only `encoding [E]` and `cloud [M, D]` are used.
+    starts: `[P, D]` start points.
+    goals: `[P, D]` goal points.
+    steps: number of adaptation steps A (static).
+    rho: collision weight.
+    inner_tx: e.g. `inner_optimizer(1e-4, 25.0)`.
+    apply_fn: PNet's `apply_fn(params, x)`.
+    spec: rollout options.
+    temperature: optional soft-min temperature.
+
+  Returns:
+    `AdaptResult(params, losses [steps + 1])`.
+  """
+  _checks.check_rank("starts", starts, 2)
+  if jnp.shape(starts) != jnp.shape(goals):
+    raise ValueError(
+      f"`starts` has shape {jnp.shape(starts)} but `goals` has {jnp.shape(goals)}; expected both [P, D]."
+    )
+  _checks.check_last_dim("starts", starts, jnp.shape(env.cloud)[-1], other="`env.cloud`")
+  task = env._replace(starts=jnp.asarray(starts), goals=jnp.asarray(goals), expert=None)
+  loss_fn = make_adapt_loss(apply_fn, spec, rho=rho, temperature=temperature)
+  adapted, step_losses = meta.adapt(loss_fn, params, task, inner_tx=inner_tx, num_steps=steps)
+  final = loss_fn(adapted, task)
+  chex.assert_shape(step_losses, (steps,))
+  return AdaptResult(adapted, jnp.concatenate([step_losses, final[None]]))

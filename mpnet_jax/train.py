@@ -1,0 +1,284 @@
+"""Training loops: ENet and PNet pre-training, with Orbax resume.
+
+The loops here are the stateful layer: they shuffle fixed-shape arrays on the
+host, run one jitted `lax.scan` over the minibatches of each epoch, evaluate,
+write JSON-lines metrics and learning-curve plots, and checkpoint. The steps
+they scan are pure: `train_step(state, batch) -> (state, metrics)`.
+
+A run killed at any point restarts from its last complete checkpoint (Orbax
+writes each one to a temporary folder and renames it when complete); log lines
+past that checkpoint are dropped so the curves never hold duplicates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from mpnet_jax import checkpointing, losses, models
+
+Params = Any
+Batch = Any
+
+
+class TrainState(NamedTuple):
+  """Training state saved in checkpoints.
+
+  Attributes:
+    params: model parameters.
+    opt_state: optax state.
+    step: `[]` int32 optimiser steps taken.
+    epoch: `[]` int32 epochs completed.
+    rng: `[2]` uint32 PRNG key (dropout).
+  """
+
+  params: Params
+  opt_state: Any
+  step: jax.Array  # []
+  epoch: jax.Array  # []
+  rng: jax.Array  # [2]
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+  """Optax optimiser from `config.optimizer` ('adagrad' | 'adam' | 'sgd').
+
+  Fields: `optimizer`, `learning_rate`, and optional `clipnorm` (global norm).
+
+  Returns:
+    A GradientTransformation.
+  """
+  name = config.optimizer
+  factories = {"adagrad": optax.adagrad, "adam": optax.adam, "sgd": optax.sgd}
+  if name not in factories:
+    raise ValueError(f"`optimizer` is {name!r}, expected one of {sorted(factories)}.")
+  tx = factories[name](config.learning_rate)
+  clipnorm = config.get("clipnorm", None)
+  return optax.chain(optax.clip_by_global_norm(clipnorm), tx) if clipnorm else tx
+
+
+# ---------------------------------------------------------------------------
+# Pure steps.
+
+
+def make_enet_step(enet: models.ENet, tx: optax.GradientTransformation, *, penalty: float):
+  """`train_step(state, clouds [B, F]) -> (state, {'loss'})` for ENet."""
+
+  def loss_fn(params, clouds):
+    _, rec = enet.apply({"params": params}, clouds)
+    return losses.enet_loss(rec, clouds, models.enet_last_encoder_kernel(params), penalty=penalty)
+
+  def train_step(state: TrainState, clouds: jax.Array):
+    loss, grads = jax.value_and_grad(loss_fn)(state.params, clouds)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    return state._replace(params=params, opt_state=opt_state, step=state.step + 1), {"loss": loss}
+
+  return train_step, loss_fn
+
+
+def make_pnet_step(pnet: models.PNet, tx: optax.GradientTransformation):
+  """`train_step(state, (inputs [B, F], targets [B, D])) -> (state, {'loss'})` for PNet.
+
+  Dropout is on during training; each step folds the step count into the key.
+  """
+
+  def loss_fn(params, batch, key):
+    inputs, targets = batch
+    pred = pnet.apply({"params": params}, inputs, deterministic=False, rngs={"dropout": key})
+    return losses.pnet_mse(pred, targets)
+
+  def train_step(state: TrainState, batch):
+    key = jax.random.fold_in(state.rng, state.step)
+    loss, grads = jax.value_and_grad(loss_fn)(state.params, batch, key)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    return state._replace(params=params, opt_state=opt_state, step=state.step + 1), {"loss": loss}
+
+  def eval_loss(params, batch):
+    inputs, targets = batch
+    return losses.pnet_mse(pnet.apply({"params": params}, inputs), targets)
+
+  return train_step, eval_loss
+
+
+def pnet_samples(
+  encodings: np.ndarray, paths: np.ndarray, path_lengths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+  """All `(encoding, p_m, goal) -> p_{m+1}` pairs of a set of expert paths.
+
+  Vectorised over environments, paths and waypoints (no per-sample Python).
+
+  Args:
+    encodings: `[E, L]` one encoding per environment.
+    paths: `[E, P, W, D]` padded expert paths.
+    path_lengths: `[E, P]` number of real waypoints of each path.
+
+  Returns:
+    `inputs [N, L + 2D]` and `targets [N, D]` float32, one row per transition.
+  """
+  e, p, w, d = paths.shape
+  if encodings.shape[0] != e:
+    raise ValueError(f"`encodings` has {encodings.shape[0]} rows, expected {e} (one per environment).")
+  if path_lengths.shape != (e, p):
+    raise ValueError(f"`path_lengths` has shape {path_lengths.shape}, expected {(e, p)}.")
+  goal_idx = np.clip(path_lengths - 1, 0, w - 1)
+  goals = np.take_along_axis(paths, goal_idx[:, :, None, None], axis=2)[:, :, 0]  # [E, P, D]
+  valid = np.arange(w - 1)[None, None, :] < (path_lengths[:, :, None] - 1)  # [E, P, W-1]
+  ei, pi, mi = np.nonzero(valid)
+  inputs = np.concatenate([encodings[ei], paths[ei, pi, mi], goals[ei, pi]], axis=-1)
+  return inputs.astype(np.float32), paths[ei, pi, mi + 1].astype(np.float32)
+
+
+# ---------------------------------------------------------------------------
+# The generic epoch loop.
+
+
+def _log_path(workdir: str, stage: str) -> str:
+  return os.path.join(workdir, "logs", f"{stage}.jsonl")
+
+
+def read_log(workdir: str, stage: str) -> list[dict[str, Any]]:
+  """Reads a stage's JSON-lines metrics (empty when absent)."""
+  path = _log_path(workdir, stage)
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+def _truncate_log(workdir: str, stage: str, last_epoch: int) -> None:
+  """Drops log lines past `last_epoch` (left by a run killed after logging)."""
+  rows = [r for r in read_log(workdir, stage) if r["epoch"] <= last_epoch]
+  path = _log_path(workdir, stage)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    f.writelines(json.dumps(r) + "\n" for r in rows)
+  os.replace(tmp, path)
+
+
+def plot_curves(workdir: str, stage: str, keys: tuple[str, ...] = ("train_loss", "val_loss")) -> str:
+  """Writes `<workdir>/plots/<stage>_curve.png` from the stage's log; returns the path."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  rows = read_log(workdir, stage)
+  fig, ax = plt.subplots(figsize=(5, 3.5))
+  for key in keys:
+    xs = [r["epoch"] for r in rows if key in r]
+    ax.plot(xs, [r[key] for r in rows if key in r], marker="o", ms=3, label=key)
+  ax.set_xlabel("epoch")
+  ax.set_ylabel("loss")
+  ax.set_yscale("log")
+  ax.set_title(stage)
+  ax.legend()
+  fig.tight_layout()
+  path = os.path.join(workdir, "plots", f"{stage}_curve.png")
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+  return path
+
+
+def _batches(arrays, perm: np.ndarray, batch_size: int):
+  """Stacks `perm`-ordered full minibatches: leaves `[num_batches, B, ...]`."""
+  nb = len(perm) // batch_size
+  idx = perm[: nb * batch_size].reshape(nb, batch_size)
+  return jax.tree_util.tree_map(lambda a: jnp.asarray(a[idx]), arrays)
+
+
+def fit(
+  *,
+  stage: str,
+  workdir: str,
+  state: TrainState,
+  train_step: Callable[[TrainState, Batch], tuple[TrainState, Mapping[str, jax.Array]]],
+  train_data: Batch,
+  eval_fn: Callable[[Params], float] | None,
+  num_epochs: int,
+  batch_size: int,
+  seed: int,
+  metadata: Mapping[str, Any] | None = None,
+  checkpoint_every: int = 1,
+  progress: bool = True,
+) -> TrainState:
+  """Trains for `num_epochs` epochs, resuming from `<workdir>/checkpoints/<stage>`.
+
+  Each epoch shuffles `train_data` (a pytree of arrays with a shared leading
+  sample axis) on the host with a permutation that depends only on
+  `(seed, epoch)`, so a resumed run sees the same batches as an uninterrupted
+  one, then scans `train_step` over the full minibatches in one jitted call.
+
+  Args:
+    stage: checkpoint and log name (e.g. 'pnet').
+    workdir: experiment directory.
+    state: freshly initialised state (also the restore target).
+    train_step: pure step.
+    train_data: pytree of `[N, ...]` arrays.
+    eval_fn: `params -> float` validation loss, or None.
+    num_epochs: total epochs (a resumed run does the remaining ones).
+    batch_size: minibatch size (clipped to N).
+    seed: shuffling seed.
+    metadata: JSON-serialisable run description saved with each checkpoint.
+    checkpoint_every: save every this many epochs (and always at the end).
+    progress: show a tqdm bar.
+
+  Returns:
+    The final state.
+  """
+  n = len(jax.tree_util.tree_leaves(train_data)[0])
+  if n == 0:
+    raise ValueError(f"Stage {stage!r} has no training samples.")
+  batch_size = min(batch_size, n)
+  ckpt = checkpointing.Checkpointer(os.path.join(workdir, "checkpoints", stage), max_to_keep=2)
+  start_epoch = 0
+  latest = ckpt.latest_step()
+  if latest is not None:
+    state = ckpt.restore(state, latest)
+    start_epoch = int(state.epoch)
+  _truncate_log(workdir, stage, start_epoch)
+  epoch_fn = jax.jit(lambda s, b: jax.lax.scan(train_step, s, b))
+  bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
+  for epoch in bar:
+    t0 = time.time()
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    state, metrics = epoch_fn(state, _batches(train_data, perm, batch_size))
+    state = state._replace(epoch=state.epoch + 1)
+    row = {"epoch": epoch + 1, "step": int(state.step), "train_loss": float(jnp.mean(metrics["loss"]))}
+    if eval_fn is not None:
+      row["val_loss"] = float(eval_fn(state.params))
+    row["seconds"] = round(time.time() - t0, 3)
+    with open(_log_path(workdir, stage), "a") as f:
+      f.write(json.dumps(row) + "\n")
+    bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k.endswith("loss")})
+    if (epoch + 1) % checkpoint_every == 0 or epoch + 1 == num_epochs:
+      ckpt.save(epoch + 1, state, metadata=dict(metadata or {}, epoch=epoch + 1), force=True)
+  ckpt.close()
+  if read_log(workdir, stage):
+    plot_curves(workdir, stage)
+  return state
+
+
+def restore_params(workdir: str, stage: str, target_state: TrainState) -> Params:
+  """Params of the latest checkpoint of `stage`, with a clear error when absent."""
+  directory = os.path.join(workdir, "checkpoints", stage)
+  ckpt = checkpointing.Checkpointer(directory)
+  if ckpt.latest_step() is None:
+    raise FileNotFoundError(
+      f"No {stage!r} checkpoint in {directory}; run --mode=pretrain_{stage} first."
+    )
+  state = ckpt.restore(target_state)
+  ckpt.close()
+  return state.params
