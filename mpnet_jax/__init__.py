@@ -8,12 +8,27 @@ Modules (flat, noun-named):
   models       ENet, PNet, RNet, CNet (flax)
   meta         MAML / FOMAML / Reptile / Meta-SGD core
   checkpointing  Orbax behind one small class
+  adaptation   test-time refinement of PNet ("Adapted PNet")
   data         environments, expert planners, datasets (NumPy)
+  train        pre-training loops (ENet, PNet) with Orbax resume
+  evaluation   adapt-and-evaluate loops, result tables
 
 `mpnet_jax.rollout` is the module; call `mpnet_jax.rollout.rollout(...)`.
 """
 
-from mpnet_jax import checkpointing, losses, meta, metrics, models, rollout, splines
+from mpnet_jax import (
+  adaptation,
+  checkpointing,
+  data,
+  evaluation,
+  losses,
+  meta,
+  metrics,
+  models,
+  rollout,
+  splines,
+  train,
+)
 from mpnet_jax.checkpointing import Checkpointer
 from mpnet_jax.losses import (
   collision_term,
@@ -40,6 +55,10 @@ from mpnet_jax.splines import interpolate_spline, resample_path
 __version__ = "0.1.0"
 
 __all__ = [
+  "adaptation",
+  "data",
+  "evaluation",
+  "train",
   "CNet",
   "Checkpointer",
   "ENet",

@@ -141,6 +141,26 @@ def make_adapt_loss(
   return loss
 
 
+def make_meta_loss(apply_fn: ApplyFn, spec: RolloutSpec) -> Callable[[Params, PathTask], jax.Array]:
+  """Builds `L_meta(params, task)`: mean supervised L2 to the resampled experts.
+
+  Rollouts are resampled to as many equidistant points as `task.expert` holds
+  (`[P, N, D]`), then compared point by point (the seed's section 3.2.2).
+
+  Returns:
+    A function `(params, task) -> []`.
+  """
+
+  def loss(params: Params, task: PathTask) -> jax.Array:
+    if task.expert is None:
+      raise ValueError("L_meta needs `task.expert` [P, N, D]; got None.")
+    num_points = task.expert.shape[-2]
+    pred = resample_rollouts(rollout_batch(apply_fn, params, task, spec), num_points, spec.order)
+    return jnp.mean(jax.vmap(losses.supervised_l2)(pred, task.expert))
+
+  return loss
+
+
 def inner_optimizer(alpha: float, clipnorm: float | None = 25.0) -> optax.GradientTransformation:
   """The seed's inner optimiser: global-norm clipping then SGD with step `alpha`.
 

@@ -249,6 +249,9 @@ def fit(
     state = ckpt.restore(state, latest)
     start_epoch = int(state.epoch)
   _truncate_log(workdir, stage, start_epoch)
+  if eval_fn is not None and not read_log(workdir, stage):
+    with open(_log_path(workdir, stage), "a") as f:
+      f.write(json.dumps({"epoch": 0, "step": 0, "val_loss": float(eval_fn(state.params))}) + "\n")
   epoch_fn = jax.jit(lambda s, b: jax.lax.scan(train_step, s, b))
   bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
   for epoch in bar:
@@ -282,3 +285,157 @@ def restore_params(workdir: str, stage: str, target_state: TrainState) -> Params
   state = ckpt.restore(target_state)
   ckpt.close()
   return state.params
+
+
+# ---------------------------------------------------------------------------
+# Stages run by the launcher: `(config, workdir)`.
+
+
+def dataset_dir(workdir: str) -> str:
+  return os.path.join(workdir, "dataset")
+
+
+def encodings_path(workdir: str) -> str:
+  """Where ENet's encodings of the dataset environments are stored (beside the dataset)."""
+  return os.path.join(dataset_dir(workdir), "encodings.npz")
+
+
+def load_workdir_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_enet: bool = False):
+  """Loads `<workdir>/dataset`, checking it exists and matches `config.dim`."""
+  from mpnet_jax import data  # The data layer is only needed by the stages.
+
+  directory = dataset_dir(workdir)
+  if not os.path.exists(os.path.join(directory, "dataset.json")):
+    raise FileNotFoundError(f"No dataset in {directory}; run --mode=generate first.")
+  ds = data.load_dataset(directory, load_enet=load_enet)
+  if ds.dim != config.dim:
+    raise ValueError(
+      f"config.dim is {config.dim} but the dataset in {directory} has dimension {ds.dim}."
+    )
+  return ds
+
+
+def build_enet(config: ml_collections.ConfigDict) -> models.ENet:
+  return models.ENet(hidden=tuple(config.enet.hidden), latent=config.enet.latent)
+
+
+def build_pnet(config: ml_collections.ConfigDict) -> models.PNet:
+  return models.PNet(
+    out_dim=config.dim,
+    hidden=tuple(config.pnet.hidden),
+    dropout_rate=config.pnet.dropout_rate,
+    num_dropout_layers=config.pnet.num_dropout_layers,
+  )
+
+
+def _init_state(model, sample, tx, seed: int) -> TrainState:
+  key, dropout = jax.random.split(jax.random.PRNGKey(seed))
+  params = model.init(key, sample)["params"]
+  return TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), dropout)
+
+
+def enet_template(config: ml_collections.ConfigDict, cloud_size: int) -> TrainState:
+  """A freshly initialised ENet state (also the restore target)."""
+  tx = make_optimizer(config.enet)
+  return _init_state(build_enet(config), jnp.zeros((1, cloud_size * config.dim)), tx, config.seed)
+
+
+def pnet_template(config: ml_collections.ConfigDict) -> TrainState:
+  """A freshly initialised PNet state (also the restore target)."""
+  tx = make_optimizer(config.pnet)
+  width = config.enet.latent + 2 * config.dim
+  return _init_state(build_pnet(config), jnp.zeros((1, width)), tx, config.seed + 1)
+
+
+def _flat(clouds: np.ndarray) -> np.ndarray:
+  return clouds.reshape(clouds.shape[0], -1).astype(np.float32)
+
+
+def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
+  """Trains ENet on the ENet cloud set, then stores the dataset's encodings.
+
+  Validation is the reconstruction loss on the dataset's own environment clouds.
+  Writes `<workdir>/checkpoints/enet/`, `logs/enet.jsonl`, `plots/enet_curve.png`
+  and `dataset/encodings.npz` (`env_ids [E]`, `encodings [E, latent]`).
+  """
+  ds = load_workdir_dataset(config, workdir, load_enet=True)
+  if ds.enet_clouds is None or len(ds.enet_clouds) == 0:
+    raise ValueError(f"The dataset in {dataset_dir(workdir)} has no ENet cloud set (data.num_enet_clouds).")
+  enet = build_enet(config)
+  tx = make_optimizer(config.enet)
+  state = enet_template(config, ds.clouds.shape[1])
+  train_step, loss_fn = make_enet_step(enet, tx, penalty=config.enet.penalty)
+  val = jnp.asarray(_flat(ds.clouds))
+  eval_fn = jax.jit(lambda p: loss_fn(p, val))
+  state = fit(
+    stage="enet",
+    workdir=workdir,
+    state=state,
+    train_step=train_step,
+    train_data=_flat(ds.enet_clouds),
+    eval_fn=eval_fn,
+    num_epochs=config.enet.epochs,
+    batch_size=config.enet.batch_size,
+    seed=config.seed,
+    metadata={"config": config.to_dict(), "stage": "enet"},
+    checkpoint_every=config.enet.checkpoint_every,
+  )
+  codes = jax.jit(lambda p, x: enet.apply({"params": p}, x, method=enet.encode))(state.params, val)
+  path = encodings_path(workdir)
+  tmp = path + ".tmp.npz"
+  np.savez(tmp, env_ids=ds.env_ids, encodings=np.asarray(codes, np.float32))
+  os.replace(tmp, path)
+  return state
+
+
+def load_encodings(workdir: str, env_ids: np.ndarray) -> np.ndarray:
+  """`[len(env_ids), latent]` encodings of the given environments."""
+  path = encodings_path(workdir)
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"No ENet encodings at {path}; run --mode=pretrain_enet first.")
+  with np.load(path) as z:
+    ids, codes = z["env_ids"], z["encodings"]
+  rows = {int(e): i for i, e in enumerate(ids)}
+  missing = [int(e) for e in env_ids if int(e) not in rows]
+  if missing:
+    raise ValueError(f"{path} has no encodings for environments {missing}; rerun pretrain_enet.")
+  return codes[[rows[int(e)] for e in env_ids]]
+
+
+def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
+  """Trains PNet on every transition of the training paths (MSE, dropout on).
+
+  Validation MSE (dropout off) on the seen environments' validation paths is
+  logged each epoch. Writes `<workdir>/checkpoints/pnet/`, `logs/pnet.jsonl`
+  and `plots/pnet_curve.png`.
+  """
+  ds = load_workdir_dataset(config, workdir)
+  pnet = build_pnet(config)
+  tx = make_optimizer(config.pnet)
+  state = pnet_template(config)
+  train_step, eval_loss = make_pnet_step(pnet, tx)
+
+  def samples(split):
+    codes = load_encodings(workdir, split.env_ids)
+    if codes.shape[1] != config.enet.latent:
+      raise ValueError(
+        f"Encodings have width {codes.shape[1]} but config.enet.latent is {config.enet.latent}."
+      )
+    return pnet_samples(codes, split.paths, split.path_lengths)
+
+  train = samples(ds.split("train", "seen"))
+  val = jax.tree_util.tree_map(jnp.asarray, samples(ds.split("val", "seen")))
+  eval_fn = jax.jit(lambda p: eval_loss(p, val))
+  return fit(
+    stage="pnet",
+    workdir=workdir,
+    state=state,
+    train_step=train_step,
+    train_data=train,
+    eval_fn=eval_fn,
+    num_epochs=config.pnet.epochs,
+    batch_size=config.pnet.batch_size,
+    seed=config.seed,
+    metadata={"config": config.to_dict(), "stage": "pnet"},
+    checkpoint_every=config.pnet.checkpoint_every,
+  )

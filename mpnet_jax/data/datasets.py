@@ -238,8 +238,9 @@ def _generation_spec(config) -> dict[str, Any]:
   if env not in environments.ENV_NAMES:
     raise ValueError(f"`config.env` is {env!r}; expected one of {environments.ENV_NAMES}.")
   if dim != environments.env_dim(env):
-    raise ValueError(f"`config.dim` is {dim}, but environment {env!r} has dim "
-                     f"{environments.env_dim(env)}.")
+    raise ValueError(
+      f"`config.dim` is {dim}, but environment {env!r} has dim {environments.env_dim(env)}."
+    )
   for field, kind in _DATA_FIELDS.items():
     if field not in data:
       raise ValueError(f"`config.data.{field}` is missing.")
@@ -255,8 +256,9 @@ def _generation_spec(config) -> dict[str, Any]:
   if data["clearance"] < 0:
     raise ValueError(f"`config.data.clearance` must be >= 0, got {data['clearance']}.")
   if data["expert"] not in experts.EXPERTS:
-    raise ValueError(f"`config.data.expert` is {data['expert']!r}; expected one of "
-                     f"{experts.EXPERTS}.")
+    raise ValueError(
+      f"`config.data.expert` is {data['expert']!r}; expected one of {experts.EXPERTS}."
+    )
   if data["expert"] == "visibility" and dim != 2:
     raise ValueError(f"`config.data.expert` 'visibility' is 2D only, but `config.dim` is {dim}.")
   total = environments.num_environments(env)
@@ -271,7 +273,11 @@ def _generation_spec(config) -> dict[str, Any]:
       f"`config.data.num_enet_clouds` = {data['num_enet_clouds']}, but {env!r} has only "
       f"{total - data['num_unseen_envs']} environments besides the unseen ones."
     )
+  # Neither the worker count nor the options of other experts change the output.
   data.pop("num_workers", None)
+  for name in experts.EXPERTS:
+    if name != data["expert"]:
+      data.pop(name, None)
   return {"seed": int(config["seed"]), "env": env, "dim": int(dim), "data": data}
 
 
@@ -414,6 +420,13 @@ def generate_environment(
   }
 
 
+def _worker_init() -> None:
+  """Keeps pool workers on the CPU: many processes must not share one accelerator."""
+  import jax
+
+  jax.config.update("jax_platforms", "cpu")
+
+
 def _env_task(args) -> int:
   """Pool worker: generates and writes one environment file."""
   spec, fingerprint, directory, env_id, counts = args
@@ -452,7 +465,9 @@ def generate_dataset(
   config are kept; missing, damaged or temporary ones are (re)made. Each file
   is written to a temporary name and renamed, so a killed run never leaves a
   partial file under a final name. Environments are spread over a 'spawn'
-  process pool; the output does not depend on the number of workers.
+  process pool whose workers run JAX on the CPU; the output does not depend
+  on the number of workers. As with any spawn pool, a script that calls this
+  with several workers needs an `if __name__ == "__main__":` guard.
 
   Args:
     config: The full experiment config (ConfigDict or mapping) with fields
@@ -520,8 +535,9 @@ def generate_dataset(
     group = "seen" if env_id < num_seen else "unseen"
     tasks.append((spec, fingerprint, directory, env_id, counts[group]))
 
-  workers = _num_workers(num_workers if num_workers is not None else full["data"].get(
-    "num_workers", 0))
+  workers = _num_workers(
+    num_workers if num_workers is not None else full["data"].get("num_workers", 0)
+  )
   workers = min(workers, max(len(tasks), 1))
   from tqdm import auto as tqdm
 
@@ -531,7 +547,7 @@ def generate_dataset(
       _env_task(task)
       bar.update(1)
   else:
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
       for _ in pool.imap_unordered(_env_task, tasks):
         bar.update(1)
   bar.close()
@@ -564,7 +580,12 @@ def _generate_enet(
   for stale in glob.glob(os.path.join(out, "*.tmp*")):
     os.remove(stale)
   ids_path = os.path.join(out, "env_ids.npy")
-  _atomic_write(ids_path, lambda f: np.save(f, ids))
+  try:
+    ids_done = np.array_equal(np.load(ids_path), ids)
+  except Exception:  # Missing or damaged.
+    ids_done = False
+  if not ids_done:
+    _atomic_write(ids_path, lambda f: np.save(f, ids))
   num_chunks = -(-len(ids) // ENET_CHUNK)
   from tqdm import auto as tqdm
 
@@ -613,8 +634,10 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
   with open(meta_path) as f:
     meta = json.load(f)
   if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-    raise ValueError(f"{meta_path!r} has format {meta.get('format')!r} version "
-                     f"{meta.get('version')!r}; expected {FORMAT!r} version {VERSION}.")
+    raise ValueError(
+      f"{meta_path!r} has format {meta.get('format')!r} version "
+      f"{meta.get('version')!r}; expected {FORMAT!r} version {VERSION}."
+    )
   seen, unseen = list(meta["seen_envs"]), list(meta["unseen_envs"])
   ids = seen + unseen
   missing = [i for i in ids if not os.path.exists(env_file(directory, i))]
@@ -626,17 +649,23 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
   records = [_load_npz(env_file(directory, i)) for i in ids]
   for i, r in zip(ids, records, strict=True):
     if meta.get("fingerprint") and str(r.get("fingerprint")) != meta["fingerprint"]:
-      raise ValueError(f"{env_file(directory, i)!r} was made with another config than "
-                       f"{meta_path!r}; regenerate it.")
+      raise ValueError(
+        f"{env_file(directory, i)!r} was made with another config than "
+        f"{meta_path!r}; regenerate it."
+      )
   first = records[0]
   for i, r in zip(ids, records, strict=True):
     for key in ("cloud",) + (("box_centers",) if meta["has_boxes"] else ()):
       if r[key].shape != first[key].shape:
-        raise ValueError(f"{env_file(directory, i)!r} has {key} of shape {r[key].shape}; "
-                         f"expected {first[key].shape} like {env_file(directory, ids[0])!r}.")
+        raise ValueError(
+          f"{env_file(directory, i)!r} has {key} of shape {r[key].shape}; "
+          f"expected {first[key].shape} like {env_file(directory, ids[0])!r}."
+        )
     if r["paths"].shape[1:] != first["paths"].shape[1:]:
-      raise ValueError(f"{env_file(directory, i)!r} has paths of shape {r['paths'].shape}; "
-                       f"expected [P, {first['paths'].shape[1]}, {first['paths'].shape[2]}].")
+      raise ValueError(
+        f"{env_file(directory, i)!r} has paths of shape {r['paths'].shape}; "
+        f"expected [P, {first['paths'].shape[1]}, {first['paths'].shape[2]}]."
+      )
   num_paths = max(r["paths"].shape[0] for r in records)
   e, w, d = len(ids), first["paths"].shape[1], first["paths"].shape[2]
   paths = np.zeros((e, num_paths, w, d), np.float32)
@@ -650,13 +679,17 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
     chunk_paths = sorted(glob.glob(os.path.join(enet_dir, "clouds_*.npy")))
     expected = -(-meta["num_enet_clouds"] // meta.get("enet_chunk_size", ENET_CHUNK))
     if len(chunk_paths) != expected:
-      raise ValueError(f"{enet_dir!r} holds {len(chunk_paths)} cloud chunks; expected "
-                       f"{expected}. Rerun generation to finish it.")
+      raise ValueError(
+        f"{enet_dir!r} holds {len(chunk_paths)} cloud chunks; expected "
+        f"{expected}. Rerun generation to finish it."
+      )
     enet = np.concatenate([np.load(p) for p in chunk_paths])
     enet_ids = np.load(os.path.join(enet_dir, "env_ids.npy"))
     if len(enet) != meta["num_enet_clouds"] or len(enet_ids) != len(enet):
-      raise ValueError(f"{enet_dir!r} holds {len(enet)} clouds and {len(enet_ids)} ids; "
-                       f"expected {meta['num_enet_clouds']}.")
+      raise ValueError(
+        f"{enet_dir!r} holds {len(enet)} clouds and {len(enet_ids)} ids; "
+        f"expected {meta['num_enet_clouds']}."
+      )
   boxes = meta["has_boxes"]
   return Dataset(
     config=meta["config"],
@@ -691,8 +724,10 @@ def save_dataset(dataset: Dataset, directory: str | os.PathLike) -> None:
   fingerprint = _fingerprint({"config": dataset.config, "seed": dataset.seed})
   order = np.concatenate([dataset.seen_envs, dataset.unseen_envs])
   if not np.array_equal(order, dataset.env_ids):
-    raise ValueError(f"`dataset.env_ids` {dataset.env_ids.tolist()} must be the seen then the "
-                     f"unseen environments {order.tolist()}.")
+    raise ValueError(
+      f"`dataset.env_ids` {dataset.env_ids.tolist()} must be the seen then the "
+      f"unseen environments {order.tolist()}."
+    )
   for row, env_id in enumerate(dataset.env_ids):
     total = int(dataset.split_counts[row].sum())
     arrays = {

@@ -181,8 +181,7 @@ def check_queries(
     arrays.append(points)
   if arrays[0].shape != arrays[1].shape:
     raise ValueError(
-      f"`starts` and `goals` must have the same shape, got {arrays[0].shape} and "
-      f"{arrays[1].shape}."
+      f"`starts` and `goals` must have the same shape, got {arrays[0].shape} and {arrays[1].shape}."
     )
   return arrays[0], arrays[1]
 
@@ -235,8 +234,12 @@ class _GraphExpert:
     """`[Q, C]` distances from points to candidate nodes (inf if blocked)."""
     ends = self.nodes[cand]  # [Q, C, D]
     begins = np.broadcast_to(points[:, None, :], ends.shape)
-    hits = segments_hit(begins.reshape(-1, self.env.dim), ends.reshape(-1, self.env.dim),
-                        self.env.box_centers, self.check_sizes).reshape(cand.shape)
+    hits = segments_hit(
+      begins.reshape(-1, self.env.dim),
+      ends.reshape(-1, self.env.dim),
+      self.env.box_centers,
+      self.check_sizes,
+    ).reshape(cand.shape)
     dist = np.linalg.norm(ends - points[:, None, :], axis=-1)
     return np.where(hits, np.inf, dist)
 
@@ -270,8 +273,9 @@ class _GraphExpert:
   def _validated(self, paths: list[np.ndarray | None]) -> list[np.ndarray | None]:
     """Replaces paths that fail the exact check against the clearance boxes by None."""
     idx = [q for q, p in enumerate(paths) if p is not None]
-    bad = paths_collide([paths[q] for q in idx], self.env.box_centers,
-                        self.env.box_sizes + 2 * self.clearance)
+    bad = paths_collide(
+      [paths[q] for q in idx], self.env.box_centers, self.env.box_sizes + 2 * self.clearance
+    )
     for q, b in zip(idx, bad, strict=True):
       if b:
         paths[q] = None
@@ -305,7 +309,9 @@ class VisibilityExpert(_GraphExpert):
       ValueError: if `env` is not 2D or a margin is negative.
     """
     if env.dim != 2:
-      raise ValueError(f"The visibility expert is 2D only; environment {env.name} has dim {env.dim}.")
+      raise ValueError(
+        f"The visibility expert is 2D only; environment {env.name} has dim {env.dim}."
+      )
     if clearance < 0 or margin <= 0:
       raise ValueError(f"Need clearance >= 0 and margin > 0, got {clearance} and {margin}.")
     scipy = _scipy()
@@ -392,9 +398,7 @@ def shortcut_paths(
       return []
     hits = segments_hit(np.concatenate(starts), np.concatenate(ends), box_centers, box_sizes)
     offsets = np.concatenate([[0], np.cumsum(spans)])
-    paths = [
-      _dag_shortest(p, hits[offsets[q] : offsets[q + 1]]) for q, p in enumerate(dense)
-    ]
+    paths = [_dag_shortest(p, hits[offsets[q] : offsets[q + 1]]) for q, p in enumerate(dense)]
   if vertex_penalty > 0 and paths:
     starts, ends, spans = [], [], []
     for p in paths:
@@ -519,12 +523,14 @@ class RoadmapExpert(_GraphExpert):
     j = nbr[:, 1:].reshape(-1)
     lo, hi = np.minimum(i, j), np.maximum(i, j)
     pairs = np.unique(np.stack([lo, hi], axis=1), axis=0)
-    free = ~segments_hit(self.nodes[pairs[:, 0]], self.nodes[pairs[:, 1]], env.box_centers,
-                         self.check_sizes)
+    free = ~segments_hit(
+      self.nodes[pairs[:, 0]], self.nodes[pairs[:, 1]], env.box_centers, self.check_sizes
+    )
     pairs = pairs[free]
     w = np.linalg.norm(self.nodes[pairs[:, 0]] - self.nodes[pairs[:, 1]], axis=-1)
-    graph = scipy.sparse.coo_matrix((w, (pairs[:, 0], pairs[:, 1])),
-                                    shape=(num_nodes, num_nodes)).tocsr()
+    graph = scipy.sparse.coo_matrix(
+      (w, (pairs[:, 0], pairs[:, 1])), shape=(num_nodes, num_nodes)
+    ).tocsr()
     self.num_edges = len(pairs)
     self.dist, self.pred = scipy.sparse.csgraph.shortest_path(
       graph, method="D", directed=False, return_predecessors=True
@@ -552,8 +558,9 @@ class RoadmapExpert(_GraphExpert):
     raw = self._raw_plan(starts, goals)
     if self.shortcut_passes > 0:
       idx = [q for q, p in enumerate(raw) if p is not None and len(p) > 2]
-      short = shortcut_paths([raw[q] for q in idx], self.env.box_centers, self.check_sizes,
-                             passes=self.shortcut_passes)
+      short = shortcut_paths(
+        [raw[q] for q in idx], self.env.box_centers, self.check_sizes, passes=self.shortcut_passes
+      )
       for q, p in zip(idx, short, strict=True):
         raw[q] = p
     return self._validated(raw)
@@ -724,8 +731,9 @@ class RRTStarExpert:
     finally:
       ou.setLogLevel(level)
     idx = [q for q, p in enumerate(out) if p is not None]
-    bad = paths_collide([out[q] for q in idx], self.env.box_centers,
-                        self.env.box_sizes + 2 * self.clearance)
+    bad = paths_collide(
+      [out[q] for q in idx], self.env.box_centers, self.env.box_sizes + 2 * self.clearance
+    )
     for q, b in zip(idx, bad, strict=True):
       if b:
         out[q] = None
@@ -765,8 +773,9 @@ def make_expert(
   allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "env", "clearance"}
   unknown = sorted(set(options) - allowed)
   if unknown:
-    raise ValueError(f"Unknown options {unknown} for expert {name!r}; expected some of "
-                     f"{sorted(allowed)}.")
+    raise ValueError(
+      f"Unknown options {unknown} for expert {name!r}; expected some of {sorted(allowed)}."
+    )
   if name != "visibility":
     options.setdefault("seed", seed)
   return cls(env, clearance=clearance, **options)
@@ -818,3 +827,56 @@ def compare_experts(
     )
     results[name]["num_shared"] = int(shared.sum())
   return results
+
+
+def compare_on_environments(
+  config,
+  env_ids: Sequence[int] = range(5),
+  num_queries: int = 20,
+  experts: Sequence[str] | None = None,
+) -> dict[str, Any]:
+  """`compare_experts` over several environments of a config's family.
+
+  Queries are sampled uniformly in free space with the largest margin of the
+  compared experts, from `SeedSequence([config.seed, env_id, 7])`, so every
+  expert answers the same queries.
+
+  Args:
+    config: An experiment config with `seed`, `env` and `data` (the experts'
+      options come from `data.<expert>`, the clearance from `data.clearance`).
+    env_ids: Environments to use.
+    num_queries: Queries per environment.
+    experts: Experts to compare; by default all that apply to the dimension
+      (the visibility expert is 2D only).
+
+  Returns:
+    `{'per_env': {env_id: compare_experts(...)}, 'mean_length': {expert:
+    mean over environments}, 'solved': {...}, 'seconds_per_path': {...}}`.
+  """
+  if hasattr(config, "to_dict"):
+    config = config.to_dict()
+  data = config["data"]
+  family = config["env"]
+  if experts is None:
+    experts = [e for e in EXPERTS if e != "visibility" or environments.env_dim(family) == 2]
+  options = {name: dict(data.get(name, {}) or {}) for name in experts}
+  margin = max(
+    o.get("margin", DEFAULT_RRT_MARGIN if n == "rrt_star" else DEFAULT_MARGIN)
+    for n, o in options.items()
+  )
+  clearance = float(data.get("clearance", 0.0))
+  per_env = {}
+  for env_id in env_ids:
+    env = environments.make_environment(family, int(env_id), data.get("env_seed", 0))
+    rng = np.random.default_rng(np.random.SeedSequence([int(config["seed"]), int(env_id), 7]))
+    starts = env.sample_free(rng, num_queries, clearance + 2 * margin)
+    goals = env.sample_free(rng, num_queries, clearance + 2 * margin)
+    per_env[int(env_id)] = compare_experts(
+      env, starts, goals, options, clearance=clearance, seed=int(config["seed"])
+    )
+  summary: dict[str, Any] = {"per_env": per_env}
+  for key in ("mean_length", "solved", "seconds_per_path"):
+    summary[key] = {
+      name: float(np.mean([r[name][key] for r in per_env.values()])) for name in experts
+    }
+  return summary

@@ -1,0 +1,1 @@
+"""Experiment programs: absl launchers over the `mpnet_jax` library."""

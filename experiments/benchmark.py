@@ -1,0 +1,517 @@
+"""Times one meta-step of FOMAML, MAML and Meta-SGD on MPNet's paper-sized 2D PNet.
+
+    JAX_PLATFORMS=cpu python -m experiments.benchmark
+    JAX_PLATFORMS=cpu python -m experiments.benchmark --methods=fomaml,maml \
+        --task_batching=vmap --remat_rollout --json_out=/tmp/benchmark.json
+
+One meta-step is one call of the jitted `mpnet_jax.meta.meta_value_and_grad`
+(`L_adapt` inner loss, `L_meta` outer loss), timed after compilation as the
+median of `--repeats` calls, each ended by `jax.block_until_ready`. Each method
+runs in a fresh subprocess (unless `--noisolate`), so its peak resident set
+size (`ru_maxrss`) is its own. XLA's compiled memory analysis (temp buffers) is
+reported next to it.
+
+Workload (the defaults): 4 tasks x 100 paths x 50 rollout steps x 5 inner
+steps, resampled to 256 points, with a 1400-point cloud, on the 2D PNet
+(encoding 28, D=2, hidden widths 1280, 1024, ..., 32). The data are random but
+shaped like Simple2D: starts and goals uniform in [-20, 20]^2, the cloud uniform
+in seven 5x5 boxes, the expert the straight start-goal segment sampled at 256
+equidistant points, the encoding standard normal.
+
+FLOP model (analytic; only PNet's matmuls are counted)
+------------------------------------------------------
+* One PNet forward pass on one sample costs `F = 2 * sum_l in_l * out_l` over
+  its dense layers (a multiply and an add per weight). For the 2D PNet,
+  `in = 28 + 2 + 2 = 32` and `F = 7.51 MFLOP`.
+* A rollout batch of `S` steps on `P` paths is `P * S` forward passes:
+  `R = P * S * F` (37.5 GFLOP at the default sizes).
+* A backward pass costs twice its forward pass: each layer needs `dy @ W^T`
+  (the input gradient is needed, since each prediction is the next input) and
+  `x^T @ dy` (the weight gradient). One gradient of a loss through the rollout
+  costs `G = R + 2R = 3R`.
+* An inner step is one such gradient, `3R`. The outer (meta) loss and its
+  gradient are another `3R`.
+* FOMAML (order 1), and Meta-SGD with order 1: the inner gradients are
+  `stop_gradient`ed, so the backward pass through the inner loop is free,
+  giving `(A + 1) * 3R` per task for `A` inner steps.
+* MAML (order 2), and Meta-SGD with order 2: the backward pass through each
+  inner step is the VJP of the gradient computation. That computation holds
+  three bilinear matmuls per layer and sample, and each transposes into two,
+  so it costs `2 * 3R = 6R`. Each inner step then costs `3R + 6R = 9R`, giving
+  `(9A + 3) * R` per task.
+* The count is multiplied by the number of tasks `T`. The default workload
+  comes to `72 R = 2.70 TFLOP` for FOMAML and `192 R = 7.21 TFLOP` for MAML.
+
+Assumptions and exclusions: these are *model* FLOPs. Work that
+rematerialisation repeats (`jax.checkpoint` of the inner step, which is the
+library's default, or of the rollout step with `--remat_rollout`) is not
+counted, so the ratio is a utilisation of useful work. The spline resampling
+(a 55x55 solve and `8 * 256` kernel evaluations per path), the collision term
+(`256 x 1400` distances per path), PReLU, the norm clipping and the optimiser
+updates are excluded. They add about 1% in FLOPs, but their elementwise work
+costs more time per FLOP than a matmul.
+
+The matmul reference rate is measured in the same process: a jitted
+`jnp.dot` of two square `--matmul_size` f32 matrices, and PNet's layer matmuls
+at batch `P` (forward `x @ W`, and backward `dy @ W^T` and `x^T @ dy`). The
+table gives the achieved rate as a ratio of both.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from absl import app, flags
+
+from mpnet_jax import adaptation, meta, models
+
+METHODS = ("fomaml", "maml", "metasgd")
+ENCODING_DIM = 28  # MPNet's 2D ENet code size.
+DIM = 2
+NUM_BOXES = 7  # Simple2D: seven 5x5 boxes.
+BOX_SIZE = 5.0
+BOUND = 20.0  # Workspace [-20, 20]^2.
+ALPHA = 1e-4  # The seed's inner step size.
+CLIPNORM = 25.0  # The seed's inner global-norm clip.
+RHO = 1.0
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("methods", list(METHODS), f"Methods to time, a subset of {METHODS}.")
+flags.DEFINE_integer("num_tasks", 4, "Tasks (environments) per meta-step.")
+flags.DEFINE_integer("num_paths", 100, "Start/goal pairs per task.")
+flags.DEFINE_integer("rollout_steps", 50, "PNet steps per rollout.")
+flags.DEFINE_integer("inner_steps", 5, "Inner adaptation steps A.")
+flags.DEFINE_integer("num_points", 256, "Equidistant resampled points (and expert points).")
+flags.DEFINE_integer("cloud_size", 1400, "Obstacle cloud points per task.")
+flags.DEFINE_integer("repeats", 3, "Timed meta-steps per method (the median is reported).")
+flags.DEFINE_integer("warmup", 1, "Untimed meta-steps after compilation.")
+flags.DEFINE_enum("task_batching", "map", ["map", "vmap"], "How tasks are batched.")
+flags.DEFINE_integer("task_batch_size", None, "With --task_batching=map, tasks per map step.")
+flags.DEFINE_bool("remat_rollout", False, "jax.checkpoint each rollout step (RolloutSpec.remat).")
+flags.DEFINE_bool("checkpoint_inner", True, "jax.checkpoint each inner step (meta's default).")
+flags.DEFINE_integer("metasgd_order", 1, "Order (1 or 2) of Meta-SGD.")
+flags.DEFINE_integer("matmul_size", 2048, "Side of the square reference matmul.")
+flags.DEFINE_bool("isolate", True, "Run each method in a fresh subprocess (own peak RSS).")
+flags.DEFINE_integer("seed", 0, "Seed of the random data and parameters.")
+flags.DEFINE_string("json_out", None, "Optional path for the records as JSON.")
+
+
+def pnet_layer_shapes(
+  hidden: Sequence[int] = models.PNET_HIDDEN, encoding_dim: int = ENCODING_DIM, dim: int = DIM
+) -> list[tuple[int, int]]:
+  """`(in, out)` of each dense layer of PNet, input `[encoding, current, goal]`."""
+  widths = [encoding_dim + 2 * dim, *hidden, dim]
+  return list(zip(widths[:-1], widths[1:]))
+
+
+def pnet_forward_flops(shapes: Sequence[tuple[int, int]]) -> int:
+  """FLOPs of one PNet forward pass on one sample: `2 * sum(in * out)`."""
+  return 2 * sum(i * o for i, o in shapes)
+
+
+def meta_step_flops(
+  *,
+  order: int,
+  num_tasks: int,
+  num_paths: int,
+  rollout_steps: int,
+  inner_steps: int,
+  forward_flops: int,
+) -> int:
+  """Analytic PNet-matmul FLOPs of one meta-step (see the module docstring).
+
+  Args:
+    order: 1 (FOMAML, first-order Meta-SGD) or 2 (MAML, second-order Meta-SGD).
+    num_tasks: tasks `T`.
+    num_paths: paths per task `P`.
+    rollout_steps: PNet steps per rollout `S`.
+    inner_steps: inner steps `A`.
+    forward_flops: `F`, one forward pass on one sample.
+
+  Returns:
+    `T * (A + 1) * 3R` for order 1, `T * (9A + 3) * R` for order 2, where
+    `R = P * S * F`.
+  """
+  if order not in (1, 2):
+    raise ValueError(f"order must be 1 or 2, got {order!r}.")
+  rollout = num_paths * rollout_steps * forward_flops
+  grad = 3 * rollout
+  inner = grad if order == 1 else grad + 2 * grad
+  return num_tasks * (inner_steps * inner + grad)
+
+
+def make_tasks(
+  seed: int, *, num_tasks: int, num_paths: int, num_points: int, cloud_size: int
+) -> adaptation.PathTask:
+  """Random Simple2D-like tasks, batched over a leading task axis.
+
+  Returns:
+    A `PathTask` with `encoding [T, 28]`, `cloud [T, M, 2]`, `starts` and
+    `goals [T, P, 2]` and `expert [T, P, N, 2]` (straight start-goal segments at
+    `N = num_points` equidistant points).
+  """
+  rng = np.random.default_rng(seed)
+  centers = rng.uniform(-BOUND + BOX_SIZE, BOUND - BOX_SIZE, (num_tasks, NUM_BOXES, 1, DIM))
+  per_box = -(-cloud_size // NUM_BOXES)
+  unit = rng.uniform(-0.5, 0.5, (num_tasks, NUM_BOXES, per_box, DIM))
+  cloud = (centers + BOX_SIZE * unit).reshape(num_tasks, -1, DIM)[:, :cloud_size]
+  starts = rng.uniform(-BOUND, BOUND, (num_tasks, num_paths, DIM))
+  goals = rng.uniform(-BOUND, BOUND, (num_tasks, num_paths, DIM))
+  frac = np.linspace(0.0, 1.0, num_points)[:, None]
+  expert = starts[:, :, None] + frac * (goals - starts)[:, :, None]
+  encoding = rng.normal(size=(num_tasks, ENCODING_DIM))
+  f32 = lambda x: jnp.asarray(x, jnp.float32)
+  return adaptation.PathTask(f32(encoding), f32(cloud), f32(starts), f32(goals), f32(expert))
+
+
+def _timed_calls(fn, args, repeats: int, warmup: int) -> tuple[list[float], Any]:
+  """Seconds of each of `repeats` calls of `fn(*args)` after `warmup` calls."""
+  out = None
+  for _ in range(warmup):
+    out = jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - start)
+  return times, out
+
+
+def matmul_rates(
+  *,
+  num_paths: int,
+  size: int = 2048,
+  hidden: Sequence[int] = models.PNET_HIDDEN,
+  repeats: int = 5,
+) -> dict[str, float]:
+  """This machine's f32 matmul GFLOP/s, square and PNet-shaped.
+
+  Args:
+    num_paths: batch of the PNet-shaped matmuls (paths per task).
+    size: side of the square matmul.
+    hidden: PNet's hidden widths.
+    repeats: timed calls (the median is used).
+
+  Returns:
+    `{'matmul_gflops': square rate, 'pnet_matmul_gflops': rate of PNet's
+    forward and backward layer matmuls at batch num_paths}`.
+  """
+  key = jax.random.PRNGKey(0)
+  a = jax.random.normal(key, (size, size), jnp.float32)
+  square, _ = _timed_calls(jax.jit(jnp.dot), (a, a), repeats, 1)
+  shapes = pnet_layer_shapes(hidden)
+  keys = jax.random.split(key, 3 * len(shapes))
+  xs = [jax.random.normal(k, (num_paths, i)) for k, (i, _) in zip(keys[0::3], shapes)]
+  ws = [jax.random.normal(k, (i, o)) for k, (i, o) in zip(keys[1::3], shapes)]
+  dys = [jax.random.normal(k, (num_paths, o)) for k, (_, o) in zip(keys[2::3], shapes)]
+
+  def layers(xs, ws, dys):
+    return [(x @ w, dy @ w.T, x.T @ dy) for x, w, dy in zip(xs, ws, dys)]
+
+  pnet, _ = _timed_calls(jax.jit(layers), (xs, ws, dys), 5 * repeats, 1)
+  pnet_flops = 3 * num_paths * pnet_forward_flops(shapes)
+  return {
+    "matmul_gflops": 2 * size**3 / statistics.median(square) / 1e9,
+    "pnet_matmul_gflops": pnet_flops / statistics.median(pnet) / 1e9,
+  }
+
+
+def _peak_rss_gb() -> float:
+  # Linux reports ru_maxrss in KiB.
+  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+def measure_method(
+  method: str,
+  *,
+  num_tasks: int = 4,
+  num_paths: int = 100,
+  rollout_steps: int = 50,
+  inner_steps: int = 5,
+  num_points: int = 256,
+  cloud_size: int = 1400,
+  repeats: int = 3,
+  warmup: int = 1,
+  task_batching: str = "map",
+  task_batch_size: int | None = None,
+  remat_rollout: bool = False,
+  checkpoint_inner: bool = True,
+  metasgd_order: int = 1,
+  hidden: Sequence[int] = models.PNET_HIDDEN,
+  seed: int = 0,
+) -> dict[str, Any]:
+  """Compiles and times one meta-step of `method` in this process.
+
+  Returns:
+    A record with `seconds` (median), `seconds_all`, `compile_seconds`,
+    `peak_rss_gb` (this process's peak so far), `compile_rss_gb` (the peak after
+    compilation), `xla_temp_gb` (XLA's temp buffers, NaN if unavailable),
+    `gflop` (analytic), `gflops` (achieved), `meta_loss` and `grad_norm`.
+  """
+  if method not in METHODS:
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+  order = {"fomaml": 1, "maml": 2, "metasgd": metasgd_order}[method]
+  pnet = models.PNet(out_dim=DIM, hidden=tuple(hidden), num_dropout_layers=0)
+  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  key = jax.random.PRNGKey(seed)
+  theta = pnet.init(key, jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
+  spec = adaptation.RolloutSpec(
+    num_steps=rollout_steps, num_points=num_points, remat=remat_rollout
+  )
+  adapt_loss = adaptation.make_adapt_loss(apply_fn, spec, rho=RHO)
+  meta_loss = adaptation.make_meta_loss(apply_fn, spec)
+  tasks = make_tasks(
+    seed, num_tasks=num_tasks, num_paths=num_paths, num_points=num_points, cloud_size=cloud_size
+  )
+  if method == "metasgd":
+    params = (theta, jax.tree_util.tree_map(lambda p: jnp.full_like(p, ALPHA), theta))
+    inner_tx = lambda p: (
+      p[0],
+      optax.chain(optax.clip_by_global_norm(CLIPNORM), meta.meta_sgd(p[1])),
+    )
+  else:
+    params = theta
+    inner_tx = adaptation.inner_optimizer(ALPHA, CLIPNORM)
+
+  def step(params, tasks):
+    return meta.meta_value_and_grad(
+      adapt_loss,
+      meta_loss,
+      params,
+      tasks,
+      inner_tx=inner_tx,
+      num_steps=inner_steps,
+      order=order,
+      checkpoint=checkpoint_inner,
+      task_batching=task_batching,
+      task_batch_size=task_batch_size,
+    )
+
+  start = time.perf_counter()
+  compiled = jax.jit(step).lower(params, tasks).compile()
+  compile_seconds = time.perf_counter() - start
+  compile_rss_gb = _peak_rss_gb()
+  xla_temp_gb = math.nan
+  try:
+    stats = compiled.memory_analysis()
+    if stats is not None:
+      xla_temp_gb = stats.temp_size_in_bytes / 1e9
+  except (AttributeError, NotImplementedError, RuntimeError):
+    pass
+  times, (loss, grads) = _timed_calls(compiled, (params, tasks), repeats, warmup)
+  seconds = statistics.median(times)
+  gflop = (
+    meta_step_flops(
+      order=order,
+      num_tasks=num_tasks,
+      num_paths=num_paths,
+      rollout_steps=rollout_steps,
+      inner_steps=inner_steps,
+      forward_flops=pnet_forward_flops(pnet_layer_shapes(hidden)),
+    )
+    / 1e9
+  )
+  return {
+    "method": method,
+    "order": order,
+    "task_batching": task_batching,
+    "task_batch_size": task_batch_size,
+    "remat_rollout": remat_rollout,
+    "checkpoint_inner": checkpoint_inner,
+    "seconds": seconds,
+    "seconds_all": times,
+    "compile_seconds": compile_seconds,
+    "peak_rss_gb": _peak_rss_gb(),
+    "compile_rss_gb": compile_rss_gb,
+    "xla_temp_gb": xla_temp_gb,
+    "gflop": gflop,
+    "gflops": gflop / seconds,
+    "meta_loss": float(loss),
+    "grad_norm": float(optax.global_norm(grads)),
+    "load_avg_1min": os.getloadavg()[0],
+  }
+
+
+def _child_main(kwargs_json: str, out_path: str) -> None:
+  """Entry point of an isolated run: `measure_method(**kwargs)` to a JSON file."""
+  kwargs = json.loads(kwargs_json)
+  record = measure_method(kwargs.pop("method"), **kwargs)
+  with open(out_path, "w") as f:
+    json.dump(record, f)
+
+
+def _measure_isolated(method: str, kwargs: dict[str, Any]) -> dict[str, Any]:
+  """`measure_method` in a fresh Python process, so its peak RSS is its own."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = dict(os.environ)
+  env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+  code = "import sys; from experiments import benchmark; benchmark._child_main(*sys.argv[1:])"
+  with tempfile.TemporaryDirectory() as tmp:
+    out_path = os.path.join(tmp, "record.json")
+    payload = json.dumps({"method": method, **kwargs})
+    proc = subprocess.run([sys.executable, "-c", code, payload, out_path], env=env, cwd=root)
+    if proc.returncode != 0:
+      raise RuntimeError(f"The isolated run of {method!r} failed with exit code {proc.returncode}.")
+    with open(out_path) as f:
+      return json.load(f)
+
+
+def run_benchmark(
+  methods: Sequence[str] = METHODS,
+  *,
+  num_tasks: int = 4,
+  num_paths: int = 100,
+  rollout_steps: int = 50,
+  inner_steps: int = 5,
+  num_points: int = 256,
+  cloud_size: int = 1400,
+  repeats: int = 3,
+  warmup: int = 1,
+  task_batching: str = "map",
+  task_batch_size: int | None = None,
+  remat_rollout: bool = False,
+  checkpoint_inner: bool = True,
+  metasgd_order: int = 1,
+  matmul_size: int = 2048,
+  hidden: Sequence[int] = models.PNET_HIDDEN,
+  isolate: bool = True,
+  seed: int = 0,
+) -> list[dict[str, Any]]:
+  """Times a meta-step of each method and relates it to this machine's matmul rate.
+
+  Args:
+    methods: a subset of `METHODS`.
+    num_tasks: tasks per meta-step.
+    num_paths: paths per task.
+    rollout_steps: PNet steps per rollout.
+    inner_steps: inner steps.
+    num_points: resampled points (also the expert's).
+    cloud_size: cloud points per task.
+    repeats: timed meta-steps per method.
+    warmup: untimed meta-steps after compilation.
+    task_batching: 'map' or 'vmap' (see `meta.meta_value_and_grad`).
+    task_batch_size: tasks per map step with 'map'.
+    remat_rollout: `jax.checkpoint` each rollout step.
+    checkpoint_inner: `jax.checkpoint` each inner step.
+    metasgd_order: order of Meta-SGD.
+    matmul_size: side of the square reference matmul.
+    hidden: PNet's hidden widths (MPNet's by default; smaller for tests).
+    isolate: measure each method in a fresh subprocess.
+    seed: seed of the data and parameters.
+
+  Returns:
+    One record per method (see `measure_method`), plus `matmul_gflops`,
+    `pnet_matmul_gflops` and the ratios `ratio` (achieved over square matmul)
+    and `pnet_ratio` (achieved over PNet-shaped matmuls).
+  """
+  unknown = [m for m in methods if m not in METHODS]
+  if unknown or not methods:
+    raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {list(methods)}.")
+  if metasgd_order not in (1, 2):
+    raise ValueError(f"metasgd_order must be 1 or 2, got {metasgd_order!r}.")
+  kwargs = dict(
+    num_tasks=num_tasks,
+    num_paths=num_paths,
+    rollout_steps=rollout_steps,
+    inner_steps=inner_steps,
+    num_points=num_points,
+    cloud_size=cloud_size,
+    repeats=repeats,
+    warmup=warmup,
+    task_batching=task_batching,
+    task_batch_size=task_batch_size,
+    remat_rollout=remat_rollout,
+    checkpoint_inner=checkpoint_inner,
+    metasgd_order=metasgd_order,
+    hidden=list(hidden),
+    seed=seed,
+  )
+  records = []
+  for method in methods:
+    if isolate:
+      records.append(_measure_isolated(method, kwargs))
+    else:
+      records.append(measure_method(method, **kwargs))
+  # Measured after the methods, so that the parent's RSS does not grow first.
+  rates = matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
+  for record in records:
+    record.update(rates)
+    record["ratio"] = record["gflops"] / rates["matmul_gflops"]
+    record["pnet_ratio"] = record["gflops"] / rates["pnet_matmul_gflops"]
+  return records
+
+
+def format_table(records: Sequence[dict[str, Any]]) -> str:
+  """A plain-text table of the records."""
+  columns = (
+    ("method", "method", "s"),
+    ("s/step", "seconds", ".2f"),
+    ("peak RSS GB", "peak_rss_gb", ".2f"),
+    ("XLA temp GB", "xla_temp_gb", ".2f"),
+    ("GFLOP", "gflop", ".0f"),
+    ("GFLOP/s", "gflops", ".1f"),
+    ("matmul GFLOP/s", "matmul_gflops", ".1f"),
+    ("ratio", "ratio", ".2f"),
+    ("PNet mm GFLOP/s", "pnet_matmul_gflops", ".1f"),
+    ("PNet ratio", "pnet_ratio", ".2f"),
+    ("compile s", "compile_seconds", ".1f"),
+  )
+  rows = [[name for name, _, _ in columns]]
+  rows += [[format(r[key], fmt) for _, key, fmt in columns] for r in records]
+  widths = [max(len(row[i]) for row in rows) for i in range(len(columns))]
+  lines = ["  ".join(cell.rjust(w) for cell, w in zip(row, widths)) for row in rows]
+  lines.insert(1, "  ".join("-" * w for w in widths))
+  return "\n".join(lines)
+
+
+def main(argv: Sequence[str]) -> None:
+  if len(argv) > 1:
+    raise app.UsageError(f"Unexpected arguments: {argv[1:]}.")
+  records = run_benchmark(
+    FLAGS.methods,
+    num_tasks=FLAGS.num_tasks,
+    num_paths=FLAGS.num_paths,
+    rollout_steps=FLAGS.rollout_steps,
+    inner_steps=FLAGS.inner_steps,
+    num_points=FLAGS.num_points,
+    cloud_size=FLAGS.cloud_size,
+    repeats=FLAGS.repeats,
+    warmup=FLAGS.warmup,
+    task_batching=FLAGS.task_batching,
+    task_batch_size=FLAGS.task_batch_size,
+    remat_rollout=FLAGS.remat_rollout,
+    checkpoint_inner=FLAGS.checkpoint_inner,
+    metasgd_order=FLAGS.metasgd_order,
+    matmul_size=FLAGS.matmul_size,
+    isolate=FLAGS.isolate,
+    seed=FLAGS.seed,
+  )
+  print(
+    f"{FLAGS.num_tasks} tasks x {FLAGS.num_paths} paths x {FLAGS.rollout_steps} steps x "
+    f"{FLAGS.inner_steps} inner steps, {FLAGS.num_points} points, cloud {FLAGS.cloud_size}; "
+    f"task_batching={FLAGS.task_batching}, remat_rollout={FLAGS.remat_rollout}, "
+    f"checkpoint_inner={FLAGS.checkpoint_inner}; {jax.devices()[0].device_kind}, "
+    f"{os.cpu_count()} CPUs"
+  )
+  print(format_table(records))
+  if FLAGS.json_out:
+    with open(FLAGS.json_out, "w") as f:
+      json.dump(records, f, indent=2)
+
+
+if __name__ == "__main__":
+  app.run(main)

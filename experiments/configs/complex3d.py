@@ -1,0 +1,48 @@
+"""Complex3D (MPNet's 3D box worlds) experiment config.
+
+Variants (`--config=experiments/configs/complex3d.py:<variant>`):
+
+- `default` / `paper`: MPNet's counts (100 seen environments with
+  4000/100/500 train/val/test paths, 10 unseen with 100/500, 30000 ENet
+  clouds) and MPNet's expert, OMPL's RRT*.
+- `small`: 20 seen x (200/20/20), 5 unseen x (20/20), 1000 ENet clouds, the
+  PRM* roadmap expert. Minutes on 2 cores.
+- `tiny`: 4 seen x (20/5/5), 2 unseen x (5/5), 50 ENet clouds, a small
+  roadmap. Seconds; for tests and smoke runs.
+"""
+
+import ml_collections
+
+from experiments.configs import simple2d
+from experiments.configs.training import add_training_configs
+
+VARIANTS = simple2d.VARIANTS
+
+
+def get_config(variant: str = "default") -> ml_collections.ConfigDict:
+  """Returns the config of `variant` ('default', 'paper', 'small' or 'tiny')."""
+  variant = variant or "default"
+  if variant not in VARIANTS:
+    raise ValueError(f"Unknown complex3d config variant {variant!r}; expected one of {VARIANTS}.")
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+  config.dim = 3
+  config.env = "complex3d"
+  config.data = simple2d.get_data_config()
+  config.data.roadmap.num_nodes = 2000
+  if variant == "small":
+    data = config.data
+    data.num_seen_envs, data.num_unseen_envs = 20, 5
+    data.num_train_paths, data.num_val_paths, data.num_test_paths = 200, 20, 20
+    data.num_unseen_val_paths, data.num_unseen_test_paths = 20, 20
+    data.num_enet_clouds = 1000
+    data.expert = "roadmap"
+  elif variant == "tiny":
+    data = config.data
+    data.num_seen_envs, data.num_unseen_envs = 4, 2
+    data.num_train_paths, data.num_val_paths, data.num_test_paths = 20, 5, 5
+    data.num_unseen_val_paths, data.num_unseen_test_paths = 5, 5
+    data.num_enet_clouds = 50
+    data.expert = "roadmap"
+    data.roadmap.num_nodes = 500
+  return add_training_configs(config, variant)

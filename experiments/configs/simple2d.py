@@ -1,0 +1,84 @@
+"""Simple2D (MPNet's 2D box worlds) experiment config.
+
+Variants (`--config=experiments/configs/simple2d.py:<variant>`):
+
+- `default` / `paper`: MPNet's counts (100 seen environments with
+  4000/100/500 train/val/test paths, 10 unseen with 100/500, 30000 ENet
+  clouds) and MPNet's expert, OMPL's RRT*.
+- `small`: 20 seen x (200/20/20), 5 unseen x (20/20), 1000 ENet clouds, the
+  exact visibility-graph expert. Minutes on 2 cores.
+- `tiny`: 4 seen x (20/5/5), 2 unseen x (5/5), 50 ENet clouds, the visibility
+  expert. Seconds; for tests and smoke runs.
+"""
+
+import ml_collections
+
+from experiments.configs.training import add_training_configs
+
+VARIANTS = ("default", "paper", "small", "tiny")
+
+
+def get_data_config() -> ml_collections.ConfigDict:
+  """The `data` sub-config with MPNet's (paper) values."""
+  data = ml_collections.ConfigDict()
+  # Seed of Complex3D's candidate centres (unused in 2D, kept for one schema).
+  data.env_seed = 0
+  data.num_seen_envs = 100
+  data.num_unseen_envs = 10
+  data.num_train_paths = 4000
+  data.num_val_paths = 100
+  data.num_test_paths = 500
+  data.num_unseen_val_paths = 100
+  data.num_unseen_test_paths = 500
+  data.num_enet_clouds = 30000
+  # 'visibility' (2D, exact shortest), 'roadmap' (PRM*) or 'rrt_star' (OMPL).
+  data.expert = "rrt_star"
+  # Margin every expert path keeps from the boxes (0: touching-free only).
+  data.clearance = 0.0
+  # Pad width W of the paths; longer expert paths are resampled.
+  data.max_waypoints = 32
+  # Generation processes; 0 means one per CPU core.
+  data.num_workers = 0
+  # Options of each expert (only the chosen one is used).
+  data.visibility = ml_collections.ConfigDict({"margin": 1e-3})
+  data.roadmap = ml_collections.ConfigDict(
+    {"num_nodes": 1000, "k": 0, "connect_k": 0, "margin": 1e-3, "shortcut_passes": 2}
+  )
+  data.rrt_star = ml_collections.ConfigDict(
+    {
+      "max_iterations": 3000,  # Deterministic budget per path.
+      "time_limit": 0.0,  # Seconds per path; 0 disables (not deterministic).
+      "planner_range": 0.0,  # 0 keeps OMPL's default.
+      "goal_bias": 0.05,
+      "simplify": True,
+      "margin": 3e-2,
+    }
+  )
+  return data
+
+
+def get_config(variant: str = "default") -> ml_collections.ConfigDict:
+  """Returns the config of `variant` ('default', 'paper', 'small' or 'tiny')."""
+  variant = variant or "default"
+  if variant not in VARIANTS:
+    raise ValueError(f"Unknown simple2d config variant {variant!r}; expected one of {VARIANTS}.")
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+  config.dim = 2
+  config.env = "simple2d"
+  config.data = get_data_config()
+  if variant == "small":
+    data = config.data
+    data.num_seen_envs, data.num_unseen_envs = 20, 5
+    data.num_train_paths, data.num_val_paths, data.num_test_paths = 200, 20, 20
+    data.num_unseen_val_paths, data.num_unseen_test_paths = 20, 20
+    data.num_enet_clouds = 1000
+    data.expert = "visibility"
+  elif variant == "tiny":
+    data = config.data
+    data.num_seen_envs, data.num_unseen_envs = 4, 2
+    data.num_train_paths, data.num_val_paths, data.num_test_paths = 20, 5, 5
+    data.num_unseen_val_paths, data.num_unseen_test_paths = 5, 5
+    data.num_enet_clouds = 50
+    data.expert = "visibility"
+  return add_training_configs(config, variant)

@@ -1,0 +1,99 @@
+"""Tests for mpnet_jax.adaptation on tiny PNets."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from mpnet_jax import adaptation, losses, models, splines
+
+SPEC = adaptation.RolloutSpec(num_steps=6, goal_tolerance=0.5, num_points=24)
+
+
+def _tiny(seed=0):
+  pnet = models.PNet(out_dim=2, hidden=(16, 16), num_dropout_layers=0)
+  params = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((1, 4 + 4)))["params"]
+  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  rng = np.random.default_rng(seed)
+  task = adaptation.PathTask(
+    encoding=jnp.asarray(rng.normal(size=4), jnp.float32),
+    cloud=jnp.asarray(rng.uniform(-2, 2, (30, 2)), jnp.float32),
+    starts=jnp.asarray(rng.uniform(-5, -3, (5, 2)), jnp.float32),
+    goals=jnp.asarray(rng.uniform(3, 5, (5, 2)), jnp.float32),
+  )
+  return apply_fn, params, task
+
+
+def test_adapt_loss_equals_mean_of_per_path_unsupervised_loss():
+  apply_fn, params, task = _tiny()
+  loss_fn = adaptation.make_adapt_loss(apply_fn, SPEC, rho=2.0)
+  out = adaptation.rollout_batch(apply_fn, params, task, SPEC)
+  chex.assert_shape(out.points, (5, SPEC.num_steps + 2, 2))
+  per_path = [
+    losses.unsupervised_loss(out.points[i], out.mask[i], task.cloud, rho=2.0, num_points=24)
+    for i in range(5)
+  ]
+  np.testing.assert_allclose(float(loss_fn(params, task)), np.mean(per_path), rtol=1e-5)
+
+
+def test_adapt_lowers_the_unsupervised_loss():
+  apply_fn, params, task = _tiny(1)
+  fn = jax.jit(
+    lambda p, t: adaptation.adapt(
+      p, t, t.starts, t.goals, steps=5, rho=1.0, inner_tx=adaptation.inner_optimizer(1e-3, 25.0),
+      apply_fn=apply_fn, spec=SPEC,
+    )
+  )
+  result = fn(params, task)
+  chex.assert_shape(result.losses, (6,))
+  assert np.all(np.isfinite(np.asarray(result.losses)))
+  assert float(result.losses[-1]) < float(result.losses[0])
+  # The first recorded loss is the loss of the unadapted parameters.
+  loss_fn = adaptation.make_adapt_loss(apply_fn, SPEC, rho=1.0)
+  np.testing.assert_allclose(float(result.losses[0]), float(loss_fn(params, task)), rtol=1e-5)
+
+
+def test_adapt_vmaps_over_environments():
+  apply_fn, params, task = _tiny(2)
+  _, _, other = _tiny(3)
+  both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), task, other)
+  run = lambda t: adaptation.adapt(
+    params, t, t.starts, t.goals, steps=2, rho=1.0, inner_tx=optax.sgd(1e-3),
+    apply_fn=apply_fn, spec=SPEC,
+  ).losses
+  batched = jax.vmap(run)(both)
+  np.testing.assert_allclose(np.asarray(batched[0]), np.asarray(run(task)), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(run(other)), rtol=1e-5)
+
+
+def test_meta_loss_is_l2_to_resampled_expert():
+  apply_fn, params, task = _tiny(4)
+  lines = jnp.linspace(0, 1, 16)[None, :, None]
+  expert = task.starts[:, None] + lines * (task.goals - task.starts)[:, None]
+  task = task._replace(expert=expert)
+  out = adaptation.rollout_batch(apply_fn, params, task, SPEC)
+  ref = np.mean([
+    float(losses.supervised_l2(splines.resample_path(out.points[i], 16, out.mask[i]), expert[i]))
+    for i in range(5)
+  ])
+  got = adaptation.make_meta_loss(apply_fn, SPEC)(params, task)
+  np.testing.assert_allclose(float(got), ref, rtol=1e-5)
+
+
+def test_inner_optimizer_clips_then_steps():
+  tx = adaptation.inner_optimizer(0.1, clipnorm=1.0)
+  grads = {"w": jnp.array([30.0, 40.0])}
+  updates, _ = tx.update(grads, tx.init(grads))
+  np.testing.assert_allclose(np.asarray(updates["w"]), [-0.06, -0.08], rtol=1e-6)
+
+
+def test_adapt_rejects_mismatched_shapes():
+  apply_fn, params, task = _tiny()
+  with pytest.raises(ValueError, match="goals"):
+    adaptation.adapt(params, task, task.starts, task.goals[:3], steps=1, rho=1.0,
+                     inner_tx=optax.sgd(1e-3), apply_fn=apply_fn, spec=SPEC)
+  with pytest.raises(ValueError, match="cloud"):
+    adaptation.adapt(params, task, jnp.zeros((5, 3)), jnp.zeros((5, 3)), steps=1, rho=1.0,
+                     inner_tx=optax.sgd(1e-3), apply_fn=apply_fn, spec=SPEC)
