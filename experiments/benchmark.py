@@ -230,6 +230,11 @@ def matmul_rates(
   }
 
 
+def _cpu_seconds() -> float:
+  usage = resource.getrusage(resource.RUSAGE_SELF)
+  return usage.ru_utime + usage.ru_stime
+
+
 def _peak_rss_gb() -> float:
   # Linux reports ru_maxrss in KiB.
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
@@ -251,16 +256,27 @@ def measure_method(
   remat_rollout: bool = False,
   checkpoint_inner: bool = True,
   metasgd_order: int = 1,
+  matmul_size: int = 2048,
   hidden: Sequence[int] = models.PNET_HIDDEN,
   seed: int = 0,
 ) -> dict[str, Any]:
   """Compiles and times one meta-step of `method` in this process.
 
+  The machine's matmul rates are measured just before and just after the timed
+  meta-steps, so that a shared machine's load affects both alike.
+
+  Args:
+    method: one of `METHODS`.
+    See `run_benchmark` for the others.
+
   Returns:
     A record with `seconds` (median), `seconds_all`, `compile_seconds`,
     `peak_rss_gb` (this process's peak so far), `compile_rss_gb` (the peak after
     compilation), `xla_temp_gb` (XLA's temp buffers, NaN if unavailable),
-    `gflop` (analytic), `gflops` (achieved), `meta_loss` and `grad_norm`.
+    `gflop` (analytic), `gflops` (achieved), `cpu_seconds` (process CPU time
+    per meta-step), `matmul_gflops` and `pnet_matmul_gflops` (means of the two
+    measurements, with `_range`), `ratio` and `pnet_ratio` (achieved over
+    each), `meta_loss`, `grad_norm` and `load_avg_1min`.
   """
   if method not in METHODS:
     raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
@@ -312,7 +328,14 @@ def measure_method(
       xla_temp_gb = stats.temp_size_in_bytes / 1e9
   except (AttributeError, NotImplementedError, RuntimeError):
     pass
+  rates_before = matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
+  load_before = os.getloadavg()[0]
+  cpu_before = _cpu_seconds()
   times, (loss, grads) = _timed_calls(compiled, (params, tasks), repeats, warmup)
+  cpu_per_step = (_cpu_seconds() - cpu_before) / (repeats + warmup)
+  peak_rss_gb = _peak_rss_gb()
+  load_after = os.getloadavg()[0]
+  rates_after = matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
   seconds = statistics.median(times)
   gflop = (
     meta_step_flops(
@@ -325,7 +348,7 @@ def measure_method(
     )
     / 1e9
   )
-  return {
+  record = {
     "method": method,
     "order": order,
     "task_batching": task_batching,
@@ -335,15 +358,22 @@ def measure_method(
     "seconds": seconds,
     "seconds_all": times,
     "compile_seconds": compile_seconds,
-    "peak_rss_gb": _peak_rss_gb(),
+    "peak_rss_gb": peak_rss_gb,
     "compile_rss_gb": compile_rss_gb,
     "xla_temp_gb": xla_temp_gb,
     "gflop": gflop,
     "gflops": gflop / seconds,
+    "cpu_seconds": cpu_per_step,
     "meta_loss": float(loss),
     "grad_norm": float(optax.global_norm(grads)),
-    "load_avg_1min": os.getloadavg()[0],
+    "load_avg_1min": (load_before + load_after) / 2,
   }
+  for name in ("matmul_gflops", "pnet_matmul_gflops"):
+    record[name] = (rates_before[name] + rates_after[name]) / 2
+    record[name + "_range"] = sorted((rates_before[name], rates_after[name]))
+  record["ratio"] = record["gflops"] / record["matmul_gflops"]
+  record["pnet_ratio"] = record["gflops"] / record["pnet_matmul_gflops"]
+  return record
 
 
 def _child_main(kwargs_json: str, out_path: str) -> None:
@@ -414,9 +444,7 @@ def run_benchmark(
     seed: seed of the data and parameters.
 
   Returns:
-    One record per method (see `measure_method`), plus `matmul_gflops`,
-    `pnet_matmul_gflops` and the ratios `ratio` (achieved over square matmul)
-    and `pnet_ratio` (achieved over PNet-shaped matmuls).
+    One record per method (see `measure_method`).
   """
   unknown = [m for m in methods if m not in METHODS]
   if unknown or not methods:
@@ -437,6 +465,7 @@ def run_benchmark(
     remat_rollout=remat_rollout,
     checkpoint_inner=checkpoint_inner,
     metasgd_order=metasgd_order,
+    matmul_size=matmul_size,
     hidden=list(hidden),
     seed=seed,
   )
@@ -446,12 +475,6 @@ def run_benchmark(
       records.append(_measure_isolated(method, kwargs))
     else:
       records.append(measure_method(method, **kwargs))
-  # Measured after the methods, so that the parent's RSS does not grow first.
-  rates = matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
-  for record in records:
-    record.update(rates)
-    record["ratio"] = record["gflops"] / rates["matmul_gflops"]
-    record["pnet_ratio"] = record["gflops"] / rates["pnet_matmul_gflops"]
   return records
 
 
@@ -468,7 +491,9 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
     ("ratio", "ratio", ".2f"),
     ("PNet mm GFLOP/s", "pnet_matmul_gflops", ".1f"),
     ("PNet ratio", "pnet_ratio", ".2f"),
+    ("CPU s", "cpu_seconds", ".1f"),
     ("compile s", "compile_seconds", ".1f"),
+    ("load", "load_avg_1min", ".1f"),
   )
   rows = [[name for name, _, _ in columns]]
   rows += [[format(r[key], fmt) for _, key, fmt in columns] for r in records]

@@ -1,0 +1,112 @@
+"""End-to-end test of the launcher's pre-training and adaptation stages.
+
+Runs `generate -> pretrain_enet -> pretrain_pnet -> adapt_eval` through
+`python -m experiments.main` with the tiny config (further shrunk), checks
+the outputs outside checks read, and kills a PNet run mid-training to check it
+resumes from its last checkpoint.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mpnet_jax import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMALL = [
+  "--config.data.num_workers=1",
+  "--config.enet.epochs=10",
+  "--config.pnet.epochs=15",
+  "--config.rollout.num_steps=6",
+  "--config.adapt.rhos=(1.0,)",
+  "--config.adapt.steps=(1,3)",
+  "--config.eval.num_points_collision=100",
+]
+
+
+def _launch(workdir, mode, *extra, wait=True):
+  cmd = [sys.executable, "-m", "experiments.main", "--config=experiments/configs/simple2d.py:tiny",
+         f"--workdir={workdir}", f"--mode={mode}", *SMALL, *extra]
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  if not wait:
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  return proc
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  wd = tmp_path_factory.mktemp("pipeline")
+  for mode in ("generate", "pretrain_enet", "pretrain_pnet", "adapt_eval"):
+    _launch(wd, mode)
+  return wd
+
+
+def test_pretraining_outputs(workdir):
+  with np.load(workdir / "dataset" / "encodings.npz") as z:
+    assert z["encodings"].shape == (6, 28)
+    np.testing.assert_array_equal(z["env_ids"], np.arange(6))
+  log = train.read_log(str(workdir), "pnet")
+  assert [r["epoch"] for r in log] == list(range(16))
+  assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"]
+  for stage in ("enet", "pnet"):
+    assert (workdir / "plots" / f"{stage}_curve.png").exists()
+    assert any(p.name.isdigit() for p in (workdir / "checkpoints" / stage).iterdir())
+
+
+def test_adapt_eval_records(workdir):
+  records = json.loads((workdir / "results" / "adapt_eval.json").read_text())
+  keys = {"method", "rho", "adapt_steps", "split", "path_length", "l2", "collision_rate_gamma0",
+          "exact_collision_rate", "reached_rate"}
+  assert len(records) == 2 * 3  # splits x (PNet, A=1, A=3) at one rho.
+  for r in records:
+    assert keys <= set(r)
+    assert r["split"] in ("seen", "unseen")
+    for k in ("path_length", "l2"):
+      assert np.isfinite(r[k]) and r[k] > 0
+    for k in ("collision_rate_gamma0", "exact_collision_rate", "reached_rate"):
+      assert 0.0 <= r[k] <= 1.0
+  adapted = [r for r in records if r["adapt_steps"] == 3]
+  assert all(r["adapt_loss_after"] < r["adapt_loss_before"] for r in adapted)
+  md = (workdir / "results" / "adapt_eval.md").read_text()
+  assert "| PNet |" in md and "Adapted PNet w/ 3 adapt steps" in md
+  assert (workdir / "results" / "adapt_eval.csv").read_text().startswith("method,")
+
+
+def test_killed_pnet_run_resumes(workdir, tmp_path):
+  wd = tmp_path / "resume"
+  os.symlink(workdir / "dataset", wd.mkdir() or wd / "dataset")
+  extra = ("--config.pnet.epochs=400", "--config.pnet.checkpoint_every=1")
+  proc = _launch(wd, "pretrain_pnet", *extra, wait=False)
+  ckpt = wd / "checkpoints" / "pnet"
+  deadline = time.time() + 240
+  while time.time() < deadline:
+    done = [int(p.name) for p in ckpt.iterdir() if p.name.isdigit()] if ckpt.exists() else []
+    if done and max(done) >= 3:
+      break
+    time.sleep(0.2)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  killed_at = max(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
+  assert 3 <= killed_at < 400
+  final = killed_at + 3
+  _launch(wd, "pretrain_pnet", f"--config.pnet.epochs={final}", "--config.pnet.checkpoint_every=1")
+  # Lines the killed run logged past its last checkpoint were dropped and redone.
+  epochs = [r["epoch"] for r in train.read_log(str(wd), "pnet")]
+  assert epochs == list(range(final + 1)), epochs
+
+
+def test_adapt_eval_without_pretraining_is_a_clear_error(tmp_path):
+  cmd = [sys.executable, "-m", "experiments.main", "--config=experiments/configs/simple2d.py:tiny",
+         f"--workdir={tmp_path}", "--mode=adapt_eval"]
+  proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                        capture_output=True, text=True, timeout=300)
+  assert proc.returncode != 0
+  assert "run --mode=generate first" in proc.stderr
