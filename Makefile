@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+WORKDIR ?= workdir_demo
+CONFIG ?= experiments/configs/simple2d.py:tiny
+LAUNCH = JAX_PLATFORMS=cpu $(PY) -m experiments.main --config=$(CONFIG) --workdir=$(WORKDIR)
 
 .PHONY: demo test lint clean
 
@@ -12,11 +15,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,data]'
 	touch $(STAMP)
 
+# The whole pipeline on the tiny Simple2D config (a few minutes on 2 CPU cores).
 demo: $(STAMP)
-	$(PY) -m experiments.demo --workdir=$(or $(WORKDIR),/tmp/mpnet_jax_demo)
+	$(LAUNCH) --mode=generate
+	$(LAUNCH) --mode=pretrain_enet
+	$(LAUNCH) --mode=pretrain_pnet
+	$(LAUNCH) --mode=adapt_eval
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 tests
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check mpnet_jax experiments tests

@@ -240,6 +240,77 @@ def _peak_rss_gb() -> float:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
+def build_meta_step(
+  method: str,
+  *,
+  num_tasks: int = 4,
+  num_paths: int = 100,
+  rollout_steps: int = 50,
+  inner_steps: int = 5,
+  num_points: int = 256,
+  cloud_size: int = 1400,
+  task_batching: str = "map",
+  task_batch_size: int | None = None,
+  remat_rollout: bool = False,
+  checkpoint_inner: bool = True,
+  metasgd_order: int = 1,
+  hidden: Sequence[int] = models.PNET_HIDDEN,
+  seed: int = 0,
+) -> tuple[Any, tuple[Any, adaptation.PathTask], int]:
+  """The meta-step of `method` and its arguments, ready to `jax.jit`.
+
+  PNet is freshly initialised (dropout off, as in adaptation). Meta-SGD's
+  learning rates start at the inner step size everywhere.
+
+  Args:
+    method: one of `METHODS`.
+    See `run_benchmark` for the others.
+
+  Returns:
+    `(step, (params, tasks), order)`, where `step(params, tasks)` returns
+    `meta_value_and_grad`'s `(meta_loss, grads)`.
+  """
+  if method not in METHODS:
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+  order = {"fomaml": 1, "maml": 2, "metasgd": metasgd_order}[method]
+  pnet = models.PNet(out_dim=DIM, hidden=tuple(hidden), num_dropout_layers=0)
+  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  theta = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
+  spec = adaptation.RolloutSpec(
+    num_steps=rollout_steps, num_points=num_points, remat=remat_rollout
+  )
+  adapt_loss = adaptation.make_adapt_loss(apply_fn, spec, rho=RHO)
+  meta_loss = adaptation.make_meta_loss(apply_fn, spec)
+  tasks = make_tasks(
+    seed, num_tasks=num_tasks, num_paths=num_paths, num_points=num_points, cloud_size=cloud_size
+  )
+  if method == "metasgd":
+    params = (theta, jax.tree_util.tree_map(lambda p: jnp.full_like(p, ALPHA), theta))
+    inner_tx = lambda p: (
+      p[0],
+      optax.chain(optax.clip_by_global_norm(CLIPNORM), meta.meta_sgd(p[1])),
+    )
+  else:
+    params = theta
+    inner_tx = adaptation.inner_optimizer(ALPHA, CLIPNORM)
+
+  def step(params, tasks):
+    return meta.meta_value_and_grad(
+      adapt_loss,
+      meta_loss,
+      params,
+      tasks,
+      inner_tx=inner_tx,
+      num_steps=inner_steps,
+      order=order,
+      checkpoint=checkpoint_inner,
+      task_batching=task_batching,
+      task_batch_size=task_batch_size,
+    )
+
+  return step, (params, tasks), order
+
+
 def measure_method(
   method: str,
   *,
@@ -278,45 +349,24 @@ def measure_method(
     measurements, with `_range`), `ratio` and `pnet_ratio` (achieved over
     each), `meta_loss`, `grad_norm` and `load_avg_1min`.
   """
-  if method not in METHODS:
-    raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
-  order = {"fomaml": 1, "maml": 2, "metasgd": metasgd_order}[method]
-  pnet = models.PNet(out_dim=DIM, hidden=tuple(hidden), num_dropout_layers=0)
-  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
-  key = jax.random.PRNGKey(seed)
-  theta = pnet.init(key, jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
-  spec = adaptation.RolloutSpec(
-    num_steps=rollout_steps, num_points=num_points, remat=remat_rollout
+  if repeats < 1 or warmup < 0:
+    raise ValueError(f"Need repeats >= 1 and warmup >= 0, got {repeats} and {warmup}.")
+  step, (params, tasks), order = build_meta_step(
+    method,
+    num_tasks=num_tasks,
+    num_paths=num_paths,
+    rollout_steps=rollout_steps,
+    inner_steps=inner_steps,
+    num_points=num_points,
+    cloud_size=cloud_size,
+    task_batching=task_batching,
+    task_batch_size=task_batch_size,
+    remat_rollout=remat_rollout,
+    checkpoint_inner=checkpoint_inner,
+    metasgd_order=metasgd_order,
+    hidden=hidden,
+    seed=seed,
   )
-  adapt_loss = adaptation.make_adapt_loss(apply_fn, spec, rho=RHO)
-  meta_loss = adaptation.make_meta_loss(apply_fn, spec)
-  tasks = make_tasks(
-    seed, num_tasks=num_tasks, num_paths=num_paths, num_points=num_points, cloud_size=cloud_size
-  )
-  if method == "metasgd":
-    params = (theta, jax.tree_util.tree_map(lambda p: jnp.full_like(p, ALPHA), theta))
-    inner_tx = lambda p: (
-      p[0],
-      optax.chain(optax.clip_by_global_norm(CLIPNORM), meta.meta_sgd(p[1])),
-    )
-  else:
-    params = theta
-    inner_tx = adaptation.inner_optimizer(ALPHA, CLIPNORM)
-
-  def step(params, tasks):
-    return meta.meta_value_and_grad(
-      adapt_loss,
-      meta_loss,
-      params,
-      tasks,
-      inner_tx=inner_tx,
-      num_steps=inner_steps,
-      order=order,
-      checkpoint=checkpoint_inner,
-      task_batching=task_batching,
-      task_batch_size=task_batch_size,
-    )
-
   start = time.perf_counter()
   compiled = jax.jit(step).lower(params, tasks).compile()
   compile_seconds = time.perf_counter() - start

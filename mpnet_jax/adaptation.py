@@ -8,6 +8,13 @@ rollout is resampled equidistantly along a polyharmonic spline, and the mean of
 over the batch is descended for a few steps. No expert path is used, so this
 runs at test time. The inner loop is `mpnet_jax.meta.adapt` (one `lax.scan`),
 the same loop the meta-learners differentiate through.
+
+Learned collision terms (the seed's section 3.4) plug in as a `collision_fn`
+whose parameters are passed to the loss as a third argument:
+
+* RNet: `L_adapt = l(P) + sum_n [sigmoid(-min dist) + R(p_n, goal, encoding)]`
+  (`rho=1`, `collision_fn=point_net_collision_fn(rnet)`);
+* CNet: `L_adapt = l(P) + sum_n C(p_n, goal, encoding)` (`rho=0`).
 """
 
 from __future__ import annotations
@@ -20,11 +27,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mpnet_jax import _checks, losses, meta, splines
+from mpnet_jax import _checks, losses, meta, models, splines
 from mpnet_jax import rollout as rollout_lib
 
 Params = Any
 ApplyFn = Callable[[Params, jax.Array], jax.Array]
+# (loss_params, task, resampled path [N, D], goal [D]) -> [] extra per-path term.
+CollisionFn = Callable[[Params, "PathTask", jax.Array, jax.Array], jax.Array]
 
 
 class PathTask(NamedTuple):
@@ -109,56 +118,118 @@ def make_adapt_loss(
   *,
   rho: float,
   temperature: float | None = None,
-  collision_fn: Callable[[Params, PathTask, jax.Array], jax.Array] | None = None,
-) -> Callable[[Params, PathTask], jax.Array]:
-  """Builds `L_adapt(params, task)`, the mean unsupervised loss over the paths.
+  collision_fn: CollisionFn | None = None,
+) -> Callable[..., jax.Array]:
+  """Builds `L_adapt(params, task[, loss_params])`, the mean unsupervised loss over the paths.
+
+  Per path, the loss is `path_length + rho * collision_term`, plus
+  `collision_fn(loss_params, task, path, goal)` when given: RNet's residual
+  (`rho=1`), or CNet's whole learned term (`rho=0`, which skips the analytic
+  term). `loss_params` are the learned term's parameters; they are not adapted
+  (see `meta.InnerSplit`).
 
   Args:
     apply_fn: `apply_fn(params, x) -> [D]` for PNet.
     spec: rollout and resampling options.
-    rho: weight of the analytic collision term.
+    rho: weight of the analytic collision term (0 leaves it out).
     temperature: optional soft-min temperature of the collision term.
-    collision_fn: optional extra per-path term `(params, task, resampled [N, D]) -> []`
-      added to the loss (RNet's residual, or CNet's whole term with `rho=0`).
+    collision_fn: optional extra per-path term
+      `(loss_params, task, resampled [N, D], goal [D]) -> []`, e.g.
+      `point_net_collision_fn(models.RNet(...))`.
 
   Returns:
-    A function `(params, task) -> []`.
+    A function `(params, task, loss_params=None) -> []`.
   """
 
-  def loss(params: Params, task: PathTask) -> jax.Array:
-    resampled = resample_rollouts(rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order)
+  def loss(params: Params, task: PathTask, loss_params: Params | None = None) -> jax.Array:
+    if collision_fn is not None and loss_params is None:
+      raise ValueError("This L_adapt has a learned collision term; pass its `loss_params`.")
+    resampled = resample_rollouts(
+      rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order
+    )
 
-    def per_path(path):
+    def per_path(path, goal):
       value = losses.path_length(path)
       if not (isinstance(rho, (int, float)) and rho == 0):
         value = value + rho * losses.collision_term(path, task.cloud, temperature=temperature)
       if collision_fn is not None:
-        value = value + collision_fn(params, task, path)
+        value = value + collision_fn(loss_params, task, path, goal)
       return value
 
-    return jnp.mean(jax.vmap(per_path)(resampled))
+    return jnp.mean(jax.vmap(per_path)(resampled, task.goals))
 
   return loss
+
+
+def point_net_collision_fn(net: models.RNet | models.CNet) -> CollisionFn:
+  """The per-path term `sum_n net(encoding, p_n, goal)` of an RNet or a CNet.
+
+  Args:
+    net: the flax module; its parameters are the `loss_params` of
+      `make_adapt_loss`.
+
+  Returns:
+    A `collision_fn(net_params, task, path [N, D], goal [D]) -> []`.
+  """
+
+  def term(net_params: Params, task: PathTask, path: jax.Array, goal: jax.Array) -> jax.Array:
+    chex.assert_rank(path, 2)
+    chex.assert_rank(goal, 1)
+    return jnp.sum(net.apply({"params": net_params}, task.encoding, path, goal))
+
+  return term
+
+
+def path_l2(
+  apply_fn: ApplyFn, params: Params, task: PathTask, spec: RolloutSpec
+) -> jax.Array:
+  """`[P]` supervised L2 of each rollout of `task` to its resampled expert path.
+
+  Rollouts are resampled to as many equidistant points as `task.expert` holds
+  (`[P, N, D]`), then compared point by point (the seed's section 3.2.2).
+  """
+  if task.expert is None:
+    raise ValueError("L_meta needs `task.expert` [P, N, D]; got None.")
+  chex.assert_rank(task.expert, 3)
+  num_points = task.expert.shape[-2]
+  pred = resample_rollouts(rollout_batch(apply_fn, params, task, spec), num_points, spec.order)
+  return jax.vmap(losses.supervised_l2)(pred, task.expert)
 
 
 def make_meta_loss(apply_fn: ApplyFn, spec: RolloutSpec) -> Callable[[Params, PathTask], jax.Array]:
   """Builds `L_meta(params, task)`: mean supervised L2 to the resampled experts.
 
-  Rollouts are resampled to as many equidistant points as `task.expert` holds
-  (`[P, N, D]`), then compared point by point (the seed's section 3.2.2).
+  See `path_l2`; this is its mean over the task's paths.
 
   Returns:
     A function `(params, task) -> []`.
   """
+  return lambda params, task: jnp.mean(path_l2(apply_fn, params, task, spec))
 
-  def loss(params: Params, task: PathTask) -> jax.Array:
-    if task.expert is None:
-      raise ValueError("L_meta needs `task.expert` [P, N, D]; got None.")
-    num_points = task.expert.shape[-2]
-    pred = resample_rollouts(rollout_batch(apply_fn, params, task, spec), num_points, spec.order)
-    return jnp.mean(jax.vmap(losses.supervised_l2)(pred, task.expert))
 
-  return loss
+def resample_experts(
+  paths: jax.typing.ArrayLike, mask: jax.typing.ArrayLike, num_points: int, order: int = 2
+) -> jax.Array:
+  """Resamples padded expert paths to `num_points` equidistant points each.
+
+  Args:
+    paths: `[..., W, D]` padded waypoints.
+    mask: `[..., W]` bool, True for real waypoints (at least two per path).
+    num_points: points per resampled path.
+    order: polyharmonic spline order.
+
+  Returns:
+    `[..., num_points, D]`.
+  """
+  paths, mask = jnp.asarray(paths), jnp.asarray(mask, bool)
+  if paths.shape[:-1] != mask.shape:
+    raise ValueError(
+      f"`mask` has shape {mask.shape}, expected {paths.shape[:-1]} to match `paths` {paths.shape}."
+    )
+  lead, (w, d) = paths.shape[:-2], paths.shape[-2:]
+  fn = jax.vmap(lambda p, m: splines.resample_path(p, num_points, m, order))
+  out = fn(paths.reshape(-1, w, d), mask.reshape(-1, w))
+  return out.reshape(lead + (num_points, d))
 
 
 def inner_optimizer(alpha: float, clipnorm: float | None = 25.0) -> optax.GradientTransformation:
@@ -187,6 +258,8 @@ def adapt(
   apply_fn: ApplyFn,
   spec: RolloutSpec = RolloutSpec(),
   temperature: float | None = None,
+  collision_fn: CollisionFn | None = None,
+  loss_params: Params | None = None,
 ) -> AdaptResult:
   """Refines PNet on one environment with `steps` steps of `L_adapt`.
 
@@ -204,6 +277,8 @@ def adapt(
     apply_fn: PNet's `apply_fn(params, x)`.
     spec: rollout options.
     temperature: optional soft-min temperature.
+    collision_fn: optional learned per-path term (see `make_adapt_loss`).
+    loss_params: its parameters (held fixed).
 
   Returns:
     `AdaptResult(params, losses [steps + 1])`.
@@ -215,8 +290,12 @@ def adapt(
     )
   _checks.check_last_dim("starts", starts, jnp.shape(env.cloud)[-1], other="`env.cloud`")
   task = env._replace(starts=jnp.asarray(starts), goals=jnp.asarray(goals), expert=None)
-  loss_fn = make_adapt_loss(apply_fn, spec, rho=rho, temperature=temperature)
-  adapted, step_losses = meta.adapt(loss_fn, params, task, inner_tx=inner_tx, num_steps=steps)
-  final = loss_fn(adapted, task)
+  loss_fn = make_adapt_loss(
+    apply_fn, spec, rho=rho, temperature=temperature, collision_fn=collision_fn
+  )
+  adapted, step_losses = meta.adapt(
+    loss_fn, params, task, inner_tx=inner_tx, num_steps=steps, loss_params=loss_params
+  )
+  final = loss_fn(adapted, task, loss_params)
   chex.assert_shape(step_losses, (steps,))
   return AdaptResult(adapted, jnp.concatenate([step_losses, final[None]]))

@@ -13,12 +13,26 @@ The inner loop (`adapt`) is a `lax.scan` of `num_steps` updates by an optax
 transformation. `meta_value_and_grad` differentiates the outer loss through it:
 
 * `order=2` is full MAML (the inner `jax.grad` is differentiated again);
-* `order=1` is first-order MAML (inner gradients are `stop_gradient`ed, so
-  d adapted / d params is the identity for plain SGD);
+* `order=1` is first-order MAML (inner gradients are taken at
+  `stop_gradient(params)`, so d adapted / d params is the identity for plain
+  SGD);
 * `msl_weights` turns on the MAML++ multi-step loss;
 * Meta-SGD passes `inner_tx` as a callable `meta_params -> (theta, tx)`, e.g.
   `lambda p: (p[0], meta_sgd(p[1]))`, so the learning rates are meta-learned
   by the same function.
+* Learned inner losses (RNet, CNet) return a third element, the *loss
+  parameters* `phi`: `meta_params -> (theta, tx, phi)` (an `InnerSplit`). The
+  inner loop then descends `adapt_loss(theta, task, phi)` in `theta` only;
+  `phi` is meta-learned through `meta_loss` at the adapted `theta`, which it
+  reaches only through the inner gradients.
+
+First order with loss parameters: the inner gradient is taken at
+`stop_gradient(theta)` with `phi` live, so `d theta' / d theta` is the identity
+(plain SGD) as in FOMAML, while `d theta' / d phi = -alpha sum_k
+d^2 adapt_loss / d theta d phi` at the iterates keeps the one mixed
+second-order term without which `phi` would get no gradient at all. The
+dependence of later iterates on `phi` through earlier ones is dropped, as is
+theta's own curvature.
 
 Memory: each task's loss is differentiated on its own, inside a `lax.map` over
 tasks, and the per-task gradients are averaged; the scanned inner step is
@@ -29,7 +43,7 @@ step of activations plus the carried parameters per step.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import chex
 import jax
@@ -44,7 +58,46 @@ Task = Any  # A pytree of arrays; batched over a leading task axis when plural.
 LossFn = Callable[[Params, Task], chex.Numeric]
 # Meta-SGD style: maps the meta-parameters to (parameters adapted by the inner
 # loop, inner transformation built from the remaining meta-parameters).
-InnerTxFn = Callable[[Params], tuple[Params, optax.GradientTransformation]]
+# With a third element, the loss parameters passed to `adapt_loss` (see InnerSplit).
+InnerTxFn = Callable[[Params], tuple]
+
+
+class InnerSplit(NamedTuple):
+  """What the inner loop needs from the meta-parameters.
+
+  Attributes:
+    theta: the parameters adapted by the inner loop (PNet's).
+    tx: the inner transformation (e.g. clipped SGD, or Meta-SGD's learned rates).
+    loss_params: meta-learned parameters of `adapt_loss` that are not adapted
+      (RNet's or CNet's), passed as its third argument; None for a plain
+      `adapt_loss(theta, task)`.
+  """
+
+  theta: Params
+  tx: optax.GradientTransformation
+  loss_params: Params | None = None
+
+
+def as_inner_split(out: Any) -> InnerSplit:
+  """Checks the output of a callable `inner_tx` and returns it as an `InnerSplit`.
+
+  Args:
+    out: `(theta, tx)` or `(theta, tx, loss_params)`.
+
+  Returns:
+    An `InnerSplit`.
+
+  Raises:
+    ValueError: if `out` is not such a tuple, or `tx` is not a transformation.
+  """
+  if not isinstance(out, tuple) or len(out) not in (2, 3):
+    raise ValueError(
+      "A callable inner_tx must return (theta, tx) or (theta, tx, loss_params), got "
+      f"{type(out).__name__}{'' if not isinstance(out, tuple) else f' of length {len(out)}'}."
+    )
+  split = InnerSplit(*out)
+  _check_inner_tx(split.tx)
+  return split
 
 _TASK_BATCHING = ("map", "vmap")
 
@@ -73,29 +126,35 @@ def _inner_loop(
   first_order: bool,
   checkpoint: bool,
   step_loss: LossFn | None,
+  loss_params: Params | None = None,
 ) -> tuple[Params, jax.Array, jax.Array | None]:
   """The one inner loop: `num_steps` updates of `params` on `adapt_loss`.
 
   Args:
-    adapt_loss: `(params, task) -> []` loss whose gradient drives the updates.
+    adapt_loss: `(params, task[, loss_params]) -> []` loss whose gradient
+      drives the updates.
     params: initial parameters.
     task: one (unbatched) task.
     inner_tx: transformation turning gradients into updates.
     num_steps: number of updates.
-    first_order: if True, the inner gradients are `stop_gradient`ed.
+    first_order: if True, each inner gradient is taken at
+      `stop_gradient(params)`: constant in the parameters, still a function of
+      `loss_params`.
     checkpoint: if True, the scanned step is rematerialised on the backward pass.
     step_loss: optional `(params, task) -> []` evaluated after every update.
+    loss_params: optional extra (not adapted) argument of `adapt_loss`.
 
   Returns:
     `(adapted_params, losses [num_steps], step_losses [num_steps] or None)`;
     `losses[i]` is `adapt_loss` at the parameters the i-th gradient was taken at.
   """
 
+  extra = () if loss_params is None else (loss_params,)
+
   def step(carry, _):
     p, opt_state = carry
-    loss, grads = jax.value_and_grad(adapt_loss)(p, task)
-    if first_order:
-      grads = jax.lax.stop_gradient(grads)
+    at = jax.lax.stop_gradient(p) if first_order else p
+    loss, grads = jax.value_and_grad(adapt_loss)(at, task, *extra)
     updates, opt_state = inner_tx.update(grads, opt_state, p)
     p = optax.apply_updates(p, updates)
     after = None if step_loss is None else step_loss(p, task)
@@ -116,6 +175,7 @@ def adapt(
   inner_tx: optax.GradientTransformation,
   num_steps: int,
   checkpoint: bool = True,
+  loss_params: Params | None = None,
 ) -> tuple[Params, jax.Array]:
   """Adapts `params` to one task with `num_steps` updates of `inner_tx`.
 
@@ -124,7 +184,8 @@ def adapt(
   over tasks). The optimiser state is initialised from `params`.
 
   Args:
-    adapt_loss: `(params, task) -> []` loss to descend.
+    adapt_loss: `(params, task) -> []` loss to descend, or
+      `(params, task, loss_params) -> []` when `loss_params` is given.
     params: initial parameters, any pytree.
     task: one task (no leading task axis).
     inner_tx: an optax transformation, e.g. `optax.sgd(alpha)`,
@@ -132,6 +193,8 @@ def adapt(
     num_steps: number of updates (a static Python int >= 0).
     checkpoint: rematerialise each scanned step on the backward pass, so memory
       does not grow with `num_steps` beyond the carried parameters.
+    loss_params: optional parameters of a learned `adapt_loss` (RNet, CNet),
+      held fixed.
 
   Returns:
     `(adapted_params, losses)` where `losses [num_steps]` holds `adapt_loss`
@@ -148,6 +211,7 @@ def adapt(
     first_order=False,
     checkpoint=checkpoint,
     step_loss=None,
+    loss_params=loss_params,
   )
   return adapted, losses
 
@@ -201,16 +265,26 @@ def meta_value_and_grad(
     meta_value_and_grad(..., params=(theta, alpha),
                         inner_tx=lambda p: (p[0], meta_sgd(p[1])), ...)
 
+  Learned inner loss (RNet, CNet): the callable returns a third element, the
+  loss parameters `phi`, and `adapt_loss(theta, task, phi)` is descended in
+  `theta` only; `phi` gets the gradient of the outer loss through the inner
+  updates (see the module docstring for what `order=1` keeps):
+
+    meta_value_and_grad(adapt_loss, ..., params={'pnet': theta, 'rnet': phi},
+                        inner_tx=lambda p: (p['pnet'], tx, p['rnet']), ...)
+
   Args:
-    adapt_loss: `(params, task) -> []` inner loss.
+    adapt_loss: `(params, task) -> []` inner loss (with a third argument, the
+      loss parameters, when a callable `inner_tx` returns them).
     meta_loss: `(params, task) -> []` outer loss.
     params: initial parameters (or meta-parameters with a callable `inner_tx`).
     tasks: pytree whose leaves have a leading task axis `[T, ...]`.
     inner_tx: an `optax.GradientTransformation` (its state is initialised per
-      task from the parameters), or a callable `params -> (theta, tx)`.
+      task from the parameters), or a callable `params -> (theta, tx)` or
+      `params -> (theta, tx, loss_params)` (an `InnerSplit`).
     num_steps: number of inner updates (static Python int >= 0).
     order: 2 for full MAML (second order, through the inner `jax.grad`), 1 for
-      first-order MAML (inner gradients under `stop_gradient`).
+      first-order MAML (inner gradients taken at `stop_gradient(theta)`).
     msl_weights: optional `[num_steps]` multi-step-loss weights (see
       `msl_weights`); None uses only the loss after the final step.
     checkpoint: wrap the scanned inner step in `jax.checkpoint`.
@@ -242,9 +316,9 @@ def meta_value_and_grad(
         f"msl_weights must have shape [num_steps]=({num_steps},), got {np.shape(msl_weights)}."
       )
   if isinstance(inner_tx, optax.GradientTransformation):
-    split = lambda p: (p, inner_tx)
+    split = lambda p: InnerSplit(p, inner_tx)
   elif callable(inner_tx):
-    split = inner_tx
+    split = lambda p: as_inner_split(inner_tx(p))
   else:
     raise ValueError(
       "inner_tx must be an optax.GradientTransformation or a callable "
@@ -253,8 +327,7 @@ def meta_value_and_grad(
   _task_leading_size(tasks)
 
   def task_loss(p: Params, task: Task) -> jax.Array:
-    theta, tx = split(p)
-    _check_inner_tx(tx)
+    theta, tx, loss_params = split(p)
     adapted, _, step_losses = _inner_loop(
       adapt_loss,
       theta,
@@ -264,6 +337,7 @@ def meta_value_and_grad(
       first_order=order == 1,
       checkpoint=checkpoint,
       step_loss=None if msl_weights is None else meta_loss,
+      loss_params=loss_params,
     )
     if msl_weights is None:
       return meta_loss(adapted, task)

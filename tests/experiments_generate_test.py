@@ -77,7 +77,12 @@ def test_config_variants(module):
   assert d.num_enet_clouds == 30000 and d.expert == "rrt_star"
   tiny, small = module.get_config("tiny"), module.get_config("small")
   assert tiny.data.num_seen_envs < small.data.num_seen_envs < paper.data.num_seen_envs
-  assert set(tiny) == {"seed", "dim", "env", "data"}
+  assert {"seed", "dim", "env", "data", "enet", "pnet", "rollout", "adapt", "eval"} <= set(tiny)
+  # The seed's numbers in the paper variant.
+  assert (paper.enet.epochs, paper.pnet.epochs) == (400, 500)
+  assert (paper.adapt.alpha, paper.adapt.clipnorm) == (1e-4, 25.0)
+  assert tuple(paper.adapt.rhos) == (0.5, 1.0, 2.0) and tuple(paper.adapt.steps) == (1, 5, 10)
+  assert paper.enet.latent == (28 if paper.dim == 2 else 60)
   assert tiny.dim == (2 if module is simple2d else 3) and tiny.env == module.__name__.split(".")[-1]
   with pytest.raises(ValueError, match="variant"):
     module.get_config("huge")

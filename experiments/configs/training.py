@@ -1,9 +1,11 @@
 """Training, adaptation and evaluation sub-configs shared by every environment.
 
 `add_training_configs(config, variant)` adds `enet`, `pnet`, `rollout`,
-`adapt` and `eval` to a config whose `dim` is set. The `paper` values are the
-seed's: ENet 400 epochs, PNet 500 epochs, adaptation alpha = 1e-4, clipnorm
-25, rho in {0.5, 1, 2}, A in {1, 5, 10}. `small` and `tiny` shrink models and
+`adapt`, `eval`, `meta`, `rnet` and `cnet` to a config whose `dim` is set. The
+`paper` values are the seed's: ENet 400 epochs, PNet 500 epochs, adaptation
+alpha = 1e-4, clipnorm 25, rho in {0.5, 1, 2}, A in {1, 5, 10}; meta-learning
+(section 4.3.1) beta = 1e-4, alpha = 1e-4, global-norm clipping 25, A = 5;
+CNet pre-trained on 5000 environments. `small` and `tiny` shrink models and
 epochs so the pipeline runs on 2 CPU cores in minutes (small) or seconds (tiny).
 """
 
@@ -56,6 +58,51 @@ def add_training_configs(config: ml_collections.ConfigDict, variant: str) -> ml_
   config.eval.num_points_collision = 1000
   config.eval.gammas = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1)
 
+  # Meta-learning (`--mode=meta_train`); environments are tasks.
+  config.meta = ml_collections.ConfigDict()
+  config.meta.method = "fomaml"  # 'maml' | 'fomaml' | 'reptile' | 'metasgd'.
+  config.meta.collision = "analytic"  # 'analytic' | 'rnet' | 'cnet'.
+  config.meta.msl = False  # MAML++ multi-step loss (gradient methods only).
+  config.meta.msl_epochs = 15  # Epochs of MSL annealing (MAML++'s default).
+  config.meta.inner_steps = 5  # A.
+  config.meta.alpha = 1e-4  # Inner SGD step (Meta-SGD: the initial per-parameter rate).
+  config.meta.inner_clipnorm = 25.0  # Global-norm clip of the inner gradients (0: off).
+  config.meta.rho = 1.0  # Analytic collision weight (RNet and CNet drop it).
+  config.meta.temperature = 0.0  # > 0: soft-min collision term.
+  config.meta.outer_optimizer = "adam"  # optax chain(clip_by_global_norm, adam(beta)).
+  config.meta.beta = 1e-4  # Outer learning rate.
+  config.meta.clipnorm = 25.0  # Global-norm clip of the meta-gradient (0: off).
+  config.meta.reptile_step_size = 1.0  # Reptile's epsilon: theta += eps (mean adapted - theta).
+  config.meta.metasgd_order = 2  # 2: Meta-SGD through the inner Hessian; 1: first order.
+  config.meta.epochs = 20
+  config.meta.steps_per_epoch = 50  # Meta-steps per epoch.
+  config.meta.tasks_per_step = 4  # Environments per meta-step.
+  config.meta.paths_per_task = 100  # Training paths per environment and meta-step.
+  config.meta.val_steps = 5  # Adaptation steps before validation L_meta (Figure 4.2).
+  config.meta.remat = True  # jax.checkpoint the scanned rollout (inner steps always are).
+  config.meta.task_batch_size = 0  # Tasks vmapped per lax.map step; 0: one at a time.
+  config.meta.checkpoint_every = 1
+
+  # RNet: a learned residual of the collision term, randomly initialised.
+  config.rnet = ml_collections.ConfigDict()
+  config.rnet.hidden = (256,) * 5
+  config.rnet.num_frequencies = 5
+
+  # CNet: a learned collision term, pre-trained offline (`--mode=pretrain_cnet`)
+  # to regress sigmoid(-min_m ||x - o_m||) on points of random start/goal lines.
+  config.cnet = ml_collections.ConfigDict()
+  config.cnet.hidden = (256,) * 5
+  config.cnet.num_frequencies = 5
+  config.cnet.num_envs = 5000  # Environments (the first ids that are not unseen).
+  config.cnet.lines_per_env = 20  # Random free start/goal pairs per environment.
+  config.cnet.points_per_line = 16  # Equidistant points per line.
+  config.cnet.val_envs = 0  # Validation environments from the dataset (0: all unseen).
+  config.cnet.epochs = 50
+  config.cnet.batch_size = 256
+  config.cnet.optimizer = "adam"
+  config.cnet.learning_rate = 1e-3
+  config.cnet.checkpoint_every = 5
+
   if variant == "small":
     config.enet.epochs = 60
     config.pnet.hidden = (256, 256, 128, 64)
@@ -66,6 +113,14 @@ def add_training_configs(config: ml_collections.ConfigDict, variant: str) -> ml_
     config.pnet.learning_rate = 1e-3
     config.rollout.num_steps = 30
     config.rollout.num_points = 128
+    config.meta.epochs = 10
+    config.meta.steps_per_epoch = 20
+    config.meta.paths_per_task = 20
+    config.meta.metasgd_order = 1
+    config.rnet.hidden = (128,) * 3
+    config.cnet.hidden = (128,) * 3
+    config.cnet.num_envs = 1000
+    config.cnet.epochs = 20
   elif variant == "tiny":
     config.enet.hidden = (64, 32)
     config.enet.epochs = 60
@@ -83,4 +138,17 @@ def add_training_configs(config: ml_collections.ConfigDict, variant: str) -> ml_
     config.rollout.num_points = 48
     config.eval.num_points_l2 = 48
     config.eval.num_points_collision = 200
+    config.meta.epochs = 3
+    config.meta.steps_per_epoch = 4
+    config.meta.tasks_per_step = 2
+    config.meta.paths_per_task = 8
+    config.meta.metasgd_order = 1
+    config.rnet.hidden = (32, 32)
+    config.cnet.hidden = (32, 32)
+    config.cnet.num_envs = 50
+    config.cnet.lines_per_env = 8
+    config.cnet.points_per_line = 12
+    config.cnet.epochs = 5
+    config.cnet.batch_size = 64
+    config.cnet.checkpoint_every = 1
   return config
