@@ -41,7 +41,9 @@ TABLE_METRICS = (
 )
 
 
-def rollout_spec(config: ml_collections.ConfigDict, *, remat: bool = False) -> adaptation.RolloutSpec:
+def rollout_spec(
+  config: ml_collections.ConfigDict, *, remat: bool = False
+) -> adaptation.RolloutSpec:
   """The `RolloutSpec` of `config.rollout`."""
   r = config.rollout
   return adaptation.RolloutSpec(
@@ -108,8 +110,16 @@ def make_env_evaluator(
   def run(params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps):
     if steps > 0:
       result = adaptation.adapt(
-        params, task, task.starts, task.goals, steps=steps, rho=rho, inner_tx=inner_tx,
-        apply_fn=apply_fn, spec=spec, temperature=temperature,
+        params,
+        task,
+        task.starts,
+        task.goals,
+        steps=steps,
+        rho=rho,
+        inner_tx=inner_tx,
+        apply_fn=apply_fn,
+        spec=spec,
+        temperature=temperature,
       )
       params, before, after = result.params, result.losses[0], result.losses[-1]
     else:
@@ -117,7 +127,15 @@ def make_env_evaluator(
       before = after = loss_fn(params, task)
     out = adaptation.rollout_batch(apply_fn, params, task, spec)
     measured = metrics.evaluate_paths(
-      out.points, out.mask, out.reached, expert, expert_mask, task.cloud, eps, centers, sizes,
+      out.points,
+      out.mask,
+      out.reached,
+      expert,
+      expert_mask,
+      task.cloud,
+      eps,
+      centers,
+      sizes,
       num_points_l2=config.eval.num_points_l2,
       num_points_collision=config.eval.num_points_collision,
       order=spec.order,
@@ -181,7 +199,9 @@ def markdown_tables(records: Sequence[dict[str, Any]], metric_names=TABLE_METRIC
   return "\n\n".join(out) + "\n"
 
 
-def write_results(workdir: str, name: str, records: list[dict[str, Any]], extra: dict | None = None) -> str:
+def write_results(
+  workdir: str, name: str, records: list[dict[str, Any]], extra: dict | None = None
+) -> str:
   """Writes `<name>.json`, `.csv` and `.md` under `<workdir>/results`; returns the Markdown."""
   directory = os.path.join(workdir, "results")
   os.makedirs(directory, exist_ok=True)
@@ -211,22 +231,35 @@ def _atomic_text(path: str, text: str) -> None:
 
 
 def evaluate_method(
-  run, params: Params, problems: dict[str, Any], *, rho: float, steps: int, desc: str, progress: bool = True
+  run,
+  params: Params,
+  problems: dict[str, Any],
+  *,
+  rho: float,
+  steps: int,
+  desc: str,
+  progress: bool = True,
 ) -> tuple[list[metrics.PathMetrics], np.ndarray, np.ndarray]:
   """Runs the jitted evaluator on every environment of a split."""
   task = problems["task"]
   per_path, before, after = [], [], []
   num_envs = task.cloud.shape[0]
   for e in tqdm(range(num_envs), desc=desc, disable=not progress, leave=False, unit="env"):
-    env_task = jax.tree_util.tree_map(lambda a: a[e], task)
+    env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
     boxes = (
       (None, None)
       if problems["box_centers"] is None
       else (problems["box_centers"][e], problems["box_sizes"][e])
     )
     m, b, a = run(
-      params, env_task, jnp.float32(rho), problems["expert"][e], problems["expert_mask"][e],
-      problems["epsilon"][e], *boxes, steps=steps,
+      params,
+      env_task,
+      jnp.float32(rho),
+      problems["expert"][e],
+      problems["expert_mask"][e],
+      problems["epsilon"][e],
+      *boxes,
+      steps=steps,
     )
     per_path.append(jax.device_get(m))
     before.append(float(b))
@@ -234,7 +267,9 @@ def evaluate_method(
   return per_path, np.array(before), np.array(after)
 
 
-def adapt_eval(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
+def adapt_eval(
+  config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
+) -> list[dict[str, Any]]:
   """Evaluates PNet and Adapted PNet on the test paths; writes `results/adapt_eval.*`.
 
   For every rho in `config.adapt.rhos` and A in `{0} + config.adapt.steps`
@@ -260,7 +295,12 @@ def adapt_eval(config: ml_collections.ConfigDict, workdir: str, *, progress: boo
     for rho in config.adapt.rhos:
       for steps in (0, *config.adapt.steps):
         per_path, before, after = evaluate_method(
-          run, params, problems, rho=rho, steps=steps, desc=f"{group} rho={rho:g} A={steps}",
+          run,
+          params,
+          problems,
+          rho=rho,
+          steps=steps,
+          desc=f"{group} rho={rho:g} A={steps}",
           progress=progress,
         )
         row = {
@@ -268,7 +308,9 @@ def adapt_eval(config: ml_collections.ConfigDict, workdir: str, *, progress: boo
           "rho": float(rho),
           "adapt_steps": int(steps),
           "split": group,
-          **summarize(per_path, [problems["path_mask"][e] for e in range(len(per_path))], config.eval.gammas),
+          **summarize(
+            per_path, [problems["path_mask"][e] for e in range(len(per_path))], config.eval.gammas
+          ),
           "adapt_loss_before": float(np.mean(before)),
           "adapt_loss_after": float(np.mean(after)),
           "adapt_improved_env_fraction": float(np.mean(after < before)) if steps else 0.0,

@@ -47,8 +47,13 @@ def _regression_setup(seed=0):
   pnet = models.PNet(out_dim=2, hidden=(16,), num_dropout_layers=1, dropout_rate=0.1)
   tx = optax.adam(5e-2)
   params = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((1, 5)))["params"]
-  state = train.TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                           jax.random.PRNGKey(1))
+  state = train.TrainState(
+    params,
+    tx.init(params),
+    jnp.zeros((), jnp.int32),
+    jnp.zeros((), jnp.int32),
+    jax.random.PRNGKey(1),
+  )
   rng = np.random.default_rng(seed)
   x = rng.normal(size=(64, 5)).astype(np.float32)
   y = (x[:, :2] * 2.0 - x[:, 2:4]).astype(np.float32)
@@ -59,14 +64,23 @@ def _regression_setup(seed=0):
 
 def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
   state, step, data, eval_fn = _regression_setup()
-  kw = dict(stage="toy", train_step=step, train_data=data, eval_fn=eval_fn, batch_size=16, seed=3,
-            progress=False)
+  kw = dict(
+    stage="toy",
+    train_step=step,
+    train_data=data,
+    eval_fn=eval_fn,
+    batch_size=16,
+    seed=3,
+    progress=False,
+  )
   full = train.fit(workdir=str(tmp_path / "a"), state=state, num_epochs=6, **kw)
   # Interrupted: 3 epochs, then a new process-like call continues to 6.
   train.fit(workdir=str(tmp_path / "b"), state=state, num_epochs=3, **kw)
   resumed = train.fit(workdir=str(tmp_path / "b"), state=state, num_epochs=6, **kw)
   assert int(resumed.step) == int(full.step) == 6 * 4
-  for a, b in zip(jax.tree_util.tree_leaves(full.params), jax.tree_util.tree_leaves(resumed.params)):
+  for a, b in zip(
+    jax.tree_util.tree_leaves(full.params), jax.tree_util.tree_leaves(resumed.params), strict=True
+  ):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   log = train.read_log(str(tmp_path / "b"), "toy")
   assert [r["epoch"] for r in log] == list(range(7))
@@ -76,8 +90,16 @@ def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
 
 def test_fit_ignores_half_written_checkpoint_and_stale_log(tmp_path):
   state, step, data, eval_fn = _regression_setup()
-  kw = dict(stage="toy", train_step=step, train_data=data, eval_fn=eval_fn, batch_size=16, seed=3,
-            progress=False, workdir=str(tmp_path))
+  kw = dict(
+    stage="toy",
+    train_step=step,
+    train_data=data,
+    eval_fn=eval_fn,
+    batch_size=16,
+    seed=3,
+    progress=False,
+    workdir=str(tmp_path),
+  )
   train.fit(state=state, num_epochs=2, **kw)
   ckpt_dir = tmp_path / "checkpoints" / "toy"
   # A run killed while writing epoch 3: a temporary folder and a logged line.
@@ -94,13 +116,28 @@ def test_fit_ignores_half_written_checkpoint_and_stale_log(tmp_path):
 
 def test_restore_into_other_shape_names_the_leaf(tmp_path):
   state, step, data, eval_fn = _regression_setup()
-  train.fit(stage="pnet", workdir=str(tmp_path), state=state, train_step=step, train_data=data,
-            eval_fn=None, num_epochs=1, batch_size=16, seed=0, progress=False)
+  train.fit(
+    stage="pnet",
+    workdir=str(tmp_path),
+    state=state,
+    train_step=step,
+    train_data=data,
+    eval_fn=None,
+    num_epochs=1,
+    batch_size=16,
+    seed=0,
+    progress=False,
+  )
   other = models.PNet(out_dim=2, hidden=(9,), num_dropout_layers=1)
   params = other.init(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
   tx = optax.adam(1e-2)
-  target = train.TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                            jax.random.PRNGKey(1))
+  target = train.TrainState(
+    params,
+    tx.init(params),
+    jnp.zeros((), jnp.int32),
+    jnp.zeros((), jnp.int32),
+    jax.random.PRNGKey(1),
+  )
   with pytest.raises(ValueError, match="dense_0"):
     train.restore_params(str(tmp_path), "pnet", target)
   with pytest.raises(FileNotFoundError, match="pretrain_enet"):
