@@ -54,6 +54,4 @@ def check_finite(name: str, x) -> None:
 def check_nonempty(name: str, x, axis: int = 0) -> None:
   """Raises ValueError when axis `axis` of `x` has size 0."""
   if np.shape(x)[axis] == 0:
-    raise ValueError(
-      f"`{name}` must not be empty along axis {axis}, got shape {np.shape(x)}."
-    )
+    raise ValueError(f"`{name}` must not be empty along axis {axis}, got shape {np.shape(x)}.")

@@ -18,7 +18,9 @@ from mpnet_jax import _checks, splines
 from mpnet_jax._numerics import previous_real_index, safe_norm, safe_sqrt
 
 
-def path_length(points: jax.typing.ArrayLike, mask: jax.typing.ArrayLike | None = None) -> jax.Array:
+def path_length(
+  points: jax.typing.ArrayLike, mask: jax.typing.ArrayLike | None = None
+) -> jax.Array:
   """Length of the polyline through the real waypoints.
 
   Args:

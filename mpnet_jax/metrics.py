@@ -145,9 +145,10 @@ def points_in_boxes(
   """
   _validate_boxes(points, box_centers, box_sizes)
   points = jnp.asarray(points)
-  inside = jnp.abs(points[:, None, :] - jnp.asarray(box_centers)[None]) <= 0.5 * jnp.asarray(
-    box_sizes
-  )[None]
+  inside = (
+    jnp.abs(points[:, None, :] - jnp.asarray(box_centers)[None])
+    <= 0.5 * jnp.asarray(box_sizes)[None]
+  )
   return jnp.any(jnp.all(inside, axis=-1), axis=-1)
 
 
@@ -306,7 +307,5 @@ def evaluate_paths(
   if box_centers is None:
     exact = jnp.zeros(frac.shape, bool)
   else:
-    exact = jax.lax.map(
-      lambda d: path_in_collision(d, box_centers, box_sizes), dense, batch_size=8
-    )
+    exact = jax.lax.map(lambda d: path_in_collision(d, box_centers, box_sizes), dense, batch_size=8)
   return PathMetrics(lengths, l2, frac, exact, jnp.asarray(reached, bool))

@@ -106,9 +106,7 @@ def rollout(
     step = jax.checkpoint(step)
   keys = None if rng is None else jax.random.split(rng, num_steps)
   init = (start, jnp.array(False), jnp.array(False))
-  (_, reached, goal_emitted), (preds, pred_mask) = jax.lax.scan(
-    step, init, keys, length=num_steps
-  )
+  (_, reached, goal_emitted), (preds, pred_mask) = jax.lax.scan(step, init, keys, length=num_steps)
   points = jnp.concatenate([start[None], preds, goal[None]], axis=0)
   mask = jnp.concatenate([jnp.array([True]), pred_mask, (~goal_emitted)[None]])
   return Rollout(points=points, mask=mask, reached=reached)

@@ -138,7 +138,9 @@ def interpolate_spline(
       f"`train_values` has shape {train_values.shape}, expected [B, n, k] with "
       f"[B, n] = {train_points.shape[:2]} from `train_points`."
     )
-  if query_points.shape[0] != train_points.shape[0] or query_points.shape[2] != train_points.shape[2]:
+  if (
+    query_points.shape[0] != train_points.shape[0] or query_points.shape[2] != train_points.shape[2]
+  ):
     raise ValueError(
       f"`query_points` has shape {query_points.shape}, expected [B, m, d] with "
       f"B = {train_points.shape[0]} and d = {train_points.shape[2]} from `train_points`."

@@ -31,11 +31,21 @@ SMALL = [
 
 
 def _launch(workdir, mode, *extra, wait=True):
-  cmd = [sys.executable, "-m", "experiments.main", "--config=experiments/configs/simple2d.py:tiny",
-         f"--workdir={workdir}", f"--mode={mode}", *SMALL, *extra]
+  cmd = [
+    sys.executable,
+    "-m",
+    "experiments.main",
+    "--config=experiments/configs/simple2d.py:tiny",
+    f"--workdir={workdir}",
+    f"--mode={mode}",
+    *SMALL,
+    *extra,
+  ]
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   if not wait:
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+      cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
   proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-3000:]
   return proc
@@ -63,8 +73,17 @@ def test_pretraining_outputs(workdir):
 
 def test_adapt_eval_records(workdir):
   records = json.loads((workdir / "results" / "adapt_eval.json").read_text())
-  keys = {"method", "rho", "adapt_steps", "split", "path_length", "l2", "collision_rate_gamma0",
-          "exact_collision_rate", "reached_rate"}
+  keys = {
+    "method",
+    "rho",
+    "adapt_steps",
+    "split",
+    "path_length",
+    "l2",
+    "collision_rate_gamma0",
+    "exact_collision_rate",
+    "reached_rate",
+  }
   assert len(records) == 2 * 3  # splits x (PNet, A=1, A=3) at one rho.
   for r in records:
     assert keys <= set(r)
@@ -104,9 +123,21 @@ def test_killed_pnet_run_resumes(workdir, tmp_path):
 
 
 def test_adapt_eval_without_pretraining_is_a_clear_error(tmp_path):
-  cmd = [sys.executable, "-m", "experiments.main", "--config=experiments/configs/simple2d.py:tiny",
-         f"--workdir={tmp_path}", "--mode=adapt_eval"]
-  proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"),
-                        capture_output=True, text=True, timeout=300)
+  cmd = [
+    sys.executable,
+    "-m",
+    "experiments.main",
+    "--config=experiments/configs/simple2d.py:tiny",
+    f"--workdir={tmp_path}",
+    "--mode=adapt_eval",
+  ]
+  proc = subprocess.run(
+    cmd,
+    cwd=ROOT,
+    env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert proc.returncode != 0
   assert "run --mode=generate first" in proc.stderr

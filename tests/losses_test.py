@@ -15,7 +15,9 @@ def _brute_nearest(points, cloud):
 
 def test_path_length_hand_values_and_mask():
   pts = jnp.array([[0.0, 0.0], [3.0, 4.0], [3.0, 4.0], [9.0, 9.0], [3.0, 10.0]])
-  np.testing.assert_allclose(float(losses.path_length(pts)), 5 + 0 + np.sqrt(61) + np.sqrt(37), rtol=1e-6)
+  np.testing.assert_allclose(
+    float(losses.path_length(pts)), 5 + 0 + np.sqrt(61) + np.sqrt(37), rtol=1e-6
+  )
   # Masking the junk point (9, 9): the polyline is (0,0)->(3,4)->(3,4)->(3,10).
   mask = jnp.array([1, 1, 1, 0, 1], bool)
   np.testing.assert_allclose(float(losses.path_length(pts, mask)), 11.0, rtol=1e-6)
@@ -36,7 +38,10 @@ def test_collision_term_matches_brute_force():
   ref = np.sum(1.0 / (1.0 + np.exp(_brute_nearest(pts, cloud))))
   np.testing.assert_allclose(float(losses.collision_term(pts, cloud)), ref, rtol=1e-5)
   np.testing.assert_allclose(
-    np.asarray(losses.nearest_distance(pts, cloud)), _brute_nearest(pts, cloud), rtol=1e-4, atol=1e-4
+    np.asarray(losses.nearest_distance(pts, cloud)),
+    _brute_nearest(pts, cloud),
+    rtol=1e-4,
+    atol=1e-4,
   )
 
 
@@ -46,7 +51,9 @@ def test_collision_term_cloud_mask_ignores_padding():
   padded = np.concatenate([cloud, np.zeros((20, 2))])
   mask = np.arange(70) < 50
   np.testing.assert_allclose(
-    float(losses.collision_term(pts, padded, mask)), float(losses.collision_term(pts, cloud)), rtol=1e-6
+    float(losses.collision_term(pts, padded, mask)),
+    float(losses.collision_term(pts, cloud)),
+    rtol=1e-6,
   )
 
 
@@ -97,7 +104,9 @@ def test_pnet_mse_with_weights():
 def test_enet_loss_hand_value():
   rec, target = jnp.ones((2, 4)), jnp.zeros((2, 4))
   kernel = jnp.full((3, 2), 2.0)
-  np.testing.assert_allclose(float(losses.enet_loss(rec, target, kernel)), 1.0 + 1e-3 * 24, rtol=1e-6)
+  np.testing.assert_allclose(
+    float(losses.enet_loss(rec, target, kernel)), 1.0 + 1e-3 * 24, rtol=1e-6
+  )
 
 
 @pytest.mark.parametrize(

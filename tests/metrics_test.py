@@ -1,6 +1,5 @@
 """Tests for mpnet_jax.metrics against brute force and dense sampling."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,7 +31,9 @@ def test_point_cloud_epsilon_matches_brute_force_and_mask():
   rng = np.random.default_rng(1)
   cloud = rng.uniform(-1, 1, (40, 3))
   nn = [min(np.linalg.norm(cloud[i] - cloud[j]) for j in range(40) if j != i) for i in range(40)]
-  np.testing.assert_allclose(float(metrics.point_cloud_epsilon(cloud)), 0.5 * np.mean(nn), rtol=1e-5)
+  np.testing.assert_allclose(
+    float(metrics.point_cloud_epsilon(cloud)), 0.5 * np.mean(nn), rtol=1e-5
+  )
   padded = np.concatenate([cloud, np.zeros((5, 3))])
   mask = np.arange(45) < 40
   np.testing.assert_allclose(
@@ -82,7 +83,9 @@ def test_segments_exact_cases():
   ]
   a = np.array([x[0] for x in cases])
   b = np.array([x[1] for x in cases])
-  np.testing.assert_array_equal(np.asarray(metrics.segments_in_collision(a, b, c, s)), [x[2] for x in cases])
+  np.testing.assert_array_equal(
+    np.asarray(metrics.segments_in_collision(a, b, c, s)), [x[2] for x in cases]
+  )
 
 
 def test_path_in_collision_with_mask_and_jit():
@@ -109,7 +112,10 @@ def test_vmap_equals_loop():
     (lambda: metrics.points_in_boxes(np.zeros((2, 3)), CENTERS, SIZES), "dimension"),
     (lambda: metrics.points_in_boxes(np.zeros((2, 2)), CENTERS, SIZES[:2]), "box_sizes"),
     (lambda: metrics.collision_percentage(np.zeros((2, 2)), np.zeros((0, 2)), 0.1), "cloud"),
-    (lambda: metrics.collision_percentage(np.full((2, 2), np.nan), np.zeros((3, 2)), 0.1), "points"),
+    (
+      lambda: metrics.collision_percentage(np.full((2, 2), np.nan), np.zeros((3, 2)), 0.1),
+      "points",
+    ),
     (lambda: metrics.collision_rate(np.zeros((0,)), 0.0), "percentages"),
     (lambda: metrics.point_cloud_epsilon(np.zeros((1, 2))), "at least 2"),
   ],
@@ -117,5 +123,3 @@ def test_vmap_equals_loop():
 def test_bad_input(call, match):
   with pytest.raises(ValueError, match=match):
     call()
-
-

@@ -24,8 +24,13 @@ def step_toward_goal(step_size):
 
 def test_rollout_reaches_goal_with_known_points_and_mask():
   out = rollout_lib.rollout(
-    step_toward_goal(1.0), None, jnp.zeros(3), jnp.array([0.0, 0.0]), jnp.array([3.5, 0.0]),
-    num_steps=6, goal_tolerance=0.6,
+    step_toward_goal(1.0),
+    None,
+    jnp.zeros(3),
+    jnp.array([0.0, 0.0]),
+    jnp.array([3.5, 0.0]),
+    num_steps=6,
+    goal_tolerance=0.6,
   )
   chex.assert_shape(out.points, (8, 2))
   chex.assert_shape(out.mask, (8,))
@@ -39,8 +44,13 @@ def test_rollout_reaches_goal_with_known_points_and_mask():
 
 def test_rollout_not_reached_appends_goal():
   out = rollout_lib.rollout(
-    step_toward_goal(1.0), None, jnp.zeros(1), jnp.zeros(2), jnp.array([0.0, 10.0]),
-    num_steps=3, goal_tolerance=0.1,
+    step_toward_goal(1.0),
+    None,
+    jnp.zeros(1),
+    jnp.zeros(2),
+    jnp.array([0.0, 10.0]),
+    num_steps=3,
+    goal_tolerance=0.1,
   )
   np.testing.assert_allclose(np.asarray(out.points[:, 1]), [0, 1, 2, 3, 10], atol=1e-6)
   np.testing.assert_array_equal(np.asarray(out.mask), [1, 1, 1, 1, 1])
@@ -49,8 +59,13 @@ def test_rollout_not_reached_appends_goal():
 
 def test_rollout_reached_on_last_step_masks_appended_goal():
   out = rollout_lib.rollout(
-    step_toward_goal(1.0), None, jnp.zeros(1), jnp.zeros(2), jnp.array([0.0, 3.0]),
-    num_steps=3, goal_tolerance=0.1,
+    step_toward_goal(1.0),
+    None,
+    jnp.zeros(1),
+    jnp.zeros(2),
+    jnp.array([0.0, 3.0]),
+    num_steps=3,
+    goal_tolerance=0.1,
   )
   np.testing.assert_array_equal(np.asarray(out.mask), [1, 1, 1, 1, 1])
   assert bool(out.reached)
@@ -79,8 +94,14 @@ def test_rollout_gradient_flows_through_chain_and_remat_agrees():
 
   def total(params, remat):
     out = rollout_lib.rollout(
-      apply_fn, params, jnp.zeros(1), jnp.zeros(2), jnp.array([1.0, 2.0]),
-      num_steps=3, goal_tolerance=1e-3, remat=remat,
+      apply_fn,
+      params,
+      jnp.zeros(1),
+      jnp.zeros(2),
+      jnp.array([1.0, 2.0]),
+      num_steps=3,
+      goal_tolerance=1e-3,
+      remat=remat,
     )
     return jnp.sum(out.points[1:4, 0])
 
@@ -97,10 +118,12 @@ def test_rollout_dropout_rng_is_passed_per_step():
     return x[-4:-2] + jax.random.normal(key, (2,))
 
   kw = dict(num_steps=4, goal_tolerance=0.0)
-  a = rollout_lib.rollout(apply_fn, None, jnp.zeros(1), jnp.zeros(2), jnp.ones(2) * 50,
-                          rng=jax.random.PRNGKey(0), **kw)
-  b = rollout_lib.rollout(apply_fn, None, jnp.zeros(1), jnp.zeros(2), jnp.ones(2) * 50,
-                          rng=jax.random.PRNGKey(1), **kw)
+  a = rollout_lib.rollout(
+    apply_fn, None, jnp.zeros(1), jnp.zeros(2), jnp.ones(2) * 50, rng=jax.random.PRNGKey(0), **kw
+  )
+  b = rollout_lib.rollout(
+    apply_fn, None, jnp.zeros(1), jnp.zeros(2), jnp.ones(2) * 50, rng=jax.random.PRNGKey(1), **kw
+  )
   steps = np.diff(np.asarray(a.points[:5]), axis=0)
   assert not np.allclose(steps[0], steps[1])  # a fresh key every step
   assert not np.allclose(np.asarray(a.points), np.asarray(b.points))
@@ -120,6 +143,11 @@ def test_rollout_bad_input(kwargs, match):
   args.update(kwargs)
   with pytest.raises(ValueError, match=match):
     rollout_lib.rollout(
-      step_toward_goal(1.0), None, args["encoding"], args["start"], args["goal"],
-      num_steps=args["num_steps"], goal_tolerance=0.1,
+      step_toward_goal(1.0),
+      None,
+      args["encoding"],
+      args["start"],
+      args["goal"],
+      num_steps=args["num_steps"],
+      goal_tolerance=0.1,
     )

@@ -129,9 +129,24 @@ def test_resample_jit_and_vmap_agree():
     (lambda: splines.resample_path(np.zeros((4,)), 5), "rank 2"),
     (lambda: splines.resample_path(np.ones((3, 2)), 5, np.ones(4, bool)), "mask"),
     (lambda: splines.resample_path(np.ones((3, 2)), 5, np.array([1, 0, 0], bool)), "at least 2"),
-    (lambda: splines.interpolate_spline(np.ones((1, 3, 2)), np.ones((1, 4, 1)), np.ones((1, 2, 2)), 2), "train_values"),
-    (lambda: splines.interpolate_spline(np.ones((1, 3, 2)), np.ones((1, 3, 1)), np.ones((1, 2, 3)), 2), "query_points"),
-    (lambda: splines.interpolate_spline(np.ones((1, 3, 2)), np.ones((1, 3, 1)), np.ones((1, 2, 2)), 0), "order"),
+    (
+      lambda: splines.interpolate_spline(
+        np.ones((1, 3, 2)), np.ones((1, 4, 1)), np.ones((1, 2, 2)), 2
+      ),
+      "train_values",
+    ),
+    (
+      lambda: splines.interpolate_spline(
+        np.ones((1, 3, 2)), np.ones((1, 3, 1)), np.ones((1, 2, 3)), 2
+      ),
+      "query_points",
+    ),
+    (
+      lambda: splines.interpolate_spline(
+        np.ones((1, 3, 2)), np.ones((1, 3, 1)), np.ones((1, 2, 2)), 0
+      ),
+      "order",
+    ),
   ],
 )
 def test_bad_input_raises_clear_errors(call, match):
