@@ -55,3 +55,27 @@ def check_nonempty(name: str, x, axis: int = 0) -> None:
   """Raises ValueError when axis `axis` of `x` has size 0."""
   if np.shape(x)[axis] == 0:
     raise ValueError(f"`{name}` must not be empty along axis {axis}, got shape {np.shape(x)}.")
+
+
+def check_points_cloud(points, cloud, cloud_mask=None):
+  """Validates `points [N, D]` against `cloud [M, D]` (and `cloud_mask [M]`).
+
+  Returns:
+    `(points, cloud)` as float JAX arrays of the points' dtype.
+  """
+  import jax.numpy as jnp
+
+  check_rank("points", points, 2)
+  check_rank("cloud", cloud, 2)
+  check_nonempty("cloud", cloud)
+  check_last_dim("points", points, np.shape(cloud)[-1], other="`cloud`")
+  check_finite("points", points)
+  check_finite("cloud", cloud)
+  if cloud_mask is not None and np.shape(cloud_mask) != np.shape(cloud)[:1]:
+    raise ValueError(
+      f"`cloud_mask` has shape {np.shape(cloud_mask)}, expected {np.shape(cloud)[:1]}."
+    )
+  points = jnp.asarray(points)
+  if not jnp.issubdtype(points.dtype, jnp.floating):
+    points = points.astype(jnp.float32)
+  return points, jnp.asarray(cloud, dtype=points.dtype)

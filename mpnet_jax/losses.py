@@ -75,13 +75,9 @@ def nearest_distance(
   Returns:
     `[N]` distances.
   """
-  points, cloud = _validate_points_cloud(points, cloud)
+  points, cloud = _checks.check_points_cloud(points, cloud, cloud_mask)
   sq = pairwise_sq_distances(points, cloud)
   if cloud_mask is not None:
-    if jnp.shape(cloud_mask) != cloud.shape[:1]:
-      raise ValueError(
-        f"`cloud_mask` has shape {jnp.shape(cloud_mask)}, expected {cloud.shape[:1]}."
-      )
     sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
   if temperature is None:
     # Minimum of squared distances first: one square root per point.
@@ -211,14 +207,3 @@ def enet_loss(
   chex.assert_equal_shape([reconstruction, target])
   mse = jnp.mean(jnp.square(jnp.asarray(reconstruction) - jnp.asarray(target)))
   return mse + penalty * jnp.sum(jnp.square(last_encoder_kernel))
-
-
-def _validate_points_cloud(points, cloud) -> tuple[jax.Array, jax.Array]:
-  _checks.check_rank("points", points, 2)
-  _checks.check_rank("cloud", cloud, 2)
-  _checks.check_nonempty("cloud", cloud)
-  _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
-  _checks.check_finite("points", points)
-  _checks.check_finite("cloud", cloud)
-  points = jnp.asarray(points)
-  return points, jnp.asarray(cloud, dtype=points.dtype)

@@ -31,23 +31,6 @@ def _sq_distances(x: jax.Array, y: jax.Array) -> jax.Array:
   return jnp.sum(jnp.square(x[:, None, :] - y[None, :, :]), axis=-1)
 
 
-def _validate_cloud(points, cloud, cloud_mask=None) -> tuple[jax.Array, jax.Array]:
-  _checks.check_rank("points", points, 2)
-  _checks.check_rank("cloud", cloud, 2)
-  _checks.check_nonempty("cloud", cloud)
-  _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
-  _checks.check_finite("points", points)
-  _checks.check_finite("cloud", cloud)
-  if cloud_mask is not None and jnp.shape(cloud_mask) != jnp.shape(cloud)[:1]:
-    raise ValueError(
-      f"`cloud_mask` has shape {jnp.shape(cloud_mask)}, expected {jnp.shape(cloud)[:1]}."
-    )
-  points = jnp.asarray(points)
-  if not jnp.issubdtype(points.dtype, jnp.floating):
-    points = points.astype(jnp.float32)
-  return points, jnp.asarray(cloud, dtype=points.dtype)
-
-
 def collision_percentage(
   points: jax.typing.ArrayLike,
   cloud: jax.typing.ArrayLike,
@@ -65,7 +48,7 @@ def collision_percentage(
   Returns:
     `[]` fraction in [0, 1].
   """
-  points, cloud = _validate_cloud(points, cloud, cloud_mask)
+  points, cloud = _checks.check_points_cloud(points, cloud, cloud_mask)
   sq = _sq_distances(points, cloud)
   if cloud_mask is not None:
     sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
@@ -101,7 +84,7 @@ def point_cloud_epsilon(
   Returns:
     `[]` epsilon.
   """
-  cloud, _ = _validate_cloud(cloud, cloud, cloud_mask)
+  cloud, _ = _checks.check_points_cloud(cloud, cloud, cloud_mask)
   m = cloud.shape[0]
   if m < 2:
     raise ValueError(f"`cloud` needs at least 2 points, got shape {cloud.shape}.")

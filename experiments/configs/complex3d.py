@@ -30,19 +30,9 @@ def get_config(variant: str = "default") -> ml_collections.ConfigDict:
   config.env = "complex3d"
   config.data = simple2d.get_data_config()
   config.data.roadmap.num_nodes = 2000
-  if variant == "small":
-    data = config.data
-    data.num_seen_envs, data.num_unseen_envs = 20, 5
-    data.num_train_paths, data.num_val_paths, data.num_test_paths = 200, 20, 20
-    data.num_unseen_val_paths, data.num_unseen_test_paths = 20, 20
-    data.num_enet_clouds = 1000
-    data.expert = "roadmap"
-  elif variant == "tiny":
-    data = config.data
-    data.num_seen_envs, data.num_unseen_envs = 4, 2
-    data.num_train_paths, data.num_val_paths, data.num_test_paths = 20, 5, 5
-    data.num_unseen_val_paths, data.num_unseen_test_paths = 5, 5
-    data.num_enet_clouds = 50
-    data.expert = "roadmap"
-    data.roadmap.num_nodes = 500
+  simple2d.set_data_counts(config.data, variant)
+  if variant in ("small", "tiny"):
+    config.data.expert = "roadmap"
+  if variant == "tiny":
+    config.data.roadmap.num_nodes = 500
   return add_training_configs(config, variant)

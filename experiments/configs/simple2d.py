@@ -57,6 +57,29 @@ def get_data_config() -> ml_collections.ConfigDict:
   return data
 
 
+# (seen, unseen, train, val, test, unseen val, unseen test, ENet clouds) per variant.
+_COUNTS = {
+  "small": (20, 5, 200, 20, 20, 20, 20, 1000),
+  "tiny": (4, 2, 20, 5, 5, 5, 5, 50),
+}
+
+
+def set_data_counts(data: ml_collections.ConfigDict, variant: str) -> None:
+  """Shrinks the environment and path counts of `data` for the small variants."""
+  if variant not in _COUNTS:
+    return
+  (
+    data.num_seen_envs,
+    data.num_unseen_envs,
+    data.num_train_paths,
+    data.num_val_paths,
+    data.num_test_paths,
+    data.num_unseen_val_paths,
+    data.num_unseen_test_paths,
+    data.num_enet_clouds,
+  ) = _COUNTS[variant]
+
+
 def get_config(variant: str = "default") -> ml_collections.ConfigDict:
   """Returns the config of `variant` ('default', 'paper', 'small' or 'tiny')."""
   variant = variant or "default"
@@ -67,18 +90,7 @@ def get_config(variant: str = "default") -> ml_collections.ConfigDict:
   config.dim = 2
   config.env = "simple2d"
   config.data = get_data_config()
-  if variant == "small":
-    data = config.data
-    data.num_seen_envs, data.num_unseen_envs = 20, 5
-    data.num_train_paths, data.num_val_paths, data.num_test_paths = 200, 20, 20
-    data.num_unseen_val_paths, data.num_unseen_test_paths = 20, 20
-    data.num_enet_clouds = 1000
-    data.expert = "visibility"
-  elif variant == "tiny":
-    data = config.data
-    data.num_seen_envs, data.num_unseen_envs = 4, 2
-    data.num_train_paths, data.num_val_paths, data.num_test_paths = 20, 5, 5
-    data.num_unseen_val_paths, data.num_unseen_test_paths = 5, 5
-    data.num_enet_clouds = 50
-    data.expert = "visibility"
+  set_data_counts(config.data, variant)
+  if variant in ("small", "tiny"):
+    config.data.expert = "visibility"
   return add_training_configs(config, variant)

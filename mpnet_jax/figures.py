@@ -1,0 +1,186 @@
+"""Figures of the study (matplotlib, Agg): each function returns a Figure.
+
+- `collision_vs_gamma`: collision rate against gamma, one curve per method
+  (the seed's Figures 4.1, 4.3, 4.4).
+- `learning_curves`: validation-loss curves from JSON-lines logs (4.2, 4.9).
+- `collision_heatmap`: a per-point collision cost over the workspace, e.g. the
+  analytic `sigmoid(-min distance)` (3.4) or CNet's prediction (4.10).
+- `example_paths`: expert and predicted paths on the same problems, in 2D or
+  3D axes (4.5-4.7).
+
+`save(fig, path_without_suffix)` writes PNG and PDF. Nothing here touches
+pyplot's global state, so it is safe in notebooks and worker processes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+
+
+def save(fig: Figure, stem: str) -> list[str]:
+  """Writes `stem.png` and `stem.pdf`; returns the paths."""
+  os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+  paths = [f"{stem}.png", f"{stem}.pdf"]
+  fig.savefig(paths[0], dpi=130, bbox_inches="tight")
+  fig.savefig(paths[1], bbox_inches="tight")
+  return paths
+
+
+def collision_vs_gamma(
+  records: Sequence[Mapping[str, Any]],
+  *,
+  split: str,
+  rho: float | None = None,
+  label_fn: Callable[[Mapping[str, Any]], str] | None = None,
+  title: str | None = None,
+) -> Figure:
+  """Collision rate against gamma for every record of one split (and rho).
+
+  Args:
+    records: result records holding `collision_rate_by_gamma` ({gamma: rate}).
+    split: 'seen' or 'unseen'.
+    rho: keep only records with this rho (None keeps all).
+    label_fn: record -> curve label (default: method and adapt steps).
+    title: axes title.
+
+  Returns:
+    A Figure.
+  """
+  label_fn = label_fn or (lambda r: r["method"] + (f" (A={r['adapt_steps']})" if r.get("adapt_steps") else ""))
+  fig = Figure(figsize=(5.5, 3.8))
+  ax = fig.add_subplot()
+  seen = set()
+  for r in records:
+    if r["split"] != split or (rho is not None and r.get("rho") not in (None, rho)):
+      continue
+    label = label_fn(r)
+    if label in seen:
+      continue
+    seen.add(label)
+    gammas = sorted(r["collision_rate_by_gamma"], key=float)
+    ax.plot([100 * float(g) for g in gammas], [r["collision_rate_by_gamma"][g] for g in gammas],
+            marker="o", ms=3, label=label)
+  ax.set_xlabel("gamma (% of path points near the cloud)")
+  ax.set_ylabel("collision rate")
+  ax.set_ylim(bottom=0)
+  ax.set_title(title or f"{split} environments" + ("" if rho is None else f", rho={rho:g}"))
+  ax.legend(fontsize=7)
+  ax.grid(alpha=0.3)
+  return fig
+
+
+def learning_curves(
+  curves: Mapping[str, Sequence[Mapping[str, Any]]],
+  *,
+  key: str,
+  ylabel: str = "validation loss",
+  title: str = "",
+  x_key: str = "epoch",
+) -> Figure:
+  """One curve per label from JSON-lines log rows (rows lacking `key` are skipped)."""
+  fig = Figure(figsize=(5.5, 3.8))
+  ax = fig.add_subplot()
+  for label, rows in curves.items():
+    pts = [(r[x_key], r[key]) for r in rows if key in r and r[key] is not None]
+    if pts:
+      xs, ys = zip(*pts, strict=True)
+      ax.plot(xs, ys, marker="o", ms=3, label=label)
+  ax.set_xlabel(x_key)
+  ax.set_ylabel(ylabel)
+  ax.set_title(title)
+  ax.legend(fontsize=8)
+  ax.grid(alpha=0.3)
+  return fig
+
+
+def workspace_grid(bounds: np.ndarray, resolution: int, z: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """`(xs [R], ys [R], points [R*R, D])` of a grid over the first two axes.
+
+  In 3D the grid is the slice at height `z`.
+  """
+  bounds = np.asarray(bounds, np.float64)
+  xs = np.linspace(bounds[0, 0], bounds[0, 1], resolution)
+  ys = np.linspace(bounds[1, 0], bounds[1, 1], resolution)
+  gx, gy = np.meshgrid(xs, ys)
+  cols = [gx.ravel(), gy.ravel()] + [np.full(gx.size, z)] * (bounds.shape[0] - 2)
+  return xs, ys, np.stack(cols, axis=-1).astype(np.float32)
+
+
+def collision_heatmap(
+  values: np.ndarray,
+  xs: np.ndarray,
+  ys: np.ndarray,
+  *,
+  box_centers: np.ndarray | None = None,
+  box_sizes: np.ndarray | None = None,
+  title: str = "",
+  ax_label: str = "collision cost",
+) -> Figure:
+  """A heatmap of per-point values `[R*R]` (or `[R, R]`) over a workspace grid."""
+  fig = Figure(figsize=(4.8, 4.2))
+  ax = fig.add_subplot()
+  grid = np.asarray(values).reshape(len(ys), len(xs))
+  im = ax.imshow(grid, origin="lower", extent=(xs[0], xs[-1], ys[0], ys[-1]), cmap="magma")
+  fig.colorbar(im, ax=ax, label=ax_label)
+  if box_centers is not None:
+    for c, s in zip(np.asarray(box_centers), np.asarray(box_sizes), strict=True):
+      ax.add_patch(Rectangle(c[:2] - s[:2] / 2, s[0], s[1], fill=False, ec="cyan", lw=0.8))
+  ax.set_title(title)
+  ax.set_aspect("equal")
+  return fig
+
+
+def example_paths(
+  paths: Mapping[str, np.ndarray],
+  *,
+  box_centers: np.ndarray | None,
+  box_sizes: np.ndarray | None,
+  bounds: np.ndarray,
+  cloud: np.ndarray | None = None,
+  title: str = "",
+) -> Figure:
+  """Paths of several methods on the same problems.
+
+  Args:
+    paths: label -> `[P, N, D]` resampled paths (the expert's among them).
+    box_centers: `[K, D]` boxes, or None.
+    box_sizes: `[K, D]`.
+    bounds: `[D, 2]` workspace bounds.
+    cloud: optional `[M, D]` cloud, drawn faintly.
+    title: figure title.
+
+  Returns:
+    A Figure with 2D axes, or 3D axes when D = 3.
+  """
+  dim = np.asarray(bounds).shape[0]
+  fig = Figure(figsize=(5.2, 5.0))
+  ax = fig.add_subplot(projection="3d" if dim == 3 else None)
+  if cloud is not None:
+    c = np.asarray(cloud)
+    ax.scatter(*c.T[:dim], s=1, c="0.6", alpha=0.4)
+  if box_centers is not None and dim == 2:
+    for cen, s in zip(np.asarray(box_centers), np.asarray(box_sizes), strict=True):
+      ax.add_patch(Rectangle(cen - s / 2, s[0], s[1], color="0.8", zorder=0))
+  styles = ["k-", "C0--", "C1-", "C2-", "C3-", "C4-", "C5-", "C6-"]
+  for (label, batch), style in zip(paths.items(), styles * 4, strict=False):
+    for i, path in enumerate(np.asarray(batch)):
+      ax.plot(*path.T[:dim], style, lw=1.2, label=label if i == 0 else None)
+  first = np.asarray(next(iter(paths.values())))
+  ax.scatter(*first[:, 0].T[:dim], marker="s", c="g", s=18, zorder=5)
+  ax.scatter(*first[:, -1].T[:dim], marker="*", c="r", s=40, zorder=5)
+  b = np.asarray(bounds)
+  ax.set_xlim(*b[0])
+  ax.set_ylim(*b[1])
+  if dim == 3:
+    ax.set_zlim(*b[2])
+  else:
+    ax.set_aspect("equal")
+  ax.legend(fontsize=7, loc="upper right")
+  ax.set_title(title)
+  return fig
