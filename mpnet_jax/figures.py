@@ -52,7 +52,9 @@ def collision_vs_gamma(
   Returns:
     A Figure.
   """
-  label_fn = label_fn or (lambda r: r["method"] + (f" (A={r['adapt_steps']})" if r.get("adapt_steps") else ""))
+  label_fn = label_fn or (
+    lambda r: r["method"] + (f" (A={r['adapt_steps']})" if r.get("adapt_steps") else "")
+  )
   fig = Figure(figsize=(5.5, 3.8))
   ax = fig.add_subplot()
   seen = set()
@@ -64,8 +66,13 @@ def collision_vs_gamma(
       continue
     seen.add(label)
     gammas = sorted(r["collision_rate_by_gamma"], key=float)
-    ax.plot([100 * float(g) for g in gammas], [r["collision_rate_by_gamma"][g] for g in gammas],
-            marker="o", ms=3, label=label)
+    ax.plot(
+      [100 * float(g) for g in gammas],
+      [r["collision_rate_by_gamma"][g] for g in gammas],
+      marker="o",
+      ms=3,
+      label=label,
+    )
   ax.set_xlabel("gamma (% of path points near the cloud)")
   ax.set_ylabel("collision rate")
   ax.set_ylim(bottom=0)
@@ -99,7 +106,9 @@ def learning_curves(
   return fig
 
 
-def workspace_grid(bounds: np.ndarray, resolution: int, z: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def workspace_grid(
+  bounds: np.ndarray, resolution: int, z: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """`(xs [R], ys [R], points [R*R, D])` of a grid over the first two axes.
 
   In 3D the grid is the slice at height `z`.

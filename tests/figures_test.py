@@ -1,0 +1,58 @@
+"""Tests for mpnet_jax.figures: the right curves, grids and files."""
+
+import numpy as np
+
+from mpnet_jax import figures
+
+
+def _records():
+  base = {"split": "seen", "rho": 1.0}
+  return [
+    dict(base, method="PNet", adapt_steps=0, collision_rate_by_gamma={"0": 0.5, "0.05": 0.2}),
+    dict(
+      base, method="Adapted PNet", adapt_steps=5, collision_rate_by_gamma={"0": 0.4, "0.05": 0.1}
+    ),
+    dict(base, split="unseen", method="PNet", adapt_steps=0, collision_rate_by_gamma={"0": 0.9}),
+  ]
+
+
+def test_collision_vs_gamma_one_curve_per_method_of_the_split(tmp_path):
+  fig = figures.collision_vs_gamma(_records(), split="seen")
+  lines = fig.axes[0].get_lines()
+  assert [ln.get_label() for ln in lines] == ["PNet", "Adapted PNet (A=5)"]
+  np.testing.assert_allclose(lines[1].get_xdata(), [0.0, 5.0])
+  np.testing.assert_allclose(lines[1].get_ydata(), [0.4, 0.1])
+  paths = figures.save(fig, str(tmp_path / "sub" / "gamma"))
+  assert all(p.endswith(ext) for p, ext in zip(paths, (".png", ".pdf"), strict=True))
+  assert all((tmp_path / "sub" / f"gamma{ext}").stat().st_size > 1000 for ext in (".png", ".pdf"))
+
+
+def test_learning_curves_skip_rows_without_the_key():
+  rows = [{"epoch": 0, "val": 3.0}, {"epoch": 1, "train": 1.0}, {"epoch": 2, "val": 1.0}]
+  fig = figures.learning_curves({"fomaml": rows}, key="val")
+  (line,) = fig.axes[0].get_lines()
+  np.testing.assert_array_equal(line.get_xdata(), [0, 2])
+
+
+def test_workspace_grid_and_heatmap():
+  xs, ys, pts = figures.workspace_grid(np.array([[-2.0, 2.0], [0.0, 4.0], [-1.0, 1.0]]), 5, z=0.5)
+  assert pts.shape == (25, 3)
+  np.testing.assert_allclose(pts[:5, 0], [-2, -1, 0, 1, 2])
+  np.testing.assert_allclose(pts[::5, 1], [0, 1, 2, 3, 4])
+  np.testing.assert_array_equal(pts[:, 2], 0.5)
+  fig = figures.collision_heatmap(
+    pts[:, 0], xs, ys, box_centers=np.zeros((1, 3)), box_sizes=np.ones((1, 3))
+  )
+  image = fig.axes[0].get_images()[0].get_array()
+  np.testing.assert_allclose(image[0], [-2, -1, 0, 1, 2])
+
+
+def test_example_paths_2d_and_3d():
+  p2 = {"expert": np.zeros((2, 4, 2)), "PNet": np.ones((2, 4, 2))}
+  fig = figures.example_paths(
+    p2, box_centers=np.zeros((1, 2)), box_sizes=np.ones((1, 2)), bounds=np.array([[-2, 2], [-2, 2]])
+  )
+  assert len(fig.axes[0].get_lines()) == 4
+  p3 = {"expert": np.zeros((1, 4, 3))}
+  fig = figures.example_paths(p3, box_centers=None, box_sizes=None, bounds=np.array([[-1, 1]] * 3))
+  assert fig.axes[0].name == "3d"
