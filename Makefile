@@ -15,12 +15,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,data]'
 	touch $(STAMP)
 
-# The whole pipeline on the tiny Simple2D config (a few minutes on 2 CPU cores).
+# The whole study (--mode=all) on the tiny Simple2D config, on 2 CPU cores.
 demo: $(STAMP)
-	$(LAUNCH) --mode=generate
-	$(LAUNCH) --mode=pretrain_enet
-	$(LAUNCH) --mode=pretrain_pnet
-	$(LAUNCH) --mode=adapt_eval
+	$(LAUNCH) --mode=all
 
 test: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 tests

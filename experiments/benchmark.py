@@ -43,18 +43,29 @@ FLOP model (analytic; only PNet's matmuls are counted)
   comes to `72 R = 2.70 TFLOP` for FOMAML and `192 R = 7.21 TFLOP` for MAML.
 
 Assumptions and exclusions: these are *model* FLOPs. Work that
-rematerialisation repeats (`jax.checkpoint` of the inner step, which is the
-library's default, or of the rollout step with `--remat_rollout`) is not
-counted, so the ratio is a utilisation of useful work. The spline resampling
-(a 55x55 solve and `8 * 256` kernel evaluations per path), the collision term
-(`256 x 1400` distances per path), PReLU, the norm clipping and the optimiser
-updates are excluded. They add about 1% in FLOPs, but their elementwise work
-costs more time per FLOP than a matmul.
+rematerialisation repeats is not counted, so the ratio is a utilisation of
+useful work: `jax.checkpoint` of the inner step (the library's default) makes
+MAML recompute each inner step's `3R` on the backward pass (`252 R` executed
+for `192 R` counted), and `--remat_rollout` recomputes rollout forward passes.
+The spline resampling (a 55x55 solve and `(8 + 1) * 256 x 52` kernel
+evaluations per path), the collision term (`256 x 1400` distances per path),
+PReLU, the norm clipping and the optimiser updates are excluded. They add
+under 2% in FLOPs, but as elementwise, memory-bound work they take far more
+time per FLOP than a matmul (about a third of a FOMAML step on a 2-core CPU).
 
-The matmul reference rate is measured in the same process: a jitted
-`jnp.dot` of two square `--matmul_size` f32 matrices, and PNet's layer matmuls
-at batch `P` (forward `x @ W`, and backward `dy @ W^T` and `x^T @ dy`). The
-table gives the achieved rate as a ratio of both.
+The matmul reference rates are measured in the same process, between the timed
+meta-steps: a jitted `jnp.dot` of two square `--matmul_size` f32 matrices, and
+PNet's layer matmuls at batch `P` (forward `x @ W`, and backward `dy @ W^T`
+and `x^T @ dy`). The table gives the achieved rate as a ratio of both, and the
+process CPU time per meta-step next to the wall time: on a machine shared with
+other work, CPU time (up to cores x wall time) shows how much of the machine
+the step actually got.
+
+The parameters are a fresh PNet's. Its rollouts collapse onto a fixed point
+after a step or two, so the spline systems are nearly singular and f32
+gradients are noisy (task batchings or remat settings change `grad_norm`
+noticeably; in f64 they agree). The timings do not depend on it: every shape,
+and so every operation, is fixed.
 """
 
 from __future__ import annotations
@@ -88,6 +99,10 @@ BOUND = 20.0  # Workspace [-20, 20]^2.
 ALPHA = 1e-4  # The seed's inner step size.
 CLIPNORM = 25.0  # The seed's inner global-norm clip.
 RHO = 1.0
+# Targets of the performance issue, and the PyTorch reference's MAML meta-step.
+TARGET_FOMAML_RATIO = 0.75  # Achieved over matmul GFLOP/s.
+TARGET_MAML_PEAK_RSS_GB = 8.0
+PYTORCH_MAML = {"seconds": 104.0, "peak_rss_gb": 10.1}
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("methods", list(METHODS), f"Methods to time, a subset of {METHODS}.")
@@ -105,6 +120,7 @@ flags.DEFINE_bool("remat_rollout", False, "jax.checkpoint each rollout step (Rol
 flags.DEFINE_bool("checkpoint_inner", True, "jax.checkpoint each inner step (meta's default).")
 flags.DEFINE_integer("metasgd_order", 1, "Order (1 or 2) of Meta-SGD.")
 flags.DEFINE_integer("matmul_size", 2048, "Side of the square reference matmul.")
+flags.DEFINE_list("pnet_hidden", None, "PNet hidden widths; MPNet's (1280, ..., 32) if unset.")
 flags.DEFINE_bool("isolate", True, "Run each method in a fresh subprocess (own peak RSS).")
 flags.DEFINE_integer("seed", 0, "Seed of the random data and parameters.")
 flags.DEFINE_string("json_out", None, "Optional path for the records as JSON.")
@@ -115,7 +131,7 @@ def pnet_layer_shapes(
 ) -> list[tuple[int, int]]:
   """`(in, out)` of each dense layer of PNet, input `[encoding, current, goal]`."""
   widths = [encoding_dim + 2 * dim, *hidden, dim]
-  return list(zip(widths[:-1], widths[1:]))
+  return list(zip(widths[:-1], widths[1:], strict=True))
 
 
 def pnet_forward_flops(shapes: Sequence[tuple[int, int]]) -> int:
@@ -191,6 +207,15 @@ def _timed_calls(fn, args, repeats: int, warmup: int) -> tuple[list[float], Any]
   return times, out
 
 
+_square_matmul = jax.jit(jnp.dot)
+
+
+@jax.jit
+def _layer_matmuls(xs, ws, dys):
+  """PNet's layer matmuls: forward `x @ W`, backward `dy @ W^T` and `x^T @ dy`."""
+  return [(x @ w, dy @ w.T, x.T @ dy) for x, w, dy in zip(xs, ws, dys, strict=True)]
+
+
 def matmul_rates(
   *,
   num_paths: int,
@@ -210,19 +235,15 @@ def matmul_rates(
     `{'matmul_gflops': square rate, 'pnet_matmul_gflops': rate of PNet's
     forward and backward layer matmuls at batch num_paths}`.
   """
-  key = jax.random.PRNGKey(0)
-  a = jax.random.normal(key, (size, size), jnp.float32)
-  square, _ = _timed_calls(jax.jit(jnp.dot), (a, a), repeats, 1)
+  rng = np.random.default_rng(0)
+  normal = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)
+  a = normal(size, size)
+  square, _ = _timed_calls(_square_matmul, (a, a), repeats, 1)
   shapes = pnet_layer_shapes(hidden)
-  keys = jax.random.split(key, 3 * len(shapes))
-  xs = [jax.random.normal(k, (num_paths, i)) for k, (i, _) in zip(keys[0::3], shapes)]
-  ws = [jax.random.normal(k, (i, o)) for k, (i, o) in zip(keys[1::3], shapes)]
-  dys = [jax.random.normal(k, (num_paths, o)) for k, (_, o) in zip(keys[2::3], shapes)]
-
-  def layers(xs, ws, dys):
-    return [(x @ w, dy @ w.T, x.T @ dy) for x, w, dy in zip(xs, ws, dys)]
-
-  pnet, _ = _timed_calls(jax.jit(layers), (xs, ws, dys), 5 * repeats, 1)
+  xs = [normal(num_paths, i) for i, _ in shapes]
+  ws = [normal(i, o) for i, o in shapes]
+  dys = [normal(num_paths, o) for _, o in shapes]
+  pnet, _ = _timed_calls(_layer_matmuls, (xs, ws, dys), 5 * repeats, 1)
   pnet_flops = 3 * num_paths * pnet_forward_flops(shapes)
   return {
     "matmul_gflops": 2 * size**3 / statistics.median(square) / 1e9,
@@ -276,9 +297,7 @@ def build_meta_step(
   pnet = models.PNet(out_dim=DIM, hidden=tuple(hidden), num_dropout_layers=0)
   apply_fn = lambda p, x: pnet.apply({"params": p}, x)
   theta = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
-  spec = adaptation.RolloutSpec(
-    num_steps=rollout_steps, num_points=num_points, remat=remat_rollout
-  )
+  spec = adaptation.RolloutSpec(num_steps=rollout_steps, num_points=num_points, remat=remat_rollout)
   adapt_loss = adaptation.make_adapt_loss(apply_fn, spec, rho=RHO)
   meta_loss = adaptation.make_meta_loss(apply_fn, spec)
   tasks = make_tasks(
@@ -333,8 +352,8 @@ def measure_method(
 ) -> dict[str, Any]:
   """Compiles and times one meta-step of `method` in this process.
 
-  The machine's matmul rates are measured just before and just after the timed
-  meta-steps, so that a shared machine's load affects both alike.
+  The machine's matmul rates are measured between the timed meta-steps, so that
+  the load of a shared machine affects both alike.
 
   Args:
     method: one of `METHODS`.
@@ -344,10 +363,12 @@ def measure_method(
     A record with `seconds` (median), `seconds_all`, `compile_seconds`,
     `peak_rss_gb` (this process's peak so far), `compile_rss_gb` (the peak after
     compilation), `xla_temp_gb` (XLA's temp buffers, NaN if unavailable),
-    `gflop` (analytic), `gflops` (achieved), `cpu_seconds` (process CPU time
-    per meta-step), `matmul_gflops` and `pnet_matmul_gflops` (means of the two
-    measurements, with `_range`), `ratio` and `pnet_ratio` (achieved over
-    each), `meta_loss`, `grad_norm` and `load_avg_1min`.
+    `gflop` (analytic), `gflops` (achieved), `cpu_seconds` (median process CPU
+    time per meta-step; twice `seconds` when both cores of a 2-core machine are
+    busy with it), `matmul_gflops` and `pnet_matmul_gflops` (medians of
+    `repeats + 1` measurements taken between the meta-steps, with `_range`),
+    `ratio` and `pnet_ratio` (achieved over each), `meta_loss`, `grad_norm`
+    and `load_avg_1min` (the machine's load average, others' work included).
   """
   if repeats < 1 or warmup < 0:
     raise ValueError(f"Need repeats >= 1 and warmup >= 0, got {repeats} and {warmup}.")
@@ -378,14 +399,22 @@ def measure_method(
       xla_temp_gb = stats.temp_size_in_bytes / 1e9
   except (AttributeError, NotImplementedError, RuntimeError):
     pass
-  rates_before = matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
-  load_before = os.getloadavg()[0]
-  cpu_before = _cpu_seconds()
-  times, (loss, grads) = _timed_calls(compiled, (params, tasks), repeats, warmup)
-  cpu_per_step = (_cpu_seconds() - cpu_before) / (repeats + warmup)
+  args = (params, tasks)
+  rate = lambda: matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
+  loss, grads = None, None
+  for _ in range(warmup):
+    loss, grads = jax.block_until_ready(compiled(*args))
+  # The matmul rates are sampled before and after every timed meta-step, so
+  # that the load of a shared machine weighs on both sides of the ratio.
+  rates, times, cpu, loads = [rate()], [], [], []
+  for _ in range(repeats):
+    loads.append(os.getloadavg()[0])
+    start, cpu_start = time.perf_counter(), _cpu_seconds()
+    loss, grads = jax.block_until_ready(compiled(*args))
+    times.append(time.perf_counter() - start)
+    cpu.append(_cpu_seconds() - cpu_start)
+    rates.append(rate())
   peak_rss_gb = _peak_rss_gb()
-  load_after = os.getloadavg()[0]
-  rates_after = matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
   seconds = statistics.median(times)
   gflop = (
     meta_step_flops(
@@ -413,14 +442,15 @@ def measure_method(
     "xla_temp_gb": xla_temp_gb,
     "gflop": gflop,
     "gflops": gflop / seconds,
-    "cpu_seconds": cpu_per_step,
+    "cpu_seconds": statistics.median(cpu),
     "meta_loss": float(loss),
-    "grad_norm": float(optax.global_norm(grads)),
-    "load_avg_1min": (load_before + load_after) / 2,
+    "grad_norm": float(optax.tree.norm(grads)),
+    "load_avg_1min": statistics.mean(loads),
   }
   for name in ("matmul_gflops", "pnet_matmul_gflops"):
-    record[name] = (rates_before[name] + rates_after[name]) / 2
-    record[name + "_range"] = sorted((rates_before[name], rates_after[name]))
+    samples = [r[name] for r in rates]
+    record[name] = statistics.median(samples)
+    record[name + "_range"] = [min(samples), max(samples)]
   record["ratio"] = record["gflops"] / record["matmul_gflops"]
   record["pnet_ratio"] = record["gflops"] / record["pnet_matmul_gflops"]
   return record
@@ -548,14 +578,40 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
   rows = [[name for name, _, _ in columns]]
   rows += [[format(r[key], fmt) for _, key, fmt in columns] for r in records]
   widths = [max(len(row[i]) for row in rows) for i in range(len(columns))]
-  lines = ["  ".join(cell.rjust(w) for cell, w in zip(row, widths)) for row in rows]
+  lines = ["  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)) for row in rows]
   lines.insert(1, "  ".join("-" * w for w in widths))
   return "\n".join(lines)
+
+
+def target_summary(records: Sequence[dict[str, Any]]) -> list[str]:
+  """One line per target of the issue that `records` can decide."""
+  lines = []
+  for r in records:
+    if r["method"] == "fomaml":
+      met = min(r["ratio"], r["pnet_ratio"]) >= TARGET_FOMAML_RATIO
+      lines.append(
+        f"FOMAML at >= {TARGET_FOMAML_RATIO:.0%} of the matmul rate: {r['ratio']:.0%} of the "
+        f"square matmul, {r['pnet_ratio']:.0%} of PNet-shaped matmuls -> "
+        f"{'met' if met else 'NOT met'}."
+      )
+    if r["method"] == "maml":
+      met = r["peak_rss_gb"] <= TARGET_MAML_PEAK_RSS_GB
+      lines.append(
+        f"MAML peak RSS <= {TARGET_MAML_PEAK_RSS_GB:.0f} GB: {r['peak_rss_gb']:.2f} GB -> "
+        f"{'met' if met else 'NOT met'} (PyTorch reference: "
+        f"{PYTORCH_MAML['peak_rss_gb']} GB, {PYTORCH_MAML['seconds']:.0f} s; here "
+        f"{r['seconds']:.1f} s)."
+      )
+  return lines
 
 
 def main(argv: Sequence[str]) -> None:
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}.")
+  try:
+    hidden = tuple(int(w) for w in FLAGS.pnet_hidden) if FLAGS.pnet_hidden else models.PNET_HIDDEN
+  except ValueError as e:
+    raise app.UsageError(f"--pnet_hidden must be integers, got {FLAGS.pnet_hidden}.") from e
   records = run_benchmark(
     FLAGS.methods,
     num_tasks=FLAGS.num_tasks,
@@ -572,6 +628,7 @@ def main(argv: Sequence[str]) -> None:
     checkpoint_inner=FLAGS.checkpoint_inner,
     metasgd_order=FLAGS.metasgd_order,
     matmul_size=FLAGS.matmul_size,
+    hidden=hidden,
     isolate=FLAGS.isolate,
     seed=FLAGS.seed,
   )
@@ -579,10 +636,12 @@ def main(argv: Sequence[str]) -> None:
     f"{FLAGS.num_tasks} tasks x {FLAGS.num_paths} paths x {FLAGS.rollout_steps} steps x "
     f"{FLAGS.inner_steps} inner steps, {FLAGS.num_points} points, cloud {FLAGS.cloud_size}; "
     f"task_batching={FLAGS.task_batching}, remat_rollout={FLAGS.remat_rollout}, "
-    f"checkpoint_inner={FLAGS.checkpoint_inner}; {jax.devices()[0].device_kind}, "
-    f"{os.cpu_count()} CPUs"
+    f"checkpoint_inner={FLAGS.checkpoint_inner}; PNet hidden {list(hidden)}; "
+    f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPUs"
   )
   print(format_table(records))
+  for line in target_summary(records):
+    print(line)
   if FLAGS.json_out:
     with open(FLAGS.json_out, "w") as f:
       json.dump(records, f, indent=2)

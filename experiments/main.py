@@ -10,10 +10,10 @@ theirs to `MODES`. All logic lives in `mpnet_jax`.
 import json
 import os
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
-from mpnet_jax import data, evaluation, train
+from mpnet_jax import data, evaluation, pipeline, train
 
 
 def generate(config, workdir: str) -> None:
@@ -34,7 +34,11 @@ MODES = {
   "compare_experts": compare_experts,
   "pretrain_enet": train.pretrain_enet,
   "pretrain_pnet": train.pretrain_pnet,
+  "pretrain_cnet": train.pretrain_cnet,
   "adapt_eval": evaluation.adapt_eval,
+  "meta_train": train.meta_train,
+  "evaluate": evaluation.evaluate,
+  "all": pipeline.run_all,
 }
 
 FLAGS = flags.FLAGS
@@ -47,6 +51,8 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}.")
+  if not FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO.
   MODES[FLAGS.mode](FLAGS.config, FLAGS.workdir)
 
 

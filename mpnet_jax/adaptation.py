@@ -180,9 +180,7 @@ def point_net_collision_fn(net: models.RNet | models.CNet) -> CollisionFn:
   return term
 
 
-def path_l2(
-  apply_fn: ApplyFn, params: Params, task: PathTask, spec: RolloutSpec
-) -> jax.Array:
+def path_l2(apply_fn: ApplyFn, params: Params, task: PathTask, spec: RolloutSpec) -> jax.Array:
   """`[P]` supervised L2 of each rollout of `task` to its resampled expert path.
 
   Rollouts are resampled to as many equidistant points as `task.expert` holds

@@ -27,7 +27,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from mpnet_jax import adaptation, metrics, train
+from mpnet_jax import adaptation, metrics, splines, train
 
 Params = Any
 
@@ -93,39 +93,81 @@ def split_problems(ds, split, encodings: np.ndarray) -> dict[str, np.ndarray]:
   }
 
 
-def make_env_evaluator(
+AdaptFn = Callable[..., tuple[Params, jax.Array, jax.Array]]
+
+
+def adapted_pnet_fn(
   apply_fn: Callable[[Params, jax.Array], jax.Array],
   spec: adaptation.RolloutSpec,
   config: ml_collections.ConfigDict,
-):
-  """A jitted `(params, task, rho, steps, expert, expert_mask, eps, boxes) -> results`.
+) -> AdaptFn:
+  """`(params, task, rho, steps) -> (pnet_params, loss_before, loss_after)` of Adapted PNet.
 
-  With `steps = 0` the parameters are used as they are (plain PNet). Returns
-  `(PathMetrics, loss_before, loss_after)` for one environment.
+  With `steps = 0` the parameters are used as they are (plain PNet).
   """
   inner_tx = adaptation.inner_optimizer(config.adapt.alpha, config.adapt.clipnorm)
   temperature = config.adapt.temperature or None
 
+  def adapt_fn(params, task, rho, steps):
+    if steps == 0:
+      loss_fn = adaptation.make_adapt_loss(apply_fn, spec, rho=rho, temperature=temperature)
+      before = loss_fn(params, task)
+      return params, before, before
+    result = adaptation.adapt(
+      params,
+      task,
+      task.starts,
+      task.goals,
+      steps=steps,
+      rho=rho,
+      inner_tx=inner_tx,
+      apply_fn=apply_fn,
+      spec=spec,
+      temperature=temperature,
+    )
+    return result.params, result.losses[0], result.losses[-1]
+
+  return adapt_fn
+
+
+def meta_learned_fn(problem: train.MetaProblem) -> AdaptFn:
+  """The `AdaptFn` of a meta-learned model: its own `L_adapt` and inner optimiser.
+
+  `rho` is ignored: the method's problem fixes its collision term.
+  """
+
+  def adapt_fn(meta_params, task, rho, steps):
+    del rho
+    theta, _, loss_params = problem.split(meta_params)
+    extra = () if loss_params is None else (loss_params,)
+    loss = lambda p: problem.adapt_loss(p, task, *extra)
+    if steps == 0:
+      before = loss(theta)
+      return theta, before, before
+    adapted, losses = train.meta_adapt(problem, meta_params, task, steps=steps)
+    return adapted, losses[0], loss(adapted)
+
+  return adapt_fn
+
+
+def make_env_evaluator(
+  apply_fn: Callable[[Params, jax.Array], jax.Array],
+  spec: adaptation.RolloutSpec,
+  config: ml_collections.ConfigDict,
+  adapt_fn: AdaptFn | None = None,
+):
+  """A jitted `(params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps)`.
+
+  Adapts with `adapt_fn` (default: Adapted PNet), rolls out and measures one
+  environment. Returns `(PathMetrics, loss_before, loss_after, resampled)`,
+  with `resampled [P, num_points_l2, D]` the predicted paths.
+  """
+  adapt_fn = adapt_fn or adapted_pnet_fn(apply_fn, spec, config)
+
   @functools.partial(jax.jit, static_argnames=("steps",))
   def run(params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps):
-    if steps > 0:
-      result = adaptation.adapt(
-        params,
-        task,
-        task.starts,
-        task.goals,
-        steps=steps,
-        rho=rho,
-        inner_tx=inner_tx,
-        apply_fn=apply_fn,
-        spec=spec,
-        temperature=temperature,
-      )
-      params, before, after = result.params, result.losses[0], result.losses[-1]
-    else:
-      loss_fn = adaptation.make_adapt_loss(apply_fn, spec, rho=rho, temperature=temperature)
-      before = after = loss_fn(params, task)
-    out = adaptation.rollout_batch(apply_fn, params, task, spec)
+    pnet_params, before, after = adapt_fn(params, task, rho, steps)
+    out = adaptation.rollout_batch(apply_fn, pnet_params, task, spec)
     measured = metrics.evaluate_paths(
       out.points,
       out.mask,
@@ -140,7 +182,8 @@ def make_env_evaluator(
       num_points_collision=config.eval.num_points_collision,
       order=spec.order,
     )
-    return measured, before, after
+    resampled = adaptation.resample_rollouts(out, config.eval.num_points_l2, spec.order)
+    return measured, before, after, resampled
 
   return run
 
@@ -200,12 +243,22 @@ def markdown_tables(records: Sequence[dict[str, Any]], metric_names=TABLE_METRIC
 
 
 def write_results(
-  workdir: str, name: str, records: list[dict[str, Any]], extra: dict | None = None
+  workdir: str,
+  name: str,
+  records: list[dict[str, Any]],
+  *,
+  payload: Any = None,
+  extra: dict | None = None,
 ) -> str:
-  """Writes `<name>.json`, `.csv` and `.md` under `<workdir>/results`; returns the Markdown."""
+  """Writes `<name>.json`, `.csv` and `.md` under `<workdir>/results`; returns the Markdown.
+
+  The JSON holds `payload` when given, else the list of records; `extra`, when
+  given, goes to `<name>_meta.json`.
+  """
   directory = os.path.join(workdir, "results")
   os.makedirs(directory, exist_ok=True)
-  _atomic_text(os.path.join(directory, f"{name}.json"), json.dumps(records, indent=2))
+  body = records if payload is None else payload
+  _atomic_text(os.path.join(directory, f"{name}.json"), json.dumps(body, indent=2))
   if extra is not None:
     _atomic_text(os.path.join(directory, f"{name}_meta.json"), json.dumps(extra, indent=2))
   flat_keys = [k for k in records[0] if not isinstance(records[0][k], dict)]
@@ -239,10 +292,15 @@ def evaluate_method(
   steps: int,
   desc: str,
   progress: bool = True,
-) -> tuple[list[metrics.PathMetrics], np.ndarray, np.ndarray]:
-  """Runs the jitted evaluator on every environment of a split."""
+) -> tuple[list[metrics.PathMetrics], np.ndarray, np.ndarray, np.ndarray]:
+  """Runs the jitted evaluator on every environment of a split.
+
+  Returns:
+    `(per-environment PathMetrics, L_adapt before [E], after [E], resampled
+    predicted paths of the first environment [P, N, D])`.
+  """
   task = problems["task"]
-  per_path, before, after = [], [], []
+  per_path, before, after, first_paths = [], [], [], None
   num_envs = task.cloud.shape[0]
   for e in tqdm(range(num_envs), desc=desc, disable=not progress, leave=False, unit="env"):
     env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
@@ -251,7 +309,7 @@ def evaluate_method(
       if problems["box_centers"] is None
       else (problems["box_centers"][e], problems["box_sizes"][e])
     )
-    m, b, a = run(
+    m, b, a, paths = run(
       params,
       env_task,
       jnp.float32(rho),
@@ -264,7 +322,9 @@ def evaluate_method(
     per_path.append(jax.device_get(m))
     before.append(float(b))
     after.append(float(a))
-  return per_path, np.array(before), np.array(after)
+    if first_paths is None:
+      first_paths = np.asarray(paths)
+  return per_path, np.array(before), np.array(after), first_paths
 
 
 def adapt_eval(
@@ -294,7 +354,7 @@ def adapt_eval(
     problems = split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
     for rho in config.adapt.rhos:
       for steps in (0, *config.adapt.steps):
-        per_path, before, after = evaluate_method(
+        per_path, before, after, _ = evaluate_method(
           run,
           params,
           problems,
@@ -320,3 +380,233 @@ def adapt_eval(
   if progress:
     print(md)
   return records
+
+
+# ---------------------------------------------------------------------------
+# `--mode=evaluate`: every available model of a workdir, tables and figures.
+
+META_LABELS = {"maml": "MAML", "fomaml": "FOMAML", "reptile": "Reptile", "metasgd": "Meta-SGD"}
+
+
+def meta_variants(workdir: str) -> list[tuple[str, str, bool]]:
+  """`(method, collision, msl)` of every meta-training checkpoint in `workdir`."""
+  root = os.path.join(workdir, "checkpoints")
+  found = []
+  for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+    if not name.startswith("meta_"):
+      continue
+    parts = name[len("meta_") :].split("_")
+    msl = parts[-1] == "msl"
+    parts = parts[:-1] if msl else parts
+    method, collision = parts[0], (parts[1] if len(parts) > 1 else "analytic")
+    if method in train.META_METHODS and collision in train.META_COLLISIONS:
+      found.append((method, collision, msl))
+  return found
+
+
+def meta_label(method: str, collision: str, msl: bool) -> str:
+  """Row label of a meta-learned model, e.g. 'FOMAML', 'FOMAML + RNet', 'MAML + MSL'."""
+  label = META_LABELS[method]
+  if collision != "analytic":
+    label += " + " + collision.upper().replace("NET", "Net")
+  return label + (" + MSL" if msl else "")
+
+
+def with_meta(config: ml_collections.ConfigDict, method: str, collision: str, msl: bool):
+  """A copy of `config` whose `meta` names one variant."""
+  cfg = ml_collections.ConfigDict(config.to_dict())
+  cfg.meta.method, cfg.meta.collision, cfg.meta.msl = method, collision, msl
+  return cfg
+
+
+def expert_record(problems: dict[str, Any], config, *, split: str, label: str) -> dict[str, Any]:
+  """The reference row: the expert paths themselves, measured like a prediction."""
+  measure = jax.jit(
+    functools.partial(
+      metrics.evaluate_paths,
+      num_points_l2=config.eval.num_points_l2,
+      num_points_collision=config.eval.num_points_collision,
+      order=config.rollout.order,
+    )
+  )
+  per_path = []
+  for e in range(problems["expert"].shape[0]):
+    boxes = (
+      (None, None)
+      if problems["box_centers"] is None
+      else (problems["box_centers"][e], problems["box_sizes"][e])
+    )
+    expert, mask = problems["expert"][e], problems["expert_mask"][e]
+    m = measure(
+      expert,
+      mask,
+      np.ones(expert.shape[0], bool),
+      expert,
+      mask,
+      problems["task"].cloud[e],
+      problems["epsilon"][e],
+      *boxes,
+    )
+    per_path.append(jax.device_get(m))
+  row = summarize(per_path, list(problems["path_mask"]), config.eval.gammas)
+  return {"method": label, "rho": None, "adapt_steps": 0, "split": split, **row}
+
+
+def _records_for_rhos(row: dict[str, Any], rhos) -> list[dict[str, Any]]:
+  return [dict(row, rho=float(rho)) for rho in rhos]
+
+
+def evaluate(
+  config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
+) -> dict[str, Any]:
+  """Evaluates every available model of `workdir` on the seen and unseen test paths.
+
+  Rows: the expert paths (reference), PNet, Adapted PNet (each rho in
+  `config.adapt.rhos`, each A in `config.adapt.steps`) and every meta-learned
+  model found under `checkpoints/meta_*` (adapted with its own `L_adapt`,
+  `config.meta.inner_steps` steps, in the column `rho = config.meta.rho`).
+  Writes `results/results.{json,csv,md}` (`results.json` holds the config and
+  every record) and the figures under `figures/` (PNG and PDF).
+
+  Returns:
+    `{"config": ..., "records": [...], "figures": [paths]}`.
+  """
+  ds = train.load_workdir_dataset(config, workdir)
+  pnet_params = train.restore_params(workdir, "pnet", train.pnet_template(config))
+  apply_fn = pnet_apply_fn(config)
+  spec = rollout_spec(config)
+  pnet_run = make_env_evaluator(apply_fn, spec, config)
+  models = []
+  for method, collision, msl in meta_variants(workdir):
+    cfg = with_meta(config, method, collision, msl)
+    problem = train.make_meta_problem(cfg, remat=False)
+    run = make_env_evaluator(apply_fn, spec, config, meta_learned_fn(problem))
+    models.append((meta_label(method, collision, msl), train.restore_meta_params(cfg, workdir), run))
+  rhos = [float(r) for r in config.adapt.rhos]
+  meta_rho, meta_steps = float(config.meta.rho), int(config.meta.inner_steps)
+  max_steps = max(config.adapt.steps)
+  expert_label = f"Expert ({ds.config.get('data', {}).get('expert', 'dataset')})"
+  records, examples = [], {}
+  for group in ("seen", "unseen"):
+    if group == "unseen" and not len(ds.unseen_envs):
+      continue
+    split = ds.split("test", group)
+    problems = split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
+    rows = _records_for_rhos(expert_record(problems, config, split=group, label=expert_label), rhos)
+    paths = {"expert": _resampled_experts(problems, config)}
+    for rho in rhos:
+      for steps in (0, *config.adapt.steps):
+        per_path, before, after, first = evaluate_method(
+          pnet_run, pnet_params, problems, rho=rho, steps=steps,
+          desc=f"{group} rho={rho:g} A={steps}", progress=progress,
+        )
+        name = "PNet" if steps == 0 else "Adapted PNet"
+        rows.append(_method_row(name, rho, steps, group, per_path, problems, config, before, after))
+        if rho == meta_rho and steps in (0, max_steps):
+          paths[method_label(name, steps)] = first
+    for label, params, run in models:
+      per_path, before, after, first = evaluate_method(
+        run, params, problems, rho=meta_rho, steps=meta_steps, desc=f"{group} {label}",
+        progress=progress,
+      )
+      rows.append(_method_row(label, meta_rho, meta_steps, group, per_path, problems, config, before, after))
+      paths[method_label(label, meta_steps)] = first
+    records += rows
+    examples[group] = (split, problems, paths)
+  result = {"config": config.to_dict(), "records": records}
+  md = write_results(workdir, "results", records, payload=result)
+  result["figures"] = write_figures(config, workdir, records, examples, models)
+  if progress:
+    print(md)
+    print("Figures:\n  " + "\n  ".join(result["figures"]))
+  return result
+
+
+def _method_row(label, rho, steps, group, per_path, problems, config, before, after):
+  return {
+    "method": label,
+    "rho": float(rho),
+    "adapt_steps": int(steps),
+    "split": group,
+    **summarize(per_path, list(problems["path_mask"]), config.eval.gammas),
+    "adapt_loss_before": float(np.mean(before)),
+    "adapt_loss_after": float(np.mean(after)),
+    "adapt_improved_env_fraction": float(np.mean(after < before)) if steps else 0.0,
+  }
+
+
+def _resampled_experts(problems, config) -> np.ndarray:
+  fn = jax.vmap(lambda p, m: splines.resample_path(p, config.eval.num_points_l2, m, config.rollout.order))
+  return np.asarray(fn(problems["expert"][0], problems["expert_mask"][0]))
+
+
+def write_figures(config, workdir: str, records, examples, models) -> list[str]:
+  """The study's figures from `evaluate`'s records and example paths."""
+  from mpnet_jax import figures
+
+  out = os.path.join(workdir, "figures")
+  written = []
+  rho = float(config.meta.rho)
+  keep = lambda r: r["rho"] == rho and (r["method"] != "Adapted PNet" or r["adapt_steps"] == max(config.adapt.steps))
+  for group in examples:
+    fig = figures.collision_vs_gamma([r for r in records if keep(r)], split=group, rho=rho)
+    written += figures.save(fig, os.path.join(out, f"collision_vs_gamma_{group}"))
+  logs = {label: train.read_log(workdir, stage) for label, stage in _meta_logs(workdir)}
+  if logs:
+    for group in examples:
+      fig = figures.learning_curves(logs, key=f"val_{group}_loss", ylabel="validation L_meta",
+                                    title=f"{group} environments")
+      written += figures.save(fig, os.path.join(out, f"learning_curves_{group}"))
+  for group, (split, problems, paths) in examples.items():
+    n = min(4, paths["expert"].shape[0])
+    fig = figures.example_paths(
+      {k: v[:n] for k, v in paths.items()},
+      box_centers=None if split.box_centers is None else split.box_centers[0],
+      box_sizes=None if split.box_sizes is None else split.box_sizes[0],
+      bounds=np.asarray(train.load_workdir_dataset(config, workdir).bounds),
+      cloud=split.clouds[0],
+      title=f"{group} environment {int(split.env_ids[0])}",
+    )
+    written += figures.save(fig, os.path.join(out, f"example_paths_{group}"))
+  split, problems, _ = examples["seen"]
+  written += _heatmaps(config, workdir, split, problems, models, out)
+  return written
+
+
+def _meta_logs(workdir: str) -> list[tuple[str, str]]:
+  return [
+    (meta_label(m, c, s), f"meta_{m}" + ("" if c == "analytic" else f"_{c}") + ("_msl" if s else ""))
+    for m, c, s in meta_variants(workdir)
+  ]
+
+
+def _heatmaps(config, workdir, split, problems, models, out) -> list[str]:
+  """Analytic collision term, and CNet before/after meta-learning, over the workspace."""
+  from mpnet_jax import figures, losses
+
+  bounds = np.asarray(train.load_workdir_dataset(config, workdir).bounds)
+  xs, ys, grid = figures.workspace_grid(bounds, 80)
+  cloud = problems["task"].cloud[0]
+  boxes = dict(
+    box_centers=None if split.box_centers is None else split.box_centers[0],
+    box_sizes=None if split.box_sizes is None else split.box_sizes[0],
+  )
+  written = []
+  analytic = jax.nn.sigmoid(-losses.nearest_distance(grid, cloud))
+  fig = figures.collision_heatmap(np.asarray(analytic), xs, ys, title="sigmoid(-min distance)", **boxes)
+  written += figures.save(fig, os.path.join(out, "heatmap_analytic"))
+  cnet_stage = os.path.join(workdir, "checkpoints", "cnet")
+  if os.path.isdir(cnet_stage) and any(p.isdigit() for p in os.listdir(cnet_stage)):
+    net = train.build_cnet(config)
+    encoding, goal = problems["task"].encoding[0], problems["task"].goals[0, 0]
+    value = jax.jit(lambda p: net.apply({"params": p}, encoding, grid, goal))
+    before = train.restore_params(workdir, "cnet", train.cnet_template(config))
+    fig = figures.collision_heatmap(np.asarray(value(before)), xs, ys, title="CNet (pre-trained)", **boxes)
+    written += figures.save(fig, os.path.join(out, "heatmap_cnet_pretrained"))
+    for label, params, _ in models:
+      if "cnet" in params:
+        fig = figures.collision_heatmap(
+          np.asarray(value(params["cnet"])), xs, ys, title=f"CNet after {label}", **boxes
+        )
+        written += figures.save(fig, os.path.join(out, "heatmap_cnet_meta"))
+  return written

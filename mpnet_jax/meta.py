@@ -99,6 +99,7 @@ def as_inner_split(out: Any) -> InnerSplit:
   _check_inner_tx(split.tx)
   return split
 
+
 _TASK_BATCHING = ("map", "vmap")
 
 
@@ -249,7 +250,8 @@ def meta_value_and_grad(
   checkpoint: bool = True,
   task_batching: Literal["map", "vmap"] = "map",
   task_batch_size: int | None = None,
-) -> tuple[jax.Array, Params]:
+  return_adapted: bool = False,
+) -> tuple[jax.Array, Params] | tuple[jax.Array, Params, Params]:
   """Meta-loss and its gradient w.r.t. the initial parameters, over tasks.
 
   For each task, `params` are adapted with `num_steps` updates of `inner_tx`
@@ -293,9 +295,13 @@ def meta_value_and_grad(
       memory). Both give the same values.
     task_batch_size: with 'map', the number of tasks vmapped per map step
       (`lax.map`'s `batch_size`); None is one task at a time.
+    return_adapted: also return each task's adapted parameters (e.g. for
+      Reptile's update of `theta` while `phi` follows the gradient).
 
   Returns:
-    `(meta_loss [], grads)` with `grads` shaped like `params`.
+    `(meta_loss [], grads)` with `grads` shaped like `params`; with
+    `return_adapted`, `(meta_loss, grads, adapted)` where `adapted` has the
+    structure of the adapted parameters with a leading task axis `[T, ...]`.
 
   Raises:
     ValueError: on a bad `order`, `num_steps`, `task_batching`, `msl_weights`
@@ -326,7 +332,7 @@ def meta_value_and_grad(
     )
   _task_leading_size(tasks)
 
-  def task_loss(p: Params, task: Task) -> jax.Array:
+  def task_loss(p: Params, task: Task) -> tuple[jax.Array, Params]:
     theta, tx, loss_params = split(p)
     adapted, _, step_losses = _inner_loop(
       adapt_loss,
@@ -340,17 +346,18 @@ def meta_value_and_grad(
       loss_params=loss_params,
     )
     if msl_weights is None:
-      return meta_loss(adapted, task)
+      return meta_loss(adapted, task), adapted
     chex.assert_shape(step_losses, (num_steps,))
-    return jnp.sum(jnp.asarray(msl_weights, step_losses.dtype) * step_losses)
+    return jnp.sum(jnp.asarray(msl_weights, step_losses.dtype) * step_losses), adapted
 
-  task_value_and_grad = lambda task: jax.value_and_grad(task_loss)(params, task)
+  task_value_and_grad = lambda task: jax.value_and_grad(task_loss, has_aux=True)(params, task)
   if task_batching == "map":
-    losses, grads = jax.lax.map(task_value_and_grad, tasks, batch_size=task_batch_size)
+    (losses, adapted), grads = jax.lax.map(task_value_and_grad, tasks, batch_size=task_batch_size)
   else:
-    losses, grads = jax.vmap(task_value_and_grad)(tasks)
+    (losses, adapted), grads = jax.vmap(task_value_and_grad)(tasks)
   mean = lambda x: jnp.mean(x, axis=0)
-  return mean(losses), jax.tree_util.tree_map(mean, grads)
+  out = (mean(losses), jax.tree_util.tree_map(mean, grads))
+  return (*out, adapted) if return_adapted else out
 
 
 def meta_sgd(alpha: chex.ArrayTree) -> optax.GradientTransformation:

@@ -224,8 +224,10 @@ class PathMetrics(NamedTuple):
     l2: `[P]` `sum_i ||pred_i - expert_i||` with both resampled alike.
     collision_fraction: `[P]` fraction of the dense resample within epsilon of
       the cloud (`collision_percentage`).
-    exact_collision: `[P]` bool, the dense resample touches a box (exact check
-      of its polyline); False when no boxes are given.
+    exact_collision: `[P]` bool, the polyline through the real waypoints
+      touches a box (exact segment check, no discretisation); False when no
+      boxes are given. The spline resample can cut corners that the
+      waypoints avoid, so this is checked on the waypoints.
     reached: `[P]` bool, the rollout reached the goal.
   """
 
@@ -290,5 +292,5 @@ def evaluate_paths(
   if box_centers is None:
     exact = jnp.zeros(frac.shape, bool)
   else:
-    exact = jax.lax.map(lambda d: path_in_collision(d, box_centers, box_sizes), dense, batch_size=8)
+    exact = jax.vmap(lambda p, m: path_in_collision(p, box_centers, box_sizes, m))(points, mask)
   return PathMetrics(lengths, l2, frac, exact, jnp.asarray(reached, bool))

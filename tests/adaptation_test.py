@@ -42,8 +42,15 @@ def test_adapt_lowers_the_unsupervised_loss():
   apply_fn, params, task = _tiny(1)
   fn = jax.jit(
     lambda p, t: adaptation.adapt(
-      p, t, t.starts, t.goals, steps=5, rho=1.0, inner_tx=adaptation.inner_optimizer(1e-3, 25.0),
-      apply_fn=apply_fn, spec=SPEC,
+      p,
+      t,
+      t.starts,
+      t.goals,
+      steps=5,
+      rho=1.0,
+      inner_tx=adaptation.inner_optimizer(1e-3, 25.0),
+      apply_fn=apply_fn,
+      spec=SPEC,
     )
   )
   result = fn(params, task)
@@ -59,10 +66,19 @@ def test_adapt_vmaps_over_environments():
   apply_fn, params, task = _tiny(2)
   _, _, other = _tiny(3)
   both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), task, other)
-  run = lambda t: adaptation.adapt(
-    params, t, t.starts, t.goals, steps=2, rho=1.0, inner_tx=optax.sgd(1e-3),
-    apply_fn=apply_fn, spec=SPEC,
-  ).losses
+  run = lambda t: (
+    adaptation.adapt(
+      params,
+      t,
+      t.starts,
+      t.goals,
+      steps=2,
+      rho=1.0,
+      inner_tx=optax.sgd(1e-3),
+      apply_fn=apply_fn,
+      spec=SPEC,
+    ).losses
+  )
   batched = jax.vmap(run)(both)
   np.testing.assert_allclose(np.asarray(batched[0]), np.asarray(run(task)), rtol=1e-5)
   np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(run(other)), rtol=1e-5)
@@ -74,10 +90,12 @@ def test_meta_loss_is_l2_to_resampled_expert():
   expert = task.starts[:, None] + lines * (task.goals - task.starts)[:, None]
   task = task._replace(expert=expert)
   out = adaptation.rollout_batch(apply_fn, params, task, SPEC)
-  ref = np.mean([
-    float(losses.supervised_l2(splines.resample_path(out.points[i], 16, out.mask[i]), expert[i]))
-    for i in range(5)
-  ])
+  ref = np.mean(
+    [
+      float(losses.supervised_l2(splines.resample_path(out.points[i], 16, out.mask[i]), expert[i]))
+      for i in range(5)
+    ]
+  )
   got = adaptation.make_meta_loss(apply_fn, SPEC)(params, task)
   np.testing.assert_allclose(float(got), ref, rtol=1e-5)
 
@@ -92,8 +110,82 @@ def test_inner_optimizer_clips_then_steps():
 def test_adapt_rejects_mismatched_shapes():
   apply_fn, params, task = _tiny()
   with pytest.raises(ValueError, match="goals"):
-    adaptation.adapt(params, task, task.starts, task.goals[:3], steps=1, rho=1.0,
-                     inner_tx=optax.sgd(1e-3), apply_fn=apply_fn, spec=SPEC)
+    adaptation.adapt(
+      params,
+      task,
+      task.starts,
+      task.goals[:3],
+      steps=1,
+      rho=1.0,
+      inner_tx=optax.sgd(1e-3),
+      apply_fn=apply_fn,
+      spec=SPEC,
+    )
   with pytest.raises(ValueError, match="cloud"):
-    adaptation.adapt(params, task, jnp.zeros((5, 3)), jnp.zeros((5, 3)), steps=1, rho=1.0,
-                     inner_tx=optax.sgd(1e-3), apply_fn=apply_fn, spec=SPEC)
+    adaptation.adapt(
+      params,
+      task,
+      jnp.zeros((5, 3)),
+      jnp.zeros((5, 3)),
+      steps=1,
+      rho=1.0,
+      inner_tx=optax.sgd(1e-3),
+      apply_fn=apply_fn,
+      spec=SPEC,
+    )
+
+
+def test_learned_collision_terms():
+  apply_fn, params, task = _tiny(5)
+  analytic = adaptation.make_adapt_loss(apply_fn, SPEC, rho=1.0)
+  rnet = models.RNet(hidden=(8,))
+  rnet_params = rnet.init(jax.random.PRNGKey(0), task.encoding, task.starts, task.goals)["params"]
+  with_rnet = adaptation.make_adapt_loss(
+    apply_fn, SPEC, rho=1.0, collision_fn=adaptation.point_net_collision_fn(rnet)
+  )
+  # A fresh RNet outputs exactly 0: the loss is the analytic one (rho = 1).
+  np.testing.assert_allclose(
+    float(with_rnet(params, task, rnet_params)), float(analytic(params, task)), rtol=1e-6
+  )
+  with pytest.raises(ValueError, match="loss_params"):
+    with_rnet(params, task)
+  # CNet replaces the analytic term: mean over paths of length + sum_n CNet(p_n).
+  cnet = models.CNet(hidden=(8,))
+  cnet_params = cnet.init(jax.random.PRNGKey(1), task.encoding, task.starts, task.goals)["params"]
+  with_cnet = adaptation.make_adapt_loss(
+    apply_fn, SPEC, rho=0.0, collision_fn=adaptation.point_net_collision_fn(cnet)
+  )
+  out = adaptation.rollout_batch(apply_fn, params, task, SPEC)
+  resampled = adaptation.resample_rollouts(out, SPEC.num_points)
+  expected = np.mean(
+    [
+      float(losses.path_length(resampled[i]))
+      + float(
+        jnp.sum(cnet.apply({"params": cnet_params}, task.encoding, resampled[i], task.goals[i]))
+      )
+      for i in range(5)
+    ]
+  )
+  np.testing.assert_allclose(float(with_cnet(params, task, cnet_params)), expected, rtol=1e-5)
+
+
+def test_path_l2_and_resample_experts():
+  apply_fn, params, task = _tiny(6)
+  raw = np.zeros((5, 4, 2), np.float32)
+  raw[:, 0], raw[:, 1] = task.starts, 0.5 * (task.starts + task.goals)
+  raw[:, 2:] = np.asarray(task.goals)[:, None]
+  mask = np.array([True, True, True, False])[None].repeat(5, 0)  # Goal padded once.
+  expert = adaptation.resample_experts(raw, mask, 16)
+  chex.assert_shape(expert, (5, 16, 2))
+  # A straight three-point path resamples to 16 equally spaced points on the segment.
+  line = (
+    task.starts[:, None]
+    + jnp.linspace(0, 1, 16)[None, :, None] * (task.goals - task.starts)[:, None]
+  )
+  np.testing.assert_allclose(np.asarray(expert), np.asarray(line), atol=1e-4)
+  per_path = adaptation.path_l2(apply_fn, params, task._replace(expert=expert), SPEC)
+  chex.assert_shape(per_path, (5,))
+  meta_loss = adaptation.make_meta_loss(apply_fn, SPEC)(params, task._replace(expert=expert))
+  np.testing.assert_allclose(float(meta_loss), float(jnp.mean(per_path)), rtol=1e-6)
+  with pytest.raises(ValueError, match="mask"):
+    adaptation.resample_experts(raw, mask[:, :3], 16)

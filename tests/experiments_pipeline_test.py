@@ -1,7 +1,8 @@
 """End-to-end test of the launcher's pre-training and adaptation stages.
 
-Runs `generate -> pretrain_enet -> pretrain_pnet -> adapt_eval` through
-`python -m experiments.main` with the tiny config (further shrunk), checks
+Runs `generate -> pretrain_enet -> pretrain_pnet -> adapt_eval` (and a short
+`meta_train`) through `python -m experiments.main` with the tiny config
+(further shrunk), checks
 the outputs outside checks read, and kills a PNet run mid-training to check it
 resumes from its last checkpoint.
 """
@@ -141,3 +142,15 @@ def test_adapt_eval_without_pretraining_is_a_clear_error(tmp_path):
   )
   assert proc.returncode != 0
   assert "run --mode=generate first" in proc.stderr
+
+
+def test_meta_train_from_launcher(workdir):
+  # Two FOMAML steps (the cheapest method): the launcher wires config.meta to the stage.
+  short = ["--config.meta.epochs=1", "--config.meta.steps_per_epoch=2"]
+  _launch(workdir, "meta_train", *short, "--config.meta.paths_per_task=4")
+  log = train.read_log(str(workdir), "meta_fomaml")
+  assert [r["epoch"] for r in log] == [0, 1] and log[-1]["step"] == 2
+  for key in ("val_seen_loss", "val_unseen_loss", "train_loss"):
+    assert np.isfinite(log[-1][key]), key
+  assert (workdir / "checkpoints" / "meta_fomaml" / "1").is_dir()
+  assert (workdir / "plots" / "meta_val_curves.png").exists()

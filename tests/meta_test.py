@@ -337,6 +337,214 @@ def test_mlp_meta_sgd_matches_finite_differences(clip):
 
 
 # ---------------------------------------------------------------------------
+# Loss parameters (RNet / CNet style): meta-learned, used by adapt_loss only.
+#   adapt_loss(theta, phi) = 0.5 theta^T A theta - (b + C phi)^T theta
+# One SGD step: theta' = (I - alpha A) theta + alpha (b + C phi), so
+#   order 2: d theta_N / d phi = sum_k (I - alpha A)^(N-1-k) alpha C,
+#   order 1: d theta_N / d phi = N alpha C (each inner gradient at its frozen
+#            iterate still depends on phi), d theta_N / d theta = I.
+# ---------------------------------------------------------------------------
+
+PHI_DIM = 2
+
+
+def _quad_phi_tasks(num_tasks=2, seed=3):
+  tasks = _quadratic_tasks(num_tasks, seed)
+  tasks["cmat"] = np.random.default_rng(seed + 1).normal(size=(num_tasks, DIM, PHI_DIM))
+  return tasks
+
+
+def _quad_phi_adapt(theta, task, phi):
+  return 0.5 * theta @ task["a"] @ theta - (task["b"] + task["cmat"] @ phi) @ theta
+
+
+def _quad_phi_reference(theta0, phi, tasks, lr, num_steps, order):
+  num_tasks = tasks["a"].shape[0]
+  loss, g_theta, g_phi = 0.0, np.zeros(DIM), np.zeros(PHI_DIM)
+  for t in range(num_tasks):
+    a, b, c, cm = (tasks[k][t] for k in ("a", "b", "c", "cmat"))
+    m = np.eye(DIM) - lr * a
+    theta, jac_theta, jac_phi = np.array(theta0), np.eye(DIM), np.zeros((DIM, PHI_DIM))
+    for _ in range(num_steps):
+      theta = m @ theta + lr * (b + cm @ phi)
+      jac_theta = m @ jac_theta if order == 2 else jac_theta
+      jac_phi = (m @ jac_phi if order == 2 else jac_phi) + lr * cm
+    r = theta - c
+    loss += 0.5 * r @ r
+    g_theta += jac_theta.T @ r
+    g_phi += jac_phi.T @ r
+  return loss / num_tasks, g_theta / num_tasks, g_phi / num_tasks
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("num_steps", [1, 3])
+def test_quadratic_loss_params_closed_form(order, num_steps):
+  tasks, lr = _quad_phi_tasks(), 0.1
+  theta0, phi0 = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.7, -0.4])
+  loss, grads = meta.meta_value_and_grad(
+    _quad_phi_adapt,
+    _quad_meta,
+    {"theta": theta0, "phi": phi0},
+    tasks,
+    inner_tx=lambda p: (p["theta"], optax.sgd(lr), p["phi"]),
+    num_steps=num_steps,
+    order=order,
+  )
+  ref_loss, ref_theta, ref_phi = _quad_phi_reference(
+    np.asarray(theta0), np.asarray(phi0), tasks, lr, num_steps, order
+  )
+  np.testing.assert_allclose(loss, ref_loss, rtol=1e-12)
+  np.testing.assert_allclose(grads["theta"], ref_theta, rtol=1e-10)
+  np.testing.assert_allclose(grads["phi"], ref_phi, rtol=1e-10)
+  assert np.abs(ref_phi).max() > 1e-3  # phi gets a real gradient, also at order 1.
+
+
+def _mlp_phi_init(seed=2):
+  rng = np.random.default_rng(seed)
+  return {"w": jnp.asarray(rng.normal(size=(3,)) * 0.7), "b": jnp.asarray(0.1)}
+
+
+def _mlp_phi_adapt(params, task, phi):
+  """Fit on the support set plus a learned penalty softplus(phi . [x, f(x)])."""
+  pred = _mlp_apply(params, task["xs"])
+  feats = jnp.concatenate([task["xs"], pred], axis=-1)
+  penalty = jnp.mean(jax.nn.softplus(feats @ phi["w"] + phi["b"]))
+  return jnp.mean((pred - task["ys"]) ** 2) + penalty
+
+
+def _reference_phi_meta_loss(theta, phi, tasks, tx, num_steps, frozen=None):
+  """Python inner loop; with `frozen` iterates, each inner gradient is taken there."""
+  total = 0.0
+  for t in range(tasks["xs"].shape[0]):
+    task = jax.tree_util.tree_map(lambda x, t=t: x[t], tasks)
+    p, state = theta, tx.init(theta)
+    for k in range(num_steps):
+      at = p if frozen is None else frozen[t][k]
+      g = jax.grad(_mlp_phi_adapt)(at, task, phi)
+      updates, state = tx.update(g, state, p)
+      p = optax.apply_updates(p, updates)
+    total += _mlp_meta(p, task)
+  return total / tasks["xs"].shape[0]
+
+
+def _reference_iterates(theta, phi, tasks, tx, num_steps):
+  out = []
+  for t in range(tasks["xs"].shape[0]):
+    task = jax.tree_util.tree_map(lambda x, t=t: x[t], tasks)
+    p, state, its = theta, tx.init(theta), []
+    for _ in range(num_steps):
+      its.append(p)
+      updates, state = tx.update(jax.grad(_mlp_phi_adapt)(p, task, phi), state, p)
+      p = optax.apply_updates(p, updates)
+    out.append(its)
+  return out
+
+
+def _reference_adapted_phi(theta, phi, task, tx, num_steps):
+  state = tx.init(theta)
+  for _ in range(num_steps):
+    updates, state = tx.update(jax.grad(_mlp_phi_adapt)(theta, task, phi), state, theta)
+    theta = optax.apply_updates(theta, updates)
+  return theta
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("tx_name", ["sgd", "clipped_sgd"])
+def test_mlp_loss_params_match_finite_differences(order, tx_name):
+  tx = _INNER_TXS[tx_name]()
+  theta, phi, tasks, num_steps = _mlp_init(), _mlp_phi_init(), _mlp_tasks(), 3
+  params = {"theta": theta, "phi": phi}
+  loss, grads = meta.meta_value_and_grad(
+    _mlp_phi_adapt,
+    _mlp_meta,
+    params,
+    tasks,
+    inner_tx=lambda p: meta.InnerSplit(p["theta"], tx, p["phi"]),
+    num_steps=num_steps,
+    order=order,
+  )
+  # Order 1 is the exact gradient of the loss whose inner gradients are taken
+  # at the iterates of the base point, held fixed.
+  frozen = None if order == 2 else _reference_iterates(theta, phi, tasks, tx, num_steps)
+  reference = jax.jit(
+    lambda p: _reference_phi_meta_loss(p["theta"], p["phi"], tasks, tx, num_steps, frozen)
+  )
+  np.testing.assert_allclose(loss, reference(params), rtol=1e-10)
+  fd = _finite_difference_grad(reference, params)
+  chex.assert_trees_all_close(grads, fd, rtol=1e-5, atol=1e-8)
+  assert np.abs(np.asarray(grads["phi"]["w"])).max() > 1e-4
+  if order == 1:  # theta's part is FOMAML's: the gradient at the adapted params.
+    expected = []
+    for t in range(2):
+      task = jax.tree_util.tree_map(lambda x, t=t: x[t], tasks)
+      adapted = _reference_adapted_phi(theta, phi, task, tx, num_steps)
+      expected.append(jax.grad(_mlp_meta)(adapted, task))
+    expected = jax.tree_util.tree_map(lambda *g: sum(g) / 2, *expected)
+    chex.assert_trees_all_close(grads["theta"], expected, rtol=1e-10, atol=1e-14)
+
+
+def test_meta_sgd_with_loss_params_matches_finite_differences():
+  theta, phi, tasks, num_steps = _mlp_init(), _mlp_phi_init(), _mlp_tasks(), 2
+  alpha = jax.tree_util.tree_map(lambda p: jnp.full(p.shape, 0.2), theta)
+  params = {"theta": theta, "alpha": alpha, "phi": phi}
+  make_tx = lambda a: optax.chain(optax.clip_by_global_norm(0.05), meta.meta_sgd(a))
+  loss, grads = meta.meta_value_and_grad(
+    _mlp_phi_adapt,
+    _mlp_meta,
+    params,
+    tasks,
+    inner_tx=lambda p: (p["theta"], make_tx(p["alpha"]), p["phi"]),
+    num_steps=num_steps,
+  )
+  reference = jax.jit(
+    lambda p: _reference_phi_meta_loss(p["theta"], p["phi"], tasks, make_tx(p["alpha"]), num_steps)
+  )
+  np.testing.assert_allclose(loss, reference(params), rtol=1e-10)
+  chex.assert_trees_all_close(
+    grads, _finite_difference_grad(reference, params), rtol=1e-5, atol=1e-8
+  )
+
+
+def test_return_adapted_matches_vmapped_adapt():
+  theta, phi, tasks = _mlp_init(), _mlp_phi_init(), _mlp_tasks(num_tasks=3)
+  tx = optax.sgd(0.3)
+  loss, grads, adapted = meta.meta_value_and_grad(
+    _mlp_phi_adapt,
+    _mlp_meta,
+    phi,
+    tasks,
+    inner_tx=lambda p: (theta, tx, p),
+    num_steps=2,
+    order=1,
+    return_adapted=True,
+  )
+  expected = jax.vmap(
+    lambda t: meta.adapt(_mlp_phi_adapt, theta, t, inner_tx=tx, num_steps=2, loss_params=phi)[0]
+  )(tasks)
+  chex.assert_trees_all_close(adapted, expected, rtol=1e-12)
+  chex.assert_trees_all_equal_shapes(grads, phi)
+  plain = meta.meta_value_and_grad(
+    _mlp_phi_adapt, _mlp_meta, phi, tasks, inner_tx=lambda p: (theta, tx, p), num_steps=2, order=1
+  )
+  chex.assert_trees_all_close((loss, grads), plain, rtol=1e-12)
+
+
+def test_adapt_with_loss_params_and_bad_split():
+  theta, phi, tasks = _mlp_init(), _mlp_phi_init(), _mlp_tasks()
+  task = jax.tree_util.tree_map(lambda x: x[0], tasks)
+  tx = optax.sgd(0.3)
+  adapted, losses = meta.adapt(
+    _mlp_phi_adapt, theta, task, inner_tx=tx, num_steps=3, loss_params=phi
+  )
+  chex.assert_trees_all_close(adapted, _reference_adapted_phi(theta, phi, task, tx, 3), rtol=1e-12)
+  np.testing.assert_allclose(losses[0], _mlp_phi_adapt(theta, task, phi), rtol=1e-12)
+  with pytest.raises(ValueError, match="length 4"):
+    meta.meta_value_and_grad(
+      _mlp_phi_adapt, _mlp_meta, theta, tasks, num_steps=1, inner_tx=lambda p: (p, tx, phi, phi)
+    )
+
+
+# ---------------------------------------------------------------------------
 # Equivalences: map vs vmap, checkpoint on/off, jit vs no jit.
 # ---------------------------------------------------------------------------
 

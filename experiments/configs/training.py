@@ -16,7 +16,9 @@ _ENET = {2: ((512, 256, 128), 28), 3: ((786, 512, 256), 60)}
 _PNET_HIDDEN = (1280, 1024, 896, 768, 512, 384, 256, 256, 128, 64, 32)
 
 
-def add_training_configs(config: ml_collections.ConfigDict, variant: str) -> ml_collections.ConfigDict:
+def add_training_configs(
+  config: ml_collections.ConfigDict, variant: str
+) -> ml_collections.ConfigDict:
   """Adds the pre-training, rollout, adaptation and evaluation fields."""
   hidden, latent = _ENET[config.dim]
 
@@ -151,4 +153,14 @@ def add_training_configs(config: ml_collections.ConfigDict, variant: str) -> ml_
     config.cnet.epochs = 5
     config.cnet.batch_size = 64
     config.cnet.checkpoint_every = 1
+  # `--mode=all`: the meta-learning variants to train and evaluate, 'method[:collision][:msl]'.
+  config.pipeline = ml_collections.ConfigDict()
+  config.pipeline.meta_variants = (
+    "maml",
+    "fomaml",
+    "reptile",
+    "metasgd",
+    "fomaml:rnet",
+    "fomaml:cnet",
+  )
   return config

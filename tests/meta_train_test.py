@@ -1,0 +1,245 @@
+"""End-to-end tests of meta-training (`train.meta_train`, `train.pretrain_cnet`).
+
+(Finite-difference checks of the meta-gradient with RNet / CNet and the
+smaller pieces are in `train_test.py`.)
+
+* End-to-end runs on the tiny config, further shrunk: every method and every
+  collision variant lowers the validation `L_meta` of the starting PNet.
+* Resume after a run that was stopped (and left a stale log line).
+* The non-finite guard: a NaN batch is skipped and counted, in the pure step
+  and in the training loop.
+
+A module fixture builds one tiny workdir (dataset, ENet, PNet). JAX's
+persistent compilation cache (in a temporary folder) is on for this module, so
+runs that compile the same computation (resume, the guard's loop run) compile
+it once.
+"""
+
+import os
+import shutil
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.experimental.compilation_cache import compilation_cache
+
+from experiments.configs import simple2d
+from mpnet_jax import adaptation, data, meta, train
+
+# Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
+META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
+
+
+def _config(**meta_fields):
+  cfg = simple2d.get_config("tiny")
+  cfg.data.num_workers = 1
+  cfg.meta.update(dict(META, **meta_fields))
+  return cfg
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  cache = str(tmp_path_factory.mktemp("jax_cache"))
+  previous = {
+    k: getattr(jax.config, k)
+    for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+  }
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  wd = str(tmp_path_factory.mktemp("meta"))
+  cfg = _config()
+  data.generate_dataset(cfg, os.path.join(wd, "dataset"), progress=False)
+  train.pretrain_enet(cfg, wd)
+  train.pretrain_pnet(cfg, wd)
+  yield wd
+  for k, v in previous.items():
+    jax.config.update(k, v)
+  compilation_cache.reset_cache()  # Later tests do not write into the temporary folder.
+
+
+def _linked_workdir(src: str, dst: str, *, copy_dataset: bool = False) -> str:
+  """A workdir sharing `src`'s dataset and pre-trained checkpoints."""
+  os.makedirs(os.path.join(dst, "checkpoints"))
+  if copy_dataset:
+    shutil.copytree(os.path.join(src, "dataset"), os.path.join(dst, "dataset"))
+  else:
+    os.symlink(os.path.join(src, "dataset"), os.path.join(dst, "dataset"))
+  for stage in ("enet", "pnet", "cnet"):
+    path = os.path.join(src, "checkpoints", stage)
+    if os.path.exists(path):
+      os.symlink(path, os.path.join(dst, "checkpoints", stage))
+  return dst
+
+
+_RUNS = {}
+
+
+def _run(workdir, key, **meta_fields):
+  """Meta-trains once per key in the shared workdir (stages differ per method)."""
+  if key not in _RUNS:
+    cfg = _config(**meta_fields)
+    state = train.meta_train(cfg, workdir, progress=False)
+    _RUNS[key] = (cfg, state, train.read_log(workdir, train.meta_stage_name(cfg)))
+  return _RUNS[key]
+
+
+# ---------------------------------------------------------------------------
+# CNet pre-training.
+# ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cnet_workdir(workdir):
+  cfg = _config()
+  cfg.cnet.epochs = 20
+  train.pretrain_cnet(cfg, workdir)
+  return workdir
+
+
+def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
+  cfg = _config()
+  log = train.read_log(cnet_workdir, "cnet")
+  assert [r["epoch"] for r in log] == list(range(21))
+  ds = train.load_workdir_dataset(cfg, cnet_workdir)
+  kw = dict(lines_per_env=cfg.cnet.lines_per_env, points_per_line=cfg.cnet.points_per_line)
+  # A constant predictor's MSE is the variance of the targets.
+  ids = train.cnet_env_ids(cfg, ds)
+  envs = [data.make_environment(cfg.env, int(i)) for i in ids]
+  clouds = np.stack([data.datasets.environment_cloud(ds.config, int(i)) for i in ids])
+  *_, train_targets = train.cnet_samples(envs, clouds, seed=cfg.seed, **kw)
+  assert log[-1]["train_loss"] < 0.6 * float(np.var(train_targets))
+  # Validation is on the unseen environments, which CNet never saw.
+  rows = np.flatnonzero(np.isin(ds.env_ids, ds.unseen_envs))
+  envs = [data.make_environment(cfg.env, int(ds.env_ids[r])) for r in rows]
+  *_, val_targets = train.cnet_samples(envs, ds.clouds[rows], seed=cfg.seed + 1, **kw)
+  assert log[-1]["val_loss"] < 0.1 * log[0]["val_loss"]
+  assert log[-1]["val_loss"] < float(np.var(val_targets))
+  assert os.path.exists(os.path.join(cnet_workdir, "plots", "cnet_curve.png"))
+
+
+# ---------------------------------------------------------------------------
+# End-to-end meta-training.
+# ---------------------------------------------------------------------------
+
+CASES = {
+  "fomaml": dict(method="fomaml"),
+  "maml_msl": dict(method="maml", msl=True),
+  "reptile_rnet": dict(method="reptile", collision="rnet"),
+  "metasgd_cnet": dict(method="metasgd", collision="cnet"),
+}
+
+
+@pytest.mark.parametrize("key", sorted(CASES))
+def test_meta_train_lowers_validation_loss(workdir, request, key):
+  if CASES[key].get("collision") == "cnet":
+    request.getfixturevalue("cnet_workdir")
+  cfg, state, log = _run(workdir, key, **CASES[key])
+  stage = train.meta_stage_name(cfg)
+  assert [r["epoch"] for r in log] == [0, 1, 2, 3]
+  assert [r["step"] for r in log] == [0, 12, 24, 36]
+  assert log[-1]["skipped"] == 0 and int(state.skipped) == 0
+  for r in log:
+    assert np.isfinite(r["val_seen_loss"]) and np.isfinite(r["val_unseen_loss"])
+  # The starting PNet (adapted with the same protocol) is beaten on the
+  # training environments' validation paths.
+  assert log[-1]["val_seen_loss"] < 0.95 * log[0]["val_seen_loss"], [
+    r["val_seen_loss"] for r in log
+  ]
+  # Checkpoint, restore and test-time adaptation.
+  restored = train.restore_meta_params(cfg, workdir)
+  chex.assert_trees_all_equal(restored, state.params)
+  start = train.init_meta_state(cfg, workdir).params
+  extras = {"metasgd_cnet": {"pnet", "alpha", "cnet"}, "reptile_rnet": {"pnet", "rnet"}}
+  assert set(restored) == extras.get(key, {"pnet"})
+  for name in restored:  # Every meta-parameter was learned.
+    diff = jax.tree_util.tree_map(
+      lambda a, b: float(jnp.max(jnp.abs(a - b))), restored[name], start[name]
+    )
+    assert max(jax.tree_util.tree_leaves(diff)) > 0, name
+  if "rnet" in restored:  # Zero-initialised output layer, now non-zero.
+    assert float(jnp.max(jnp.abs(restored["rnet"]["output"]["kernel"]))) > 0
+  problem = train.make_meta_problem(cfg)
+  ds = train.load_workdir_dataset(cfg, workdir)
+  problems = train.load_split_problems(workdir, ds, "val", "unseen")
+  task = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), problems["task"])
+  adapted, losses = jax.jit(lambda p: train.meta_adapt(problem, p, task, steps=2))(restored)
+  chex.assert_trees_all_equal_shapes(adapted, restored["pnet"])
+  assert np.all(np.isfinite(np.asarray(losses)))
+  for plot in (f"{stage}_curve.png", "meta_val_curves.png"):
+    assert os.path.exists(os.path.join(workdir, "plots", plot))
+
+
+def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
+  _, full, _ = _run(workdir, "fomaml", **CASES["fomaml"])
+  wd = _linked_workdir(workdir, str(tmp_path / "resume"))
+  first = train.meta_train(_config(epochs=2), wd, progress=False)
+  assert int(first.epoch) == 2 and int(first.step) == 24
+  # A run killed after logging epoch 3 but before its checkpoint left this line.
+  with open(os.path.join(wd, "logs", "meta_fomaml.jsonl"), "a") as f:
+    f.write('{"epoch": 3, "step": 36, "val_seen_loss": -1.0}\n')
+  resumed = train.meta_train(_config(epochs=3), wd, progress=False)
+  log = train.read_log(wd, "meta_fomaml")
+  assert [r["epoch"] for r in log] == [0, 1, 2, 3]
+  assert all(r["val_seen_loss"] > 0 for r in log)
+  # Batches depend only on (seed, step): resumed == uninterrupted.
+  assert int(resumed.step) == int(full.step) == 36
+  chex.assert_trees_all_equal(resumed.params, full.params)
+  # Nothing left to do at the same number of epochs.
+  again = train.meta_train(_config(epochs=3), wd, progress=False)
+  chex.assert_trees_all_equal(again.params, full.params)
+  assert len(train.read_log(wd, "meta_fomaml")) == 4
+
+
+# ---------------------------------------------------------------------------
+# Non-finite guard.
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key", ["fomaml", "reptile_rnet"])
+def test_meta_step_skips_a_non_finite_batch(workdir, key):
+  cfg = _config(**CASES[key])  # The end-to-end runs' step: compiled once.
+  m = cfg.meta
+  step = jax.jit(train.meta_step_from_config(cfg, train.make_meta_problem(cfg)))
+  ds = train.load_workdir_dataset(cfg, workdir)
+  problems = train.load_split_problems(workdir, ds, "train", "seen")
+  batch, mask = train.sample_meta_batch(
+    problems, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
+  )
+  tasks = jax.tree_util.tree_map(jnp.asarray, batch)
+  tasks = tasks._replace(
+    expert=adaptation.resample_experts(tasks.expert, mask, cfg.rollout.num_points)
+  )
+  state = jax.device_put(train.init_meta_state(cfg, workdir), jax.local_devices()[0])
+  # A corrupted start point: NaN rollouts, adapted parameters and gradients.
+  bad = tasks._replace(starts=tasks.starts.at[1, 3, 0].set(jnp.nan))
+  after_bad, metrics = step(state, bad)
+  assert not bool(metrics["finite"])
+  assert int(after_bad.skipped) == 1 and int(after_bad.step) == 1
+  chex.assert_trees_all_equal(after_bad.params, state.params)
+  chex.assert_trees_all_equal(after_bad.opt_state, state.opt_state)
+  after_good, metrics = step(after_bad, tasks)
+  assert bool(metrics["finite"]) and int(after_good.skipped) == 1 and int(after_good.step) == 2
+  moved = jax.tree_util.tree_map(
+    lambda a, b: float(jnp.max(jnp.abs(a - b))), after_good.params, state.params
+  )
+  assert max(jax.tree_util.tree_leaves(moved)) > 0
+
+
+def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path):
+  wd = _linked_workdir(workdir, str(tmp_path / "nan"), copy_dataset=True)
+  # Poison one training path of the first environment (paths start with the
+  # training ones): every meta-step that samples it has a NaN meta-gradient.
+  env_path = data.datasets.env_file(os.path.join(wd, "dataset"), 0)
+  with np.load(env_path) as z:
+    arrays = dict(z)
+  arrays["paths"][0, 1] = np.nan
+  np.savez(env_path, **arrays)
+  state = train.meta_train(_config(epochs=1), wd, progress=False)
+  log = train.read_log(wd, "meta_fomaml")
+  assert 0 < log[-1]["skipped"] < 12
+  assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped)
+  assert np.isfinite(log[-1]["train_loss"]) and np.isfinite(log[-1]["val_seen_loss"])
+  assert bool(meta.is_finite_tree(state.params))
+  assert log[-1]["val_seen_loss"] != log[0]["val_seen_loss"]  # The finite steps were taken.
