@@ -73,6 +73,9 @@ class RolloutSpec(NamedTuple):
   remat: bool = False
 
 
+_DEFAULT_SPEC = RolloutSpec()
+
+
 class AdaptResult(NamedTuple):
   """Output of `adapt`.
 
@@ -254,7 +257,7 @@ def adapt(
   rho: float,
   inner_tx: optax.GradientTransformation,
   apply_fn: ApplyFn,
-  spec: RolloutSpec = RolloutSpec(),
+  spec: RolloutSpec = _DEFAULT_SPEC,
   temperature: float | None = None,
   collision_fn: CollisionFn | None = None,
   loss_params: Params | None = None,
@@ -284,7 +287,8 @@ def adapt(
   _checks.check_rank("starts", starts, 2)
   if jnp.shape(starts) != jnp.shape(goals):
     raise ValueError(
-      f"`starts` has shape {jnp.shape(starts)} but `goals` has {jnp.shape(goals)}; expected both [P, D]."
+      f"`starts` has shape {jnp.shape(starts)} but `goals` has {jnp.shape(goals)}; "
+      "expected both [P, D]."
     )
   _checks.check_last_dim("starts", starts, jnp.shape(env.cloud)[-1], other="`env.cloud`")
   task = env._replace(starts=jnp.asarray(starts), goals=jnp.asarray(goals), expert=None)
