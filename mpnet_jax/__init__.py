@@ -21,10 +21,12 @@ from mpnet_jax import (
   checkpointing,
   data,
   evaluation,
+  figures,
   losses,
   meta,
   metrics,
   models,
+  pipeline,
   rollout,
   splines,
   train,
@@ -39,7 +41,7 @@ from mpnet_jax.losses import (
   supervised_l2,
   unsupervised_loss,
 )
-from mpnet_jax.meta import meta_sgd, meta_value_and_grad, msl_weights, reptile_update
+from mpnet_jax.meta import InnerSplit, meta_sgd, meta_value_and_grad, msl_weights, reptile_update
 from mpnet_jax.metrics import (
   collision_percentage,
   collision_rate,
@@ -58,9 +60,12 @@ __all__ = [
   "adaptation",
   "data",
   "evaluation",
+  "figures",
+  "pipeline",
   "train",
   "CNet",
   "Checkpointer",
+  "InnerSplit",
   "ENet",
   "PNet",
   "PositionalEncoding",

@@ -481,7 +481,9 @@ def evaluate(
     cfg = with_meta(config, method, collision, msl)
     problem = train.make_meta_problem(cfg, remat=False)
     run = make_env_evaluator(apply_fn, spec, config, meta_learned_fn(problem))
-    models.append((meta_label(method, collision, msl), train.restore_meta_params(cfg, workdir), run))
+    models.append(
+      (meta_label(method, collision, msl), train.restore_meta_params(cfg, workdir), run)
+    )
   rhos = [float(r) for r in config.adapt.rhos]
   meta_rho, meta_steps = float(config.meta.rho), int(config.meta.inner_steps)
   max_steps = max(config.adapt.steps)
@@ -497,8 +499,13 @@ def evaluate(
     for rho in rhos:
       for steps in (0, *config.adapt.steps):
         per_path, before, after, first = evaluate_method(
-          pnet_run, pnet_params, problems, rho=rho, steps=steps,
-          desc=f"{group} rho={rho:g} A={steps}", progress=progress,
+          pnet_run,
+          pnet_params,
+          problems,
+          rho=rho,
+          steps=steps,
+          desc=f"{group} rho={rho:g} A={steps}",
+          progress=progress,
         )
         name = "PNet" if steps == 0 else "Adapted PNet"
         rows.append(_method_row(name, rho, steps, group, per_path, problems, config, before, after))
@@ -506,10 +513,17 @@ def evaluate(
           paths[method_label(name, steps)] = first
     for label, params, run in models:
       per_path, before, after, first = evaluate_method(
-        run, params, problems, rho=meta_rho, steps=meta_steps, desc=f"{group} {label}",
+        run,
+        params,
+        problems,
+        rho=meta_rho,
+        steps=meta_steps,
+        desc=f"{group} {label}",
         progress=progress,
       )
-      rows.append(_method_row(label, meta_rho, meta_steps, group, per_path, problems, config, before, after))
+      rows.append(
+        _method_row(label, meta_rho, meta_steps, group, per_path, problems, config, before, after)
+      )
       paths[method_label(label, meta_steps)] = first
     records += rows
     examples[group] = (split, problems, paths)
@@ -536,7 +550,9 @@ def _method_row(label, rho, steps, group, per_path, problems, config, before, af
 
 
 def _resampled_experts(problems, config) -> np.ndarray:
-  fn = jax.vmap(lambda p, m: splines.resample_path(p, config.eval.num_points_l2, m, config.rollout.order))
+  fn = jax.vmap(
+    lambda p, m: splines.resample_path(p, config.eval.num_points_l2, m, config.rollout.order)
+  )
   return np.asarray(fn(problems["expert"][0], problems["expert_mask"][0]))
 
 
@@ -547,17 +563,21 @@ def write_figures(config, workdir: str, records, examples, models) -> list[str]:
   out = os.path.join(workdir, "figures")
   written = []
   rho = float(config.meta.rho)
-  keep = lambda r: r["rho"] == rho and (r["method"] != "Adapted PNet" or r["adapt_steps"] == max(config.adapt.steps))
+  keep = lambda r: (
+    r["rho"] == rho
+    and (r["method"] != "Adapted PNet" or r["adapt_steps"] == max(config.adapt.steps))
+  )
   for group in examples:
     fig = figures.collision_vs_gamma([r for r in records if keep(r)], split=group, rho=rho)
     written += figures.save(fig, os.path.join(out, f"collision_vs_gamma_{group}"))
   logs = {label: train.read_log(workdir, stage) for label, stage in _meta_logs(workdir)}
   if logs:
     for group in examples:
-      fig = figures.learning_curves(logs, key=f"val_{group}_loss", ylabel="validation L_meta",
-                                    title=f"{group} environments")
+      fig = figures.learning_curves(
+        logs, key=f"val_{group}_loss", ylabel="validation L_meta", title=f"{group} environments"
+      )
       written += figures.save(fig, os.path.join(out, f"learning_curves_{group}"))
-  for group, (split, problems, paths) in examples.items():
+  for group, (split, _, paths) in examples.items():
     n = min(4, paths["expert"].shape[0])
     fig = figures.example_paths(
       {k: v[:n] for k, v in paths.items()},
@@ -575,7 +595,10 @@ def write_figures(config, workdir: str, records, examples, models) -> list[str]:
 
 def _meta_logs(workdir: str) -> list[tuple[str, str]]:
   return [
-    (meta_label(m, c, s), f"meta_{m}" + ("" if c == "analytic" else f"_{c}") + ("_msl" if s else ""))
+    (
+      meta_label(m, c, s),
+      f"meta_{m}" + ("" if c == "analytic" else f"_{c}") + ("_msl" if s else ""),
+    )
     for m, c, s in meta_variants(workdir)
   ]
 
@@ -593,7 +616,9 @@ def _heatmaps(config, workdir, split, problems, models, out) -> list[str]:
   )
   written = []
   analytic = jax.nn.sigmoid(-losses.nearest_distance(grid, cloud))
-  fig = figures.collision_heatmap(np.asarray(analytic), xs, ys, title="sigmoid(-min distance)", **boxes)
+  fig = figures.collision_heatmap(
+    np.asarray(analytic), xs, ys, title="sigmoid(-min distance)", **boxes
+  )
   written += figures.save(fig, os.path.join(out, "heatmap_analytic"))
   cnet_stage = os.path.join(workdir, "checkpoints", "cnet")
   if os.path.isdir(cnet_stage) and any(p.isdigit() for p in os.listdir(cnet_stage)):
@@ -601,7 +626,9 @@ def _heatmaps(config, workdir, split, problems, models, out) -> list[str]:
     encoding, goal = problems["task"].encoding[0], problems["task"].goals[0, 0]
     value = jax.jit(lambda p: net.apply({"params": p}, encoding, grid, goal))
     before = train.restore_params(workdir, "cnet", train.cnet_template(config))
-    fig = figures.collision_heatmap(np.asarray(value(before)), xs, ys, title="CNet (pre-trained)", **boxes)
+    fig = figures.collision_heatmap(
+      np.asarray(value(before)), xs, ys, title="CNet (pre-trained)", **boxes
+    )
     written += figures.save(fig, os.path.join(out, "heatmap_cnet_pretrained"))
     for label, params, _ in models:
       if "cnet" in params:

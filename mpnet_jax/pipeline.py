@@ -57,8 +57,10 @@ def run_all(config: ml_collections.ConfigDict, workdir: str, *, log: Callable[[s
     ),
     (
       "pretrain_enet",
-      lambda: _finished(workdir, "enet", config.enet.epochs)
-      and os.path.exists(train.encodings_path(workdir)),
+      lambda: (
+        _finished(workdir, "enet", config.enet.epochs)
+        and os.path.exists(train.encodings_path(workdir))
+      ),
       lambda: train.pretrain_enet(config, workdir),
     ),
     (
@@ -111,7 +113,11 @@ def _newer_than_checkpoints(path: str, workdir: str) -> bool:
   if not os.path.exists(path):
     return False
   root = os.path.join(workdir, "checkpoints")
-  stamps = [os.path.getmtime(os.path.join(root, d)) for d in os.listdir(root)] if os.path.isdir(root) else []
+  stamps = (
+    [os.path.getmtime(os.path.join(root, d)) for d in os.listdir(root)]
+    if os.path.isdir(root)
+    else []
+  )
   return os.path.getmtime(path) > max(stamps, default=0.0)
 
 

@@ -154,3 +154,34 @@ def test_meta_train_from_launcher(workdir):
     assert np.isfinite(log[-1][key]), key
   assert (workdir / "checkpoints" / "meta_fomaml" / "1").is_dir()
   assert (workdir / "plots" / "meta_val_curves.png").exists()
+
+
+def test_evaluate_every_model_writes_tables_and_figures(workdir):
+  short = [
+    "--config.meta.epochs=1",
+    "--config.meta.steps_per_epoch=2",
+    "--config.meta.paths_per_task=4",
+  ]
+  _launch(workdir, "meta_train", *short)  # A no-op when the FOMAML test already ran here.
+  _launch(workdir, "evaluate", "--config.adapt.steps=(1,)")
+  result = json.loads((workdir / "results" / "results.json").read_text())
+  assert result["config"]["env"] == "simple2d"
+  by_method = {}
+  for r in result["records"]:
+    by_method.setdefault(r["method"], []).append(r)
+  assert {"Expert (visibility)", "PNet", "Adapted PNet", "FOMAML"} <= set(by_method)
+  for r in by_method["Expert (visibility)"]:
+    # The expert against itself, and its waypoints are exactly collision-free.
+    assert r["l2"] == 0.0 and r["exact_collision_rate"] == 0.0 and r["reached_rate"] == 1.0
+  fomaml = by_method["FOMAML"]
+  assert {r["split"] for r in fomaml} == {"seen", "unseen"}
+  assert all(r["adapt_steps"] == 5 and r["rho"] == 1.0 for r in fomaml)
+  assert "| FOMAML w/ 5 adapt steps |" in (workdir / "results" / "results.md").read_text()
+  for name in (
+    "collision_vs_gamma_seen",
+    "learning_curves_unseen",
+    "example_paths_seen",
+    "heatmap_analytic",
+  ):
+    for ext in ("png", "pdf"):
+      assert (workdir / "figures" / f"{name}.{ext}").stat().st_size > 1000, name
