@@ -283,6 +283,13 @@ def _atomic_text(path: str, text: str) -> None:
   os.replace(tmp, path)
 
 
+def _env_boxes(problems: dict[str, Any], e: int) -> tuple[Any, Any]:
+  """`(box_centers [K, D], box_sizes [K, D])` of environment `e`, or `(None, None)`."""
+  if problems["box_centers"] is None:
+    return None, None
+  return problems["box_centers"][e], problems["box_sizes"][e]
+
+
 def evaluate_method(
   run,
   params: Params,
@@ -304,11 +311,7 @@ def evaluate_method(
   num_envs = task.cloud.shape[0]
   for e in tqdm(range(num_envs), desc=desc, disable=not progress, leave=False, unit="env"):
     env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
-    boxes = (
-      (None, None)
-      if problems["box_centers"] is None
-      else (problems["box_centers"][e], problems["box_sizes"][e])
-    )
+    boxes = _env_boxes(problems, e)
     m, b, a, paths = run(
       params,
       env_task,
@@ -363,19 +366,10 @@ def adapt_eval(
           desc=f"{group} rho={rho:g} A={steps}",
           progress=progress,
         )
-        row = {
-          "method": "PNet" if steps == 0 else "Adapted PNet",
-          "rho": float(rho),
-          "adapt_steps": int(steps),
-          "split": group,
-          **summarize(
-            per_path, [problems["path_mask"][e] for e in range(len(per_path))], config.eval.gammas
-          ),
-          "adapt_loss_before": float(np.mean(before)),
-          "adapt_loss_after": float(np.mean(after)),
-          "adapt_improved_env_fraction": float(np.mean(after < before)) if steps else 0.0,
-        }
-        records.append(row)
+        name = "PNet" if steps == 0 else "Adapted PNet"
+        records.append(
+          _method_row(name, rho, steps, group, per_path, problems, config, before, after)
+        )
   md = write_results(workdir, "adapt_eval", records, extra={"config": config.to_dict()})
   if progress:
     print(md)
@@ -431,11 +425,7 @@ def expert_record(problems: dict[str, Any], config, *, split: str, label: str) -
   )
   per_path = []
   for e in range(problems["expert"].shape[0]):
-    boxes = (
-      (None, None)
-      if problems["box_centers"] is None
-      else (problems["box_centers"][e], problems["box_sizes"][e])
-    )
+    boxes = _env_boxes(problems, e)
     expert, mask = problems["expert"][e], problems["expert_mask"][e]
     m = measure(
       expert,
@@ -529,7 +519,7 @@ def evaluate(
     examples[group] = (split, problems, paths)
   result = {"config": config.to_dict(), "records": records}
   md = write_results(workdir, "results", records, payload=result)
-  result["figures"] = write_figures(config, workdir, records, examples, models)
+  result["figures"] = write_figures(config, workdir, records, examples, models, ds.bounds)
   if progress:
     print(md)
     print("Figures:\n  " + "\n  ".join(result["figures"]))
@@ -556,7 +546,7 @@ def _resampled_experts(problems, config) -> np.ndarray:
   return np.asarray(fn(problems["expert"][0], problems["expert_mask"][0]))
 
 
-def write_figures(config, workdir: str, records, examples, models) -> list[str]:
+def write_figures(config, workdir: str, records, examples, models, bounds) -> list[str]:
   """The study's figures from `evaluate`'s records and example paths."""
   from mpnet_jax import figures
 
@@ -583,13 +573,13 @@ def write_figures(config, workdir: str, records, examples, models) -> list[str]:
       {k: v[:n] for k, v in paths.items()},
       box_centers=None if split.box_centers is None else split.box_centers[0],
       box_sizes=None if split.box_sizes is None else split.box_sizes[0],
-      bounds=np.asarray(train.load_workdir_dataset(config, workdir).bounds),
+      bounds=np.asarray(bounds),
       cloud=split.clouds[0],
       title=f"{group} environment {int(split.env_ids[0])}",
     )
     written += figures.save(fig, os.path.join(out, f"example_paths_{group}"))
   split, problems, _ = examples["seen"]
-  written += _heatmaps(config, workdir, split, problems, models, out)
+  written += _heatmaps(config, workdir, split, problems, models, out, bounds)
   return written
 
 
@@ -603,12 +593,11 @@ def _meta_logs(workdir: str) -> list[tuple[str, str]]:
   ]
 
 
-def _heatmaps(config, workdir, split, problems, models, out) -> list[str]:
+def _heatmaps(config, workdir, split, problems, models, out, bounds) -> list[str]:
   """Analytic collision term, and CNet before/after meta-learning, over the workspace."""
   from mpnet_jax import figures, losses
 
-  bounds = np.asarray(train.load_workdir_dataset(config, workdir).bounds)
-  xs, ys, grid = figures.workspace_grid(bounds, 80)
+  xs, ys, grid = figures.workspace_grid(np.asarray(bounds), 80)
   cloud = problems["task"].cloud[0]
   boxes = dict(
     box_centers=None if split.box_centers is None else split.box_centers[0],
