@@ -330,6 +330,39 @@ def evaluate_method(
   return per_path, np.array(before), np.array(after), first_paths
 
 
+def iter_test_splits(ds, workdir: str):
+  """Yields `(group, split, problems)` for the seen and (when present) unseen test paths."""
+  for group in ("seen", "unseen"):
+    if group == "unseen" and not len(ds.unseen_envs):
+      continue
+    split = ds.split("test", group)
+    yield group, split, split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
+
+
+def pnet_rows(run, params, problems, config, *, group: str, progress: bool = True):
+  """PNet (A = 0) and Adapted PNet rows for every rho x A of `config.adapt`.
+
+  Returns:
+    `(records, first)` where `first[(rho, A)]` holds the resampled predicted
+    paths of the split's first environment.
+  """
+  rows, first = [], {}
+  for rho in config.adapt.rhos:
+    for steps in (0, *config.adapt.steps):
+      per_path, before, after, first[float(rho), steps] = evaluate_method(
+        run,
+        params,
+        problems,
+        rho=rho,
+        steps=steps,
+        desc=f"{group} rho={rho:g} A={steps}",
+        progress=progress,
+      )
+      name = "PNet" if steps == 0 else "Adapted PNet"
+      rows.append(_method_row(name, rho, steps, group, per_path, problems, config, before, after))
+  return rows, first
+
+
 def adapt_eval(
   config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
 ) -> list[dict[str, Any]]:
@@ -350,26 +383,8 @@ def adapt_eval(
   spec = rollout_spec(config)
   run = make_env_evaluator(apply_fn, spec, config)
   records = []
-  for group in ("seen", "unseen"):
-    if group == "unseen" and not len(ds.unseen_envs):
-      continue
-    split = ds.split("test", group)
-    problems = split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
-    for rho in config.adapt.rhos:
-      for steps in (0, *config.adapt.steps):
-        per_path, before, after, _ = evaluate_method(
-          run,
-          params,
-          problems,
-          rho=rho,
-          steps=steps,
-          desc=f"{group} rho={rho:g} A={steps}",
-          progress=progress,
-        )
-        name = "PNet" if steps == 0 else "Adapted PNet"
-        records.append(
-          _method_row(name, rho, steps, group, per_path, problems, config, before, after)
-        )
+  for group, _, problems in iter_test_splits(ds, workdir):
+    records += pnet_rows(run, params, problems, config, group=group, progress=progress)[0]
   md = write_results(workdir, "adapt_eval", records, extra={"config": config.to_dict()})
   if progress:
     print(md)
@@ -479,28 +494,18 @@ def evaluate(
   max_steps = max(config.adapt.steps)
   expert_label = f"Expert ({ds.config.get('data', {}).get('expert', 'dataset')})"
   records, examples = [], {}
-  for group in ("seen", "unseen"):
-    if group == "unseen" and not len(ds.unseen_envs):
-      continue
-    split = ds.split("test", group)
-    problems = split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
+  for group, split, problems in iter_test_splits(ds, workdir):
     rows = _records_for_rhos(expert_record(problems, config, split=group, label=expert_label), rhos)
     paths = {"expert": _resampled_experts(problems, config)}
-    for rho in rhos:
-      for steps in (0, *config.adapt.steps):
-        per_path, before, after, first = evaluate_method(
-          pnet_run,
-          pnet_params,
-          problems,
-          rho=rho,
-          steps=steps,
-          desc=f"{group} rho={rho:g} A={steps}",
-          progress=progress,
-        )
-        name = "PNet" if steps == 0 else "Adapted PNet"
-        rows.append(_method_row(name, rho, steps, group, per_path, problems, config, before, after))
-        if rho == meta_rho and steps in (0, max_steps):
-          paths[method_label(name, steps)] = first
+    pnet, firsts = pnet_rows(
+      pnet_run, pnet_params, problems, config, group=group, progress=progress
+    )
+    rows += pnet
+    for steps in (0, max_steps):
+      if (meta_rho, steps) in firsts:
+        paths[method_label("PNet" if steps == 0 else "Adapted PNet", steps)] = firsts[
+          meta_rho, steps
+        ]
     for label, params, run in models:
       per_path, before, after, first = evaluate_method(
         run,
