@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from mpnet_jax import _checks, splines
-from mpnet_jax._numerics import previous_real_index, safe_norm, safe_sqrt
+from mpnet_jax._numerics import previous_real_index, safe_norm
 
 
 def path_length(
@@ -76,13 +76,20 @@ def nearest_distance(
     `[N]` distances.
   """
   points, cloud = _checks.check_points_cloud(points, cloud, cloud_mask)
-  sq = pairwise_sq_distances(points, cloud)
-  if cloud_mask is not None:
-    sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
   if temperature is None:
-    # Minimum of squared distances first: one square root per point.
-    return safe_sqrt(jnp.min(sq, axis=-1))
-  d = safe_sqrt(jnp.where(jnp.isinf(sq), 1e30, sq))
+    # The matmul form only *selects* the nearest point (no gradient flows
+    # through the choice); the distance itself is the norm of the difference.
+    # Matmul-form values cancel catastrophically in float32 (|x|^2 + |o|^2 -
+    # 2 x.o near a touching point), which made the collision gradients a few
+    # percent off; the difference is exact to rounding.
+    sq = jax.lax.stop_gradient(pairwise_sq_distances(points, cloud))
+    if cloud_mask is not None:
+      sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
+    nearest = jnp.take(cloud, jnp.argmin(sq, axis=-1), axis=0)
+    return safe_norm(points - nearest)
+  d = safe_norm(points[:, None, :] - cloud[None, :, :])
+  if cloud_mask is not None:
+    d = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], d, 1e30)
   return -temperature * jax.nn.logsumexp(-d / temperature, axis=-1)
 
 

@@ -45,6 +45,30 @@ def test_collision_term_matches_brute_force():
   )
 
 
+def test_collision_term_float32_gradient_matches_float64_brute_force():
+  # Simple2D coordinates reach 20 and points pass within ~0.05 of the cloud:
+  # the regime where the matmul form |x|^2 + |o|^2 - 2 x.o cancels in float32.
+  rng = np.random.default_rng(4)
+  cloud = rng.uniform(-20, 20, (500, 2))
+  pts = cloud[:40] + rng.normal(scale=0.05, size=(40, 2))
+
+  def brute(p):  # float64 NumPy: sum_n sigmoid(-d_n) and its gradient.
+    diff = p[:, None, :] - cloud[None, :, :]
+    dist = np.linalg.norm(diff, axis=-1)
+    k = np.argmin(dist, axis=-1)
+    d = dist[np.arange(len(p)), k]
+    s = 1.0 / (1.0 + np.exp(d))
+    unit = diff[np.arange(len(p)), k] / d[:, None]
+    return s.sum(), (-s * (1.0 - s))[:, None] * unit
+
+  value, grad = jax.value_and_grad(losses.collision_term)(
+    jnp.asarray(pts, jnp.float32), jnp.asarray(cloud, jnp.float32)
+  )
+  ref_value, ref_grad = brute(pts.astype(np.float32).astype(np.float64))
+  np.testing.assert_allclose(float(value), ref_value, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(grad), ref_grad, rtol=1e-3, atol=1e-5)
+
+
 def test_collision_term_cloud_mask_ignores_padding():
   rng = np.random.default_rng(1)
   pts, cloud = rng.uniform(-5, 5, (10, 2)), rng.uniform(-5, 5, (50, 2))

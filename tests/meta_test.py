@@ -783,7 +783,12 @@ def test_meta_value_and_grad_rejects_bad_args(overrides, match):
 # ---------------------------------------------------------------------------
 
 
-def _temp_bytes(num_tasks, num_steps, **kwargs):
+def _compile(num_tasks, num_steps, metasgd=False, **kwargs):
+  """The jitted meta-gradient of a small MLP regression, compiled.
+
+  With `metasgd`, the parameters are `{'theta': mlp, 'alpha': rates}` and
+  `kwargs` must pass the matching `inner_tx`.
+  """
   width, points = 128, 256
   rng = np.random.default_rng(0)
   params = {
@@ -794,10 +799,18 @@ def _temp_bytes(num_tasks, num_steps, **kwargs):
   apply = lambda p, x: jnp.tanh(jnp.tanh(x @ p["w1"]) @ p["w2"]) @ p["w3"]
   loss = lambda p, t: jnp.mean((apply(p, t["x"]) - t["y"]) ** 2)
   tasks = {"x": jnp.ones((num_tasks, points, 4)), "y": jnp.ones((num_tasks, points, 1))}
-  run = functools.partial(
-    meta.meta_value_and_grad, loss, loss, inner_tx=optax.sgd(0.1), num_steps=num_steps, **kwargs
-  )
-  analysis = jax.jit(run).lower(params, tasks).compile().memory_analysis()
+  if metasgd:
+    params = {
+      "theta": params,
+      "alpha": jax.tree_util.tree_map(lambda w: 0.1 * jnp.ones_like(w), params),
+    }
+  kwargs.setdefault("inner_tx", optax.sgd(0.1))
+  run = functools.partial(meta.meta_value_and_grad, loss, loss, num_steps=num_steps, **kwargs)
+  return jax.jit(run).lower(params, tasks).compile()
+
+
+def _temp_bytes(num_tasks, num_steps, **kwargs):
+  analysis = _compile(num_tasks, num_steps, **kwargs).memory_analysis()
   if analysis is None:
     pytest.skip("memory_analysis is not available on this backend")
   return analysis.temp_size_in_bytes
@@ -812,3 +825,15 @@ def test_memory_is_bounded_in_tasks_and_steps():
   assert _temp_bytes(8, 4, task_batching="vmap") > 3 * many_tasks
   # jax.checkpoint on the scanned step keeps only the carried params per step.
   assert _temp_bytes(2, 4, checkpoint=False) > 2 * base
+
+
+def test_first_order_skips_rematerialisation():
+  # First-order Meta-SGD: the backward pass needs each step's (constant)
+  # gradient to differentiate `-alpha * g` in alpha. Rematerialising the step
+  # would recompute that whole inner gradient; with checkpoint on, the compiled
+  # meta-gradient must cost what it costs with checkpoint off.
+  metasgd = lambda p: (p["theta"], meta.meta_sgd(p["alpha"]))
+  flops = lambda **kw: _compile(2, 4, inner_tx=metasgd, metasgd=True, **kw).cost_analysis()["flops"]
+  assert flops(order=1, checkpoint=True) == pytest.approx(flops(order=1, checkpoint=False))
+  # Second order keeps the rematerialisation, so there it costs more.
+  assert flops(order=2, checkpoint=True) > 1.05 * flops(order=2, checkpoint=False)
