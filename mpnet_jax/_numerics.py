@@ -7,9 +7,12 @@ import jax.numpy as jnp
 
 
 def safe_sqrt(sq: jax.Array) -> jax.Array:
-  """Square root whose value and gradient are 0 (not NaN) at 0."""
-  positive = sq > 0
-  return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+  """Square root whose value and gradient are 0 (not NaN) at 0 or below.
+
+  NaN stays NaN, in value and gradient, so bad data is not hidden as a zero.
+  """
+  zero = sq <= 0  # False for NaN.
+  return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
 
 
 def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:

@@ -3,6 +3,8 @@
 import glob
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -128,6 +130,25 @@ def test_same_output_for_any_worker_count(tiny, tmp_path):
   a, b = data.load_dataset(tiny[0]), data.load_dataset(tmp_path / "two")
   for key, value in _arrays(a).items():
     np.testing.assert_array_equal(value, _arrays(b)[key], err_msg=key)
+
+
+def test_unguarded_script_with_workers_fails_clearly(tmp_path):
+  # A script without a __main__ guard: every spawn worker re-runs it and dies.
+  # The parent must report that, not wait forever for the dead workers.
+  script = tmp_path / "unguarded.py"
+  script.write_text(
+    "from experiments.configs import simple2d\n"
+    "from mpnet_jax import data\n"
+    "config = simple2d.get_config('tiny')\n"
+    "config.data.num_seen_envs, config.data.num_unseen_envs = 2, 0\n"
+    f"data.generate_dataset(config, {str(tmp_path / 'dataset')!r}, num_workers=2, progress=False)\n"
+  )
+  env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
+  run = subprocess.run(
+    [sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env
+  )
+  assert run.returncode != 0
+  assert "__name__ == '__main__'" in run.stderr
 
 
 def test_seed_changes_output(tiny, tmp_path):

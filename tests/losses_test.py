@@ -145,3 +145,17 @@ def test_enet_loss_hand_value():
 def test_bad_input(call, match):
   with pytest.raises(ValueError, match=match):
     call()
+
+
+def test_safe_norm_is_zero_at_zero_and_keeps_nan():
+  from mpnet_jax._numerics import safe_norm
+
+  x = jnp.array([[0.0, 0.0], [3.0, 4.0], [jnp.nan, 1.0]])
+  np.testing.assert_array_equal(np.asarray(safe_norm(x))[:2], [0.0, 5.0])
+  assert np.isnan(float(safe_norm(x)[2]))
+  g = jax.grad(lambda x: jnp.sum(safe_norm(x)))(x)
+  np.testing.assert_allclose(np.asarray(g)[:2], [[0.0, 0.0], [0.6, 0.8]], rtol=1e-6)
+  assert np.all(np.isnan(np.asarray(g)[2]))
+  # A NaN waypoint reaches the loss value instead of vanishing into a zero.
+  pts = jnp.array([[0.0, 0.0], [1.0, jnp.nan], [2.0, 2.0]])
+  assert np.isnan(float(losses.path_length(pts)))

@@ -42,6 +42,8 @@ import multiprocessing
 import os
 import time
 from collections.abc import Mapping
+from concurrent import futures
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -452,6 +454,32 @@ def _num_workers(requested: int) -> int:
   return max(os.cpu_count() or 1, 1)
 
 
+_UNGUARDED_MAIN = (
+  "A worker process of generate_dataset died before finishing its environment. The "
+  "usual cause is a script without an `if __name__ == '__main__':` guard: each "
+  "'spawn' worker re-runs such a script on import, and it cannot start processes of "
+  "its own. Guard the script's entry point, or pass num_workers=1. The worker's own "
+  "traceback is printed above."
+)
+
+
+def _run_pool(tasks: list, workers: int, bar) -> None:
+  """Runs `_env_task` over `tasks` in a 'spawn' process pool.
+
+  A `concurrent.futures` pool, unlike `multiprocessing.Pool`, reports a worker
+  that dies (e.g. an unguarded script re-run by spawn) instead of replacing it
+  forever and hanging.
+  """
+  context = multiprocessing.get_context("spawn")
+  try:
+    with futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init) as ex:
+      for future in futures.as_completed([ex.submit(_env_task, task) for task in tasks]):
+        future.result()
+        bar.update(1)
+  except BrokenProcessPool as err:
+    raise RuntimeError(_UNGUARDED_MAIN) from err
+
+
 def generate_dataset(
   config,
   directory: str | os.PathLike,
@@ -467,7 +495,8 @@ def generate_dataset(
   partial file under a final name. Environments are spread over a 'spawn'
   process pool whose workers run JAX on the CPU; the output does not depend
   on the number of workers. As with any spawn pool, a script that calls this
-  with several workers needs an `if __name__ == "__main__":` guard.
+  with several workers needs an `if __name__ == "__main__":` guard; without
+  one, the dead workers are reported as a RuntimeError saying so.
 
   Args:
     config: The full experiment config (ConfigDict or mapping) with fields
@@ -547,9 +576,7 @@ def generate_dataset(
       _env_task(task)
       bar.update(1)
   else:
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-      for _ in pool.imap_unordered(_env_task, tasks):
-        bar.update(1)
+    _run_pool(tasks, workers, bar)
   bar.close()
   chunks = _generate_enet(spec, fingerprint, directory, unseen, progress)
   return GenerateResult(directory, len(tasks), skipped, chunks, time.perf_counter() - t0)
