@@ -242,6 +242,33 @@ def markdown_tables(records: Sequence[dict[str, Any]], metric_names=TABLE_METRIC
   return "\n\n".join(out) + "\n"
 
 
+def summary_table(records: Sequence[dict[str, Any]], rho: float, metric_names=TABLE_METRICS) -> str:
+  """One Markdown table at one `rho`: a row per method and split, a column per metric.
+
+  The compact view of `markdown_tables` at the column where every method has
+  a value (the meta-learned models are adapted at `config.meta.rho` only).
+  """
+  at_rho = [r for r in records if r.get("rho") is not None and np.isclose(r["rho"], rho)]
+  if not at_rho:
+    raise ValueError(
+      f"No records at rho={rho:g}; have rho in {sorted({r['rho'] for r in records})}."
+    )
+  header = ["Method", "split"] + [title for _, title in metric_names]
+  lines = [
+    f"### Summary at rho = {rho:g}",
+    "",
+    "| " + " | ".join(header) + " |",
+    "|" + "---|" * len(header),
+  ]
+  for split in ("seen", "unseen"):
+    for r in at_rho:
+      if r["split"] == split:
+        cells = [f"{r[key]:.3f}" for key, _ in metric_names]
+        label = method_label(r["method"], r["adapt_steps"])
+        lines.append("| " + " | ".join([label, split] + cells) + " |")
+  return "\n".join(lines) + "\n"
+
+
 def write_results(
   workdir: str,
   name: str,
@@ -249,11 +276,13 @@ def write_results(
   *,
   payload: Any = None,
   extra: dict | None = None,
+  summary_rho: float | None = None,
 ) -> str:
   """Writes `<name>.json`, `.csv` and `.md` under `<workdir>/results`; returns the Markdown.
 
   The JSON holds `payload` when given, else the list of records; `extra`, when
-  given, goes to `<name>_meta.json`.
+  given, goes to `<name>_meta.json`. With `summary_rho`, the Markdown ends with
+  `summary_table(records, summary_rho)`.
   """
   directory = os.path.join(workdir, "results")
   os.makedirs(directory, exist_ok=True)
@@ -272,6 +301,8 @@ def write_results(
       writer.writerow([r[k] for k in flat_keys] + [by_gamma.get(g) for g in gamma_keys])
   os.replace(tmp, os.path.join(directory, f"{name}.csv"))
   md = markdown_tables(records)
+  if summary_rho is not None:
+    md += "\n" + summary_table(records, summary_rho)
   _atomic_text(os.path.join(directory, f"{name}.md"), md)
   return md
 
@@ -523,7 +554,7 @@ def evaluate(
     records += rows
     examples[group] = (split, problems, paths)
   result = {"config": config.to_dict(), "records": records}
-  md = write_results(workdir, "results", records, payload=result)
+  md = write_results(workdir, "results", records, payload=result, summary_rho=meta_rho)
   result["figures"] = write_figures(config, workdir, records, examples, models, ds.bounds)
   if progress:
     print(md)

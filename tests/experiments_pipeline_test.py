@@ -176,7 +176,9 @@ def test_evaluate_every_model_writes_tables_and_figures(workdir):
   fomaml = by_method["FOMAML"]
   assert {r["split"] for r in fomaml} == {"seen", "unseen"}
   assert all(r["adapt_steps"] == 5 and r["rho"] == 1.0 for r in fomaml)
-  assert "| FOMAML w/ 5 adapt steps |" in (workdir / "results" / "results.md").read_text()
+  md = (workdir / "results" / "results.md").read_text()
+  assert "| FOMAML w/ 5 adapt steps |" in md
+  assert "### Summary at rho = 1" in md and "| FOMAML w/ 5 adapt steps | unseen |" in md
   for name in (
     "collision_vs_gamma_seen",
     "learning_curves_unseen",
