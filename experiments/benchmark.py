@@ -70,6 +70,7 @@ and so every operation, is fixed.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -261,22 +262,52 @@ def _peak_rss_gb() -> float:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
+@dataclasses.dataclass(frozen=True)
+class Workload:
+  """The shape and settings of the timed meta-step (the defaults are MPNet's).
+
+  Attributes:
+    num_tasks: tasks per meta-step.
+    num_paths: paths per task.
+    rollout_steps: PNet steps per rollout.
+    inner_steps: inner steps.
+    num_points: resampled points (also the expert's).
+    cloud_size: cloud points per task.
+    task_batching: 'map' or 'vmap' (see `meta.meta_value_and_grad`).
+    task_batch_size: tasks per map step with 'map'.
+    remat_rollout: `jax.checkpoint` each rollout step.
+    checkpoint_inner: `jax.checkpoint` each inner step.
+    metasgd_order: order of Meta-SGD (1 or 2).
+    hidden: PNet's hidden widths (MPNet's by default; smaller for tests). Any
+      sequence is stored as a tuple (JSON gives a list).
+    seed: seed of the data and parameters.
+  """
+
+  num_tasks: int = 4
+  num_paths: int = 100
+  rollout_steps: int = 50
+  inner_steps: int = 5
+  num_points: int = 256
+  cloud_size: int = 1400
+  task_batching: str = "map"
+  task_batch_size: int | None = None
+  remat_rollout: bool = False
+  checkpoint_inner: bool = True
+  metasgd_order: int = 1
+  hidden: tuple[int, ...] = models.PNET_HIDDEN
+  seed: int = 0
+
+  def __post_init__(self):
+    if self.metasgd_order not in (1, 2):
+      raise ValueError(f"metasgd_order must be 1 or 2, got {self.metasgd_order!r}.")
+    object.__setattr__(self, "hidden", tuple(self.hidden))
+
+
+_DEFAULT_WORKLOAD = Workload()
+
+
 def build_meta_step(
-  method: str,
-  *,
-  num_tasks: int = 4,
-  num_paths: int = 100,
-  rollout_steps: int = 50,
-  inner_steps: int = 5,
-  num_points: int = 256,
-  cloud_size: int = 1400,
-  task_batching: str = "map",
-  task_batch_size: int | None = None,
-  remat_rollout: bool = False,
-  checkpoint_inner: bool = True,
-  metasgd_order: int = 1,
-  hidden: Sequence[int] = models.PNET_HIDDEN,
-  seed: int = 0,
+  method: str, workload: Workload
 ) -> tuple[Any, tuple[Any, adaptation.PathTask], int]:
   """The meta-step of `method` and its arguments, ready to `jax.jit`.
 
@@ -285,7 +316,7 @@ def build_meta_step(
 
   Args:
     method: one of `METHODS`.
-    See `run_benchmark` for the others.
+    workload: the sizes, batching and remat settings, and the seed.
 
   Returns:
     `(step, (params, tasks), order)`, where `step(params, tasks)` returns
@@ -293,15 +324,22 @@ def build_meta_step(
   """
   if method not in METHODS:
     raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
-  order = {"fomaml": 1, "maml": 2, "metasgd": metasgd_order}[method]
-  pnet = models.PNet(out_dim=DIM, hidden=tuple(hidden), num_dropout_layers=0)
+  w = workload
+  order = {"fomaml": 1, "maml": 2, "metasgd": w.metasgd_order}[method]
+  pnet = models.PNet(out_dim=DIM, hidden=w.hidden, num_dropout_layers=0)
   apply_fn = lambda p, x: pnet.apply({"params": p}, x)
-  theta = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
-  spec = adaptation.RolloutSpec(num_steps=rollout_steps, num_points=num_points, remat=remat_rollout)
+  theta = pnet.init(jax.random.PRNGKey(w.seed), jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
+  spec = adaptation.RolloutSpec(
+    num_steps=w.rollout_steps, num_points=w.num_points, remat=w.remat_rollout
+  )
   adapt_loss = adaptation.make_adapt_loss(apply_fn, spec, rho=RHO)
   meta_loss = adaptation.make_meta_loss(apply_fn, spec)
   tasks = make_tasks(
-    seed, num_tasks=num_tasks, num_paths=num_paths, num_points=num_points, cloud_size=cloud_size
+    w.seed,
+    num_tasks=w.num_tasks,
+    num_paths=w.num_paths,
+    num_points=w.num_points,
+    cloud_size=w.cloud_size,
   )
   if method == "metasgd":
     params = (theta, jax.tree_util.tree_map(lambda p: jnp.full_like(p, ALPHA), theta))
@@ -320,11 +358,11 @@ def build_meta_step(
       params,
       tasks,
       inner_tx=inner_tx,
-      num_steps=inner_steps,
+      num_steps=w.inner_steps,
       order=order,
-      checkpoint=checkpoint_inner,
-      task_batching=task_batching,
-      task_batch_size=task_batch_size,
+      checkpoint=w.checkpoint_inner,
+      task_batching=w.task_batching,
+      task_batch_size=w.task_batch_size,
     )
 
   return step, (params, tasks), order
@@ -332,23 +370,11 @@ def build_meta_step(
 
 def measure_method(
   method: str,
+  workload: Workload,
   *,
-  num_tasks: int = 4,
-  num_paths: int = 100,
-  rollout_steps: int = 50,
-  inner_steps: int = 5,
-  num_points: int = 256,
-  cloud_size: int = 1400,
   repeats: int = 3,
   warmup: int = 1,
-  task_batching: str = "map",
-  task_batch_size: int | None = None,
-  remat_rollout: bool = False,
-  checkpoint_inner: bool = True,
-  metasgd_order: int = 1,
   matmul_size: int = 2048,
-  hidden: Sequence[int] = models.PNET_HIDDEN,
-  seed: int = 0,
 ) -> dict[str, Any]:
   """Compiles and times one meta-step of `method` in this process.
 
@@ -357,37 +383,28 @@ def measure_method(
 
   Args:
     method: one of `METHODS`.
-    See `run_benchmark` for the others.
+    workload: the meta-step's workload.
+    repeats: timed meta-steps.
+    warmup: untimed meta-steps after compilation.
+    matmul_size: side of the square reference matmul.
 
   Returns:
-    A record with `seconds` (median), `seconds_all`, `compile_seconds`,
-    `peak_rss_gb` (this process's peak so far), `compile_rss_gb` (the peak after
-    compilation), `xla_temp_gb` (XLA's temp buffers, NaN if unavailable),
-    `gflop` (analytic), `gflops` (achieved), `cpu_seconds` (median process CPU
-    time per meta-step; twice `seconds` when both cores of a 2-core machine are
-    busy with it), `matmul_gflops` and `pnet_matmul_gflops` (medians of
-    `repeats + 1` measurements taken between the meta-steps, with `_range`),
-    `ratio` and `pnet_ratio` (achieved over each), `meta_loss`, `grad_norm`
-    and `load_avg_1min` (the machine's load average, others' work included).
+    A record with `method`, `order`, `task_batching`, `task_batch_size`,
+    `remat_rollout` and `checkpoint_inner` (from `workload`), `seconds`
+    (median), `seconds_all`, `compile_seconds`, `peak_rss_gb` (this process's
+    peak so far), `compile_rss_gb` (the peak after compilation), `xla_temp_gb`
+    (XLA's temp buffers, NaN if unavailable), `gflop` (analytic), `gflops`
+    (achieved), `cpu_seconds` (median process CPU time per meta-step; twice
+    `seconds` when both cores of a 2-core machine are busy with it),
+    `matmul_gflops` and `pnet_matmul_gflops` (medians of `repeats + 1`
+    measurements taken between the meta-steps, with `_range`), `ratio` and
+    `pnet_ratio` (achieved over each), `meta_loss`, `grad_norm` and
+    `load_avg_1min` (the machine's load average, others' work included).
   """
   if repeats < 1 or warmup < 0:
     raise ValueError(f"Need repeats >= 1 and warmup >= 0, got {repeats} and {warmup}.")
-  step, (params, tasks), order = build_meta_step(
-    method,
-    num_tasks=num_tasks,
-    num_paths=num_paths,
-    rollout_steps=rollout_steps,
-    inner_steps=inner_steps,
-    num_points=num_points,
-    cloud_size=cloud_size,
-    task_batching=task_batching,
-    task_batch_size=task_batch_size,
-    remat_rollout=remat_rollout,
-    checkpoint_inner=checkpoint_inner,
-    metasgd_order=metasgd_order,
-    hidden=hidden,
-    seed=seed,
-  )
+  w = workload
+  step, (params, tasks), order = build_meta_step(method, w)
   start = time.perf_counter()
   compiled = jax.jit(step).lower(params, tasks).compile()
   compile_seconds = time.perf_counter() - start
@@ -400,7 +417,7 @@ def measure_method(
   except (AttributeError, NotImplementedError, RuntimeError):
     pass
   args = (params, tasks)
-  rate = lambda: matmul_rates(num_paths=num_paths, size=matmul_size, hidden=hidden)
+  rate = lambda: matmul_rates(num_paths=w.num_paths, size=matmul_size, hidden=w.hidden)
   loss, grads = None, None
   for _ in range(warmup):
     loss, grads = jax.block_until_ready(compiled(*args))
@@ -419,21 +436,21 @@ def measure_method(
   gflop = (
     meta_step_flops(
       order=order,
-      num_tasks=num_tasks,
-      num_paths=num_paths,
-      rollout_steps=rollout_steps,
-      inner_steps=inner_steps,
-      forward_flops=pnet_forward_flops(pnet_layer_shapes(hidden)),
+      num_tasks=w.num_tasks,
+      num_paths=w.num_paths,
+      rollout_steps=w.rollout_steps,
+      inner_steps=w.inner_steps,
+      forward_flops=pnet_forward_flops(pnet_layer_shapes(w.hidden)),
     )
     / 1e9
   )
   record = {
     "method": method,
     "order": order,
-    "task_batching": task_batching,
-    "task_batch_size": task_batch_size,
-    "remat_rollout": remat_rollout,
-    "checkpoint_inner": checkpoint_inner,
+    "task_batching": w.task_batching,
+    "task_batch_size": w.task_batch_size,
+    "remat_rollout": w.remat_rollout,
+    "checkpoint_inner": w.checkpoint_inner,
     "seconds": seconds,
     "seconds_all": times,
     "compile_seconds": compile_seconds,
@@ -457,22 +474,23 @@ def measure_method(
 
 
 def _child_main(kwargs_json: str, out_path: str) -> None:
-  """Entry point of an isolated run: `measure_method(**kwargs)` to a JSON file."""
+  """Entry point of an isolated run: `measure_method` of the JSON arguments to a JSON file."""
   kwargs = json.loads(kwargs_json)
-  record = measure_method(kwargs.pop("method"), **kwargs)
+  workload = Workload(**kwargs.pop("workload"))  # Makes JSON's list `hidden` a tuple again.
+  record = measure_method(kwargs.pop("method"), workload, **kwargs)
   with open(out_path, "w") as f:
     json.dump(record, f)
 
 
-def _measure_isolated(method: str, kwargs: dict[str, Any]) -> dict[str, Any]:
-  """`measure_method` in a fresh Python process, so its peak RSS is its own."""
+def _measure_isolated(method: str, workload: Workload, kwargs: dict[str, Any]) -> dict[str, Any]:
+  """`measure_method(method, workload, **kwargs)` in a fresh Python process (own peak RSS)."""
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ)
   env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
   code = "import sys; from experiments import benchmark; benchmark._child_main(*sys.argv[1:])"
   with tempfile.TemporaryDirectory() as tmp:
     out_path = os.path.join(tmp, "record.json")
-    payload = json.dumps({"method": method, **kwargs})
+    payload = json.dumps({"method": method, "workload": dataclasses.asdict(workload), **kwargs})
     proc = subprocess.run([sys.executable, "-c", code, payload, out_path], env=env, cwd=root)
     if proc.returncode != 0:
       raise RuntimeError(f"The isolated run of {method!r} failed with exit code {proc.returncode}.")
@@ -482,46 +500,22 @@ def _measure_isolated(method: str, kwargs: dict[str, Any]) -> dict[str, Any]:
 
 def run_benchmark(
   methods: Sequence[str] = METHODS,
+  workload: Workload = _DEFAULT_WORKLOAD,
   *,
-  num_tasks: int = 4,
-  num_paths: int = 100,
-  rollout_steps: int = 50,
-  inner_steps: int = 5,
-  num_points: int = 256,
-  cloud_size: int = 1400,
   repeats: int = 3,
   warmup: int = 1,
-  task_batching: str = "map",
-  task_batch_size: int | None = None,
-  remat_rollout: bool = False,
-  checkpoint_inner: bool = True,
-  metasgd_order: int = 1,
   matmul_size: int = 2048,
-  hidden: Sequence[int] = models.PNET_HIDDEN,
   isolate: bool = True,
-  seed: int = 0,
 ) -> list[dict[str, Any]]:
   """Times a meta-step of each method and relates it to this machine's matmul rate.
 
   Args:
     methods: a subset of `METHODS`.
-    num_tasks: tasks per meta-step.
-    num_paths: paths per task.
-    rollout_steps: PNet steps per rollout.
-    inner_steps: inner steps.
-    num_points: resampled points (also the expert's).
-    cloud_size: cloud points per task.
+    workload: the meta-step's workload (MPNet's by default).
     repeats: timed meta-steps per method.
     warmup: untimed meta-steps after compilation.
-    task_batching: 'map' or 'vmap' (see `meta.meta_value_and_grad`).
-    task_batch_size: tasks per map step with 'map'.
-    remat_rollout: `jax.checkpoint` each rollout step.
-    checkpoint_inner: `jax.checkpoint` each inner step.
-    metasgd_order: order of Meta-SGD.
     matmul_size: side of the square reference matmul.
-    hidden: PNet's hidden widths (MPNet's by default; smaller for tests).
     isolate: measure each method in a fresh subprocess.
-    seed: seed of the data and parameters.
 
   Returns:
     One record per method (see `measure_method`).
@@ -529,32 +523,13 @@ def run_benchmark(
   unknown = [m for m in methods if m not in METHODS]
   if unknown or not methods:
     raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {list(methods)}.")
-  if metasgd_order not in (1, 2):
-    raise ValueError(f"metasgd_order must be 1 or 2, got {metasgd_order!r}.")
-  kwargs = dict(
-    num_tasks=num_tasks,
-    num_paths=num_paths,
-    rollout_steps=rollout_steps,
-    inner_steps=inner_steps,
-    num_points=num_points,
-    cloud_size=cloud_size,
-    repeats=repeats,
-    warmup=warmup,
-    task_batching=task_batching,
-    task_batch_size=task_batch_size,
-    remat_rollout=remat_rollout,
-    checkpoint_inner=checkpoint_inner,
-    metasgd_order=metasgd_order,
-    matmul_size=matmul_size,
-    hidden=list(hidden),
-    seed=seed,
-  )
+  kwargs = dict(repeats=repeats, warmup=warmup, matmul_size=matmul_size)
   records = []
   for method in methods:
     if isolate:
-      records.append(_measure_isolated(method, kwargs))
+      records.append(_measure_isolated(method, workload, kwargs))
     else:
-      records.append(measure_method(method, **kwargs))
+      records.append(measure_method(method, workload, **kwargs))
   return records
 
 
@@ -612,31 +587,23 @@ def main(argv: Sequence[str]) -> None:
     hidden = tuple(int(w) for w in FLAGS.pnet_hidden) if FLAGS.pnet_hidden else models.PNET_HIDDEN
   except ValueError as e:
     raise app.UsageError(f"--pnet_hidden must be integers, got {FLAGS.pnet_hidden}.") from e
+  # The flags are named after the workload's fields, but for --pnet_hidden.
+  names = [f.name for f in dataclasses.fields(Workload) if f.name != "hidden"]
+  workload = Workload(hidden=hidden, **{name: getattr(FLAGS, name) for name in names})
   records = run_benchmark(
     FLAGS.methods,
-    num_tasks=FLAGS.num_tasks,
-    num_paths=FLAGS.num_paths,
-    rollout_steps=FLAGS.rollout_steps,
-    inner_steps=FLAGS.inner_steps,
-    num_points=FLAGS.num_points,
-    cloud_size=FLAGS.cloud_size,
+    workload,
     repeats=FLAGS.repeats,
     warmup=FLAGS.warmup,
-    task_batching=FLAGS.task_batching,
-    task_batch_size=FLAGS.task_batch_size,
-    remat_rollout=FLAGS.remat_rollout,
-    checkpoint_inner=FLAGS.checkpoint_inner,
-    metasgd_order=FLAGS.metasgd_order,
     matmul_size=FLAGS.matmul_size,
-    hidden=hidden,
     isolate=FLAGS.isolate,
-    seed=FLAGS.seed,
   )
+  w = workload
   print(
-    f"{FLAGS.num_tasks} tasks x {FLAGS.num_paths} paths x {FLAGS.rollout_steps} steps x "
-    f"{FLAGS.inner_steps} inner steps, {FLAGS.num_points} points, cloud {FLAGS.cloud_size}; "
-    f"task_batching={FLAGS.task_batching}, remat_rollout={FLAGS.remat_rollout}, "
-    f"checkpoint_inner={FLAGS.checkpoint_inner}; PNet hidden {list(hidden)}; "
+    f"{w.num_tasks} tasks x {w.num_paths} paths x {w.rollout_steps} steps x "
+    f"{w.inner_steps} inner steps, {w.num_points} points, cloud {w.cloud_size}; "
+    f"task_batching={w.task_batching}, remat_rollout={w.remat_rollout}, "
+    f"checkpoint_inner={w.checkpoint_inner}; PNet hidden {list(w.hidden)}; "
     f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPUs"
   )
   print(format_table(records))

@@ -1,5 +1,6 @@
 """Tests for experiments/benchmark.py: golden FLOP counts and tiny smoke runs."""
 
+import dataclasses
 import json
 import math
 import os
@@ -13,17 +14,10 @@ from experiments import benchmark
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-TINY = dict(
-  num_tasks=2,
-  num_paths=3,
-  rollout_steps=3,
-  inner_steps=2,
-  num_points=8,
-  cloud_size=14,
-  repeats=2,
-  warmup=0,
-  matmul_size=64,
+TINY_WORKLOAD = dict(
+  num_tasks=2, num_paths=3, rollout_steps=3, inner_steps=2, num_points=8, cloud_size=14
 )
+TINY_RUN = dict(repeats=2, warmup=0, matmul_size=64)
 POSITIVE_FIELDS = (
   "seconds",
   "compile_seconds",
@@ -47,7 +41,7 @@ def _check_record(record, method):
     assert math.isfinite(value) and value > 0, (method, field, value)
   assert math.isfinite(record["meta_loss"]) and math.isfinite(record["grad_norm"])
   assert record["peak_rss_gb"] >= record["compile_rss_gb"]
-  assert len(record["seconds_all"]) == TINY["repeats"]
+  assert len(record["seconds_all"]) == TINY_RUN["repeats"]
   assert record["gflops"] == pytest.approx(record["gflop"] / record["seconds"])
 
 
@@ -89,13 +83,14 @@ def test_make_tasks_shapes_and_ranges():
 def test_run_benchmark_tiny_in_process():
   # FOMAML runs in test_main_isolated_subprocess; compilation dominates here.
   methods = ["maml", "metasgd"]
-  records = benchmark.run_benchmark(methods, hidden=(16, 8), isolate=False, **TINY)
+  workload = benchmark.Workload(hidden=(16, 8), **TINY_WORKLOAD)
+  records = benchmark.run_benchmark(methods, workload, isolate=False, **TINY_RUN)
   assert [r["method"] for r in records] == methods
   for record, method in zip(records, methods, strict=True):
     _check_record(record, method)
   assert [r["order"] for r in records] == [2, 1]
   flops = benchmark.pnet_forward_flops(benchmark.pnet_layer_shapes((16, 8)))
-  sizes = {k: TINY[k] for k in ("num_tasks", "num_paths", "rollout_steps", "inner_steps")}
+  sizes = {k: TINY_WORKLOAD[k] for k in ("num_tasks", "num_paths", "rollout_steps", "inner_steps")}
   for record in records:
     expected = benchmark.meta_step_flops(order=record["order"], forward_flops=flops, **sizes)
     assert record["gflop"] == pytest.approx(expected / 1e9)
@@ -106,7 +101,16 @@ def test_run_benchmark_tiny_in_process():
 
 def test_run_benchmark_rejects_unknown_method():
   with pytest.raises(ValueError, match="methods"):
-    benchmark.run_benchmark(["reptile"], isolate=False, **TINY)
+    benchmark.run_benchmark(["reptile"], isolate=False, **TINY_RUN)
+
+
+def test_workload_validates_and_round_trips_json():
+  with pytest.raises(ValueError, match="metasgd_order"):
+    benchmark.Workload(metasgd_order=3)
+  workload = benchmark.Workload(hidden=[16, 8], **TINY_WORKLOAD)
+  assert workload.hidden == (16, 8)
+  payload = json.loads(json.dumps(dataclasses.asdict(workload)))
+  assert benchmark.Workload(**payload) == workload
 
 
 def test_main_isolated_subprocess(tmp_path):
@@ -114,7 +118,8 @@ def test_main_isolated_subprocess(tmp_path):
   # the method itself runs in a further, isolated subprocess.
   out = tmp_path / "records.json"
   argv = [sys.executable, "-m", "experiments.benchmark", "--methods=fomaml", "--pnet_hidden=16,8"]
-  argv += [f"--{k}={v}" for k, v in TINY.items()] + [f"--json_out={out}"]
+  argv += [f"--{k}={v}" for k, v in {**TINY_WORKLOAD, **TINY_RUN}.items()]
+  argv += [f"--json_out={out}"]
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   proc = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 0, proc.stderr[-2000:]
