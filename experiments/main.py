@@ -13,7 +13,7 @@ import os
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from mpnet_jax import data, evaluation, pipeline, train
+from mpnet_jax import data, evaluation, meta_training, pipeline, train
 
 
 def generate(config, workdir: str) -> None:
@@ -36,7 +36,7 @@ MODES = {
   "pretrain_pnet": train.pretrain_pnet,
   "pretrain_cnet": train.pretrain_cnet,
   "adapt_eval": evaluation.adapt_eval,
-  "meta_train": train.meta_train,
+  "meta_train": meta_training.meta_train,
   "evaluate": evaluation.evaluate,
   "all": pipeline.run_all,
 }

@@ -10,8 +10,11 @@ Modules (flat, noun-named):
   checkpointing  Orbax behind one small class
   adaptation   test-time refinement of PNet ("Adapted PNet")
   data         environments, expert planners, datasets (NumPy)
-  train        pre-training loops (ENet, PNet) with Orbax resume
+  train        pre-training loops (ENet, PNet, CNet) with Orbax resume
+  meta_training  meta-training loop (environments as tasks) with Orbax resume
   evaluation   adapt-and-evaluate loops, result tables
+  figures      the study's plots (matplotlib)
+  pipeline     every stage in order (`--mode=all`)
 
 `mpnet_jax.rollout` is the module; call `mpnet_jax.rollout.rollout(...)`.
 """
@@ -24,6 +27,7 @@ from mpnet_jax import (
   figures,
   losses,
   meta,
+  meta_training,
   metrics,
   models,
   pipeline,
@@ -61,6 +65,7 @@ __all__ = [
   "data",
   "evaluation",
   "figures",
+  "meta_training",
   "pipeline",
   "train",
   "CNet",

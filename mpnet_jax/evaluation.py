@@ -27,7 +27,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from mpnet_jax import adaptation, metrics, splines, train
+from mpnet_jax import adaptation, meta_training, metrics, splines, train
 
 Params = Any
 
@@ -130,7 +130,7 @@ def adapted_pnet_fn(
   return adapt_fn
 
 
-def meta_learned_fn(problem: train.MetaProblem) -> AdaptFn:
+def meta_learned_fn(problem: meta_training.MetaProblem) -> AdaptFn:
   """The `AdaptFn` of a meta-learned model: its own `L_adapt` and inner optimiser.
 
   `rho` is ignored: the method's problem fixes its collision term.
@@ -144,7 +144,7 @@ def meta_learned_fn(problem: train.MetaProblem) -> AdaptFn:
     if steps == 0:
       before = loss(theta)
       return theta, before, before
-    adapted, losses = train.meta_adapt(problem, meta_params, task, steps=steps)
+    adapted, losses = meta_training.meta_adapt(problem, meta_params, task, steps=steps)
     return adapted, losses[0], loss(adapted)
 
   return adapt_fn
@@ -439,7 +439,7 @@ def meta_variants(workdir: str) -> list[tuple[str, str, bool]]:
     msl = parts[-1] == "msl"
     parts = parts[:-1] if msl else parts
     method, collision = parts[0], (parts[1] if len(parts) > 1 else "analytic")
-    if method in train.META_METHODS and collision in train.META_COLLISIONS:
+    if method in meta_training.META_METHODS and collision in meta_training.META_COLLISIONS:
       found.append((method, collision, msl))
   return found
 
@@ -515,10 +515,10 @@ def evaluate(
   models = []
   for method, collision, msl in meta_variants(workdir):
     cfg = with_meta(config, method, collision, msl)
-    problem = train.make_meta_problem(cfg, remat=False)
+    problem = meta_training.make_meta_problem(cfg, remat=False)
     run = make_env_evaluator(apply_fn, spec, config, meta_learned_fn(problem))
     models.append(
-      (meta_label(method, collision, msl), train.restore_meta_params(cfg, workdir), run)
+      (meta_label(method, collision, msl), meta_training.restore_meta_params(cfg, workdir), run)
     )
   rhos = [float(r) for r in config.adapt.rhos]
   meta_rho, meta_steps = float(config.meta.rho), int(config.meta.inner_steps)

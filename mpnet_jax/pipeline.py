@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import ml_collections
 
-from mpnet_jax import checkpointing, evaluation, train
+from mpnet_jax import checkpointing, evaluation, meta_training, train
 
 
 def parse_variant(spec: str) -> tuple[str, str, bool]:
@@ -25,10 +25,10 @@ def parse_variant(spec: str) -> tuple[str, str, bool]:
   method = parts[0]
   collision = parts[1] if len(parts) > 1 and parts[1] != "msl" else "analytic"
   msl = parts[-1] == "msl" and len(parts) > 1
-  if method not in train.META_METHODS or collision not in train.META_COLLISIONS:
+  if method not in meta_training.META_METHODS or collision not in meta_training.META_COLLISIONS:
     raise ValueError(
       f"config.pipeline.meta_variants has {spec!r}; expected 'method[:collision][:msl]' with "
-      f"method in {train.META_METHODS} and collision in {train.META_COLLISIONS}."
+      f"method in {meta_training.META_METHODS} and collision in {meta_training.META_COLLISIONS}."
     )
   return method, collision, msl
 
@@ -86,12 +86,12 @@ def run_all(config: ml_collections.ConfigDict, workdir: str, *, log: Callable[[s
   )
   for method, collision, msl in variants:
     cfg = evaluation.with_meta(config, method, collision, msl)
-    stage = train.meta_stage_name(cfg)
+    stage = meta_training.meta_stage_name(cfg)
     stages.append(
       (
         f"meta_train ({stage})",
         lambda cfg=cfg, stage=stage: _finished(workdir, stage, cfg.meta.epochs),
-        lambda cfg=cfg: train.meta_train(cfg, workdir),
+        lambda cfg=cfg: meta_training.meta_train(cfg, workdir),
       )
     )
   for name, done, run in stages:

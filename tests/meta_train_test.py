@@ -1,4 +1,4 @@
-"""End-to-end tests of meta-training (`train.meta_train`, `train.pretrain_cnet`).
+"""End-to-end tests of meta-training (`meta_training.meta_train`, `train.pretrain_cnet`).
 
 (Finite-difference checks of the meta-gradient with RNet / CNet and the
 smaller pieces are in `train_test.py`.)
@@ -26,7 +26,7 @@ import pytest
 from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.configs import simple2d
-from mpnet_jax import adaptation, data, meta, train
+from mpnet_jax import adaptation, data, meta, meta_training, train
 
 # Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
 META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
@@ -80,8 +80,8 @@ def _run(workdir, key, **meta_fields):
   """Meta-trains once per key in the shared workdir (stages differ per method)."""
   if key not in _RUNS:
     cfg = _config(**meta_fields)
-    state = train.meta_train(cfg, workdir, progress=False)
-    _RUNS[key] = (cfg, state, train.read_log(workdir, train.meta_stage_name(cfg)))
+    state = meta_training.meta_train(cfg, workdir, progress=False)
+    _RUNS[key] = (cfg, state, train.read_log(workdir, meta_training.meta_stage_name(cfg)))
   return _RUNS[key]
 
 
@@ -136,7 +136,7 @@ def test_meta_train_lowers_validation_loss(workdir, request, key):
   if CASES[key].get("collision") == "cnet":
     request.getfixturevalue("cnet_workdir")
   cfg, state, log = _run(workdir, key, **CASES[key])
-  stage = train.meta_stage_name(cfg)
+  stage = meta_training.meta_stage_name(cfg)
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
   assert [r["step"] for r in log] == [0, 12, 24, 36]
   assert log[-1]["skipped"] == 0 and int(state.skipped) == 0
@@ -148,9 +148,9 @@ def test_meta_train_lowers_validation_loss(workdir, request, key):
     r["val_seen_loss"] for r in log
   ]
   # Checkpoint, restore and test-time adaptation.
-  restored = train.restore_meta_params(cfg, workdir)
+  restored = meta_training.restore_meta_params(cfg, workdir)
   chex.assert_trees_all_equal(restored, state.params)
-  start = train.init_meta_state(cfg, workdir).params
+  start = meta_training.init_meta_state(cfg, workdir).params
   extras = {"metasgd_cnet": {"pnet", "alpha", "cnet"}, "reptile_rnet": {"pnet", "rnet"}}
   assert set(restored) == extras.get(key, {"pnet"})
   for name in restored:  # Every meta-parameter was learned.
@@ -160,11 +160,11 @@ def test_meta_train_lowers_validation_loss(workdir, request, key):
     assert max(jax.tree_util.tree_leaves(diff)) > 0, name
   if "rnet" in restored:  # Zero-initialised output layer, now non-zero.
     assert float(jnp.max(jnp.abs(restored["rnet"]["output"]["kernel"]))) > 0
-  problem = train.make_meta_problem(cfg)
+  problem = meta_training.make_meta_problem(cfg)
   ds = train.load_workdir_dataset(cfg, workdir)
-  problems = train.load_split_problems(workdir, ds, "val", "unseen")
+  problems = meta_training.load_split_problems(workdir, ds, "val", "unseen")
   task = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), problems["task"])
-  adapted, losses = jax.jit(lambda p: train.meta_adapt(problem, p, task, steps=2))(restored)
+  adapted, losses = jax.jit(lambda p: meta_training.meta_adapt(problem, p, task, steps=2))(restored)
   chex.assert_trees_all_equal_shapes(adapted, restored["pnet"])
   assert np.all(np.isfinite(np.asarray(losses)))
   for plot in (f"{stage}_curve.png", "meta_val_curves.png"):
@@ -174,12 +174,12 @@ def test_meta_train_lowers_validation_loss(workdir, request, key):
 def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
   _, full, _ = _run(workdir, "fomaml", **CASES["fomaml"])
   wd = _linked_workdir(workdir, str(tmp_path / "resume"))
-  first = train.meta_train(_config(epochs=2), wd, progress=False)
+  first = meta_training.meta_train(_config(epochs=2), wd, progress=False)
   assert int(first.epoch) == 2 and int(first.step) == 24
   # A run killed after logging epoch 3 but before its checkpoint left this line.
   with open(os.path.join(wd, "logs", "meta_fomaml.jsonl"), "a") as f:
     f.write('{"epoch": 3, "step": 36, "val_seen_loss": -1.0}\n')
-  resumed = train.meta_train(_config(epochs=3), wd, progress=False)
+  resumed = meta_training.meta_train(_config(epochs=3), wd, progress=False)
   log = train.read_log(wd, "meta_fomaml")
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
   assert all(r["val_seen_loss"] > 0 for r in log)
@@ -187,7 +187,7 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
   assert int(resumed.step) == int(full.step) == 36
   chex.assert_trees_all_equal(resumed.params, full.params)
   # Nothing left to do at the same number of epochs.
-  again = train.meta_train(_config(epochs=3), wd, progress=False)
+  again = meta_training.meta_train(_config(epochs=3), wd, progress=False)
   chex.assert_trees_all_equal(again.params, full.params)
   assert len(train.read_log(wd, "meta_fomaml")) == 4
 
@@ -201,17 +201,17 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
 def test_meta_step_skips_a_non_finite_batch(workdir, key):
   cfg = _config(**CASES[key])  # The end-to-end runs' step: compiled once.
   m = cfg.meta
-  step = jax.jit(train.meta_step_from_config(cfg, train.make_meta_problem(cfg)))
+  step = jax.jit(meta_training.meta_step_from_config(cfg, meta_training.make_meta_problem(cfg)))
   ds = train.load_workdir_dataset(cfg, workdir)
-  problems = train.load_split_problems(workdir, ds, "train", "seen")
-  batch, mask = train.sample_meta_batch(
+  problems = meta_training.load_split_problems(workdir, ds, "train", "seen")
+  batch, mask = meta_training.sample_meta_batch(
     problems, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
   )
   tasks = jax.tree_util.tree_map(jnp.asarray, batch)
   tasks = tasks._replace(
     expert=adaptation.resample_experts(tasks.expert, mask, cfg.rollout.num_points)
   )
-  state = jax.device_put(train.init_meta_state(cfg, workdir), jax.local_devices()[0])
+  state = jax.device_put(meta_training.init_meta_state(cfg, workdir), jax.local_devices()[0])
   # A corrupted start point: NaN rollouts, adapted parameters and gradients.
   bad = tasks._replace(starts=tasks.starts.at[1, 3, 0].set(jnp.nan))
   after_bad, metrics = step(state, bad)
@@ -236,7 +236,7 @@ def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path):
     arrays = dict(z)
   arrays["paths"][0, 1] = np.nan
   np.savez(env_path, **arrays)
-  state = train.meta_train(_config(epochs=1), wd, progress=False)
+  state = meta_training.meta_train(_config(epochs=1), wd, progress=False)
   log = train.read_log(wd, "meta_fomaml")
   assert 0 < log[-1]["skipped"] < 12
   assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped)

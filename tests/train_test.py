@@ -18,7 +18,7 @@ import optax
 import pytest
 
 from experiments.configs import simple2d
-from mpnet_jax import adaptation, data, meta, models, train
+from mpnet_jax import adaptation, data, meta, meta_training, models, train
 
 
 def test_pnet_samples_hand_values():
@@ -182,10 +182,10 @@ def _fd_setup(method, collision, seed=0):
   cfg.rollout.goal_tolerance = 0.0  # Never reached: no snap-to-goal padding.
   cfg.meta.update(method=method, collision=collision, metasgd_order=1, temperature=0.5)
   cfg.meta.update(inner_steps=2, alpha=2e-2, inner_clipnorm=0.0)
-  problem = train.make_meta_problem(cfg, remat=False)
+  problem = meta_training.make_meta_problem(cfg, remat=False)
   rng = np.random.default_rng(seed)
   f64 = lambda x: jnp.asarray(x, jnp.float64)
-  params = jax.tree_util.tree_map(f64, train.meta_params_template(cfg))
+  params = jax.tree_util.tree_map(f64, meta_training.meta_params_template(cfg))
   # Random (not zero) output layers, so every mixed derivative is exercised.
   params = jax.tree_util.tree_map(lambda x: x + f64(0.2 * rng.normal(size=x.shape)), params)
   if method == "metasgd":
@@ -308,11 +308,12 @@ def test_cnet_samples_hand_values():
 
 
 def test_stage_names_and_config_errors():
-  assert train.meta_stage_name(_meta_config()) == "meta_fomaml"
-  assert train.meta_stage_name(_meta_config(collision="rnet")) == "meta_fomaml_rnet"
-  assert train.meta_stage_name(_meta_config(method="maml", msl=True)) == "meta_maml_msl"
+  assert meta_training.meta_stage_name(_meta_config()) == "meta_fomaml"
+  assert meta_training.meta_stage_name(_meta_config(collision="rnet")) == "meta_fomaml_rnet"
+  assert meta_training.meta_stage_name(_meta_config(method="maml", msl=True)) == "meta_maml_msl"
   assert (
-    train.meta_stage_name(_meta_config(method="metasgd", collision="cnet")) == "meta_metasgd_cnet"
+    meta_training.meta_stage_name(_meta_config(method="metasgd", collision="cnet"))
+    == "meta_metasgd_cnet"
   )
   for fields, match in [
     (dict(method="anil"), "config.meta.method"),
@@ -322,7 +323,7 @@ def test_stage_names_and_config_errors():
     (dict(metasgd_order=3), "config.meta.metasgd_order"),
   ]:
     with pytest.raises(ValueError, match=match):
-      train.meta_stage_name(_meta_config(**fields))
+      meta_training.meta_stage_name(_meta_config(**fields))
 
 
 def _meta_config(**meta_fields):
