@@ -597,10 +597,21 @@ def write_figures(config, workdir: str, records, examples, models, bounds) -> li
     fig = figures.collision_vs_gamma([r for r in records if keep(r)], split=group, rho=rho)
     written += figures.save(fig, os.path.join(out, f"collision_vs_gamma_{group}"))
   logs = {label: train.read_log(workdir, stage) for label, stage in _meta_logs(workdir)}
+  variants = meta_variants(workdir)
+  panels = [
+    # The seed's Figure 4.2 (meta-learning methods, analytic collision term) ...
+    ("methods", [meta_label(m, c, s) for m, c, s in variants if c == "analytic"]),
+    # ... and 4.9 (FOMAML with the fixed-rho analytic term, RNet and CNet).
+    ("collision terms", [meta_label(m, c, s) for m, c, s in variants if m == "fomaml" and not s]),
+  ]
   if logs:
     for group in examples:
       fig = figures.learning_curves(
-        logs, key=f"val_{group}_loss", ylabel="validation L_meta", title=f"{group} environments"
+        logs,
+        key=f"val_{group}_loss",
+        ylabel="validation L_meta",
+        title=f"{group} environments",
+        panels=panels,
       )
       written += figures.save(fig, os.path.join(out, f"learning_curves_{group}"))
   for group, (split, _, paths) in examples.items():

@@ -89,20 +89,44 @@ def learning_curves(
   ylabel: str = "validation loss",
   title: str = "",
   x_key: str = "epoch",
+  panels: Sequence[tuple[str, Sequence[str]]] | None = None,
 ) -> Figure:
-  """One curve per label from JSON-lines log rows (rows lacking `key` are skipped)."""
-  fig = Figure(figsize=(5.5, 3.8))
-  ax = fig.add_subplot()
-  for label, rows in curves.items():
-    pts = [(r[x_key], r[key]) for r in rows if key in r and r[key] is not None]
-    if pts:
-      xs, ys = zip(*pts, strict=True)
-      ax.plot(xs, ys, marker="o", ms=3, label=label)
-  ax.set_xlabel(x_key)
-  ax.set_ylabel(ylabel)
-  ax.set_title(title)
-  ax.legend(fontsize=8)
-  ax.grid(alpha=0.3)
+  """One curve per label from JSON-lines log rows (rows lacking `key` are skipped).
+
+  Args:
+    curves: label -> log rows.
+    key: the logged value to plot.
+    ylabel: y-axis label.
+    title: figure title (the axes title when there is one panel).
+    x_key: the logged x value.
+    panels: optional `(panel title, labels)` per side-by-side axes, e.g. the
+      seed's Figure 4.2 (MAML, FOMAML, Reptile) beside 4.9 (FOMAML with fixed
+      rho, RNet, CNet); labels missing from `curves` are skipped, and so are
+      panels left empty. None draws every curve on one axes.
+
+  Returns:
+    A Figure.
+  """
+  if panels is None:
+    panels = [(title, list(curves))]
+  panels = [(t, [lb for lb in labels if lb in curves]) for t, labels in panels]
+  panels = [(t, labels) for t, labels in panels if labels] or [(title, [])]
+  fig = Figure(figsize=(5.5 * len(panels), 3.8))
+  axes = fig.subplots(1, len(panels), squeeze=False)[0]
+  for ax, (panel_title, labels) in zip(axes, panels, strict=True):
+    for label in labels:
+      pts = [(r[x_key], r[key]) for r in curves[label] if key in r and r[key] is not None]
+      if pts:
+        xs, ys = zip(*pts, strict=True)
+        ax.plot(xs, ys, marker="o", ms=3, label=label)
+    ax.set_xlabel(x_key)
+    ax.set_ylabel(ylabel)
+    ax.set_title(panel_title)
+    if labels:
+      ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+  if len(panels) > 1 and title:
+    fig.suptitle(title)
   return fig
 
 
@@ -168,7 +192,7 @@ def example_paths(
     A Figure with 2D axes, or 3D axes when D = 3.
   """
   dim = np.asarray(bounds).shape[0]
-  fig = Figure(figsize=(5.2, 5.0))
+  fig = Figure(figsize=(7.4, 5.0))
   ax = fig.add_subplot(projection="3d" if dim == 3 else None)
   if cloud is not None:
     c = np.asarray(cloud)
@@ -176,10 +200,9 @@ def example_paths(
   if box_centers is not None and dim == 2:
     for cen, s in zip(np.asarray(box_centers), np.asarray(box_sizes), strict=True):
       ax.add_patch(Rectangle(cen - s / 2, s[0], s[1], color="0.8", zorder=0))
-  styles = ["k-", "C0--", "C1-", "C2-", "C3-", "C4-", "C5-", "C6-"]
-  for (label, batch), style in zip(paths.items(), styles * 4, strict=False):
+  for (label, batch), (color, ls, lw) in zip(paths.items(), _path_styles(len(paths)), strict=True):
     for i, path in enumerate(np.asarray(batch)):
-      ax.plot(*path.T[:dim], style, lw=1.2, label=label if i == 0 else None)
+      ax.plot(*path.T[:dim], color=color, ls=ls, lw=lw, label=label if i == 0 else None)
   first = np.asarray(next(iter(paths.values())))
   ax.scatter(*first[:, 0].T[:dim], marker="s", c="g", s=18, zorder=5)
   ax.scatter(*first[:, -1].T[:dim], marker="*", c="r", s=40, zorder=5)
@@ -190,6 +213,18 @@ def example_paths(
     ax.set_zlim(*b[2])
   else:
     ax.set_aspect("equal")
-  ax.legend(fontsize=7, loc="upper right")
+  ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
   ax.set_title(title)
   return fig
+
+
+def _path_styles(n: int) -> list[tuple[Any, str, float]]:
+  """`(color, linestyle, width)` of `n` path sets: the first (the expert) thick
+  black, the second dashed, then distinct colours (tab10, then tab20) for the rest."""
+  from matplotlib import colormaps
+
+  others = [colormaps["tab10"](i) for i in range(1, 10)]
+  others += [colormaps["tab20"](i) for i in range(1, 20, 2)]
+  styles = [("k", "-", 2.0), (colormaps["tab10"](0), "--", 1.2)]
+  styles += [(others[i % len(others)], "-", 1.2) for i in range(max(n - 2, 0))]
+  return styles[:n]

@@ -1,6 +1,7 @@
 """Tests for mpnet_jax.figures: the right curves, grids and files."""
 
 import numpy as np
+from matplotlib.colors import to_rgba
 
 from mpnet_jax import figures
 
@@ -56,3 +57,28 @@ def test_example_paths_2d_and_3d():
   p3 = {"expert": np.zeros((1, 4, 3))}
   fig = figures.example_paths(p3, box_centers=None, box_sizes=None, bounds=np.array([[-1, 1]] * 3))
   assert fig.axes[0].name == "3d"
+
+
+def test_learning_curves_panels_side_by_side():
+  rows = [{"epoch": 0, "val": 3.0}, {"epoch": 1, "val": 2.0}]
+  curves = {"MAML": rows, "FOMAML": rows, "FOMAML + RNet": rows}
+  panels = [("methods", ["MAML", "FOMAML", "Reptile"]), ("collision", ["FOMAML", "FOMAML + RNet"])]
+  fig = figures.learning_curves(curves, key="val", panels=panels, title="seen")
+  assert [ax.get_title() for ax in fig.axes] == ["methods", "collision"]
+  # Labels without logs (Reptile) are skipped; a label may appear in both panels.
+  assert [ln.get_label() for ln in fig.axes[0].get_lines()] == ["MAML", "FOMAML"]
+  assert [ln.get_label() for ln in fig.axes[1].get_lines()] == ["FOMAML", "FOMAML + RNet"]
+  # Panels left empty are dropped.
+  fig = figures.learning_curves(curves, key="val", panels=[("a", ["MAML"]), ("b", ["Reptile"])])
+  assert len(fig.axes) == 1
+
+
+def test_example_paths_give_every_method_its_own_style():
+  paths = {f"m{i}": np.full((1, 4, 2), float(i)) for i in range(12)}
+  fig = figures.example_paths(
+    paths, box_centers=None, box_sizes=None, bounds=np.array([[-2, 12], [-2, 12]])
+  )
+  lines = fig.axes[0].get_lines()
+  styles = {(to_rgba(ln.get_color()), ln.get_linestyle()) for ln in lines}
+  assert len(styles) == 12
+  assert lines[0].get_color() == "k" and lines[0].get_linewidth() > lines[2].get_linewidth()
