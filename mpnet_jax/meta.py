@@ -38,8 +38,9 @@ Memory: each task's loss is differentiated on its own, inside a `lax.map` over
 tasks, and the per-task gradients are averaged; the scanned inner step is
 wrapped in `jax.checkpoint`. Peak memory is then that of one task with one inner
 step of activations plus the carried parameters per step. First order without
-loss parameters skips the rematerialisation: its backward pass keeps only one
-update per step, so remat would recompute every inner gradient for nothing.
+loss parameters or MSL skips the rematerialisation: its backward pass keeps
+only one gradient per step, so remat would recompute every inner gradient for
+nothing.
 """
 
 from __future__ import annotations
@@ -292,8 +293,8 @@ def meta_value_and_grad(
     msl_weights: optional `[num_steps]` multi-step-loss weights (see
       `msl_weights`); None uses only the loss after the final step.
     checkpoint: wrap the scanned inner step in `jax.checkpoint` (ignored at
-      `order=1` without loss parameters, where the backward pass keeps only
-      each step's update and a rematerialisation would only add time).
+      `order=1` without loss parameters or MSL, where the backward pass keeps
+      only each step's gradient and a rematerialisation would only add time).
     task_batching: 'map' differentiates one task at a time inside `lax.map`
       (memory of one task); 'vmap' does all tasks at once (faster, T times the
       memory). Both give the same values.
@@ -345,10 +346,11 @@ def meta_value_and_grad(
       tx,
       num_steps,
       first_order=order == 1,
-      # First order without loss parameters: the backward pass of a step needs
-      # only its (constant) update, so rematerialising it would recompute the
-      # whole inner gradient for nothing.
-      checkpoint=checkpoint and not (order == 1 and loss_params is None),
+      # First order without loss parameters or MSL: the backward pass of a
+      # step needs only its (constant) gradient, so rematerialising the step
+      # would recompute that whole inner gradient for nothing. (MSL's per-step
+      # outer losses do need their activations, which remat keeps out of memory.)
+      checkpoint=checkpoint and not (order == 1 and loss_params is None and msl_weights is None),
       step_loss=None if msl_weights is None else meta_loss,
       loss_params=loss_params,
     )
