@@ -600,9 +600,12 @@ def write_figures(config, workdir: str, records, examples, models, bounds) -> li
   variants = meta_variants(workdir)
   panels = [
     # The seed's Figure 4.2 (meta-learning methods, analytic collision term) ...
-    ("methods", [meta_label(m, c, s) for m, c, s in variants if c == "analytic"]),
+    ("meta-learning methods", [meta_label(m, c, s) for m, c, s in variants if c == "analytic"]),
     # ... and 4.9 (FOMAML with the fixed-rho analytic term, RNet and CNet).
-    ("collision terms", [meta_label(m, c, s) for m, c, s in variants if m == "fomaml" and not s]),
+    (
+      "FOMAML: fixed rho, RNet, CNet",
+      [meta_label(m, c, s) for m, c, s in variants if m == "fomaml" and not s],
+    ),
   ]
   if logs:
     for group in examples:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
+from matplotlib.ticker import MaxNLocator
 
 
 def save(fig: Figure, stem: str) -> list[str]:
@@ -120,6 +121,7 @@ def learning_curves(
         xs, ys = zip(*pts, strict=True)
         ax.plot(xs, ys, marker="o", ms=3, label=label)
     ax.set_xlabel(x_key)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel(ylabel)
     ax.set_title(panel_title)
     if labels:
