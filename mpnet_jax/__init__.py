@@ -17,7 +17,16 @@ Modules (flat, noun-named):
   pipeline     every stage in order (`--mode=all`)
 
 `mpnet_jax.rollout` is the module; call `mpnet_jax.rollout.rollout(...)`.
+
+Importing the package sets one XLA:CPU flag in `XLA_FLAGS` (unless it is
+already there) that avoids a deadlock of XLA:CPU's scheduler; see
+`mpnet_jax/_xla_flags.py`. Import `mpnet_jax` before running any JAX
+computation for it to take effect.
 """
+
+from mpnet_jax._xla_flags import apply_cpu_workarounds
+
+apply_cpu_workarounds()
 
 from mpnet_jax import (
   adaptation,

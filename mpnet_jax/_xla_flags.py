@@ -1,0 +1,38 @@
+"""XLA:CPU settings this library needs, applied when `mpnet_jax` is imported.
+
+XLA:CPU's concurrency-optimised scheduler (the default in this jaxlib) can
+leave a program that runs a `lax.map`/`while` loop beside other work waiting
+forever: every worker thread idle, the caller blocked on the result. On the
+project's 2-core machine (jaxlib 0.10.2) the expert-metrics loop of `evaluate`
+on `simple2d.py:small` hung in 7 of 7 runs (a reproducer calling
+`metrics.evaluate_paths` on 20 environments, in 4 of 4), and meta-training's
+validation hung every 10-20 minutes. With
+`--xla_cpu_enable_concurrency_optimized_scheduler=false` the same programs
+finished in 7 of 7 runs. `--xla_cpu_multi_thread_eigen=false` and
+`--xla_cpu_use_xnnpack=false` did not help. The flag only changes XLA:CPU's instruction order
+(GPU and TPU ignore it), and XLA reads `XLA_FLAGS` when JAX first creates a
+backend, so setting it at import works unless a computation ran before.
+
+To opt out, set the flag yourself in `XLA_FLAGS` (e.g. `=true`).
+"""
+
+from __future__ import annotations
+
+import os
+
+CPU_FLAGS = ("--xla_cpu_enable_concurrency_optimized_scheduler=false",)
+
+
+def apply_cpu_workarounds(environ=os.environ) -> str:
+  """Appends each of `CPU_FLAGS` to `XLA_FLAGS` unless that flag is already set.
+
+  Returns:
+    The resulting `XLA_FLAGS`.
+  """
+  flags = environ.get("XLA_FLAGS", "")
+  for flag in CPU_FLAGS:
+    name = flag.split("=", 1)[0]
+    if name not in flags:
+      flags = f"{flags} {flag}".strip()
+  environ["XLA_FLAGS"] = flags
+  return flags
