@@ -19,6 +19,8 @@ To opt out, set the flag yourself in `XLA_FLAGS` (e.g. `=true`).
 from __future__ import annotations
 
 import os
+import sys
+import warnings
 
 CPU_FLAGS = ("--xla_cpu_enable_concurrency_optimized_scheduler=false",)
 
@@ -26,13 +28,37 @@ CPU_FLAGS = ("--xla_cpu_enable_concurrency_optimized_scheduler=false",)
 def apply_cpu_workarounds(environ=os.environ) -> str:
   """Appends each of `CPU_FLAGS` to `XLA_FLAGS` unless that flag is already set.
 
+  Warns when a flag is added after JAX has created its backends (it then has
+  no effect in this process).
+
   Returns:
     The resulting `XLA_FLAGS`.
   """
   flags = environ.get("XLA_FLAGS", "")
+  added = []
   for flag in CPU_FLAGS:
     name = flag.split("=", 1)[0]
     if name not in flags:
       flags = f"{flags} {flag}".strip()
+      added.append(flag)
   environ["XLA_FLAGS"] = flags
+  if added and environ is os.environ and _backends_initialized():
+    warnings.warn(
+      f"mpnet_jax was imported after JAX created its backends, so {' '.join(added)} "
+      "(which avoids an XLA:CPU deadlock) has no effect in this process. Import "
+      "mpnet_jax before running JAX computations, or set the flag in XLA_FLAGS.",
+      RuntimeWarning,
+      stacklevel=3,
+    )
   return flags
+
+
+def _backends_initialized() -> bool:
+  if "jax" not in sys.modules:
+    return False
+  try:
+    from jax._src import xla_bridge
+
+    return bool(xla_bridge.backends_are_initialized())
+  except (ImportError, AttributeError):  # A private API: assume the best.
+    return False

@@ -245,14 +245,14 @@ def markdown_tables(records: Sequence[dict[str, Any]], metric_names=TABLE_METRIC
 def summary_table(records: Sequence[dict[str, Any]], rho: float, metric_names=TABLE_METRICS) -> str:
   """One Markdown table at one `rho`: a row per method and split, a column per metric.
 
-  The compact view of `markdown_tables` at the column where every method has
-  a value (the meta-learned models are adapted at `config.meta.rho` only).
+  The compact view of `markdown_tables` at one column; `evaluate` uses
+  `config.meta.rho`, where the meta-learned models are adapted (PNet and
+  Adapted PNet appear when that rho is also in `config.adapt.rhos`).
   """
   at_rho = [r for r in records if r.get("rho") is not None and np.isclose(r["rho"], rho)]
   if not at_rho:
-    raise ValueError(
-      f"No records at rho={rho:g}; have rho in {sorted({r['rho'] for r in records})}."
-    )
+    have = sorted({r["rho"] for r in records if r.get("rho") is not None})
+    raise ValueError(f"No records at rho={rho:g}; have rho in {have}.")
   header = ["Method", "split"] + [title for _, title in metric_names]
   lines = [
     f"### Summary at rho = {rho:g}",
@@ -607,6 +607,8 @@ def write_figures(config, workdir: str, records, examples, models, bounds) -> li
       [meta_label(m, c, s) for m, c, s in variants if m == "fomaml" and not s],
     ),
   ]
+  shown = {label for _, labels in panels for label in labels}
+  panels.append(("other variants", [lb for lb in logs if lb not in shown]))
   if logs:
     for group in examples:
       fig = figures.learning_curves(

@@ -73,7 +73,7 @@ def nearest_distance(
       hard minimum (smooth, for finite-difference checks).
 
   Returns:
-    `[N]` distances.
+    `[N]` distances (`inf` everywhere when `cloud_mask` marks no real point).
   """
   points, cloud = _checks.check_points_cloud(points, cloud, cloud_mask)
   if temperature is None:
@@ -86,7 +86,11 @@ def nearest_distance(
     if cloud_mask is not None:
       sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
     nearest = jnp.take(cloud, jnp.argmin(sq, axis=-1), axis=0)
-    return safe_norm(points - nearest)
+    d = safe_norm(points - nearest)
+    if cloud_mask is not None:
+      # No real cloud point: infinitely far (argmin would pick a padding point).
+      d = jnp.where(jnp.any(jnp.asarray(cloud_mask, bool)), d, jnp.inf)
+    return d
   d = safe_norm(points[:, None, :] - cloud[None, :, :])
   if cloud_mask is not None:
     d = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], d, 1e30)

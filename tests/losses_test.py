@@ -81,6 +81,15 @@ def test_collision_term_cloud_mask_ignores_padding():
   )
 
 
+def test_all_padded_cloud_is_infinitely_far():
+  pts, cloud = jnp.zeros((3, 2)), jnp.zeros((4, 2))  # Padding at the points.
+  mask = jnp.zeros(4, bool)
+  assert np.all(np.isinf(np.asarray(losses.nearest_distance(pts, cloud, mask))))
+  assert float(losses.collision_term(pts, cloud, mask)) == 0.0
+  g = jax.grad(lambda p: losses.collision_term(p, cloud, mask))(pts)
+  np.testing.assert_array_equal(np.asarray(g), 0.0)
+
+
 def test_collision_term_gradient_safe_at_zero_distance():
   cloud = jnp.array([[0.0, 0.0], [1.0, 1.0]])
   pts = jnp.array([[0.0, 0.0], [0.5, 0.2]])

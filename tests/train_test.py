@@ -1,4 +1,4 @@
-"""Tests for mpnet_jax.train: samples, optimisers, resume, errors, meta-learning pieces.
+"""Tests for mpnet_jax.train and the meta-learning pieces of mpnet_jax.meta_training.
 
 The meta-gradient of the path-planning instantiation with learned collision
 terms (RNet, CNet) is checked against finite differences, order 1 and 2, on a

@@ -1,6 +1,9 @@
 """Tests of the XLA:CPU flags set when mpnet_jax is imported."""
 
 import os
+import warnings
+
+import pytest
 
 import mpnet_jax
 from mpnet_jax import _xla_flags
@@ -28,3 +31,16 @@ def test_flags_are_appended_once_and_user_settings_win():
   assert _xla_flags.apply_cpu_workarounds(env) == (
     "--foo=1 --xla_cpu_enable_concurrency_optimized_scheduler=false"
   )
+
+
+def test_warns_when_jax_backends_already_exist(monkeypatch):
+  import jax.numpy as jnp
+
+  jnp.zeros(1).block_until_ready()  # The backends exist in this process now.
+  monkeypatch.setenv("XLA_FLAGS", "--foo=1")
+  with pytest.warns(RuntimeWarning, match="no effect"):
+    _xla_flags.apply_cpu_workarounds()
+  # Nothing to add: no warning.
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    _xla_flags.apply_cpu_workarounds()

@@ -81,7 +81,7 @@ def add_training_configs(
   config.meta.tasks_per_step = 4  # Environments per meta-step.
   config.meta.paths_per_task = 100  # Training paths per environment and meta-step.
   config.meta.val_steps = 5  # Adaptation steps before validation L_meta (Figure 4.2).
-  config.meta.remat = True  # jax.checkpoint the scanned rollout (inner steps always are).
+  config.meta.remat = True  # jax.checkpoint the scanned rollout (see meta.py for the inner steps).
   config.meta.task_batch_size = 0  # Tasks vmapped per lax.map step; 0: one at a time.
   config.meta.checkpoint_every = 1
 

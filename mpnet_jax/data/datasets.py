@@ -454,12 +454,13 @@ def _num_workers(requested: int) -> int:
   return max(os.cpu_count() or 1, 1)
 
 
-_UNGUARDED_MAIN = (
+_DEAD_WORKER = (
   "A worker process of generate_dataset died before finishing its environment. The "
   "usual cause is a script without an `if __name__ == '__main__':` guard: each "
   "'spawn' worker re-runs such a script on import, and it cannot start processes of "
-  "its own. Guard the script's entry point, or pass num_workers=1. The worker's own "
-  "traceback is printed above."
+  "its own. Guard the script's entry point, or pass num_workers=1. A worker can also "
+  "be killed from outside (out of memory, a signal). Its own traceback, if any, is "
+  "printed above; finished environment files are kept and a rerun resumes."
 )
 
 
@@ -471,13 +472,16 @@ def _run_pool(tasks: list, workers: int, bar) -> None:
   forever and hanging.
   """
   context = multiprocessing.get_context("spawn")
+  ex = futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
   try:
-    with futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init) as ex:
-      for future in futures.as_completed([ex.submit(_env_task, task) for task in tasks]):
-        future.result()
-        bar.update(1)
+    for future in futures.as_completed([ex.submit(_env_task, task) for task in tasks]):
+      future.result()
+      bar.update(1)
   except BrokenProcessPool as err:
-    raise RuntimeError(_UNGUARDED_MAIN) from err
+    raise RuntimeError(_DEAD_WORKER) from err
+  finally:
+    # On an error, drop the queued environments instead of running them first.
+    ex.shutdown(wait=True, cancel_futures=True)
 
 
 def generate_dataset(
