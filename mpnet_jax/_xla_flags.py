@@ -6,12 +6,15 @@ forever: every worker thread idle, the caller blocked on the result. On the
 project's 2-core machine (jaxlib 0.10.2) the expert-metrics loop of `evaluate`
 on `simple2d.py:small` hung in 7 of 7 runs (a reproducer calling
 `metrics.evaluate_paths` on 20 environments, in 4 of 4), and meta-training's
-validation hung every 10-20 minutes. With
-`--xla_cpu_enable_concurrency_optimized_scheduler=false` the same programs
-finished in 7 of 7 runs. `--xla_cpu_multi_thread_eigen=false` and
-`--xla_cpu_use_xnnpack=false` did not help. The flag only changes XLA:CPU's instruction order
-(GPU and TPU ignore it), and XLA reads `XLA_FLAGS` when JAX first creates a
-backend, so setting it at import works unless a computation ran before.
+validation hung five times in about 40 minutes. With
+`--xla_cpu_enable_concurrency_optimized_scheduler=false` those evaluation runs
+finished 7 of 7 times and full Reptile and FOMAML meta-trainings ran through;
+`--xla_cpu_multi_thread_eigen=false` and `--xla_cpu_use_xnnpack=false` did not
+help. The flag selects the order XLA:CPU schedules a program's instructions
+in (other backends do not read it). XLA parses `XLA_FLAGS` when JAX first
+creates a backend (an unknown flag set after `import jax` but before the first
+computation is rejected then), so setting it at import works unless a
+computation ran before.
 
 To opt out, set the flag yourself in `XLA_FLAGS` (e.g. `=true`).
 """
