@@ -394,6 +394,15 @@ def pnet_rows(run, params, problems, config, *, group: str, progress: bool = Tru
   return rows, first
 
 
+def _pretrained_pnet(config: ml_collections.ConfigDict, workdir: str):
+  """`(dataset, PNet params, apply_fn, rollout spec, PNet/Adapted PNet evaluator)` of a workdir."""
+  ds = train.load_workdir_dataset(config, workdir)
+  params = train.restore_params(workdir, "pnet", train.pnet_template(config))
+  apply_fn = pnet_apply_fn(config)
+  spec = rollout_spec(config)
+  return ds, params, apply_fn, spec, make_env_evaluator(apply_fn, spec, config)
+
+
 def adapt_eval(
   config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
 ) -> list[dict[str, Any]]:
@@ -408,11 +417,7 @@ def adapt_eval(
   Returns:
     The list of records written to `adapt_eval.json`.
   """
-  ds = train.load_workdir_dataset(config, workdir)
-  params = train.restore_params(workdir, "pnet", train.pnet_template(config))
-  apply_fn = pnet_apply_fn(config)
-  spec = rollout_spec(config)
-  run = make_env_evaluator(apply_fn, spec, config)
+  ds, params, apply_fn, spec, run = _pretrained_pnet(config, workdir)
   records = []
   for group, _, problems in iter_test_splits(ds, workdir):
     records += pnet_rows(run, params, problems, config, group=group, progress=progress)[0]
@@ -507,11 +512,7 @@ def evaluate(
   Returns:
     `{"config": ..., "records": [...], "figures": [paths]}`.
   """
-  ds = train.load_workdir_dataset(config, workdir)
-  pnet_params = train.restore_params(workdir, "pnet", train.pnet_template(config))
-  apply_fn = pnet_apply_fn(config)
-  spec = rollout_spec(config)
-  pnet_run = make_env_evaluator(apply_fn, spec, config)
+  ds, pnet_params, apply_fn, spec, pnet_run = _pretrained_pnet(config, workdir)
   models = []
   for method, collision, msl in meta_variants(workdir):
     cfg = with_meta(config, method, collision, msl)
