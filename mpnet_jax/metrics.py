@@ -163,6 +163,19 @@ def segments_in_collision(
       "like `seg_starts`."
     )
   _checks.check_finite("seg_ends", seg_ends)
+  return slab_hits(seg_starts, seg_ends, box_centers, box_sizes)
+
+
+def slab_hits(
+  seg_starts: jax.typing.ArrayLike,
+  seg_ends: jax.typing.ArrayLike,
+  box_centers: jax.typing.ArrayLike,
+  box_sizes: jax.typing.ArrayLike,
+) -> jax.Array:
+  """`segments_in_collision` without the boundary checks, for use inside traced code.
+
+  Shapes as in `segments_in_collision`; the caller guarantees them.
+  """
   a = jnp.asarray(seg_starts)[:, None, :]  # [S, 1, D]
   direction = jnp.asarray(seg_ends)[:, None, :] - a
   centers = jnp.asarray(box_centers, a.dtype)

@@ -1,0 +1,272 @@
+"""Classical planners on box worlds: OMPL with an exact motion check, and float64 geometry.
+
+Host-side NumPy (no JAX): the reference that the neural planner is measured
+against, and the fallback of `planner.plan_hybrid`.
+
+- `segments_hit` / `points_hit`: exact float64 slab tests against closed
+  axis-aligned boxes (touching counts), batched in NumPy.
+- `contract`: lazy states contraction of a `[n, D]` path with those checks.
+- `plan_classical(name, start, goal, ...)`: one OMPL query with
+  `rrt_connect`, `rrt_star`, `informed_rrt_star` or `bit_star`. States are
+  valid outside the closed boxes, and motions are checked *exactly* by a
+  Python `MotionValidator` (the same slab test, no discretisation), so OMPL
+  never returns a path through a corner. Its time is the wall time of
+  `solve`. With `cost_threshold=inf` an asymptotically optimal planner stops at
+  its first solution; a finite threshold stops it once its cost is at most the
+  threshold (OMPL checks the objective itself, so RRT*, which adds its solution
+  only when `solve` returns, is timed correctly).
+
+OMPL is the `ompl` package (the `data` extra); it is imported on first use.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+PLANNERS = ("rrt_connect", "rrt_star", "informed_rrt_star", "bit_star")
+# Asymptotically optimal planners: they can be asked for a cost target.
+OPTIMAL_PLANNERS = ("rrt_star", "informed_rrt_star", "bit_star")
+
+
+def _boxes(box_centers, box_sizes) -> tuple[np.ndarray, np.ndarray]:
+  centers = np.asarray(box_centers, np.float64)
+  sizes = np.asarray(box_sizes, np.float64)
+  if centers.ndim != 2 or sizes.shape != centers.shape:
+    raise ValueError(
+      f"`box_centers` {centers.shape} and `box_sizes` {sizes.shape} must both be [K, D]."
+    )
+  return centers - sizes / 2, centers + sizes / 2
+
+
+def segments_hit(starts, ends, box_centers, box_sizes) -> np.ndarray:
+  """Exact float64 segment / closed-box test (slab method).
+
+  Args:
+    starts: `[S, D]` segment starts.
+    ends: `[S, D]` segment ends.
+    box_centers: `[K, D]` box centres.
+    box_sizes: `[K, D]` full side lengths.
+
+  Returns:
+    `[S]` bool, True where a segment touches a box or has a non-finite end.
+  """
+  lo, hi = _boxes(box_centers, box_sizes)
+  a = np.asarray(starts, np.float64).reshape(-1, lo.shape[-1])
+  b = np.asarray(ends, np.float64).reshape(a.shape)
+  bad = ~(np.all(np.isfinite(a), axis=-1) & np.all(np.isfinite(b), axis=-1))
+  if a.shape[0] == 0 or lo.shape[0] == 0:
+    return bad
+  a3, d = a[:, None, :], (b - a)[:, None, :]
+  moving = d != 0
+  with np.errstate(divide="ignore", invalid="ignore"):
+    t1 = (lo[None] - a3) / np.where(moving, d, 1.0)
+    t2 = (hi[None] - a3) / np.where(moving, d, 1.0)
+  inside = (a3 >= lo[None]) & (a3 <= hi[None])
+  near = np.where(moving, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf))
+  far = np.where(moving, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf))
+  enter = np.maximum(near.max(-1), 0.0)
+  leave = np.minimum(far.min(-1), 1.0)
+  return np.any(enter <= leave, axis=-1) | bad
+
+
+def points_hit(points, box_centers, box_sizes) -> np.ndarray:
+  """`[N]` bool: the point lies in a closed box, or is not finite."""
+  points = np.asarray(points, np.float64)
+  return segments_hit(points, points, box_centers, box_sizes)
+
+
+def path_cost(path) -> float:
+  """Euclidean length of a `[n, D]` polyline."""
+  path = np.asarray(path, np.float64)
+  return float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
+
+
+def contract(path, box_centers, box_sizes) -> np.ndarray:
+  """Lazy states contraction in float64: from each kept state, jump to the furthest one it sees.
+
+  Args:
+    path: `[n, D]` waypoints.
+    box_centers: `[K, D]`.
+    box_sizes: `[K, D]`.
+
+  Returns:
+    `[m, D]` with `m <= n`, the same first and last states.
+  """
+  path = np.asarray(path, np.float64)
+  n = len(path)
+  keep, i = [0], 0
+  while i < n - 1:
+    later = np.arange(i + 2, n)
+    sees = ~segments_hit(np.repeat(path[i : i + 1], len(later), 0), path[later], box_centers, box_sizes)
+    i = int(later[sees].max()) if sees.any() else i + 1
+    keep.append(i)
+  return path[keep]
+
+
+# ---------------------------------------------------------------------------
+# OMPL.
+
+
+@functools.lru_cache(maxsize=1)
+def _ompl():
+  try:
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+  except ImportError as e:
+    raise ImportError(
+      "Classical planning needs OMPL's Python bindings; install the `data` extra: "
+      "pip install 'mpnet_jax[data]' (the `ompl` package)."
+    ) from e
+  ou.setLogLevel(ou.LOG_NONE)
+  return ob, og, ou
+
+
+class ClassicalResult(NamedTuple):
+  """One classical query.
+
+  Attributes:
+    path: `[n, D]` float64 from exactly start to exactly goal, or None when
+      no exact solution was found (or it failed the exact re-check).
+    time_s: wall time of OMPL's `solve`.
+    cost: path length, or inf.
+  """
+
+  path: np.ndarray | None
+  time_s: float
+  cost: float
+
+
+def _box_lists(lo: np.ndarray, hi: np.ndarray) -> list[tuple[tuple[float, float], ...]]:
+  # Plain Python floats: these run in OMPL's callbacks for every state and motion.
+  return [tuple(zip(l.tolist(), h.tolist(), strict=True)) for l, h in zip(lo, hi, strict=True)]
+
+
+def _segment_free(x: list[float], y: list[float], boxes) -> bool:
+  """Exact slab test of one segment in pure Python (OMPL's motion check)."""
+  for box in boxes:
+    enter, leave = 0.0, 1.0
+    for (low, high), a, b in zip(box, x, y, strict=True):
+      d = b - a
+      if d == 0.0:
+        if a < low or a > high:
+          break
+        continue
+      t1, t2 = (low - a) / d, (high - a) / d
+      if t1 > t2:
+        t1, t2 = t2, t1
+      enter, leave = max(enter, t1), min(leave, t2)
+      if enter > leave:
+        break
+    else:
+      return False
+  return True
+
+
+def plan_classical(
+  name: str,
+  start,
+  goal,
+  *,
+  box_centers,
+  box_sizes,
+  bounds,
+  time_limit: float,
+  cost_threshold: float = math.inf,
+  seed: int = 0,
+) -> ClassicalResult:
+  """One OMPL query in a box world, with exact state and motion checks.
+
+  Args:
+    name: one of `PLANNERS`.
+    start: `[D]` start.
+    goal: `[D]` goal.
+    box_centers: `[K, D]` boxes.
+    box_sizes: `[K, D]`.
+    bounds: `[D, 2]` state-space bounds (widened to contain start and goal).
+    time_limit: seconds for `solve`.
+    cost_threshold: the objective's cost threshold: `inf` stops an
+      asymptotically optimal planner at its first solution; a finite value
+      stops it once its path is at most that long.
+    seed: OMPL's global seed, set before the query.
+
+  Returns:
+    A `ClassicalResult`.
+
+  Raises:
+    ValueError: for an unknown planner or bad shapes.
+  """
+  if name not in PLANNERS:
+    raise ValueError(f"Unknown classical planner {name!r}; expected one of {PLANNERS}.")
+  if not time_limit > 0:
+    raise ValueError(f"`time_limit` must be > 0 seconds, got {time_limit!r}.")
+  ob, og, ou = _ompl()
+  lo, hi = _boxes(box_centers, box_sizes)
+  start = np.asarray(start, np.float64)
+  goal = np.asarray(goal, np.float64)
+  bounds = np.asarray(bounds, np.float64)
+  dim = lo.shape[-1]
+  if start.shape != (dim,) or goal.shape != (dim,) or bounds.shape != (dim, 2):
+    raise ValueError(
+      f"`start` {start.shape}, `goal` {goal.shape} and `bounds` {bounds.shape} must be "
+      f"[{dim}], [{dim}] and [{dim}, 2]."
+    )
+  if points_hit(np.stack([start, goal]), box_centers, box_sizes).any():
+    return ClassicalResult(None, 0.0, math.inf)
+  ou.RNG.setSeed(int(seed) % (2**31 - 2) + 1)
+  space = ob.RealVectorStateSpace(dim)
+  rv = ob.RealVectorBounds(dim)
+  low = np.minimum(bounds[:, 0], np.minimum(start, goal))
+  high = np.maximum(bounds[:, 1], np.maximum(start, goal))
+  for d in range(dim):
+    rv.setLow(d, float(low[d]))
+    rv.setHigh(d, float(high[d]))
+  space.setBounds(rv)
+  si = ob.SpaceInformation(space)
+  boxes = _box_lists(lo, hi)
+  axes = range(dim)
+
+  def valid(state) -> bool:
+    x = [state[d] for d in axes]
+    return _segment_free(x, x, boxes)
+
+  class ExactMotion(ob.MotionValidator):
+    def checkMotion(self, s1, s2, *rest):  # noqa: N802 (OMPL's name)
+      return _segment_free([s1[d] for d in axes], [s2[d] for d in axes], boxes)
+
+  si.setStateValidityChecker(valid)
+  motion = ExactMotion(si)
+  si.setMotionValidator(motion)
+  si.setup()
+  pdef = ob.ProblemDefinition(si)
+  s, g = si.allocState(), si.allocState()
+  for d in axes:
+    s[d], g[d] = float(start[d]), float(goal[d])
+  pdef.setStartAndGoalStates(s, g)
+  objective = ob.PathLengthOptimizationObjective(si)
+  objective.setCostThreshold(ob.Cost(float(cost_threshold)))
+  pdef.setOptimizationObjective(objective)
+  planner = {
+    "rrt_connect": og.RRTConnect,
+    "rrt_star": og.RRTstar,
+    "informed_rrt_star": og.InformedRRTstar,
+    "bit_star": og.BITstar,
+  }[name](si)
+  planner.setProblemDefinition(pdef)
+  planner.setup()
+  t0 = time.perf_counter()
+  planner.solve(float(time_limit))
+  elapsed = time.perf_counter() - t0
+  if not pdef.hasExactSolution():
+    return ClassicalResult(None, elapsed, math.inf)
+  states = pdef.getSolutionPath().getStates()
+  path = np.array([[st[d] for d in axes] for st in states], np.float64)
+  path[0], path[-1] = start, goal
+  if segments_hit(path[:-1], path[1:], box_centers, box_sizes).any():
+    return ClassicalResult(None, elapsed, math.inf)
+  return ClassicalResult(path, elapsed, path_cost(path))

@@ -1,0 +1,639 @@
+"""MPNet's online planner (the seed's section 2.3), pure, jittable and vmappable.
+
+`plan` follows MPNet's `neuralplanner.py` and CMPNet's `plan_general.py`:
+
+1. **Bidirectional march.** Two path ends take turns calling
+   `PNet(encoding, own end, other end)`; after each step the straight segment
+   between the two ends is checked (`steerTo`), and the march stops once it is
+   free. At most `max_steps` network calls.
+2. **Lazy states contraction (LSC).** Greedily from the start: from state `i`
+   jump to the furthest later state `j` that `i` sees, dropping every state in
+   between.
+3. **Replanning.** States in collision are dropped. Every neighbouring pair
+   whose segment collides gets its own bidirectional march (at most
+   `replan_steps` calls) and the connecting states are spliced in; then LSC
+   again. Up to `num_replans` rounds; with an `rng`, dropout stays on, so each
+   round's marches differ.
+4. **Final check.** `success` is True only when every segment between real
+   waypoints is free by `segment_collides`.
+
+Everything runs on fixed-size buffers: a path is `points [W, D]` whose first
+`n` rows are the real waypoints (start first, goal last) and whose remaining
+rows repeat the goal; `mask [W]` marks the real ones. All loops are
+`lax.while_loop`s with masks, so `jax.vmap` over queries batches planning and
+`jax.jit` compiles it once.
+
+Collision checkers are any jittable `segment_collides(a [D], b [D]) -> [] bool`:
+`box_checker` (exact, slab method) and `cloud_checker` (a segment collides when
+it passes within `radius` of a cloud point). A non-finite state is always
+treated as colliding, so a NaN prediction can never be reported as free.
+
+`plan_hybrid` (host side, NumPy out) runs `plan`, hands every segment still in
+collision to an OMPL planner (`mpnet_jax.classical`), then applies LSC and the
+final exact check.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpnet_jax import _checks, metrics
+
+ApplyFn = Callable[..., jax.Array]
+SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+class Plan(NamedTuple):
+  """A planned path in a fixed-size buffer.
+
+  Attributes:
+    points: `[W, D]` waypoints; the first `sum(mask)` rows run from exactly
+      `start` to exactly `goal`, the remaining rows repeat the goal.
+    mask: `[W]` bool, True for the real waypoints (a prefix).
+    success: `[]` bool, every segment between real waypoints is free.
+    free: `[W]` bool, `free[k]` is True when the segment from real waypoint
+      `k` to real waypoint `k + 1` is free (False from the last real one on).
+    num_replans: `[]` int32 replanning rounds used (0 when the first plan was
+      feasible).
+    num_calls: `[]` int32 network calls made.
+    num_fallbacks: `[]` int32 segments handed to a classical planner
+      (`plan_hybrid` only; 0 for `plan`).
+  """
+
+  points: Any  # [W, D]
+  mask: Any  # [W]
+  success: Any  # []
+  free: Any  # [W]
+  num_replans: Any  # []
+  num_calls: Any  # []
+  num_fallbacks: Any = 0  # []
+
+
+# ---------------------------------------------------------------------------
+# Collision checkers.
+
+
+def box_checker(box_centers: jax.typing.ArrayLike, box_sizes: jax.typing.ArrayLike) -> SegmentFn:
+  """An exact segment checker against closed axis-aligned boxes (slab method).
+
+  Args:
+    box_centers: `[K, D]` box centres.
+    box_sizes: `[K, D]` full side lengths.
+
+  Returns:
+    `segment_collides(a [D], b [D]) -> [] bool`, True when the closed segment
+    touches a box (touching counts, as in `metrics.points_in_boxes`).
+  """
+  _checks.check_rank("box_centers", box_centers, 2)
+  if jnp.shape(box_sizes) != jnp.shape(box_centers):
+    raise ValueError(
+      f"`box_sizes` has shape {jnp.shape(box_sizes)} but `box_centers` has shape "
+      f"{jnp.shape(box_centers)}; both must be [K, D]."
+    )
+  _checks.check_finite("box_centers", box_centers)
+  _checks.check_finite("box_sizes", box_sizes)
+  centers, sizes = jnp.asarray(box_centers), jnp.asarray(box_sizes)
+  dim = centers.shape[-1]
+
+  def segment_collides(a, b):
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    chex_dim(a, dim)
+    return metrics.slab_hits(a[None], b[None], centers, sizes)[0]
+
+  return segment_collides
+
+
+def cloud_checker(
+  cloud: jax.typing.ArrayLike,
+  radius: jax.typing.ArrayLike,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+) -> SegmentFn:
+  """A segment checker for users who only have an obstacle point cloud.
+
+  Args:
+    cloud: `[M, D]` obstacle points.
+    radius: `[]` a segment collides when it passes within `radius` of a point.
+    cloud_mask: optional `[M]` bool; False marks padded cloud points.
+
+  Returns:
+    `segment_collides(a [D], b [D]) -> [] bool`.
+  """
+  _checks.check_rank("cloud", cloud, 2)
+  _checks.check_nonempty("cloud", cloud)
+  _checks.check_finite("cloud", cloud)
+  _checks.check_finite("radius", radius)
+  if _checks.is_concrete(radius) and not float(np.asarray(radius)) >= 0:
+    raise ValueError(f"`radius` must be >= 0, got {radius!r}.")
+  if cloud_mask is not None and jnp.shape(cloud_mask) != jnp.shape(cloud)[:1]:
+    raise ValueError(
+      f"`cloud_mask` has shape {jnp.shape(cloud_mask)}, expected {jnp.shape(cloud)[:1]}."
+    )
+  cloud = jnp.asarray(cloud)
+  keep = None if cloud_mask is None else jnp.asarray(cloud_mask, bool)
+  dim = cloud.shape[-1]
+
+  def segment_collides(a, b):
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    chex_dim(a, dim)
+    pts = cloud.astype(a.dtype)
+    d = b - a
+    sq_len = jnp.sum(d * d)
+    moving = sq_len > 0
+    t = jnp.where(moving, (pts - a) @ d / jnp.where(moving, sq_len, 1.0), 0.0)
+    closest = a + jnp.clip(t, 0.0, 1.0)[:, None] * d
+    hit = jnp.sum(jnp.square(pts - closest), axis=-1) <= jnp.square(radius)
+    if keep is not None:
+      hit = hit & keep
+    return jnp.any(hit)
+
+  return segment_collides
+
+
+def chex_dim(point: jax.Array, dim: int) -> None:
+  """Raises a ValueError unless `point` has shape `[dim]` (static, safe under jit)."""
+  if point.shape != (dim,):
+    raise ValueError(f"A checked state has shape {point.shape}, expected ({dim},).")
+
+
+# ---------------------------------------------------------------------------
+# Building blocks on fixed-size buffers.
+
+
+def _free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
+  """`free(a, b)`: finite, not colliding, and (with a finite reach) short enough."""
+
+  def free(a, b):
+    ok = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(b))
+    safe_a, safe_b = jnp.where(ok, a, 0.0), jnp.where(ok, b, 0.0)
+    ok = ok & ~segment_collides(safe_a, safe_b)
+    if math.isfinite(reach):
+      ok = ok & (jnp.sum(jnp.square(b - a)) <= reach * reach)
+    return ok
+
+  return free
+
+
+class _March(NamedTuple):
+  points: jax.Array  # [S + 2, D] a, tree A, reversed tree B, b; then b repeated
+  count: jax.Array  # [] real rows (>= 2)
+  connected: jax.Array  # [] bool
+  calls: jax.Array  # [] int32 network calls
+
+
+def _march(policy, free, a, b, key, num_steps: int) -> _March:
+  """MPNet's bidirectional march between `a` and `b` (at most `num_steps` calls)."""
+  s, dim = num_steps, a.shape[0]
+  tree_a = jnp.zeros((s + 1, dim), a.dtype).at[0].set(a)
+  tree_b = jnp.zeros((s + 1, dim), a.dtype).at[0].set(b)
+  one = jnp.ones((), jnp.int32)
+  init = (tree_a, tree_b, one, one, a, b, free(a, b), jnp.zeros((), jnp.int32), jnp.array(False))
+
+  def cond(c):
+    *_, connected, step, broken = c
+    return ~connected & ~broken & (step < s)
+
+  def body(c):
+    tree_a, tree_b, na, nb, end_a, end_b, _, step, _ = c
+    turn_a = step % 2 == 0
+    current = jnp.where(turn_a, end_a, end_b)
+    target = jnp.where(turn_a, end_b, end_a)
+    nxt = policy(current, target, jax.random.fold_in(key, step)).astype(a.dtype)
+    broken = ~jnp.all(jnp.isfinite(nxt))
+    end_a = jnp.where(turn_a, nxt, end_a)
+    end_b = jnp.where(turn_a, end_b, nxt)
+    tree_a = jnp.where(turn_a, tree_a.at[jnp.minimum(na, s)].set(nxt), tree_a)
+    tree_b = jnp.where(turn_a, tree_b, tree_b.at[jnp.minimum(nb, s)].set(nxt))
+    na = na + turn_a.astype(jnp.int32)
+    nb = nb + (~turn_a).astype(jnp.int32)
+    return (tree_a, tree_b, na, nb, end_a, end_b, free(end_a, end_b), step + 1, broken)
+
+  tree_a, tree_b, na, nb, _, _, connected, steps, broken = jax.lax.while_loop(cond, body, init)
+  k = jnp.arange(s + 2)
+  count = na + nb
+  from_b = tree_b[jnp.clip(count - 1 - k, 0, s)]
+  pts = jnp.where((k < na)[:, None], tree_a[jnp.clip(k, 0, s)], from_b)
+  pts = jnp.where((k < count)[:, None], pts, b)
+  return _March(pts, count, connected & ~broken, steps)
+
+
+def _compact(points: jax.Array, keep: jax.Array, fill: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Moves the kept rows to the front (order kept); the rest become `fill`."""
+  order = jnp.argsort(~keep, stable=True)
+  n = jnp.sum(keep).astype(jnp.int32)
+  out = jnp.where((jnp.arange(points.shape[0]) < n)[:, None], points[order], fill)
+  return out, n
+
+
+def _drop_colliding(points, n, state_free, goal):
+  """Drops interior states that are in collision (or not finite)."""
+  w = points.shape[0]
+  k = jnp.arange(w)
+  ok = jax.vmap(state_free)(points)
+  keep = (k < n) & ((k == 0) | (k == n - 1) | ok)
+  return _compact(points, keep, goal)
+
+
+def _contract(points, n, free, goal):
+  """Lazy states contraction: from each kept state, jump to the furthest state it sees."""
+  w = points.shape[0]
+  k = jnp.arange(w)
+  out = jnp.broadcast_to(goal, points.shape).at[0].set(points[0])
+
+  def cond(c):
+    i, _, _ = c
+    return i < n - 1
+
+  def body(c):
+    i, out, m = c
+    sees = jax.vmap(lambda q: free(points[i], q))(points)
+    ok = ((k > i + 1) & (k < n) & sees) | (k == i + 1)
+    j = jnp.max(jnp.where(ok, k, -1))
+    return j, out.at[m].set(points[j]), m + 1
+
+  _, out, m = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), out, jnp.ones((), jnp.int32)))
+  return out, m
+
+
+def _segment_flags(points, n, free):
+  """`[W]` bool: the segment from real waypoint k to k + 1 is free."""
+  nxt = jnp.concatenate([points[1:], points[-1:]], axis=0)
+  ok = jax.vmap(free)(points, nxt)
+  return ok & (jnp.arange(points.shape[0]) < n - 1)
+
+
+def _splice(points, n, flags, policy, free, key, *, num_steps: int, num_segments: int, goal):
+  """One replanning round: a march on each of the first colliding segments, spliced in."""
+  w = points.shape[0]
+  k = jnp.arange(w)
+  bad = ~flags & (k < n - 1)
+  (sel,) = jnp.nonzero(bad, size=num_segments, fill_value=w - 1)
+  valid = jnp.arange(num_segments) < jnp.sum(bad)
+  a, b = points[sel], points[jnp.minimum(sel + 1, w - 1)]
+  keys = jax.random.split(key, num_segments)
+  march = jax.vmap(lambda a, b, key: _march(policy, free, a, b, key, num_steps))(a, b, keys)
+  calls = jnp.sum(jnp.where(valid, march.calls, 0))
+  inserted = jnp.where(valid & march.connected, march.count - 2, 0)
+  # Splice in order while the buffer has room; a segment that does not fit stays
+  # unconnected for the next round (after LSC has freed space).
+  inserted = jnp.where(n + jnp.cumsum(inserted) <= w, inserted, 0)
+  added = jnp.zeros((w,), jnp.int32).at[sel].add(inserted)
+  dest = k + jnp.cumsum(added) - added
+  out = jnp.broadcast_to(goal, points.shape)
+  out = out.at[jnp.where(k < n, dest, w)].set(points, mode="drop")
+  j = jnp.arange(num_steps)
+  dest_new = dest[sel][:, None] + 1 + j[None, :]
+  dest_new = jnp.where(j[None, :] < inserted[:, None], dest_new, w)
+  out = out.at[dest_new].set(march.points[:, 1 : num_steps + 1], mode="drop")
+  return out, n + jnp.sum(inserted), calls
+
+
+def plan(
+  apply_fn: ApplyFn,
+  params: Any,
+  encoding: jax.typing.ArrayLike,
+  start: jax.typing.ArrayLike,
+  goal: jax.typing.ArrayLike,
+  *,
+  segment_collides: SegmentFn,
+  rng: jax.Array | None,
+  max_steps: int = 80,
+  num_replans: int = 10,
+  goal_tolerance: float = math.inf,
+  replan_steps: int = 50,
+  replan_segments: int = 8,
+  max_waypoints: int | None = None,
+) -> Plan:
+  """Plans a path from `start` to `goal` with MPNet's neural planner.
+
+  Args:
+    apply_fn: `apply_fn(params, x[, key]) -> [D]` with
+      `x = concat(encoding, current, target)` (the `rollout` convention).
+    params: PNet parameters.
+    encoding: `[E]` obstacle encoding.
+    start: `[D]` start.
+    goal: `[D]` goal.
+    segment_collides: `(a [D], b [D]) -> [] bool`, e.g. `box_checker(...)`.
+    rng: PRNG key; with a key, `apply_fn(params, x, key)` is called with a
+      fresh key each call (dropout on, MPNet's stochastic replanning). None
+      calls `apply_fn(params, x)`, so every replanning round repeats the last.
+    max_steps: network calls of the first bidirectional march (MPNet: 80).
+    num_replans: replanning rounds after the first plan (MPNet: about 10).
+    goal_tolerance: reach of the steering function: two states are joined by
+      a straight segment only when it is free and at most this long. `inf`
+      (the default) is MPNet's `steerTo`, which joins any two states that see
+      each other.
+    replan_steps: network calls of each replanning march (MPNet: 50).
+    replan_segments: colliding segments replanned per round (static batch).
+    max_waypoints: buffer size W (default `max_steps + 2`, the most the first
+      march can produce).
+
+  Returns:
+    A `Plan`.
+
+  Raises:
+    ValueError: for non-finite or wrong-shaped inputs, or bad options.
+  """
+  for name, value, low in (
+    ("max_steps", max_steps, 1),
+    ("num_replans", num_replans, 0),
+    ("replan_steps", replan_steps, 1),
+    ("replan_segments", replan_segments, 1),
+  ):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+      raise ValueError(f"`{name}` must be an int >= {low}, got {value!r}.")
+  width = max_steps + 2 if max_waypoints is None else max_waypoints
+  if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < max_steps + 2:
+    raise ValueError(
+      f"`max_waypoints` must be an int >= max_steps + 2 = {max_steps + 2}, got {max_waypoints!r}."
+    )
+  if not goal_tolerance > 0:
+    raise ValueError(f"`goal_tolerance` must be > 0, got {goal_tolerance!r}.")
+  _checks.check_rank("encoding", encoding, 1)
+  _checks.check_rank("start", start, 1)
+  _checks.check_rank("goal", goal, 1)
+  if jnp.shape(start) != jnp.shape(goal):
+    raise ValueError(
+      f"`start` has shape {jnp.shape(start)} but `goal` has shape {jnp.shape(goal)}; "
+      "they must be the same [D]."
+    )
+  for name, x in (("encoding", encoding), ("start", start), ("goal", goal)):
+    _checks.check_finite(name, x)
+  start = jnp.asarray(start)
+  if not jnp.issubdtype(start.dtype, jnp.floating):
+    start = start.astype(jnp.float32)
+  goal = jnp.asarray(goal, start.dtype)
+  encoding = jnp.asarray(encoding, start.dtype)
+  stochastic = rng is not None
+  rng = jax.random.PRNGKey(0) if rng is None else rng
+
+  def policy(current, target, key):
+    x = jnp.concatenate([encoding, current, target])
+    return apply_fn(params, x, key) if stochastic else apply_fn(params, x)
+
+  free = _free_fn(segment_collides, float(goal_tolerance))
+  state_free = lambda p: free(p, p)
+  width = int(width)
+
+  def finish(points, n):
+    points, n = _drop_colliding(points, n, state_free, goal)
+    points, n = _contract(points, n, free, goal)
+    flags = _segment_flags(points, n, free)
+    return points, n, flags, jnp.all(flags | (jnp.arange(width) >= n - 1))
+
+  key0, key_rounds = jax.random.split(rng)
+  first = _march(policy, free, start, goal, key0, max_steps)
+  pad = jnp.broadcast_to(goal, (width - max_steps - 2, start.shape[0]))
+  direct = jnp.concatenate([start[None], jnp.broadcast_to(goal, (width - 1, start.shape[0]))])
+  points = jnp.where(first.connected, jnp.concatenate([first.points, pad]), direct)
+  n = jnp.where(first.connected, first.count, 2).astype(jnp.int32)
+  points, n, flags, feasible = finish(points, n)
+  ends_free = state_free(start) & state_free(goal)
+
+  def cond(c):
+    *_, feasible, t, _ = c
+    return ~feasible & ends_free & (t < num_replans)
+
+  def body(c):
+    points, n, flags, _, t, calls = c
+    points, n, more = _splice(
+      points,
+      n,
+      flags,
+      policy,
+      free,
+      jax.random.fold_in(key_rounds, t),
+      num_steps=replan_steps,
+      num_segments=replan_segments,
+      goal=goal,
+    )
+    points, n, flags, feasible = finish(points, n)
+    return points, n, flags, feasible, t + 1, calls + more
+
+  init = (points, n, flags, feasible, jnp.zeros((), jnp.int32), first.calls)
+  points, n, flags, feasible, rounds, calls = jax.lax.while_loop(cond, body, init)
+  mask = jnp.arange(width) < n
+  return Plan(
+    points=points,
+    mask=mask,
+    success=feasible & ends_free & (n >= 2),
+    free=flags,
+    num_replans=rounds,
+    num_calls=calls,
+    num_fallbacks=jnp.zeros((), jnp.int32),
+  )
+
+
+# ---------------------------------------------------------------------------
+# Batched planning with boxes as arguments (one compilation for every environment).
+
+
+@functools.lru_cache(maxsize=32)
+def batched_box_planner(apply_fn: ApplyFn, *, stochastic: bool = True, **options) -> Callable:
+  """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], centers [Q, K, D], sizes [Q, K, D], rng) -> Plan`.
+
+  Every query has its own encoding and boxes, so one compiled program plans
+  queries from many environments at once. `params` are shared by all queries.
+  `options` are `plan`'s keyword options (`max_steps`, `num_replans`, ...).
+  """
+
+  def one(params, encoding, start, goal, centers, sizes, key):
+    return plan(
+      apply_fn,
+      params,
+      encoding,
+      start,
+      goal,
+      segment_collides=box_checker(centers, sizes),
+      rng=key if stochastic else None,
+      **options,
+    )
+
+  def many(params, encodings, starts, goals, centers, sizes, rng):
+    keys = jax.random.split(rng, starts.shape[0])
+    return jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0))(
+      params, encodings, starts, goals, centers, sizes, keys
+    )
+
+  return jax.jit(many)
+
+
+def plan_queries(
+  apply_fn: ApplyFn,
+  params: Any,
+  encodings: jax.typing.ArrayLike,
+  starts: jax.typing.ArrayLike,
+  goals: jax.typing.ArrayLike,
+  *,
+  box_centers: jax.typing.ArrayLike,
+  box_sizes: jax.typing.ArrayLike,
+  rng: jax.Array | None,
+  **options,
+) -> Plan:
+  """`plan` over Q queries in one vmapped, jitted call, with exact box checks.
+
+  Validates the concrete inputs first (the checks inside `plan` are skipped
+  under `vmap`).
+
+  Args:
+    apply_fn: as in `plan`; keep the same function object between calls to
+      reuse the compiled program.
+    params: PNet parameters shared by every query.
+    encodings: `[Q, E]` obstacle encodings.
+    starts: `[Q, D]` starts.
+    goals: `[Q, D]` goals.
+    box_centers: `[Q, K, D]` (or `[K, D]`, shared) box centres.
+    box_sizes: like `box_centers`.
+    rng: PRNG key (dropout on) or None.
+    **options: `plan`'s keyword options.
+
+  Returns:
+    A `Plan` whose fields have a leading `[Q]` axis.
+  """
+  _checks.check_rank("starts", starts, 2)
+  _checks.check_rank("goals", goals, 2)
+  _checks.check_rank("encodings", encodings, 2)
+  q = np.shape(starts)[0]
+  if np.shape(goals) != np.shape(starts) or np.shape(encodings)[0] != q:
+    raise ValueError(
+      f"`starts` {np.shape(starts)}, `goals` {np.shape(goals)} and `encodings` "
+      f"{np.shape(encodings)} must hold the same number of queries."
+    )
+  for name, x in (("encodings", encodings), ("starts", starts), ("goals", goals)):
+    _checks.check_finite(name, x)
+  centers, sizes = np.asarray(box_centers, np.float32), np.asarray(box_sizes, np.float32)
+  if centers.ndim == 2:
+    centers = np.broadcast_to(centers, (q, *centers.shape))
+    sizes = np.broadcast_to(sizes, (q, *sizes.shape))
+  if centers.shape != sizes.shape or centers.shape[:1] != (q,) or centers.shape[-1] != np.shape(
+    starts
+  )[-1]:
+    raise ValueError(
+      f"`box_centers` {np.shape(box_centers)} and `box_sizes` {np.shape(box_sizes)} must be "
+      f"[Q, K, D] or [K, D] with Q = {q} and D = {np.shape(starts)[-1]}."
+    )
+  _checks.check_finite("box_centers", centers)
+  _checks.check_finite("box_sizes", sizes)
+  fn = batched_box_planner(apply_fn, stochastic=rng is not None, **options)
+  key = jax.random.PRNGKey(0) if rng is None else rng
+  return fn(
+    params,
+    jnp.asarray(encodings, jnp.float32),
+    jnp.asarray(starts, jnp.float32),
+    jnp.asarray(goals, jnp.float32),
+    jnp.asarray(centers),
+    jnp.asarray(sizes),
+    key,
+  )
+
+
+# ---------------------------------------------------------------------------
+# Hybrid planning (host side): neural first, OMPL for what is left.
+
+
+def plan_hybrid(
+  apply_fn: ApplyFn,
+  params: Any,
+  encoding: jax.typing.ArrayLike,
+  start: jax.typing.ArrayLike,
+  goal: jax.typing.ArrayLike,
+  *,
+  box_centers: jax.typing.ArrayLike,
+  box_sizes: jax.typing.ArrayLike,
+  bounds: jax.typing.ArrayLike,
+  rng: jax.Array | None,
+  fallback: str = "rrt_connect",
+  fallback_time: float = 1.0,
+  neural: Plan | None = None,
+  seed: int = 0,
+  **options,
+) -> Plan:
+  """MPNet's hybrid planner: `plan`, then OMPL on each segment left in collision.
+
+  Runs on the host and returns NumPy arrays. After the neural plan, every
+  segment between consecutive real waypoints that collides (exact check, in
+  float64) is given to the classical planner `fallback` with `fallback_time`
+  seconds; its states are spliced in, then lazy states contraction and the
+  final exact check run again in float64.
+
+  Args:
+    apply_fn, params, encoding, start, goal, rng: as in `plan`.
+    box_centers: `[K, D]` boxes (the exact checker of both stages).
+    box_sizes: `[K, D]`.
+    bounds: `[D, 2]` workspace bounds, the classical planner's state space
+      (widened to contain every waypoint).
+    fallback: `'rrt_connect'`, `'rrt_star'`, `'informed_rrt_star'` or
+      `'bit_star'`.
+    fallback_time: seconds per segment for the classical planner.
+    neural: an already computed `plan` for this query (for example one row of
+      `plan_queries`), so only the fallback runs.
+    seed: OMPL's seed for the first fallback (each later one adds 1).
+    **options: `plan`'s keyword options.
+
+  Returns:
+    A `Plan` of NumPy arrays; `points` may be longer than `plan`'s buffer.
+  """
+  from mpnet_jax import classical
+
+  centers = np.asarray(box_centers, np.float64)
+  sizes = np.asarray(box_sizes, np.float64)
+  start64, goal64 = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+  if neural is None:
+    neural = plan(
+      apply_fn,
+      params,
+      encoding,
+      start,
+      goal,
+      segment_collides=box_checker(centers, sizes),
+      rng=rng,
+      **options,
+    )
+  neural = jax.device_get(neural)
+  n = int(np.sum(neural.mask))
+  path = np.asarray(neural.points[:n], np.float64)
+  path[0], path[-1] = start64, goal64
+  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
+  fallbacks = 0
+  if hits.any():
+    pieces = [path[:1]]
+    for k in range(n - 1):
+      a, b = path[k], path[k + 1]
+      if hits[k]:
+        fallbacks += 1
+        found = classical.plan_classical(
+          fallback,
+          a,
+          b,
+          box_centers=centers,
+          box_sizes=sizes,
+          bounds=bounds,
+          time_limit=fallback_time,
+          seed=seed + fallbacks - 1,
+        )
+        if found.path is not None:
+          pieces.append(found.path[1:-1])
+      pieces.append(b[None])
+    path = classical.contract(np.concatenate(pieces), centers, sizes)
+  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
+  inside = classical.points_hit(path[[0, -1]], centers, sizes)
+  width = max(len(neural.mask), len(path))
+  points = np.broadcast_to(goal64, (width, path.shape[1])).copy()
+  points[: len(path)] = path
+  free = np.zeros(width, bool)
+  free[: len(path) - 1] = ~hits
+  return Plan(
+    points=points,
+    mask=np.arange(width) < len(path),
+    success=np.asarray(not hits.any() and not inside.any() and np.all(np.isfinite(path))),
+    free=free,
+    num_replans=np.asarray(neural.num_replans),
+    num_calls=np.asarray(neural.num_calls),
+    num_fallbacks=np.asarray(fallbacks, np.int32),
+  )

@@ -1,0 +1,383 @@
+"""Tests for mpnet_jax.planner with policies whose behaviour is known.
+
+Every reported success is re-checked independently: by the float64 slab test
+of `mpnet_jax.classical` and by dense sampling of each segment against the
+boxes in NumPy.
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnet_jax import classical, planner
+
+BOUNDS_2D = np.array([[-20.0, 20.0], [-20.0, 20.0]])
+BOX_C = np.array([[0.0, 0.0]])
+BOX_S = np.array([[4.0, 4.0]])  # [-2, 2]^2
+
+
+def greedy(step: float):
+  """Steps `step` straight toward the target, read from x = [enc, current, target]."""
+
+  def apply_fn(params, x, key=None):
+    del params, key
+    d = x.shape[0]
+    dim = (d - 3) // 2 if d % 2 == 1 else None
+    dim = dim or 2
+    cur, tgt = x[-2 * dim : -dim], x[-dim:]
+    delta = tgt - cur
+    dist = jnp.linalg.norm(delta)
+    return cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
+
+  return apply_fn
+
+
+def greedy_nd(step: float, dim: int, noise: float = 0.0):
+  """Greedy in `dim` dimensions; with a key, adds Gaussian noise (dropout-like randomness)."""
+
+  def apply_fn(params, x, key=None):
+    del params
+    cur, tgt = x[-2 * dim : -dim], x[-dim:]
+    delta = tgt - cur
+    dist = jnp.linalg.norm(delta)
+    nxt = cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
+    if key is not None and noise:
+      nxt = nxt + noise * jax.random.normal(key, nxt.shape)
+    return nxt
+
+  return apply_fn
+
+
+def detour(step: float):
+  """Around the box [-2, 2]^2: while below y = 3 and blocked, head for (+-3, 3)."""
+  blocked = planner.box_checker(BOX_C, BOX_S)
+
+  def apply_fn(params, x, key=None):
+    del params, key
+    cur, tgt = x[-4:-2], x[-2:]
+    via = jnp.array([jnp.sign(cur[0]) * 3.0, 3.0])
+    aim = jnp.where(blocked(cur, tgt) & (cur[1] < 3.0 - 1e-6), via, tgt)
+    delta = aim - cur
+    dist = jnp.linalg.norm(delta)
+    return cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
+
+  return apply_fn
+
+
+def dense_hits(path: np.ndarray, centers: np.ndarray, sizes: np.ndarray, n: int = 2000) -> bool:
+  """Brute force: n samples per segment, inside any closed box."""
+  t = np.linspace(0.0, 1.0, n)[:, None]
+  for a, b in zip(path[:-1], path[1:], strict=True):
+    pts = a + t * (b - a)
+    inside = np.all(np.abs(pts[:, None] - centers[None]) <= sizes[None] / 2, axis=-1)
+    if inside.any():
+      return True
+  return False
+
+
+def real(p: planner.Plan) -> np.ndarray:
+  p = jax.device_get(p)
+  return np.asarray(p.points)[np.asarray(p.mask)]
+
+
+def assert_valid_success(p, start, goal, centers, sizes):
+  path = np.asarray(real(p), np.float64)
+  np.testing.assert_array_equal(path[0], np.asarray(start, path.dtype))
+  np.testing.assert_array_equal(path[-1], np.asarray(goal, path.dtype))
+  assert not classical.segments_hit(path[:-1], path[1:], centers, sizes).any()
+  assert not dense_hits(path, np.asarray(centers), np.asarray(sizes))
+
+
+def test_greedy_policy_in_free_space_gives_two_waypoints():
+  start, goal = jnp.array([-5.0, 3.0]), jnp.array([5.0, 3.0])
+  p = planner.plan(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    start,
+    goal,
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=None,
+  )
+  chex.assert_shape(p.points, (82, 2))
+  chex.assert_shape(p.mask, (82,))
+  assert bool(p.success)
+  np.testing.assert_array_equal(real(p), [[-5.0, 3.0], [5.0, 3.0]])
+  assert int(p.num_calls) == 0  # The ends see each other before any call.
+  assert int(p.num_replans) == 0
+
+
+def test_lsc_contracts_a_far_marched_line_to_two_points():
+  # Without an obstacle in between but with a short reach, the march must take
+  # steps; LSC then keeps only the states the reach allows.
+  start, goal = jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])
+  p = planner.plan(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    start,
+    goal,
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=None,
+    goal_tolerance=4.5,
+  )
+  path = real(p)
+  assert bool(p.success)
+  # Greedy from both ends: A at -5,-4,-3,... and B at 5,4,...; they connect when
+  # 4.5 apart; LSC then jumps as far as 4.5 allows: -5 -> -1 (4.0 apart) ...
+  steps = np.linalg.norm(np.diff(path, axis=0), axis=-1)
+  assert np.all(steps <= 4.5 + 1e-5)
+  assert len(path) == 4  # ceil(10 / 4.5) = 3 segments.
+  assert int(p.num_calls) == 6
+
+
+def test_detour_policy_is_connected_by_the_bidirectional_march():
+  start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
+  p = planner.plan(
+    detour(1.0),
+    None,
+    jnp.zeros(3),
+    start,
+    goal,
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=None,
+  )
+  assert bool(p.success)
+  assert int(p.num_replans) == 0
+  assert_valid_success(p, start, goal, BOX_C, BOX_S)
+  path = real(p)
+  assert np.max(path[:, 1]) >= 2.0  # It went over the box.
+  assert 3 <= len(path) <= 5
+  assert bool(np.all(np.asarray(p.free)[: len(path) - 1]))
+
+
+def test_blocked_policy_fails_without_hybrid_and_succeeds_with_it():
+  start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
+  kwargs = dict(segment_collides=planner.box_checker(BOX_C, BOX_S), rng=None, num_replans=3)
+  p = planner.plan(greedy(1.0), None, jnp.zeros(3), start, goal, **kwargs)
+  assert not bool(p.success)
+  assert int(p.num_replans) == 3
+  assert int(p.num_calls) == 80 + 3 * 50
+  path = real(p)
+  # The segment left in collision is flagged.
+  assert not np.asarray(p.free)[: len(path) - 1].all()
+  pytest.importorskip("ompl")
+  h = planner.plan_hybrid(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    start,
+    goal,
+    box_centers=BOX_C,
+    box_sizes=BOX_S,
+    bounds=BOUNDS_2D,
+    rng=None,
+    num_replans=3,
+  )
+  assert bool(h.success)
+  assert int(h.num_fallbacks) >= 1
+  assert_valid_success(h, start, goal, BOX_C, BOX_S)
+
+
+def test_nan_policy_never_succeeds():
+  nan_fn = lambda params, x, key=None: jnp.full((2,), jnp.nan)
+  p = planner.plan(
+    nan_fn,
+    None,
+    jnp.zeros(3),
+    jnp.array([-5.0, 0.0]),
+    jnp.array([5.0, 0.0]),
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=None,
+    num_replans=2,
+  )
+  assert not bool(p.success)
+  assert np.all(np.isfinite(real(p)))  # No NaN state is ever kept.
+
+
+def test_start_inside_obstacle_returns_failure():
+  p = planner.plan(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    jnp.array([0.5, 0.5]),
+    jnp.array([5.0, 5.0]),
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=jax.random.PRNGKey(0),
+  )
+  assert not bool(p.success)
+  assert int(p.num_replans) == 0  # No replanning when an end is in collision.
+
+
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
+    (dict(start=jnp.array([jnp.nan, 0.0])), "start"),
+    (dict(goal=jnp.zeros(3)), "same"),
+    (dict(encoding=jnp.zeros((2, 3))), "encoding"),
+    (dict(max_steps=0), "max_steps"),
+    (dict(max_waypoints=10), "max_waypoints"),
+    (dict(goal_tolerance=0.0), "goal_tolerance"),
+  ],
+)
+def test_bad_input_raises_value_error(kwargs, match):
+  args = dict(
+    encoding=jnp.zeros(3), start=jnp.array([-5.0, 0.0]), goal=jnp.array([5.0, 0.0])
+  )
+  opts = {k: v for k, v in kwargs.items() if k not in args}
+  args.update({k: v for k, v in kwargs.items() if k in args})
+  with pytest.raises(ValueError, match=match):
+    planner.plan(
+      greedy(1.0),
+      None,
+      args["encoding"],
+      args["start"],
+      args["goal"],
+      segment_collides=planner.box_checker(BOX_C, BOX_S),
+      rng=None,
+      **opts,
+    )
+
+
+def _random_world(rng, dim, num_boxes):
+  centers = rng.uniform(-10, 10, (num_boxes, dim))
+  sizes = rng.uniform(2, 6, (num_boxes, dim))
+  return centers, sizes
+
+
+def _free_queries(rng, centers, sizes, n, dim):
+  out = []
+  while len(out) < n:
+    q = rng.uniform(-15, 15, (2, dim))
+    if not classical.points_hit(q, centers, sizes).any():
+      out.append(q)
+  q = np.stack(out)
+  return q[:, 0], q[:, 1]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_vmap_equals_per_query_plans_and_every_success_is_exact(dim):
+  rng = np.random.default_rng(dim)
+  centers, sizes = _random_world(rng, dim, 6 if dim == 2 else 8)
+  starts, goals = _free_queries(rng, centers, sizes, 12, dim)
+  fn = greedy_nd(1.5, dim, noise=0.7)
+  opts = dict(max_steps=30, num_replans=4, replan_steps=20)
+  key = jax.random.PRNGKey(3)
+  batched = planner.plan_queries(
+    fn,
+    None,
+    np.zeros((12, 4)),
+    starts,
+    goals,
+    box_centers=centers,
+    box_sizes=sizes,
+    rng=key,
+    **opts,
+  )
+  keys = jax.random.split(key, 12)
+  chk = planner.box_checker(centers.astype(np.float32), sizes.astype(np.float32))
+  one = jax.jit(
+    lambda s, g, k: planner.plan(fn, None, jnp.zeros(4), s, g, segment_collides=chk, rng=k, **opts)
+  )
+  successes = 0
+  for q in range(12):
+    p = one(jnp.asarray(starts[q], jnp.float32), jnp.asarray(goals[q], jnp.float32), keys[q])
+    for field in ("points", "mask", "success", "free", "num_replans", "num_calls"):
+      np.testing.assert_allclose(
+        np.asarray(getattr(batched, field)[q]), np.asarray(getattr(p, field)), atol=1e-5
+      )
+    if bool(p.success):
+      successes += 1
+      assert_valid_success(p, starts[q].astype(np.float32), goals[q].astype(np.float32), centers, sizes)
+  assert successes >= 6  # The noisy greedy policy with replanning solves most of these.
+
+
+def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
+  # Deterministic noise-free greedy is blocked by the box; with keys the noise
+  # gives each replanning round new states, and some round finds a way around.
+  start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
+  fn = greedy_nd(1.0, 2, noise=1.5)
+  p = planner.plan(
+    fn,
+    None,
+    jnp.zeros(3),
+    start,
+    goal,
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=jax.random.PRNGKey(0),
+    num_replans=10,
+  )
+  assert bool(p.success)
+  assert_valid_success(p, start, goal, BOX_C, BOX_S)
+
+
+def test_splice_overflow_keeps_the_path_valid():
+  # A tiny buffer: replanning marches cannot all fit; the path must stay a
+  # valid start-to-goal sequence with the overflowing segments unconnected.
+  fn = greedy_nd(0.5, 2, noise=1.0)
+  p = planner.plan(
+    fn,
+    None,
+    jnp.zeros(3),
+    jnp.array([-5.0, 0.0]),
+    jnp.array([5.0, 0.0]),
+    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    rng=jax.random.PRNGKey(1),
+    max_steps=6,
+    max_waypoints=8,
+    replan_steps=20,
+    num_replans=3,
+  )
+  path = real(p)
+  np.testing.assert_array_equal(path[0], [-5.0, 0.0])
+  np.testing.assert_array_equal(path[-1], [5.0, 0.0])
+  assert len(path) <= 8
+  flags = np.asarray(p.free)[: len(path) - 1]
+  hits = classical.segments_hit(path[:-1], path[1:], BOX_C, BOX_S)
+  np.testing.assert_array_equal(flags, ~hits)
+  assert bool(p.success) == (not hits.any())
+
+
+def test_cloud_checker_matches_brute_force_sampling():
+  rng = np.random.default_rng(0)
+  cloud = rng.uniform(-3, 3, (200, 2)).astype(np.float32)
+  radius = 0.3
+  chk = jax.jit(planner.cloud_checker(cloud, radius))
+  for _ in range(200):
+    a, b = rng.uniform(-5, 5, (2, 2)).astype(np.float32)
+    t = np.linspace(0, 1, 20001)[:, None]
+    pts = a + t * (b - a)
+    dist = np.sqrt(((pts[:, None] - cloud[None]) ** 2).sum(-1)).min()
+    if abs(dist - radius) < 1e-3:
+      continue  # Too close to call with sampling.
+    assert bool(chk(a, b)) == (dist <= radius)
+  # A zero-length segment is a point test.
+  assert bool(chk(cloud[0], cloud[0]))
+
+
+def test_box_checker_matches_classical_float64_slab():
+  rng = np.random.default_rng(1)
+  centers, sizes = _random_world(rng, 3, 5)
+  chk = jax.jit(planner.box_checker(centers, sizes))
+  a = rng.uniform(-15, 15, (300, 3))
+  b = rng.uniform(-15, 15, (300, 3))
+  got = np.array([bool(chk(x, y)) for x, y in zip(a, b, strict=True)])
+  np.testing.assert_array_equal(got, classical.segments_hit(a, b, centers, sizes))
+  assert 0 < got.sum() < 300
+
+
+def test_contract_matches_the_pure_planners_lsc():
+  # A path that zig-zags below a box: LSC in float64 and the planner agree.
+  path = np.array([[-5.0, 0.0], [-4.0, -3.0], [-1.0, -3.0], [1.0, -3.0], [4.0, -3.0], [5.0, 0.0]])
+  out = classical.contract(path, BOX_C, BOX_S)
+  # From (-5, 0) the line to (1, -3) crosses x = -2 at y = -1.5 (inside the
+  # box), the one to (-1, -3) at y = -2.25 (below it); from (-1, -3) the line to
+  # the goal crosses x = 2 at y = -1.5, the one to (4, -3) stays at y = -3.
+  np.testing.assert_array_equal(out, [[-5.0, 0.0], [-1.0, -3.0], [4.0, -3.0], [5.0, 0.0]])
+  w = 8
+  pts = jnp.asarray(np.concatenate([path, np.repeat(path[-1:], w - len(path), 0)]), jnp.float32)
+  free = planner._free_fn(planner.box_checker(BOX_C, BOX_S), np.inf)
+  got, m = planner._contract(pts, jnp.int32(len(path)), free, pts[-1])
+  np.testing.assert_allclose(np.asarray(got[: int(m)]), out)
