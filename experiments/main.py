@@ -13,7 +13,7 @@ import os
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from mpnet_jax import data, evaluation, meta_training, pipeline, train
+from mpnet_jax import data, evaluation, meta_training, pipeline, planning, train
 
 
 def generate(config, workdir: str) -> None:
@@ -38,6 +38,8 @@ MODES = {
   "adapt_eval": evaluation.adapt_eval,
   "meta_train": meta_training.meta_train,
   "evaluate": evaluation.evaluate,
+  "plan": planning.plan_query,
+  "benchmark_planners": planning.benchmark_planners,
   "all": pipeline.run_all,
 }
 

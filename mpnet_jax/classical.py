@@ -102,7 +102,9 @@ def contract(path, box_centers, box_sizes) -> np.ndarray:
   keep, i = [0], 0
   while i < n - 1:
     later = np.arange(i + 2, n)
-    sees = ~segments_hit(np.repeat(path[i : i + 1], len(later), 0), path[later], box_centers, box_sizes)
+    sees = ~segments_hit(
+      np.repeat(path[i : i + 1], len(later), 0), path[later], box_centers, box_sizes
+    )
     i = int(later[sees].max()) if sees.any() else i + 1
     keep.append(i)
   return path[keep]
@@ -144,7 +146,7 @@ class ClassicalResult(NamedTuple):
 
 def _box_lists(lo: np.ndarray, hi: np.ndarray) -> list[tuple[tuple[float, float], ...]]:
   # Plain Python floats: these run in OMPL's callbacks for every state and motion.
-  return [tuple(zip(l.tolist(), h.tolist(), strict=True)) for l, h in zip(lo, hi, strict=True)]
+  return [tuple(zip(a.tolist(), b.tolist(), strict=True)) for a, b in zip(lo, hi, strict=True)]
 
 
 def _segment_free(x: list[float], y: list[float], boxes) -> bool:

@@ -7,6 +7,8 @@
   analytic `sigmoid(-min distance)` (3.4) or CNet's prediction (4.10).
 - `example_paths`: expert and predicted paths on the same problems, in 2D or
   3D axes (4.5-4.7).
+- `success_vs_time`: planners' success rate against the time budget.
+- `planned_path`: one planned path in its environment, beside the expert's.
 
 `save(fig, path_without_suffix)` writes PNG and PDF. Nothing here touches
 pyplot's global state, so it is safe in notebooks and worker processes.
@@ -230,3 +232,83 @@ def _path_styles(n: int) -> list[tuple[Any, str, float]]:
   styles = [("k", "-", 2.0), (colormaps["tab10"](0), "--", 1.2)]
   styles += [(others[i % len(others)], "-", 1.2) for i in range(max(n - 2, 0))]
   return styles[:n]
+
+
+def success_vs_time(
+  curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
+  *,
+  budget: float,
+  title: str = "",
+) -> Figure:
+  """Success rate against time budget, one curve per planner (log time axis).
+
+  Args:
+    curves: label -> `(times [Q], solved [Q] bool)`; a query counts as solved
+      within a budget `t` when it was solved in at most `t` seconds.
+    budget: the largest time budget shown.
+    title: axes title.
+
+  Returns:
+    A Figure.
+  """
+  fig = Figure(figsize=(6.8, 4.0))
+  ax = fig.add_subplot()
+  finite = [t[np.asarray(ok, bool)] for t, ok in curves.values()]
+  finite = np.concatenate([np.asarray(f, float) for f in finite]) if finite else np.array([])
+  finite = finite[np.isfinite(finite) & (finite > 0)]
+  low = max(1e-5, float(finite.min()) / 2) if len(finite) else 1e-4
+  grid = np.geomspace(low, max(budget, low * 10), 200)
+  for (label, (times, ok)), (color, ls, lw) in zip(
+    curves.items(), _path_styles(len(curves) + 1)[1:], strict=True
+  ):
+    times, ok = np.asarray(times, float), np.asarray(ok, bool)
+    rate = [(ok & (times <= t)).mean() if len(ok) else 0.0 for t in grid]
+    ax.plot(grid, rate, color=color, ls=ls, lw=lw, label=label)
+  ax.set_xscale("log")
+  ax.set_xlabel("time budget per query (s)")
+  ax.set_ylabel("success rate")
+  ax.set_ylim(0, 1.02)
+  ax.grid(alpha=0.3, which="both")
+  ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+  ax.set_title(title)
+  return fig
+
+
+def planned_path(
+  path: np.ndarray,
+  *,
+  box_centers: np.ndarray,
+  box_sizes: np.ndarray,
+  bounds: np.ndarray,
+  cloud: np.ndarray | None = None,
+  expert: np.ndarray | None = None,
+  title: str = "",
+) -> Figure:
+  """The environment (boxes, cloud), a planned path and, when known, the expert path.
+
+  Args:
+    path: `[n, D]` planned waypoints.
+    box_centers: `[K, D]`.
+    box_sizes: `[K, D]`.
+    bounds: `[D, 2]`.
+    cloud: optional `[M, D]` obstacle cloud.
+    expert: optional `[m, D]` expert path.
+    title: axes title.
+
+  Returns:
+    A Figure with 2D axes, or 3D axes when D = 3.
+  """
+  from mpnet_jax.data import plotting
+
+  fig = plotting.plot_environment(
+    box_centers, box_sizes, bounds=bounds, cloud=cloud, title=title, figsize=(6.0, 5.4)
+  )
+  ax = fig.axes[0]
+  if expert is not None:
+    ax.plot(*np.asarray(expert).T, color="k", lw=2.0, ls="--", label="expert")
+  path = np.asarray(path)
+  ax.plot(*path.T, color="tab:blue", lw=1.8, marker="o", ms=3, label="planned")
+  ax.scatter(*path[0], marker="s", c="g", s=30, zorder=5, label="start")
+  ax.scatter(*path[-1], marker="*", c="r", s=60, zorder=5, label="goal")
+  ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+  return fig

@@ -2,7 +2,8 @@
 
 generate -> pretrain ENet -> pretrain PNet -> pretrain CNet (when a CNet
 variant is asked for) -> adapt_eval -> meta_train of every variant in
-`config.pipeline.meta_variants` -> evaluate (tables and figures).
+`config.pipeline.meta_variants` -> evaluate (tables and figures) ->
+benchmark_planners (MPNet's planner against OMPL's).
 
 A stage counts as done when its final checkpoint (or its result file) is
 there; an interrupted stage resumes from its last checkpoint.
@@ -16,7 +17,7 @@ from collections.abc import Callable
 
 import ml_collections
 
-from mpnet_jax import checkpointing, evaluation, meta_training, train
+from mpnet_jax import checkpointing, evaluation, meta_training, planning, train
 
 
 def parse_variant(spec: str) -> tuple[str, str, bool]:
@@ -104,9 +105,17 @@ def run_all(config: ml_collections.ConfigDict, workdir: str, *, log: Callable[[s
   if _newer_than_checkpoints(results, workdir):
     log(f"[all] evaluate: {results} is newer than every checkpoint, skipped")
     with open(results) as f:
-      return json.load(f)
-  log("[all] evaluate ...")
-  return evaluation.evaluate(config, workdir)
+      result = json.load(f)
+  else:
+    log("[all] evaluate ...")
+    result = evaluation.evaluate(config, workdir)
+  planners = os.path.join(workdir, "results", "planners.json")
+  if _newer_than_checkpoints(planners, workdir):
+    log(f"[all] benchmark_planners: {planners} is newer than every checkpoint, skipped")
+  else:
+    log("[all] benchmark_planners ...")
+    planning.benchmark_planners(config, workdir)
+  return result
 
 
 def _newer_than_checkpoints(path: str, workdir: str) -> bool:

@@ -257,7 +257,9 @@ def _contract(points, n, free, goal):
     j = jnp.max(jnp.where(ok, k, -1))
     return j, out.at[m].set(points[j]), m + 1
 
-  _, out, m = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), out, jnp.ones((), jnp.int32)))
+  _, out, m = jax.lax.while_loop(
+    cond, body, (jnp.zeros((), jnp.int32), out, jnp.ones((), jnp.int32))
+  )
   return out, m
 
 
@@ -434,31 +436,56 @@ def plan(
 # Batched planning with boxes as arguments (one compilation for every environment).
 
 
+CHECKERS = ("box", "cloud")
+
+
 @functools.lru_cache(maxsize=32)
-def batched_box_planner(apply_fn: ApplyFn, *, stochastic: bool = True, **options) -> Callable:
-  """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], centers [Q, K, D], sizes [Q, K, D], rng) -> Plan`.
+def batched_planner(
+  apply_fn: ApplyFn,
+  *,
+  checker: str = "box",
+  stochastic: bool = True,
+  params_axis: int | None = None,
+  **options,
+) -> Callable:
+  """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], geometry, keys [Q]) -> Plan`.
 
-  Every query has its own encoding and boxes, so one compiled program plans
-  queries from many environments at once. `params` are shared by all queries.
-  `options` are `plan`'s keyword options (`max_steps`, `num_replans`, ...).
+  Every query has its own encoding, obstacles and PRNG key, so one compiled
+  program plans queries from many environments at once, and a batch of one
+  reproduces the query's row of a larger batch.
+
+  Args:
+    apply_fn: as in `plan` (keep the same object to reuse the compilation).
+    checker: `'box'`: `geometry = (centers [Q, K, D], sizes [Q, K, D])`,
+      checked by `box_checker`; `'cloud'`: `geometry = (cloud [Q, M, D],
+      radius [Q])`, checked by `cloud_checker`.
+    stochastic: pass a fresh key to `apply_fn` (dropout on).
+    params_axis: None when every query shares `params`; 0 when `params`
+      has a leading `[Q]` axis (for example per-environment adapted PNets).
+    **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
+
+  Returns:
+    The jitted function; the `Plan` it returns has a leading `[Q]` axis.
   """
+  if checker not in CHECKERS:
+    raise ValueError(f"Unknown checker {checker!r}; expected one of {CHECKERS}.")
+  make_checker = box_checker if checker == "box" else cloud_checker
 
-  def one(params, encoding, start, goal, centers, sizes, key):
+  def one(params, encoding, start, goal, geometry, key):
     return plan(
       apply_fn,
       params,
       encoding,
       start,
       goal,
-      segment_collides=box_checker(centers, sizes),
+      segment_collides=make_checker(*geometry),
       rng=key if stochastic else None,
       **options,
     )
 
-  def many(params, encodings, starts, goals, centers, sizes, rng):
-    keys = jax.random.split(rng, starts.shape[0])
-    return jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0))(
-      params, encodings, starts, goals, centers, sizes, keys
+  def many(params, encodings, starts, goals, geometry, keys):
+    return jax.vmap(one, in_axes=(params_axis, 0, 0, 0, 0, 0))(
+      params, encodings, starts, goals, geometry, keys
     )
 
   return jax.jit(many)
@@ -471,26 +498,34 @@ def plan_queries(
   starts: jax.typing.ArrayLike,
   goals: jax.typing.ArrayLike,
   *,
-  box_centers: jax.typing.ArrayLike,
-  box_sizes: jax.typing.ArrayLike,
+  box_centers: jax.typing.ArrayLike | None = None,
+  box_sizes: jax.typing.ArrayLike | None = None,
+  cloud: jax.typing.ArrayLike | None = None,
+  radius: jax.typing.ArrayLike | None = None,
   rng: jax.Array | None,
+  per_query_params: bool = False,
   **options,
 ) -> Plan:
-  """`plan` over Q queries in one vmapped, jitted call, with exact box checks.
+  """`plan` over Q queries in one vmapped, jitted call.
 
-  Validates the concrete inputs first (the checks inside `plan` are skipped
-  under `vmap`).
+  Give either boxes (exact checks) or a cloud and radius. Validates the
+  concrete inputs first (the value checks inside `plan` are skipped under
+  `vmap`).
 
   Args:
     apply_fn: as in `plan`; keep the same function object between calls to
       reuse the compiled program.
-    params: PNet parameters shared by every query.
+    params: PNet parameters shared by every query, or with a leading `[Q]`
+      axis when `per_query_params`.
     encodings: `[Q, E]` obstacle encodings.
     starts: `[Q, D]` starts.
     goals: `[Q, D]` goals.
     box_centers: `[Q, K, D]` (or `[K, D]`, shared) box centres.
     box_sizes: like `box_centers`.
+    cloud: `[Q, M, D]` (or `[M, D]`) obstacle clouds, instead of boxes.
+    radius: `[Q]` (or `[]`) the cloud checker's radius.
     rng: PRNG key (dropout on) or None.
+    per_query_params: whether `params` has a leading query axis.
     **options: `plan`'s keyword options.
 
   Returns:
@@ -499,7 +534,7 @@ def plan_queries(
   _checks.check_rank("starts", starts, 2)
   _checks.check_rank("goals", goals, 2)
   _checks.check_rank("encodings", encodings, 2)
-  q = np.shape(starts)[0]
+  q, dim = np.shape(starts)
   if np.shape(goals) != np.shape(starts) or np.shape(encodings)[0] != q:
     raise ValueError(
       f"`starts` {np.shape(starts)}, `goals` {np.shape(goals)} and `encodings` "
@@ -507,29 +542,46 @@ def plan_queries(
     )
   for name, x in (("encodings", encodings), ("starts", starts), ("goals", goals)):
     _checks.check_finite(name, x)
-  centers, sizes = np.asarray(box_centers, np.float32), np.asarray(box_sizes, np.float32)
-  if centers.ndim == 2:
-    centers = np.broadcast_to(centers, (q, *centers.shape))
-    sizes = np.broadcast_to(sizes, (q, *sizes.shape))
-  if centers.shape != sizes.shape or centers.shape[:1] != (q,) or centers.shape[-1] != np.shape(
-    starts
-  )[-1]:
+  if (box_centers is None) == (cloud is None):
+    raise ValueError("Give either `box_centers`/`box_sizes` or `cloud`/`radius`, not both.")
+  if cloud is None:
+    checker, names = "box", ("box_centers", "box_sizes")
+    geometry = [np.asarray(box_centers, np.float32), np.asarray(box_sizes, np.float32)]
+    ranks = (3, 3)
+  else:
+    checker, names = "cloud", ("cloud", "radius")
+    geometry = [np.asarray(cloud, np.float32), np.asarray(radius, np.float32)]
+    ranks = (3, 1)
+  for i, (name, rank) in enumerate(zip(names, ranks, strict=True)):
+    if geometry[i].ndim == rank - 1:
+      geometry[i] = np.broadcast_to(geometry[i], (q, *geometry[i].shape))
+    if geometry[i].ndim != rank or geometry[i].shape[0] != q:
+      raise ValueError(
+        f"`{name}` has shape {np.shape(geometry[i])}; expected a leading axis of {q} queries "
+        f"(rank {rank}) or a shared array (rank {rank - 1})."
+      )
+    if rank == 3 and geometry[i].shape[-1] != dim:
+      raise ValueError(f"`{name}` has dimension {geometry[i].shape[-1]}, expected {dim}.")
+    _checks.check_finite(name, geometry[i])
+  if checker == "box" and geometry[0].shape != geometry[1].shape:
     raise ValueError(
-      f"`box_centers` {np.shape(box_centers)} and `box_sizes` {np.shape(box_sizes)} must be "
-      f"[Q, K, D] or [K, D] with Q = {q} and D = {np.shape(starts)[-1]}."
+      f"`box_centers` {geometry[0].shape} and `box_sizes` {geometry[1].shape} differ in shape."
     )
-  _checks.check_finite("box_centers", centers)
-  _checks.check_finite("box_sizes", sizes)
-  fn = batched_box_planner(apply_fn, stochastic=rng is not None, **options)
-  key = jax.random.PRNGKey(0) if rng is None else rng
+  fn = batched_planner(
+    apply_fn,
+    checker=checker,
+    stochastic=rng is not None,
+    params_axis=0 if per_query_params else None,
+    **options,
+  )
+  keys = jax.random.split(jax.random.PRNGKey(0) if rng is None else rng, q)
   return fn(
     params,
     jnp.asarray(encodings, jnp.float32),
     jnp.asarray(starts, jnp.float32),
     jnp.asarray(goals, jnp.float32),
-    jnp.asarray(centers),
-    jnp.asarray(sizes),
-    key,
+    tuple(jnp.asarray(g) for g in geometry),
+    keys,
   )
 
 

@@ -187,3 +187,94 @@ def test_evaluate_every_model_writes_tables_and_figures(workdir):
   ):
     for ext in ("png", "pdf"):
       assert (workdir / "figures" / f"{name}.{ext}").stat().st_size > 1000, name
+
+
+PLANNERS = {"mpnet_nr", "mpnet_hr", "rrt_connect", "rrt_star", "informed_rrt_star", "bit_star"}
+
+
+def test_plan_mode_writes_the_path_as_dat_npy_and_figure(workdir):
+  from mpnet_jax import classical, data
+
+  _launch(workdir, "plan", "--config.plan.env_id=4", "--config.plan.query=1")
+  stem = workdir / "plans" / "env4_pnet_hybrid"
+  summary = json.loads(stem.with_suffix(".json").read_text())
+  assert summary["split"] == "unseen" and summary["hybrid"] is True
+  path = np.load(stem.with_suffix(".npy"))
+  np.testing.assert_array_equal(data.read_mpnet_path(stem.with_suffix(".dat"), 2), path)
+  np.testing.assert_allclose(path[0], summary["start"])
+  np.testing.assert_allclose(path[-1], summary["goal"])
+  ds = data.load_dataset(workdir / "dataset", load_enet=False)
+  row = list(ds.env_ids).index(4)
+  hits = classical.segments_hit(path[:-1], path[1:], ds.box_centers[row], ds.box_sizes[row])
+  assert summary["success"] == (not hits.any())
+  assert summary["success"]  # Hybrid planning with free ends always succeeds here.
+  for ext in (".png", ".pdf"):
+    assert stem.with_suffix(ext).stat().st_size > 1000
+
+
+def test_plan_mode_rejects_a_start_outside_the_workspace(workdir):
+  cmd = [
+    sys.executable,
+    "-m",
+    "experiments.main",
+    "--config=experiments/configs/simple2d.py:tiny",
+    f"--workdir={workdir}",
+    "--mode=plan",
+    "--config.plan.start=(30.0,0.0)",
+    "--config.plan.goal=(0.0,0.0)",
+  ]
+  proc = subprocess.run(
+    cmd, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True, text=True
+  )
+  assert proc.returncode != 0
+  assert "config.plan.start" in proc.stderr and "outside the workspace" in proc.stderr
+
+
+def test_benchmark_planners_records(workdir):
+  short = ["--config.meta.epochs=1", "--config.meta.steps_per_epoch=2"]
+  _launch(workdir, "meta_train", *short, "--config.meta.paths_per_task=4")  # No-op if done.
+  _launch(
+    workdir,
+    "benchmark_planners",
+    "--config.planner.queries_per_env=2",
+    "--config.planner.classical_time=0.3",
+  )
+  records = json.loads((workdir / "results" / "planners.json").read_text())
+  keys = {
+    "planner",
+    "model",
+    "split",
+    "num_queries",
+    "success_rate",
+    "time_mean_s",
+    "time_median_s",
+    "time_p95_s",
+    "cost_ratio",
+  }
+  for r in records:
+    assert keys <= set(r), r
+    assert r["planner"] in PLANNERS
+    assert 0.0 <= r["success_rate"] <= 1.0
+  assert {r["planner"] for r in records} == PLANNERS
+  assert {r["split"] for r in records} == {"seen", "unseen"}
+  first = [r for r in records if r["target"] == "first"]
+  by = {(r["planner"], r["model"], r["split"]): r for r in first}
+  models = {m for p, m, _ in by if p == "mpnet_nr"}
+  assert {"PNet", "Adapted PNet (A=5)", "FOMAML (A=5)", "PNet, cloud checker"} <= models
+  for (p, m, s), r in by.items():
+    assert r["num_queries"] == (8 if s == "seen" else 4)
+    if p == "mpnet_hr":
+      # Hybrid planning succeeds on every query (free start and goal), never
+      # below neural replanning alone.
+      assert r["success_rate"] == 1.0
+      assert r["success_rate"] >= by["mpnet_nr", m, s]["success_rate"]
+      # Visibility-graph experts are shortest paths (up to their 1e-3 margin).
+      assert r["cost_ratio"] >= 0.99
+  nr = by["mpnet_nr", "PNet", "seen"]
+  assert nr["throughput_qps"] > 0 and nr["compile_batch_s"] > 0
+  md = (workdir / "results" / "planners.md").read_text()
+  assert "| mpnet_hr | PNet | seen | 8 |" in md
+  assert (workdir / "results" / "planners.csv").read_text().startswith("planner,")
+  for split in ("seen", "unseen"):
+    png = workdir / "figures" / f"planners_success_vs_time_{split}.png"
+    assert png.stat().st_size > 1000

@@ -82,3 +82,31 @@ def test_example_paths_give_every_method_its_own_style():
   styles = {(to_rgba(ln.get_color()), ln.get_linestyle()) for ln in lines}
   assert len(styles) == 12
   assert lines[0].get_color() == "k" and lines[0].get_linewidth() > lines[2].get_linewidth()
+
+
+def test_success_vs_time_is_the_solved_fraction_within_each_budget():
+  curves = {
+    "a": (np.array([0.01, 0.1, 1.0, 0.5]), np.array([True, True, False, True])),
+    "b": (np.array([0.001, 0.002]), np.array([True, True])),
+  }
+  fig = figures.success_vs_time(curves, budget=2.0, title="seen")
+  line_a, line_b = fig.axes[0].get_lines()
+  assert line_a.get_label() == "a" and fig.axes[0].get_xscale() == "log"
+  x, y = line_a.get_xdata(), line_a.get_ydata()
+  # At t = 0.2: queries 0 and 1 are solved (query 2 failed, query 3 took 0.5 s).
+  np.testing.assert_allclose(y[np.searchsorted(x, 0.2) - 1], 0.5)
+  assert y[-1] == 0.75 and line_b.get_ydata()[-1] == 1.0
+  assert x[-1] == 2.0
+
+
+def test_planned_path_draws_plan_expert_and_ends():
+  fig = figures.planned_path(
+    np.array([[-5.0, 0.0], [0.0, 4.0], [5.0, 0.0]]),
+    expert=np.array([[-5.0, 0.0], [5.0, 0.0]]),
+    box_centers=np.array([[0.0, 0.0]]),
+    box_sizes=np.array([[2.0, 2.0]]),
+    bounds=np.array([[-10.0, 10.0], [-10.0, 10.0]]),
+  )
+  labels = [ln.get_label() for ln in fig.axes[0].get_lines()]
+  assert labels == ["expert", "planned"]
+  np.testing.assert_array_equal(fig.axes[0].get_lines()[1].get_ydata(), [0.0, 4.0, 0.0])

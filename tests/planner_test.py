@@ -223,9 +223,7 @@ def test_start_inside_obstacle_returns_failure():
   ],
 )
 def test_bad_input_raises_value_error(kwargs, match):
-  args = dict(
-    encoding=jnp.zeros(3), start=jnp.array([-5.0, 0.0]), goal=jnp.array([5.0, 0.0])
-  )
+  args = dict(encoding=jnp.zeros(3), start=jnp.array([-5.0, 0.0]), goal=jnp.array([5.0, 0.0]))
   opts = {k: v for k, v in kwargs.items() if k not in args}
   args.update({k: v for k, v in kwargs.items() if k in args})
   with pytest.raises(ValueError, match=match):
@@ -290,7 +288,9 @@ def test_vmap_equals_per_query_plans_and_every_success_is_exact(dim):
       )
     if bool(p.success):
       successes += 1
-      assert_valid_success(p, starts[q].astype(np.float32), goals[q].astype(np.float32), centers, sizes)
+      assert_valid_success(
+        p, starts[q].astype(np.float32), goals[q].astype(np.float32), centers, sizes
+      )
   assert successes >= 6  # The noisy greedy policy with replanning solves most of these.
 
 

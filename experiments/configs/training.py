@@ -153,6 +153,41 @@ def add_training_configs(
     config.cnet.epochs = 5
     config.cnet.batch_size = 64
     config.cnet.checkpoint_every = 1
+  # MPNet's online planner (`--mode=plan`, `--mode=benchmark_planners`; the seed's section 2.3).
+  config.planner = ml_collections.ConfigDict()
+  config.planner.max_steps = 80  # Network calls of the first bidirectional march (MPNet).
+  config.planner.num_replans = 10  # Replanning rounds (MPNet).
+  config.planner.replan_steps = 50  # Network calls of each replanning march (MPNet).
+  config.planner.replan_segments = 8  # Colliding segments replanned per round (static batch).
+  config.planner.max_waypoints = 0  # Path buffer W; 0: max_steps + 2.
+  config.planner.fallback = "rrt_connect"  # HR's classical planner for unconnected segments.
+  config.planner.fallback_time = 1.0  # Seconds per fallback segment.
+  # 'pnet', 'adapted', 'best_meta' (lowest final seen validation L_meta) or meta stage names.
+  config.planner.models = ("pnet", "adapted", "best_meta")
+  config.planner.queries_per_env = 0  # Test queries per environment; 0: all.
+  config.planner.classical = ("rrt_connect", "rrt_star", "informed_rrt_star", "bit_star")
+  config.planner.classical_time = 5.0  # OMPL's budget per query (seconds).
+  config.planner.cost_target = 1.05  # AO planners: time to within this factor of MPNet HR's cost.
+  config.planner.cloud_radius = 0.0  # Cloud checker radius; 0: the cloud's mean NN spacing.
+
+  # `--mode=plan`: one query, written as .dat/.npy and plotted under <workdir>/plans/.
+  config.plan = ml_collections.ConfigDict()
+  config.plan.env_id = 0  # Dataset environment id (seen or unseen).
+  config.plan.query = 0  # Test path whose start and goal are planned (when start/goal are empty).
+  config.plan.start = ()  # Or an explicit start, e.g. '(-15.0,-15.0)'.
+  config.plan.goal = ()
+  config.plan.model = "pnet"  # 'pnet', 'adapted', 'best_meta' or a meta stage name.
+  config.plan.hybrid = True  # OMPL fallback for segments neural replanning cannot connect.
+  config.plan.name = ""  # Output stem; '' derives one from the env and model.
+
+  if variant == "small":
+    config.planner.queries_per_env = 5
+    config.planner.classical_time = 2.0
+  elif variant == "tiny":
+    config.planner.queries_per_env = 2
+    config.planner.classical_time = 0.5
+    config.planner.fallback_time = 0.5
+
   # `--mode=all`: the meta-learning variants to train and evaluate, 'method[:collision][:msl]'.
   config.pipeline = ml_collections.ConfigDict()
   config.pipeline.meta_variants = (

@@ -1,0 +1,795 @@
+"""Planning loops: `--mode=plan` (one query, written and plotted) and `--mode=benchmark_planners`.
+
+`benchmark_planners(config, workdir)` runs MPNet's planner (neural replanning
+only, NR, and hybrid, HR) with PNet, Adapted PNet and the best meta-learned
+model of the workdir, and OMPL's RRT-Connect, RRT*, Informed-RRT* and BIT*, on
+the same test queries of the seen and unseen environments, all with the exact
+box checker. It writes `<workdir>/results/planners.{json,csv,md}` and the
+figure `<workdir>/figures/planners_success_vs_time_<split>.{png,pdf}`.
+
+Timing (wall clock, after compilation):
+- MPNet per query: one jitted call on a batch of 1, per query; HR adds its
+  OMPL fallback. The compile time is reported separately.
+- MPNet throughput: all queries of a split in one vmapped call.
+- OMPL: the wall time of `solve` (its set-up is not counted), stopping at the
+  first solution (`cost_threshold = inf`); the asymptotically optimal
+  planners are also run with the cost threshold `config.planner.cost_target
+  x` the expert's cost, and `x` MPNet HR's cost (with PNet) on the same query
+  (MPNet's protocol).
+Times are over the solved queries. A path that fails the float64 re-check
+against the boxes counts as a failure.
+
+`plan_query(config, workdir)` plans one query (`config.plan`) and writes it as
+MPNet's `.dat`, as `.npy`, and as a PNG/PDF plot under `<workdir>/plans/`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from absl import logging
+from tqdm.auto import tqdm
+
+from mpnet_jax import classical, evaluation, meta_training, planner, train
+
+Params = Any
+
+MODEL_LABELS = {"pnet": "PNet", "adapted": "Adapted PNet"}
+_PLANNER_SEED_STREAM = 0x504C414E  # "PLAN": the planner's PRNG stream of config.seed.
+
+
+class PlanningModel(NamedTuple):
+  """A model to plan with.
+
+  Attributes:
+    key: `'pnet'`, `'adapted'` or a meta stage name such as `'meta_fomaml'`.
+    label: table label ('PNet', 'Adapted PNet', 'FOMAML', ...).
+    env_params: `(task of one environment) -> PNet parameters`; None for a
+      model whose parameters do not depend on the environment.
+    params: the shared PNet parameters (when `env_params` is None).
+  """
+
+  key: str
+  label: str
+  env_params: Callable[[Any], Params] | None
+  params: Params | None
+
+
+def check_planner_config(config: ml_collections.ConfigDict) -> None:
+  """Raises a ValueError naming the first bad `config.planner` field."""
+  p = config.planner
+  for field, low in (
+    ("max_steps", 1),
+    ("num_replans", 0),
+    ("replan_steps", 1),
+    ("replan_segments", 1),
+    ("max_waypoints", 0),
+    ("queries_per_env", 0),
+  ):
+    v = p[field]
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+      raise ValueError(f"config.planner.{field} must be an int >= {low}, got {v!r}.")
+  if p.max_waypoints and p.max_waypoints < p.max_steps + 2:
+    raise ValueError(
+      f"config.planner.max_waypoints is {p.max_waypoints}; it must be 0 or >= max_steps + 2 = "
+      f"{p.max_steps + 2}."
+    )
+  for field in ("fallback_time", "classical_time", "cost_target"):
+    if not p[field] > 0:
+      raise ValueError(f"config.planner.{field} must be > 0, got {p[field]!r}.")
+  if p.fallback not in classical.PLANNERS:
+    raise ValueError(
+      f"config.planner.fallback is {p.fallback!r}; expected one of {classical.PLANNERS}."
+    )
+  bad = [c for c in p.classical if c not in classical.PLANNERS]
+  if bad:
+    raise ValueError(f"config.planner.classical has {bad}; expected some of {classical.PLANNERS}.")
+  if not p.cloud_radius >= 0:
+    raise ValueError(f"config.planner.cloud_radius must be >= 0, got {p.cloud_radius!r}.")
+
+
+def plan_options(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """`planner.plan`'s keyword options from `config.planner`."""
+  p = config.planner
+  return dict(
+    max_steps=p.max_steps,
+    num_replans=p.num_replans,
+    replan_steps=p.replan_steps,
+    replan_segments=p.replan_segments,
+    max_waypoints=p.max_waypoints or None,
+  )
+
+
+def planning_apply_fn(config: ml_collections.ConfigDict) -> Callable[..., jax.Array]:
+  """`apply_fn(params, x[, key])` of the configured PNet: dropout on when a key is given."""
+  pnet = train.build_pnet(config)
+
+  def apply_fn(params, x, key=None):
+    if key is None:
+      return pnet.apply({"params": params}, x)
+    return pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
+
+  return apply_fn
+
+
+def planner_key(config: ml_collections.ConfigDict) -> jax.Array:
+  """The planner's named PRNG stream of `config.seed`."""
+  return jax.random.fold_in(jax.random.PRNGKey(config.seed), _PLANNER_SEED_STREAM)
+
+
+def best_meta_stage(config: ml_collections.ConfigDict, workdir: str) -> str | None:
+  """The meta-trained stage of `workdir` with the lowest final seen validation `L_meta`."""
+  best, best_loss = None, math.inf
+  for method, collision, msl in evaluation.meta_variants(workdir):
+    stage = meta_training.meta_stage_name(evaluation.with_meta(config, method, collision, msl))
+    log = train.read_log(workdir, stage)
+    loss = log[-1].get("val_seen_loss", math.inf) if log else math.inf
+    if np.isfinite(loss) and loss < best_loss:
+      best, best_loss = stage, loss
+  return best
+
+
+def _meta_from_stage(workdir: str, stage: str) -> tuple[str, str, bool]:
+  for variant in evaluation.meta_variants(workdir):
+    method, collision, msl = variant
+    name = f"meta_{method}" + ("" if collision == "analytic" else f"_{collision}")
+    if name + ("_msl" if msl else "") == stage:
+      return variant
+  raise ValueError(
+    f"No meta-trained model {stage!r} in {workdir}/checkpoints; have "
+    f"{[v[0] for v in evaluation.meta_variants(workdir)]}."
+  )
+
+
+def load_models(
+  config: ml_collections.ConfigDict, workdir: str, keys: Sequence[str]
+) -> list[PlanningModel]:
+  """The planning models named by `keys` (`'pnet'`, `'adapted'`, `'best_meta'` or a meta stage).
+
+  Adapted PNet and meta-learned models are adapted on each environment's test
+  start/goal pairs with `config.meta.inner_steps` steps of their own `L_adapt`
+  (Adapted PNet at `rho = config.meta.rho`), as `--mode=evaluate` does.
+  `'best_meta'` is skipped when the workdir has no meta-trained model.
+  """
+  pnet_params = train.restore_params(workdir, "pnet", train.pnet_template(config))
+  apply_fn = evaluation.pnet_apply_fn(config)
+  spec = evaluation.rollout_spec(config)
+  steps, rho = int(config.meta.inner_steps), float(config.meta.rho)
+  out = []
+  for key in keys:
+    if key == "best_meta":
+      key = best_meta_stage(config, workdir)
+      if key is None:
+        logging.warning("No meta-trained model in %s: the planner skips 'best_meta'.", workdir)
+        continue
+    if key == "pnet":
+      out.append(PlanningModel("pnet", "PNet", None, pnet_params))
+    elif key == "adapted":
+      adapt = evaluation.adapted_pnet_fn(apply_fn, spec, config)
+      fn = jax.jit(lambda task, adapt=adapt: adapt(pnet_params, task, rho, steps)[0])
+      out.append(PlanningModel("adapted", f"Adapted PNet (A={steps})", fn, None))
+    elif key.startswith("meta_"):
+      method, collision, msl = _meta_from_stage(workdir, key)
+      cfg = evaluation.with_meta(config, method, collision, msl)
+      problem = meta_training.make_meta_problem(cfg, remat=False)
+      meta_params = meta_training.restore_meta_params(cfg, workdir)
+      adapt = evaluation.meta_learned_fn(problem)
+      fn = jax.jit(lambda task, adapt=adapt, mp=meta_params: adapt(mp, task, rho, steps)[0])
+      label = f"{evaluation.meta_label(method, collision, msl)} (A={steps})"
+      out.append(PlanningModel(key, label, fn, None))
+    else:
+      raise ValueError(
+        f"Unknown planning model {key!r}; expected 'pnet', 'adapted', 'best_meta' or a meta "
+        "stage name such as 'meta_fomaml'."
+      )
+  return out
+
+
+# ---------------------------------------------------------------------------
+# Queries.
+
+
+class Queries(NamedTuple):
+  """The planning queries of one split (Q of them), with everything a planner needs."""
+
+  env_row: np.ndarray  # [Q] row of the environment in the split
+  env_ids: np.ndarray  # [Q] dataset environment ids
+  starts: np.ndarray  # [Q, D]
+  goals: np.ndarray  # [Q, D]
+  expert: list  # Q expert paths [W_q, D]
+  expert_cost: np.ndarray  # [Q]
+  encodings: np.ndarray  # [Q, E]
+  box_centers: np.ndarray  # [Q, K, D]
+  box_sizes: np.ndarray  # [Q, K, D]
+  clouds: np.ndarray  # [Q, M, D]
+  radius: np.ndarray  # [Q] cloud checker radius
+
+
+def split_queries(split, problems: dict[str, Any], config) -> Queries:
+  """The first `config.planner.queries_per_env` test queries of each environment (0: all)."""
+  per_env = int(config.planner.queries_per_env)
+  rows, paths = [], []
+  for e in range(split.paths.shape[0]):
+    real = np.nonzero(split.mask[e])[0]
+    for p in real[:per_env] if per_env else real:
+      rows.append((e, p))
+      paths.append(split.paths[e, p, : split.path_lengths[e, p]].astype(np.float64))
+  e_idx = np.array([r[0] for r in rows], int)
+  task = problems["task"]
+  if split.box_centers is None:
+    raise ValueError("Planner benchmarks need the dataset's obstacle boxes (exact checks).")
+  clouds = np.asarray(split.clouds, np.float32)
+  if config.planner.cloud_radius:
+    radius = np.full(len(clouds), config.planner.cloud_radius, np.float32)
+  else:
+    radius = 2.0 * np.asarray(problems["epsilon"], np.float32)  # Mean nearest-neighbour spacing.
+  return Queries(
+    env_row=e_idx,
+    env_ids=np.asarray(split.env_ids)[e_idx],
+    starts=np.stack([p[0] for p in paths]),
+    goals=np.stack([p[-1] for p in paths]),
+    expert=paths,
+    expert_cost=np.array([classical.path_cost(p) for p in paths]),
+    encodings=np.asarray(task.encoding)[e_idx],
+    box_centers=np.asarray(split.box_centers)[e_idx],
+    box_sizes=np.asarray(split.box_sizes)[e_idx],
+    clouds=clouds[e_idx],
+    radius=radius[e_idx],
+  )
+
+
+def _model_params(model: PlanningModel, problems, queries: Queries) -> tuple[Params, float, bool]:
+  """`(params, adaptation seconds per environment, per_query)` for the queries."""
+  if model.env_params is None:
+    return model.params, 0.0, False
+  task = problems["task"]
+  envs = sorted(set(queries.env_row.tolist()))
+  per_env, seconds = {}, []
+  for e in envs:
+    env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
+    t0 = time.perf_counter()
+    per_env[e] = jax.block_until_ready(model.env_params(env_task))
+    seconds.append(time.perf_counter() - t0)
+  stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[per_env[e] for e in envs])
+  where = {e: i for i, e in enumerate(envs)}
+  idx = jnp.asarray([where[e] for e in queries.env_row.tolist()])
+  # The first environment's time includes compilation; report the median.
+  return jax.tree_util.tree_map(lambda x: x[idx], stacked), float(np.median(seconds)), True
+
+
+# ---------------------------------------------------------------------------
+# Statistics and records.
+
+
+def _stats(times: np.ndarray, ok: np.ndarray) -> dict[str, float]:
+  t = np.asarray(times, float)[np.asarray(ok, bool)]
+  if not len(t):
+    return {"time_mean_s": math.nan, "time_median_s": math.nan, "time_p95_s": math.nan}
+  return {
+    "time_mean_s": float(np.mean(t)),
+    "time_median_s": float(np.median(t)),
+    "time_p95_s": float(np.percentile(t, 95)),
+  }
+
+
+def _record(planner_name, model, split, times, ok, costs, expert_cost, **extra) -> dict[str, Any]:
+  ok = np.asarray(ok, bool)
+  costs = np.asarray(costs, float)
+  ratio = costs[ok] / np.asarray(expert_cost)[ok]
+  return {
+    "planner": planner_name,
+    "model": model,
+    "split": split,
+    "num_queries": int(len(ok)),
+    "success_rate": float(np.mean(ok)) if len(ok) else math.nan,
+    **_stats(times, ok),
+    "cost_ratio": float(np.mean(ratio)) if ok.any() else math.nan,
+    "cost_mean": float(np.mean(costs[ok])) if ok.any() else math.nan,
+    "expert_cost_mean": float(np.mean(expert_cost)),
+    **extra,
+  }
+
+
+def _exact_ok(points: np.ndarray, mask: np.ndarray, success, q: Queries, i: int) -> bool:
+  path = np.asarray(points, np.float64)[np.asarray(mask, bool)]
+  if not bool(success) or len(path) < 2 or not np.all(np.isfinite(path)):
+    return False
+  hits = classical.segments_hit(path[:-1], path[1:], q.box_centers[i], q.box_sizes[i])
+  return not hits.any()
+
+
+class _Curve(NamedTuple):
+  label: str
+  times: np.ndarray
+  ok: np.ndarray
+
+
+def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds, bar):
+  """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
+  opts = plan_options(config)
+  params, adapt_s, per_query = _model_params(model, problems, queries)
+  num = len(queries.starts)
+  keys = jax.random.split(key, num)
+  fn = planner.batched_planner(
+    apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
+  )
+  geometry = (
+    jnp.asarray(queries.box_centers, jnp.float32),
+    jnp.asarray(queries.box_sizes, jnp.float32),
+  )
+  args = (
+    jnp.asarray(queries.encodings, jnp.float32),
+    jnp.asarray(queries.starts, jnp.float32),
+    jnp.asarray(queries.goals, jnp.float32),
+  )
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(params, *args, geometry, keys))
+  compile_batch = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  batch = jax.device_get(jax.block_until_ready(fn(params, *args, geometry, keys)))
+  batch_s = time.perf_counter() - t0
+
+  take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i : i + 1], tree)
+  single_params = (lambda i: take(params, i)) if per_query else (lambda i: params)
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(single_params(0), *take(args, 0), take(geometry, 0), keys[:1]))
+  compile_single = time.perf_counter() - t0
+  nr_t, nr_ok, nr_cost, hr_t, hr_ok, hr_cost, calls, replans, fallbacks = ([] for _ in range(9))
+  batch_ok = []
+  for i in range(num):
+    t0 = time.perf_counter()
+    one = jax.block_until_ready(
+      fn(single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
+    )
+    dt = time.perf_counter() - t0
+    one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], jax.device_get(one))
+    ok = _exact_ok(one.points, one.mask, one.success, queries, i)
+    nr_t.append(dt)
+    nr_ok.append(ok)
+    nr_cost.append(classical.path_cost(one.points[one.mask]) if ok else math.inf)
+    calls.append(int(one.num_calls))
+    replans.append(int(one.num_replans))
+    b_i = jax.tree_util.tree_map(lambda x, i=i: x[i], batch)
+    batch_ok.append(_exact_ok(b_i.points, b_i.mask, b_i.success, queries, i))
+    t0 = time.perf_counter()
+    hybrid = planner.plan_hybrid(
+      apply_fn,
+      None,
+      None,
+      queries.starts[i],
+      queries.goals[i],
+      box_centers=queries.box_centers[i],
+      box_sizes=queries.box_sizes[i],
+      bounds=bounds,
+      rng=None,
+      fallback=config.planner.fallback,
+      fallback_time=config.planner.fallback_time,
+      neural=one,
+      seed=config.seed + i,
+    )
+    hr_t.append(dt + time.perf_counter() - t0)
+    ok_h = _exact_ok(hybrid.points, hybrid.mask, hybrid.success, queries, i)
+    hr_ok.append(ok_h)
+    hr_cost.append(classical.path_cost(hybrid.points[hybrid.mask]) if ok_h else math.inf)
+    fallbacks.append(int(hybrid.num_fallbacks))
+    bar.update(1)
+  common = dict(
+    checker="box",
+    target="first",
+    compile_single_s=compile_single,
+    compile_batch_s=compile_batch,
+    adapt_time_per_env_s=adapt_s,
+    mean_network_calls=float(np.mean(calls)),
+    mean_replans=float(np.mean(replans)),
+  )
+  rows = [
+    _record(
+      "mpnet_nr",
+      model.label,
+      group,
+      nr_t,
+      nr_ok,
+      nr_cost,
+      queries.expert_cost,
+      throughput_qps=num / batch_s,
+      batch_time_s=batch_s,
+      batch_success_rate=float(np.mean(batch_ok)),
+      **common,
+    ),
+    _record(
+      "mpnet_hr",
+      model.label,
+      group,
+      hr_t,
+      hr_ok,
+      hr_cost,
+      queries.expert_cost,
+      mean_fallbacks=float(np.mean(fallbacks)),
+      **common,
+    ),
+  ]
+  curves = [
+    _Curve(f"MPNet NR, {model.label}", np.array(nr_t), np.array(nr_ok)),
+    _Curve(f"MPNet HR, {model.label}", np.array(hr_t), np.array(hr_ok)),
+  ]
+  return rows, curves, np.array(hr_cost)
+
+
+def _cloud_row(apply_fn, model, queries, group, config, key):
+  """MPNet NR with the cloud checker (batched), judged by the exact box check."""
+  fn = planner.batched_planner(
+    apply_fn, checker="cloud", stochastic=True, params_axis=None, **plan_options(config)
+  )
+  num = len(queries.starts)
+  keys = jax.random.split(key, num)
+  args = (
+    model.params,
+    jnp.asarray(queries.encodings, jnp.float32),
+    jnp.asarray(queries.starts, jnp.float32),
+    jnp.asarray(queries.goals, jnp.float32),
+    (jnp.asarray(queries.clouds), jnp.asarray(queries.radius)),
+    keys,
+  )
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(*args))
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  out = jax.device_get(jax.block_until_ready(fn(*args)))
+  batch_s = time.perf_counter() - t0
+  claimed = np.asarray(out.success, bool)
+  ok = np.array(
+    [_exact_ok(out.points[i], out.mask[i], out.success[i], queries, i) for i in range(num)]
+  )
+  cost = [
+    classical.path_cost(out.points[i][out.mask[i]]) if ok[i] else math.inf for i in range(num)
+  ]
+  # Per-query time is the batch's time per query (the cloud row is for success, not speed).
+  times = np.full(num, batch_s / num)
+  return _record(
+    "mpnet_nr",
+    f"{model.label}, cloud checker",
+    group,
+    times,
+    ok,
+    cost,
+    queries.expert_cost,
+    checker="cloud",
+    target="first",
+    throughput_qps=num / batch_s,
+    batch_time_s=batch_s,
+    compile_batch_s=compile_s,
+    claimed_success_rate=float(np.mean(claimed)),
+    mean_cloud_radius=float(np.mean(queries.radius)),
+  )
+
+
+def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
+  """A classical planner's first-solution row and, for AO planners, its cost-target row."""
+  budget = float(config.planner.classical_time)
+  num = len(queries.starts)
+  rows, curves = [], []
+  factor = float(config.planner.cost_target)
+  targets = [("first", np.full(num, math.inf))]
+  if name in classical.OPTIMAL_PLANNERS:
+    targets.append((f"{factor:g}x expert cost", factor * queries.expert_cost))
+    targets.append((f"{factor:g}x MPNet HR cost", factor * mpnet_cost))
+  for target, thresholds in targets:
+    t, ok, cost = [], [], []
+    for i in range(num):
+      if not np.isfinite(thresholds[i]) and target != "first":
+        t.append(math.nan)
+        ok.append(False)
+        cost.append(math.inf)
+        bar.update(1)
+        continue
+      r = classical.plan_classical(
+        name,
+        queries.starts[i],
+        queries.goals[i],
+        box_centers=queries.box_centers[i],
+        box_sizes=queries.box_sizes[i],
+        bounds=bounds,
+        time_limit=budget,
+        cost_threshold=float(thresholds[i]),
+        seed=config.seed * 100003 + i,
+      )
+      good = r.path is not None and r.cost <= thresholds[i] * (1 + 1e-9)
+      t.append(r.time_s)
+      ok.append(good)
+      cost.append(r.cost)
+      bar.update(1)
+    extra = {"checker": "box", "target": target, "budget_s": budget}
+    if target != "first":
+      extra["num_with_target"] = int(np.isfinite(thresholds).sum())
+    rows.append(
+      _record(
+        name,
+        "first solution" if target == "first" else target,
+        group,
+        t,
+        ok,
+        cost,
+        queries.expert_cost,
+        **extra,
+      )
+    )
+    if target == "first":
+      curves.append(_Curve(name, np.array(t), np.array(ok)))
+  return rows, curves
+
+
+PLANNER_COLUMNS = (
+  ("success_rate", "success"),
+  ("time_mean_s", "mean s"),
+  ("time_median_s", "median s"),
+  ("time_p95_s", "p95 s"),
+  ("cost_ratio", "cost / expert"),
+  ("throughput_qps", "batched queries/s"),
+)
+
+
+def planners_table(records: Sequence[dict[str, Any]]) -> str:
+  """Markdown: one row per planner, model and target, per split."""
+  header = ["planner", "model / target", "split", "queries"] + [t for _, t in PLANNER_COLUMNS]
+  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+  fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+  for split in ("seen", "unseen"):
+    rows = [r for r in records if r["split"] == split]
+    for r in rows:
+      cells = [r["planner"], r["model"], split, str(r["num_queries"])]
+      cells += [fmt(r.get(k)) for k, _ in PLANNER_COLUMNS]
+      lines.append("| " + " | ".join(cells) + " |")
+    if rows:
+      cost = rows[0]["expert_cost_mean"]
+      lines.append(
+        f"| expert | dataset ({cost:.3f} mean cost) | {split} | {rows[0]['num_queries']} |"
+        + " |" * len(PLANNER_COLUMNS)
+      )
+  return "\n".join(lines) + "\n"
+
+
+def benchmark_planners(
+  config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
+) -> list[dict[str, Any]]:
+  """MPNet NR/HR and OMPL's planners on the same test queries; writes `results/planners.*`.
+
+  Returns:
+    The records of `planners.json`.
+  """
+  check_planner_config(config)
+  ds = train.load_workdir_dataset(config, workdir)
+  models = load_models(config, workdir, config.planner.models)
+  if not models:
+    raise ValueError("config.planner.models selects no model to plan with.")
+  apply_fn = planning_apply_fn(config)
+  bounds = np.asarray(ds.bounds, np.float64)
+  key = planner_key(config)
+  records, curves = [], {}
+  for g, (group, split, problems) in enumerate(evaluation.iter_test_splits(ds, workdir)):
+    queries = split_queries(split, problems, config)
+    num = len(queries.starts)
+    per_query = len(models) + sum(
+      3 if c in classical.OPTIMAL_PLANNERS else 1 for c in config.planner.classical
+    )
+    work = num * per_query
+    bar = tqdm(total=work, desc=f"planners {group}", disable=not progress, unit="query")
+    group_curves, mpnet_cost = [], None
+    for m, model in enumerate(models):
+      rows, cv, hr_cost = _neural_rows(
+        apply_fn,
+        model,
+        problems,
+        queries,
+        group,
+        config,
+        jax.random.fold_in(key, 1000 * g + m),
+        bounds,
+        bar,
+      )
+      records += rows
+      group_curves += cv
+      if mpnet_cost is None:
+        mpnet_cost = hr_cost  # The cost target comes from MPNet HR with the first model (PNet).
+      if model.key == "pnet":
+        records.append(
+          _cloud_row(
+            apply_fn, model, queries, group, config, jax.random.fold_in(key, 1000 * g + 999)
+          )
+        )
+    for name in config.planner.classical:
+      rows, cv = _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar)
+      records += rows
+      group_curves += cv
+    bar.close()
+    curves[group] = group_curves
+  write_planner_results(config, workdir, records, curves)
+  logging.info("Planner benchmark:\n%s", planners_table(records))
+  return records
+
+
+def write_planner_results(config, workdir: str, records, curves) -> list[str]:
+  """Writes `results/planners.{json,csv,md}` and the success-vs-time figures."""
+  from mpnet_jax import figures
+
+  directory = os.path.join(workdir, "results")
+  os.makedirs(directory, exist_ok=True)
+  _atomic(os.path.join(directory, "planners.json"), json.dumps(records, indent=2))
+  keys = list(dict.fromkeys(k for r in records for k in r))
+  lines = [",".join(keys)]
+  for r in records:
+    lines.append(
+      ",".join(
+        "" if r.get(k) is None else f'"{r[k]}"' if isinstance(r.get(k), str) else str(r[k])
+        for k in keys
+      )
+    )
+  _atomic(os.path.join(directory, "planners.csv"), "\n".join(lines) + "\n")
+  _atomic(os.path.join(directory, "planners.md"), planners_table(records))
+  written = []
+  budget = float(config.planner.classical_time)
+  for group, cv in curves.items():
+    fig = figures.success_vs_time(
+      {c.label: (c.times, c.ok) for c in cv}, budget=budget, title=f"{group} environments"
+    )
+    written += figures.save(
+      fig, os.path.join(workdir, "figures", f"planners_success_vs_time_{group}")
+    )
+  return written
+
+
+def _atomic(path: str, text: str) -> None:
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    f.write(text)
+  os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------
+# `--mode=plan`.
+
+
+def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Plans one query of `config.plan` and writes it under `<workdir>/plans/`.
+
+  `config.plan.env_id` is a dataset environment id; the query is
+  `config.plan.start` / `config.plan.goal` when both are given, else the
+  start and goal of test path `config.plan.query` of that environment (whose
+  expert path is then drawn too). `config.plan.model` is `'pnet'`,
+  `'adapted'`, `'best_meta'` or a meta stage name; `config.plan.hybrid` adds
+  the OMPL fallback.
+
+  Returns:
+    A summary dict (also written as `<stem>.json`).
+  """
+  from mpnet_jax import data, figures
+
+  check_planner_config(config)
+  c = config.plan
+  ds = train.load_workdir_dataset(config, workdir)
+  env_id = int(c.env_id)
+  groups = {int(e): "seen" for e in ds.seen_envs} | {int(e): "unseen" for e in ds.unseen_envs}
+  if env_id not in groups:
+    raise ValueError(
+      f"config.plan.env_id is {env_id}; the dataset has environments {sorted(groups)}."
+    )
+  split = ds.split("test", groups[env_id])
+  row = int(np.nonzero(np.asarray(split.env_ids) == env_id)[0][0])
+  problems = evaluation.split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
+  expert = None
+  if len(c.start) or len(c.goal):
+    start, goal = np.asarray(c.start, np.float64), np.asarray(c.goal, np.float64)
+    if start.shape != (ds.dim,) or goal.shape != (ds.dim,):
+      raise ValueError(
+        f"config.plan.start {tuple(c.start)} and config.plan.goal {tuple(c.goal)} must both "
+        f"have {ds.dim} coordinates."
+      )
+    bounds = np.asarray(ds.bounds)
+    for name, p in (("start", start), ("goal", goal)):
+      if not np.all(np.isfinite(p)) or np.any(p < bounds[:, 0]) or np.any(p > bounds[:, 1]):
+        raise ValueError(
+          f"config.plan.{name} {tuple(p)} is outside the workspace {bounds.tolist()}."
+        )
+  else:
+    real = np.nonzero(split.mask[row])[0]
+    if not 0 <= c.query < len(real):
+      raise ValueError(
+        f"config.plan.query is {c.query}; environment {env_id} has {len(real)} test paths."
+      )
+    p = real[c.query]
+    expert = split.paths[row, p, : split.path_lengths[row, p]].astype(np.float64)
+    start, goal = expert[0], expert[-1]
+  (model,) = load_models(config, workdir, [c.model])
+  task = jax.tree_util.tree_map(lambda a: a[row], problems["task"])
+  params = model.params if model.env_params is None else model.env_params(task)
+  apply_fn = planning_apply_fn(config)
+  centers, sizes = split.box_centers[row], split.box_sizes[row]
+  key = planner_key(config)
+  t0 = time.perf_counter()
+  result = planner.plan(
+    apply_fn,
+    params,
+    np.asarray(task.encoding),
+    start.astype(np.float32),
+    goal.astype(np.float32),
+    segment_collides=planner.box_checker(centers, sizes),
+    rng=key,
+    **plan_options(config),
+  )
+  result = jax.device_get(result)
+  neural_s = time.perf_counter() - t0
+  if c.hybrid:
+    result = planner.plan_hybrid(
+      apply_fn,
+      params,
+      None,
+      start,
+      goal,
+      box_centers=centers,
+      box_sizes=sizes,
+      bounds=ds.bounds,
+      rng=None,
+      fallback=config.planner.fallback,
+      fallback_time=config.planner.fallback_time,
+      neural=result,
+      seed=config.seed,
+    )
+  else:
+    result = _as_numpy(result, start, goal)
+  path = np.asarray(result.points)[np.asarray(result.mask)]
+  ok = (
+    bool(result.success) and not classical.segments_hit(path[:-1], path[1:], centers, sizes).any()
+  )
+  stem = c.name or f"env{env_id}_{model.key}{'_hybrid' if c.hybrid else ''}"
+  out_dir = os.path.join(workdir, "plans")
+  os.makedirs(out_dir, exist_ok=True)
+  base = os.path.join(out_dir, stem)
+  data.write_mpnet_path(base + ".dat", path)
+  np.save(base + ".npy", path)
+  fig = figures.planned_path(
+    path,
+    expert=expert,
+    box_centers=centers,
+    box_sizes=sizes,
+    bounds=np.asarray(ds.bounds),
+    cloud=split.clouds[row],
+    title=f"env {env_id}: {'hybrid ' if c.hybrid else ''}MPNet with {model.label}, "
+    f"{'success' if ok else 'FAILED'}, cost {classical.path_cost(path):.2f}",
+  )
+  written = figures.save(fig, base)
+  summary = {
+    "env_id": env_id,
+    "split": groups[env_id],
+    "model": model.label,
+    "hybrid": bool(c.hybrid),
+    "start": start.tolist(),
+    "goal": goal.tolist(),
+    "success": ok,
+    "cost": classical.path_cost(path),
+    "expert_cost": None if expert is None else classical.path_cost(expert),
+    "num_waypoints": int(len(path)),
+    "num_replans": int(result.num_replans),
+    "num_network_calls": int(result.num_calls),
+    "num_fallbacks": int(result.num_fallbacks),
+    "neural_seconds_with_compile": neural_s,
+    "files": [base + ".dat", base + ".npy", *written],
+  }
+  _atomic(base + ".json", json.dumps(summary, indent=2))
+  logging.info("Planned: %s", summary)
+  return summary
+
+
+def _as_numpy(result: planner.Plan, start: np.ndarray, goal: np.ndarray) -> planner.Plan:
+  """The neural plan with float64 points whose ends are exactly `start` and `goal`."""
+  points = np.asarray(result.points, np.float64)
+  n = int(np.sum(result.mask))
+  points[0], points[n - 1 :] = start, goal
+  return result._replace(points=points)
