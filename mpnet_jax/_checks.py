@@ -79,3 +79,28 @@ def check_points_cloud(points, cloud, cloud_mask=None):
   if not jnp.issubdtype(points.dtype, jnp.floating):
     points = points.astype(jnp.float32)
   return points, jnp.asarray(cloud, dtype=points.dtype)
+
+
+def check_query(encoding, start, goal):
+  """Validates one planning query (`encoding [E]`, `start [D]`, `goal [D]`).
+
+  Returns:
+    `(encoding, start, goal)` as JAX arrays of the start's float dtype
+    (float32 for integer input).
+  """
+  import jax.numpy as jnp
+
+  check_rank("encoding", encoding, 1)
+  check_rank("start", start, 1)
+  check_rank("goal", goal, 1)
+  if np.shape(start) != np.shape(goal):
+    raise ValueError(
+      f"`start` has shape {np.shape(start)} but `goal` has shape {np.shape(goal)}; "
+      "they must be the same [D]."
+    )
+  for name, x in (("encoding", encoding), ("start", start), ("goal", goal)):
+    check_finite(name, x)
+  start = jnp.asarray(start)
+  if not jnp.issubdtype(start.dtype, jnp.floating):
+    start = start.astype(jnp.float32)
+  return jnp.asarray(encoding, start.dtype), start, jnp.asarray(goal, start.dtype)

@@ -287,9 +287,9 @@ def write_results(
   directory = os.path.join(workdir, "results")
   os.makedirs(directory, exist_ok=True)
   body = records if payload is None else payload
-  _atomic_text(os.path.join(directory, f"{name}.json"), json.dumps(body, indent=2))
+  atomic_text(os.path.join(directory, f"{name}.json"), json.dumps(body, indent=2))
   if extra is not None:
-    _atomic_text(os.path.join(directory, f"{name}_meta.json"), json.dumps(extra, indent=2))
+    atomic_text(os.path.join(directory, f"{name}_meta.json"), json.dumps(extra, indent=2))
   flat_keys = [k for k in records[0] if not isinstance(records[0][k], dict)]
   gamma_keys = list(records[0].get("collision_rate_by_gamma", {}))
   tmp = os.path.join(directory, f"{name}.csv.tmp")
@@ -303,11 +303,12 @@ def write_results(
   md = markdown_tables(records)
   if summary_rho is not None:
     md += "\n" + summary_table(records, summary_rho)
-  _atomic_text(os.path.join(directory, f"{name}.md"), md)
+  atomic_text(os.path.join(directory, f"{name}.md"), md)
   return md
 
 
-def _atomic_text(path: str, text: str) -> None:
+def atomic_text(path: str, text: str) -> None:
+  """Writes `text` to `path` through a temporary file and a rename (never half-written)."""
   tmp = path + ".tmp"
   with open(tmp, "w") as f:
     f.write(text)

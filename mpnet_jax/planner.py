@@ -357,21 +357,7 @@ def plan(
     )
   if not goal_tolerance > 0:
     raise ValueError(f"`goal_tolerance` must be > 0, got {goal_tolerance!r}.")
-  _checks.check_rank("encoding", encoding, 1)
-  _checks.check_rank("start", start, 1)
-  _checks.check_rank("goal", goal, 1)
-  if jnp.shape(start) != jnp.shape(goal):
-    raise ValueError(
-      f"`start` has shape {jnp.shape(start)} but `goal` has shape {jnp.shape(goal)}; "
-      "they must be the same [D]."
-    )
-  for name, x in (("encoding", encoding), ("start", start), ("goal", goal)):
-    _checks.check_finite(name, x)
-  start = jnp.asarray(start)
-  if not jnp.issubdtype(start.dtype, jnp.floating):
-    start = start.astype(jnp.float32)
-  goal = jnp.asarray(goal, start.dtype)
-  encoding = jnp.asarray(encoding, start.dtype)
+  encoding, start, goal = _checks.check_query(encoding, start, goal)
   stochastic = rng is not None
   rng = jax.random.PRNGKey(0) if rng is None else rng
 
@@ -633,6 +619,17 @@ def plan_hybrid(
   """
   from mpnet_jax import classical
 
+  _checks.check_rank("start", start, 1)
+  _checks.check_rank("goal", goal, 1)
+  _checks.check_finite("start", start)
+  _checks.check_finite("goal", goal)
+  _checks.check_rank("box_centers", box_centers, 2)
+  dim = np.shape(box_centers)[-1]
+  if np.shape(start) != (dim,) or np.shape(goal) != (dim,) or np.shape(bounds) != (dim, 2):
+    raise ValueError(
+      f"`start` {np.shape(start)}, `goal` {np.shape(goal)} and `bounds` {np.shape(bounds)} "
+      f"must be [{dim}], [{dim}] and [{dim}, 2] for {dim}-dimensional boxes."
+    )
   centers = np.asarray(box_centers, np.float64)
   sizes = np.asarray(box_sizes, np.float64)
   start64, goal64 = np.asarray(start, np.float64), np.asarray(goal, np.float64)
@@ -653,27 +650,37 @@ def plan_hybrid(
   path[0], path[-1] = start64, goal64
   hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
   fallbacks = 0
+
+  def classical_path(a, b):
+    nonlocal fallbacks
+    fallbacks += 1
+    return classical.plan_classical(
+      fallback,
+      a,
+      b,
+      box_centers=centers,
+      box_sizes=sizes,
+      bounds=bounds,
+      time_limit=fallback_time,
+      seed=seed + fallbacks - 1,
+    ).path
+
   if hits.any():
     pieces = [path[:1]]
     for k in range(n - 1):
-      a, b = path[k], path[k + 1]
-      if hits[k]:
-        fallbacks += 1
-        found = classical.plan_classical(
-          fallback,
-          a,
-          b,
-          box_centers=centers,
-          box_sizes=sizes,
-          bounds=bounds,
-          time_limit=fallback_time,
-          seed=seed + fallbacks - 1,
-        )
-        if found.path is not None:
-          pieces.append(found.path[1:-1])
-      pieces.append(b[None])
+      found = classical_path(path[k], path[k + 1]) if hits[k] else None
+      if found is not None:
+        pieces.append(found[1:-1])
+      pieces.append(path[k + 1][None])
     path = classical.contract(np.concatenate(pieces), centers, sizes)
-  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
+    hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
+  if hits.any():
+    # Some segment's classical plan failed (its ends are neural states OMPL
+    # could not join in time): plan the whole query classically instead.
+    found = classical_path(start64, goal64)
+    if found is not None:
+      path = classical.contract(found, centers, sizes)
+      hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
   inside = classical.points_hit(path[[0, -1]], centers, sizes)
   width = max(len(neural.mask), len(path))
   points = np.broadcast_to(goal64, (width, path.shape[1])).copy()

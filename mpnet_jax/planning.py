@@ -622,7 +622,7 @@ def write_planner_results(config, workdir: str, records, curves) -> list[str]:
 
   directory = os.path.join(workdir, "results")
   os.makedirs(directory, exist_ok=True)
-  _atomic(os.path.join(directory, "planners.json"), json.dumps(records, indent=2))
+  evaluation.atomic_text(os.path.join(directory, "planners.json"), json.dumps(records, indent=2))
   keys = list(dict.fromkeys(k for r in records for k in r))
   lines = [",".join(keys)]
   for r in records:
@@ -632,8 +632,8 @@ def write_planner_results(config, workdir: str, records, curves) -> list[str]:
         for k in keys
       )
     )
-  _atomic(os.path.join(directory, "planners.csv"), "\n".join(lines) + "\n")
-  _atomic(os.path.join(directory, "planners.md"), planners_table(records))
+  evaluation.atomic_text(os.path.join(directory, "planners.csv"), "\n".join(lines) + "\n")
+  evaluation.atomic_text(os.path.join(directory, "planners.md"), planners_table(records))
   written = []
   budget = float(config.planner.classical_time)
   for group, cv in curves.items():
@@ -644,13 +644,6 @@ def write_planner_results(config, workdir: str, records, curves) -> list[str]:
       fig, os.path.join(workdir, "figures", f"planners_success_vs_time_{group}")
     )
   return written
-
-
-def _atomic(path: str, text: str) -> None:
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    f.write(text)
-  os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------
@@ -782,7 +775,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     "neural_seconds_with_compile": neural_s,
     "files": [base + ".dat", base + ".npy", *written],
   }
-  _atomic(base + ".json", json.dumps(summary, indent=2))
+  evaluation.atomic_text(base + ".json", json.dumps(summary, indent=2))
   logging.info("Planned: %s", summary)
   return summary
 

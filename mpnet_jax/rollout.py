@@ -73,21 +73,7 @@ def rollout(
   """
   if not isinstance(num_steps, int) or num_steps < 1:
     raise ValueError(f"`num_steps` must be a positive integer, got {num_steps!r}.")
-  _checks.check_rank("encoding", encoding, 1)
-  _checks.check_rank("start", start, 1)
-  _checks.check_rank("goal", goal, 1)
-  if jnp.shape(start) != jnp.shape(goal):
-    raise ValueError(
-      f"`start` has shape {jnp.shape(start)} but `goal` has shape {jnp.shape(goal)}; "
-      "they must be the same [D]."
-    )
-  for name, x in (("encoding", encoding), ("start", start), ("goal", goal)):
-    _checks.check_finite(name, x)
-  start = jnp.asarray(start)
-  if not jnp.issubdtype(start.dtype, jnp.floating):
-    start = start.astype(jnp.float32)
-  goal = jnp.asarray(goal, dtype=start.dtype)
-  encoding = jnp.asarray(encoding, dtype=start.dtype)
+  encoding, start, goal = _checks.check_query(encoding, start, goal)
 
   def step(carry, key):
     current, reached, goal_emitted = carry

@@ -31,7 +31,7 @@ SMALL = [
 ]
 
 
-def _launch(workdir, mode, *extra, wait=True):
+def _launch(workdir, mode, *extra, wait=True, check=True):
   cmd = [
     sys.executable,
     "-m",
@@ -48,7 +48,8 @@ def _launch(workdir, mode, *extra, wait=True):
       cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
   proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-  assert proc.returncode == 0, proc.stderr[-3000:]
+  if check:
+    assert proc.returncode == 0, proc.stderr[-3000:]
   return proc
 
 
@@ -213,19 +214,8 @@ def test_plan_mode_writes_the_path_as_dat_npy_and_figure(workdir):
 
 
 def test_plan_mode_rejects_a_start_outside_the_workspace(workdir):
-  cmd = [
-    sys.executable,
-    "-m",
-    "experiments.main",
-    "--config=experiments/configs/simple2d.py:tiny",
-    f"--workdir={workdir}",
-    "--mode=plan",
-    "--config.plan.start=(30.0,0.0)",
-    "--config.plan.goal=(0.0,0.0)",
-  ]
-  proc = subprocess.run(
-    cmd, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True, text=True
-  )
+  start, goal = "--config.plan.start=(30.0,0.0)", "--config.plan.goal=(0.0,0.0)"
+  proc = _launch(workdir, "plan", start, goal, check=False)
   assert proc.returncode != 0
   assert "config.plan.start" in proc.stderr and "outside the workspace" in proc.stderr
 

@@ -18,22 +18,6 @@ BOX_C = np.array([[0.0, 0.0]])
 BOX_S = np.array([[4.0, 4.0]])  # [-2, 2]^2
 
 
-def greedy(step: float):
-  """Steps `step` straight toward the target, read from x = [enc, current, target]."""
-
-  def apply_fn(params, x, key=None):
-    del params, key
-    d = x.shape[0]
-    dim = (d - 3) // 2 if d % 2 == 1 else None
-    dim = dim or 2
-    cur, tgt = x[-2 * dim : -dim], x[-dim:]
-    delta = tgt - cur
-    dist = jnp.linalg.norm(delta)
-    return cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
-
-  return apply_fn
-
-
 def greedy_nd(step: float, dim: int, noise: float = 0.0):
   """Greedy in `dim` dimensions; with a key, adds Gaussian noise (dropout-like randomness)."""
 
@@ -48,6 +32,11 @@ def greedy_nd(step: float, dim: int, noise: float = 0.0):
     return nxt
 
   return apply_fn
+
+
+def greedy(step: float):
+  """Steps `step` straight toward the target in 2D (deterministic)."""
+  return greedy_nd(step, 2)
 
 
 def detour(step: float):
@@ -90,17 +79,22 @@ def assert_valid_success(p, start, goal, centers, sizes):
   assert not dense_hits(path, np.asarray(centers), np.asarray(sizes))
 
 
-def test_greedy_policy_in_free_space_gives_two_waypoints():
-  start, goal = jnp.array([-5.0, 3.0]), jnp.array([5.0, 3.0])
-  p = planner.plan(
-    greedy(1.0),
+def plan_2d(fn, start, goal, **kwargs):
+  """`planner.plan` in the one-box world, deterministic unless `rng` is given."""
+  kwargs.setdefault("rng", None)
+  return planner.plan(
+    fn,
     None,
     jnp.zeros(3),
-    start,
-    goal,
+    jnp.asarray(start, jnp.float32),
+    jnp.asarray(goal, jnp.float32),
     segment_collides=planner.box_checker(BOX_C, BOX_S),
-    rng=None,
+    **kwargs,
   )
+
+
+def test_greedy_policy_in_free_space_gives_two_waypoints():
+  p = plan_2d(greedy(1.0), [-5.0, 3.0], [5.0, 3.0])
   chex.assert_shape(p.points, (82, 2))
   chex.assert_shape(p.mask, (82,))
   assert bool(p.success)
@@ -112,17 +106,7 @@ def test_greedy_policy_in_free_space_gives_two_waypoints():
 def test_lsc_contracts_a_far_marched_line_to_two_points():
   # Without an obstacle in between but with a short reach, the march must take
   # steps; LSC then keeps only the states the reach allows.
-  start, goal = jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])
-  p = planner.plan(
-    greedy(1.0),
-    None,
-    jnp.zeros(3),
-    start,
-    goal,
-    segment_collides=planner.box_checker(BOX_C, BOX_S),
-    rng=None,
-    goal_tolerance=4.5,
-  )
+  p = plan_2d(greedy(1.0), [-5.0, 5.0], [5.0, 5.0], goal_tolerance=4.5)
   path = real(p)
   assert bool(p.success)
   # Greedy from both ends: A at -5,-4,-3,... and B at 5,4,...; they connect when
@@ -135,15 +119,7 @@ def test_lsc_contracts_a_far_marched_line_to_two_points():
 
 def test_detour_policy_is_connected_by_the_bidirectional_march():
   start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
-  p = planner.plan(
-    detour(1.0),
-    None,
-    jnp.zeros(3),
-    start,
-    goal,
-    segment_collides=planner.box_checker(BOX_C, BOX_S),
-    rng=None,
-  )
+  p = plan_2d(detour(1.0), start, goal)
   assert bool(p.success)
   assert int(p.num_replans) == 0
   assert_valid_success(p, start, goal, BOX_C, BOX_S)
@@ -183,30 +159,13 @@ def test_blocked_policy_fails_without_hybrid_and_succeeds_with_it():
 
 def test_nan_policy_never_succeeds():
   nan_fn = lambda params, x, key=None: jnp.full((2,), jnp.nan)
-  p = planner.plan(
-    nan_fn,
-    None,
-    jnp.zeros(3),
-    jnp.array([-5.0, 0.0]),
-    jnp.array([5.0, 0.0]),
-    segment_collides=planner.box_checker(BOX_C, BOX_S),
-    rng=None,
-    num_replans=2,
-  )
+  p = plan_2d(nan_fn, [-5.0, 0.0], [5.0, 0.0], num_replans=2)
   assert not bool(p.success)
   assert np.all(np.isfinite(real(p)))  # No NaN state is ever kept.
 
 
 def test_start_inside_obstacle_returns_failure():
-  p = planner.plan(
-    greedy(1.0),
-    None,
-    jnp.zeros(3),
-    jnp.array([0.5, 0.5]),
-    jnp.array([5.0, 5.0]),
-    segment_collides=planner.box_checker(BOX_C, BOX_S),
-    rng=jax.random.PRNGKey(0),
-  )
+  p = plan_2d(greedy(1.0), [0.5, 0.5], [5.0, 5.0], rng=jax.random.PRNGKey(0))
   assert not bool(p.success)
   assert int(p.num_replans) == 0  # No replanning when an end is in collision.
 
@@ -292,6 +251,29 @@ def test_vmap_equals_per_query_plans_and_every_success_is_exact(dim):
         p, starts[q].astype(np.float32), goals[q].astype(np.float32), centers, sizes
       )
   assert successes >= 6  # The noisy greedy policy with replanning solves most of these.
+  pytest.importorskip("ompl")
+  bounds = np.tile([-20.0, 20.0], (dim, 1))
+  for q in range(12):
+    row = jax.tree_util.tree_map(lambda x, q=q: np.asarray(x)[q], batched)
+    h = planner.plan_hybrid(
+      fn,
+      None,
+      None,
+      starts[q],
+      goals[q],
+      box_centers=centers,
+      box_sizes=sizes,
+      bounds=bounds,
+      rng=None,
+      neural=row,
+    )
+    assert bool(h.success), q  # Free start and goal: hybrid planning always succeeds.
+    assert_valid_success(h, starts[q], goals[q], centers, sizes)
+    if bool(row.success):  # Nothing to repair: the neural path is kept as it is.
+      assert int(h.num_fallbacks) == 0
+      np.testing.assert_allclose(real(h), real(row), atol=1e-5)
+    else:
+      assert int(h.num_fallbacks) >= 1
 
 
 def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
@@ -299,16 +281,7 @@ def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
   # gives each replanning round new states, and some round finds a way around.
   start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
   fn = greedy_nd(1.0, 2, noise=1.5)
-  p = planner.plan(
-    fn,
-    None,
-    jnp.zeros(3),
-    start,
-    goal,
-    segment_collides=planner.box_checker(BOX_C, BOX_S),
-    rng=jax.random.PRNGKey(0),
-    num_replans=10,
-  )
+  p = plan_2d(fn, start, goal, rng=jax.random.PRNGKey(0), num_replans=10)
   assert bool(p.success)
   assert_valid_success(p, start, goal, BOX_C, BOX_S)
 
@@ -317,13 +290,10 @@ def test_splice_overflow_keeps_the_path_valid():
   # A tiny buffer: replanning marches cannot all fit; the path must stay a
   # valid start-to-goal sequence with the overflowing segments unconnected.
   fn = greedy_nd(0.5, 2, noise=1.0)
-  p = planner.plan(
+  p = plan_2d(
     fn,
-    None,
-    jnp.zeros(3),
-    jnp.array([-5.0, 0.0]),
-    jnp.array([5.0, 0.0]),
-    segment_collides=planner.box_checker(BOX_C, BOX_S),
+    [-5.0, 0.0],
+    [5.0, 0.0],
     rng=jax.random.PRNGKey(1),
     max_steps=6,
     max_waypoints=8,
