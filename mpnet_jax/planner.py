@@ -431,7 +431,7 @@ def batched_planner(
   *,
   checker: str = "box",
   stochastic: bool = True,
-  params_axis: int | None = None,
+  params_axis: int | str | None = None,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], geometry, keys [Q]) -> Plan`.
@@ -447,7 +447,11 @@ def batched_planner(
       radius [Q])`, checked by `cloud_checker`.
     stochastic: pass a fresh key to `apply_fn` (dropout on).
     params_axis: None when every query shares `params`; 0 when `params`
-      has a leading `[Q]` axis (for example per-environment adapted PNets).
+      has a leading `[Q]` axis; `'env'` when the queries come in `[E, P]`
+      blocks (every query input gets a leading `[E, P]` instead of `[Q]`) and
+      `params` has a leading `[E]` axis, so that the `P` queries of an
+      environment share its parameters and batch their matmuls (for example
+      per-environment Adapted PNets). The `Plan` then has a leading `[E, P]`.
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -469,11 +473,12 @@ def batched_planner(
       **options,
     )
 
-  def many(params, encodings, starts, goals, geometry, keys):
-    return jax.vmap(one, in_axes=(params_axis, 0, 0, 0, 0, 0))(
-      params, encodings, starts, goals, geometry, keys
-    )
-
+  if params_axis == "env":
+    many = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, 0, 0))
+  elif params_axis in (None, 0):
+    many = jax.vmap(one, in_axes=(params_axis, 0, 0, 0, 0, 0))
+  else:
+    raise ValueError(f"`params_axis` must be None, 0 or 'env', got {params_axis!r}.")
   return jax.jit(many)
 
 

@@ -10,7 +10,8 @@ figure `<workdir>/figures/planners_success_vs_time_<split>.{png,pdf}`.
 Timing (wall clock, after compilation):
 - MPNet per query: one jitted call on a batch of 1, per query; HR adds its
   OMPL fallback. The compile time is reported separately.
-- MPNet throughput: all queries of a split in one vmapped call.
+- MPNet throughput: all queries of a split in one vmapped call (HR: that
+  call, then the OMPL fallback of every query that needs one, one by one).
 - OMPL: the wall time of `solve` (its set-up is not counted), stopping at the
   first solution (`cost_threshold = inf`); the asymptotically optimal
   planners are also run with the cost threshold `config.planner.cost_target
@@ -247,23 +248,36 @@ def split_queries(split, problems: dict[str, Any], config) -> Queries:
   )
 
 
-def _model_params(model: PlanningModel, problems, queries: Queries) -> tuple[Params, float, bool]:
-  """`(params, adaptation seconds per environment, per_query)` for the queries."""
+class _ModelParams(NamedTuple):
+  params: Params  # shared, or stacked per environment with a leading [E_q] axis
+  env_pos: np.ndarray | None  # [Q] row of each query's environment in `params`
+  adapt_s: float  # median adaptation seconds per environment
+
+
+def _model_params(model: PlanningModel, problems, queries: Queries) -> _ModelParams:
+  """The model's parameters for the queries (adapted once per environment)."""
   if model.env_params is None:
-    return model.params, 0.0, False
+    return _ModelParams(model.params, None, 0.0)
   task = problems["task"]
   envs = sorted(set(queries.env_row.tolist()))
-  per_env, seconds = {}, []
+  per_env, seconds = [], []
   for e in envs:
     env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
     t0 = time.perf_counter()
-    per_env[e] = jax.block_until_ready(model.env_params(env_task))
+    per_env.append(jax.block_until_ready(model.env_params(env_task)))
     seconds.append(time.perf_counter() - t0)
-  stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[per_env[e] for e in envs])
+  stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per_env)
   where = {e: i for i, e in enumerate(envs)}
-  idx = jnp.asarray([where[e] for e in queries.env_row.tolist()])
+  env_pos = np.array([where[e] for e in queries.env_row.tolist()])
   # The first environment's time includes compilation; report the median.
-  return jax.tree_util.tree_map(lambda x: x[idx], stacked), float(np.median(seconds)), True
+  return _ModelParams(stacked, env_pos, float(np.median(seconds)))
+
+
+def _env_blocks(env_pos: np.ndarray) -> int | None:
+  """P when the queries are `[E, P]` blocks (sorted by environment, P each), else None."""
+  counts = np.bincount(env_pos)
+  blocked = np.array_equal(env_pos, np.repeat(np.arange(len(counts)), counts))
+  return int(counts[0]) if blocked and np.all(counts == counts[0]) else None
 
 
 # ---------------------------------------------------------------------------
@@ -316,12 +330,9 @@ class _Curve(NamedTuple):
 def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds, bar):
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
-  params, adapt_s, per_query = _model_params(model, problems, queries)
+  mp = _model_params(model, problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
-  fn = planner.batched_planner(
-    apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
-  )
   geometry = (
     jnp.asarray(queries.box_centers, jnp.float32),
     jnp.asarray(queries.box_sizes, jnp.float32),
@@ -331,25 +342,50 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
     jnp.asarray(queries.starts, jnp.float32),
     jnp.asarray(queries.goals, jnp.float32),
   )
+  per_query = mp.env_pos is not None
+  take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i : i + 1], tree)
+  if per_query:
+    single_params = lambda i: jax.tree_util.tree_map(lambda x: x[mp.env_pos[i]][None], mp.params)
+  else:
+    single_params = lambda i: mp.params
+  block = _env_blocks(mp.env_pos) if per_query else None
+  if block:  # Each environment's queries share its parameters: nested vmap.
+    fn_batch = planner.batched_planner(
+      apply_fn, checker="box", stochastic=True, params_axis="env", **opts
+    )
+    blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(-1, block, *x.shape[1:]), tree)
+    batch_args = (mp.params, *blocks(args), blocks(geometry), blocks(keys))
+  else:
+    fn_batch = planner.batched_planner(
+      apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
+    )
+    params_q = (
+      jax.tree_util.tree_map(lambda x: x[mp.env_pos], mp.params) if per_query else mp.params
+    )
+    batch_args = (params_q, *args, geometry, keys)
   t0 = time.perf_counter()
-  jax.block_until_ready(fn(params, *args, geometry, keys))
+  jax.block_until_ready(fn_batch(*batch_args))
   compile_batch = time.perf_counter() - t0
   t0 = time.perf_counter()
-  batch = jax.device_get(jax.block_until_ready(fn(params, *args, geometry, keys)))
+  batch = jax.device_get(jax.block_until_ready(fn_batch(*batch_args)))
   batch_s = time.perf_counter() - t0
+  batch = jax.tree_util.tree_map(lambda x: x.reshape(num, *x.shape[2 if block else 1 :]), batch)
 
-  take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i : i + 1], tree)
-  single_params = (lambda i: take(params, i)) if per_query else (lambda i: params)
+  fn = planner.batched_planner(
+    apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
+  )
   t0 = time.perf_counter()
   jax.block_until_ready(fn(single_params(0), *take(args, 0), take(geometry, 0), keys[:1]))
   compile_single = time.perf_counter() - t0
   nr_t, nr_ok, nr_cost, hr_t, hr_ok, hr_cost, calls, replans, fallbacks = ([] for _ in range(9))
+  fallback_s = 0.0
   batch_ok = []
   for i in range(num):
+    # The query's inputs are sliced before the clock starts.
+    inputs = (single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
+    jax.block_until_ready(inputs)
     t0 = time.perf_counter()
-    one = jax.block_until_ready(
-      fn(single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
-    )
+    one = jax.block_until_ready(fn(*inputs))
     dt = time.perf_counter() - t0
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], jax.device_get(one))
     ok = _exact_ok(one.points, one.mask, one.success, queries, i)
@@ -376,7 +412,9 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
       neural=one,
       seed=config.seed + i,
     )
-    hr_t.append(dt + time.perf_counter() - t0)
+    hybrid_s = time.perf_counter() - t0
+    fallback_s += hybrid_s
+    hr_t.append(dt + hybrid_s)
     ok_h = _exact_ok(hybrid.points, hybrid.mask, hybrid.success, queries, i)
     hr_ok.append(ok_h)
     hr_cost.append(classical.path_cost(hybrid.points[hybrid.mask]) if ok_h else math.inf)
@@ -387,7 +425,7 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
     target="first",
     compile_single_s=compile_single,
     compile_batch_s=compile_batch,
-    adapt_time_per_env_s=adapt_s,
+    adapt_time_per_env_s=mp.adapt_s,
     mean_network_calls=float(np.mean(calls)),
     mean_replans=float(np.mean(replans)),
   )
@@ -414,6 +452,8 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
       hr_cost,
       queries.expert_cost,
       mean_fallbacks=float(np.mean(fallbacks)),
+      # The batched neural call, then the host fallback of every query that needs one.
+      throughput_qps=num / (batch_s + fallback_s),
       **common,
     ),
   ]

@@ -351,3 +351,34 @@ def test_contract_matches_the_pure_planners_lsc():
   free = planner._free_fn(planner.box_checker(BOX_C, BOX_S), np.inf)
   got, m = planner._contract(pts, jnp.int32(len(path)), free, pts[-1])
   np.testing.assert_allclose(np.asarray(got[: int(m)]), out)
+
+
+def test_env_grouped_batching_equals_per_query_parameters():
+  # A policy whose step size is its parameter; two environments of three queries.
+  def fn(step, x, key=None):
+    cur, tgt = x[-4:-2], x[-2:]
+    delta = tgt - cur
+    nxt = cur + delta / jnp.maximum(jnp.linalg.norm(delta), 1e-9) * step
+    return nxt if key is None else nxt + 0.3 * jax.random.normal(key, (2,))
+
+  rng = np.random.default_rng(5)
+  starts, goals = _free_queries(rng, BOX_C, BOX_S, 6, 2)
+  steps = jnp.array([0.7, 1.3])
+  env_pos = np.array([0, 0, 0, 1, 1, 1])
+  keys = jax.random.split(jax.random.PRNGKey(2), 6)
+  geometry = tuple(jnp.asarray(np.broadcast_to(b, (6, 1, 2)), jnp.float32) for b in (BOX_C, BOX_S))
+  enc = jnp.zeros((6, 3))
+  s32, g32 = jnp.asarray(starts, jnp.float32), jnp.asarray(goals, jnp.float32)
+  opts = dict(max_steps=20, num_replans=3, replan_steps=10)
+  per_query = planner.batched_planner(fn, params_axis=0, **opts)(
+    steps[env_pos], enc, s32, g32, geometry, keys
+  )
+  blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(2, 3, *x.shape[1:]), tree)
+  grouped = planner.batched_planner(fn, params_axis="env", **opts)(
+    steps, *blocks((enc, s32, g32)), blocks(geometry), blocks(keys)
+  )
+  for field in ("points", "mask", "success", "num_calls", "num_replans"):
+    got = np.asarray(getattr(grouped, field))
+    np.testing.assert_allclose(got.reshape(6, *got.shape[2:]), getattr(per_query, field), atol=1e-5)
+  with pytest.raises(ValueError, match="params_axis"):
+    planner.batched_planner(fn, params_axis=1)

@@ -158,7 +158,10 @@ def add_training_configs(
   config.planner.max_steps = 80  # Network calls of the first bidirectional march (MPNet).
   config.planner.num_replans = 10  # Replanning rounds (MPNet).
   config.planner.replan_steps = 50  # Network calls of each replanning march (MPNet).
-  config.planner.replan_segments = 8  # Colliding segments replanned per round (static batch).
+  # Colliding segments replanned per round (a static batch; MPNet replans all of them, the
+  # rest wait for the next round here). 2 gave the same success as 8 on simple2d small and
+  # 3.4x the batched throughput (README).
+  config.planner.replan_segments = 2
   config.planner.max_waypoints = 0  # Path buffer W; 0: max_steps + 2.
   config.planner.fallback = "rrt_connect"  # HR's classical planner for unconnected segments.
   config.planner.fallback_time = 1.0  # Seconds per fallback segment.
@@ -181,7 +184,7 @@ def add_training_configs(
   config.plan.name = ""  # Output stem; '' derives one from the env and model.
 
   if variant == "small":
-    config.planner.queries_per_env = 5
+    config.planner.queries_per_env = 10
     config.planner.classical_time = 2.0
   elif variant == "tiny":
     config.planner.queries_per_env = 2
