@@ -309,7 +309,7 @@ def plan(
   num_replans: int = 10,
   goal_tolerance: float = math.inf,
   replan_steps: int = 50,
-  replan_segments: int = 8,
+  replan_segments: int = 2,
   max_waypoints: int | None = None,
 ) -> Plan:
   """Plans a path from `start` to `goal` with MPNet's neural planner.
@@ -332,7 +332,8 @@ def plan(
       (the default) is MPNet's `steerTo`, which joins any two states that see
       each other.
     replan_steps: network calls of each replanning march (MPNet: 50).
-    replan_segments: colliding segments replanned per round (static batch).
+    replan_segments: colliding segments replanned per round (a static batch;
+      MPNet replans all of them, here the others wait for the next round).
     max_waypoints: buffer size W (default `max_steps + 2`, the most the first
       march can produce).
 
