@@ -44,7 +44,6 @@ from mpnet_jax import classical, evaluation, meta_training, planner, train
 
 Params = Any
 
-MODEL_LABELS = {"pnet": "PNet", "adapted": "Adapted PNet"}
 _PLANNER_SEED_STREAM = 0x504C414E  # "PLAN": the planner's PRNG stream of config.seed.
 
 
