@@ -104,3 +104,21 @@ def check_query(encoding, start, goal):
   if not jnp.issubdtype(start.dtype, jnp.floating):
     start = start.astype(jnp.float32)
   return jnp.asarray(encoding, start.dtype), start, jnp.asarray(goal, start.dtype)
+
+
+def check_nonnegative(name: str, x, *, strict: bool = False) -> None:
+  """Raises ValueError when a concrete scalar `x` is NaN, negative (or 0 with `strict`)."""
+  if x is None or not is_concrete(x):
+    return
+  arr = np.asarray(x)
+  if arr.dtype.kind not in "biuf" or arr.size == 0:
+    raise ValueError(f"`{name}` must be a number, got {x!r}.")
+  bad = ~(arr > 0) if strict else ~(arr >= 0)  # NaN fails both.
+  if np.any(bad):
+    expected = "> 0" if strict else ">= 0"
+    raise ValueError(f"`{name}` must be {expected} (and not NaN), got {x!r}.")
+
+
+def is_int(x) -> bool:
+  """True for Python and NumPy integers (bools excluded)."""
+  return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))

@@ -142,7 +142,13 @@ def make_adapt_loss(
 
   Returns:
     A function `(params, task, loss_params=None) -> []`.
+
+  Raises:
+    ValueError: for a negative or NaN `rho`, or a `temperature <= 0`.
   """
+  _checks.check_nonnegative("rho", rho)
+  if temperature is not None:
+    _checks.check_nonnegative("temperature", temperature, strict=True)
 
   def loss(params: Params, task: PathTask, loss_params: Params | None = None) -> jax.Array:
     if collision_fn is not None and loss_params is None:

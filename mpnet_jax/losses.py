@@ -10,7 +10,6 @@ Every distance is computed so that value and gradient stay finite at zero.
 
 from __future__ import annotations
 
-import chex
 import jax
 import jax.numpy as jnp
 
@@ -32,6 +31,7 @@ def path_length(
     `[]` total length.
   """
   _checks.check_rank("points", points, 2)
+  _checks.check_finite("points", points)
   points = jnp.asarray(points)
   if mask is None:
     return jnp.sum(safe_norm(jnp.diff(points, axis=0)))
@@ -76,6 +76,8 @@ def nearest_distance(
     `[N]` distances (`inf` everywhere when `cloud_mask` marks no real point).
   """
   points, cloud = _checks.check_points_cloud(points, cloud, cloud_mask)
+  if temperature is not None:
+    _checks.check_nonnegative("temperature", temperature, strict=True)
   if temperature is None:
     # The matmul form only *selects* the nearest point (no gradient flows
     # through the choice); the distance itself is the norm of the difference.
@@ -145,6 +147,7 @@ def unsupervised_loss(
   Returns:
     `[]` loss.
   """
+  _checks.check_nonnegative("rho", rho)
   resampled = splines.resample_path(points, num_points, mask, order)
   return path_length(resampled) + rho * collision_term(
     resampled, cloud, cloud_mask, temperature=temperature
@@ -167,6 +170,8 @@ def supervised_l2(pred: jax.typing.ArrayLike, target: jax.typing.ArrayLike) -> j
       f"`pred` has shape {jnp.shape(pred)} but `target` has shape {jnp.shape(target)}; "
       "resample both to the same [N, D]."
     )
+  _checks.check_finite("pred", pred)
+  _checks.check_finite("target", target)
   return jnp.sum(safe_norm(jnp.asarray(pred) - jnp.asarray(target)))
 
 
@@ -185,12 +190,17 @@ def pnet_mse(
   Returns:
     `[]` mean over samples (and coordinates) of the squared error.
   """
-  chex.assert_equal_shape([pred, target])
+  _checks.check_rank("pred", pred, 2)
+  _same_shape("pred", pred, "target", target)
+  _checks.check_finite("pred", pred)
+  _checks.check_finite("target", target)
   sq = jnp.mean(jnp.square(jnp.asarray(pred) - jnp.asarray(target)), axis=-1)
   if weights is None:
     return jnp.mean(sq)
+  if jnp.shape(weights) != sq.shape:
+    raise ValueError(f"`weights` has shape {jnp.shape(weights)}, expected {sq.shape} ([B]).")
+  _checks.check_finite("weights", weights)
   weights = jnp.asarray(weights, sq.dtype)
-  chex.assert_equal_shape([sq, weights])
   return jnp.sum(sq * weights) / jnp.maximum(jnp.sum(weights), 1.0)
 
 
@@ -215,6 +225,15 @@ def enet_loss(
   Returns:
     `[]` loss.
   """
-  chex.assert_equal_shape([reconstruction, target])
+  _same_shape("reconstruction", reconstruction, "target", target)
+  _checks.check_nonnegative("penalty", penalty)
   mse = jnp.mean(jnp.square(jnp.asarray(reconstruction) - jnp.asarray(target)))
   return mse + penalty * jnp.sum(jnp.square(last_encoder_kernel))
+
+
+def _same_shape(name_a: str, a, name_b: str, b) -> None:
+  if jnp.shape(a) != jnp.shape(b):
+    raise ValueError(
+      f"`{name_a}` has shape {jnp.shape(a)} but `{name_b}` has shape {jnp.shape(b)}; "
+      "they must be the same."
+    )

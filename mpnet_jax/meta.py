@@ -237,6 +237,8 @@ def _task_leading_size(tasks: Task) -> int:
   (size,) = sizes
   if size < 1:
     raise ValueError("tasks has an empty task axis (T=0).")
+  for path, leaf in jax.tree_util.tree_flatten_with_path(tasks)[0]:
+    _checks.check_finite(f"tasks{jax.tree_util.keystr(path)}", leaf)
   return size
 
 

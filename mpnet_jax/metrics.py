@@ -49,6 +49,7 @@ def collision_percentage(
     `[]` fraction in [0, 1].
   """
   points, cloud = _checks.check_points_cloud(points, cloud, cloud_mask)
+  _checks.check_nonnegative("epsilon", epsilon)
   sq = _sq_distances(points, cloud)
   if cloud_mask is not None:
     sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
@@ -68,6 +69,8 @@ def collision_rate(percentages: jax.typing.ArrayLike, gamma: jax.typing.ArrayLik
   """
   _checks.check_rank("percentages", percentages, 1)
   _checks.check_nonempty("percentages", percentages)
+  _checks.check_finite("percentages", percentages)
+  _checks.check_nonnegative("gamma", gamma)
   percentages = jnp.asarray(percentages)
   return jnp.mean((percentages > gamma).astype(jnp.float32))
 

@@ -26,6 +26,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mpnet_jax import _checks
+
 # MPNet's sizes (Qureshi et al., 2019).
 ENET_2D_HIDDEN = (512, 256, 128)
 ENET_2D_LATENT = 28
@@ -323,8 +325,9 @@ def positional_encoding(
     x = x.astype(jnp.float32)
   if x.ndim < 1:
     raise ValueError(f"positional_encoding: x must be [..., D], got shape {x.shape}.")
-  if num_frequencies < 1:
-    raise ValueError(f"num_frequencies must be >= 1, got {num_frequencies!r}.")
+  if not _checks.is_int(num_frequencies) or num_frequencies < 1:
+    raise ValueError(f"num_frequencies must be an integer >= 1, got {num_frequencies!r}.")
+  _checks.check_finite("x", x)
   freqs = jnp.pi * 2.0 ** jnp.arange(num_frequencies, dtype=x.dtype)  # [L]
   angles = (scale * x)[..., None] * freqs  # [..., D, L]
   feats = jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1)  # [..., D, L, 2]

@@ -189,8 +189,9 @@ def resample_path(
     `[num_points, D]` points equally spaced in arc length.
   """
   _validate_order(order)
-  if not isinstance(num_points, int) or num_points < 2:
+  if not _checks.is_int(num_points) or num_points < 2:
     raise ValueError(f"`num_points` must be an integer >= 2, got {num_points!r}.")
+  num_points = int(num_points)
   _checks.check_rank("points", points, 2)
   _checks.check_finite("points", points)
   points = jnp.asarray(points)

@@ -165,6 +165,10 @@ def test_safe_norm_is_zero_at_zero_and_keeps_nan():
   g = jax.grad(lambda x: jnp.sum(safe_norm(x)))(x)
   np.testing.assert_allclose(np.asarray(g)[:2], [[0.0, 0.0], [0.6, 0.8]], rtol=1e-6)
   assert np.all(np.isnan(np.asarray(g)[2]))
-  # A NaN waypoint reaches the loss value instead of vanishing into a zero.
+  # At the boundary a NaN waypoint is refused; inside traced code (where the
+  # check cannot see values) it reaches the loss value instead of vanishing
+  # into a zero.
   pts = jnp.array([[0.0, 0.0], [1.0, jnp.nan], [2.0, 2.0]])
-  assert np.isnan(float(losses.path_length(pts)))
+  with pytest.raises(ValueError, match="`points` must be finite"):
+    losses.path_length(pts)
+  assert np.isnan(float(jax.jit(losses.path_length)(pts)))
