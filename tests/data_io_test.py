@@ -182,3 +182,20 @@ def test_mpnet_folder_missing_and_bad_files(tmp_path):
 def test_cloud_and_path_file_names():
   assert mpnet_format.cloud_file("/d", 7) == os.path.join("/d", "obs_cloud", "obc7.dat")
   assert mpnet_format.path_file("/d", 3, 12) == os.path.join("/d", "e3", "path12.dat")
+
+
+@pytest.mark.parametrize(
+  "value, match",
+  [(np.nan, "NaN or inf"), (np.inf, "NaN or inf"), (1e300, "beyond float32's range")],
+)
+@pytest.mark.parametrize("reader", ["path", "cloud"])
+def test_readers_refuse_non_finite_and_float32_overflow(tmp_path, value, match, reader):
+  # Written raw (the writer itself refuses NaN), as a damaged file would be.
+  points = np.zeros((4, 2))
+  points[2, 1] = value
+  path = tmp_path / "bad.dat"
+  points.astype("<f8").tofile(path)
+  read = data.read_mpnet_path if reader == "path" else data.read_mpnet_cloud
+  with pytest.raises(ValueError, match=match) as err:
+    read(path, 2)
+  assert "bad.dat" in str(err.value) and "row 2" in str(err.value)

@@ -44,7 +44,22 @@ def _read_raw(path: str | os.PathLike, dim: int, what: str) -> np.ndarray:
       f"MPNet {what} file {path!r} holds {count} float64 values, not a multiple of "
       f"dim={dim}: it is truncated or has another dimension."
     )
-  return np.fromfile(path, dtype="<f8").reshape(-1, dim)
+  values = np.fromfile(path, dtype="<f8").reshape(-1, dim)
+  bad = ~np.isfinite(values)
+  if bad.any():
+    row = int(np.nonzero(bad.any(axis=1))[0][0])
+    raise ValueError(
+      f"MPNet {what} file {path!r} holds {int(bad.sum())} NaN or inf values (first in row "
+      f"{row}); the file is damaged."
+    )
+  big = np.abs(values) > np.finfo(np.float32).max
+  if big.any():
+    row = int(np.nonzero(big.any(axis=1))[0][0])
+    raise ValueError(
+      f"MPNet {what} file {path!r} holds {int(big.sum())} values beyond float32's range "
+      f"(first in row {row}, e.g. {values[big][0]!r}); the file is damaged or not MPNet's."
+    )
+  return values
 
 
 def read_mpnet_cloud(
@@ -63,7 +78,8 @@ def read_mpnet_cloud(
 
   Raises:
     ValueError: naming the file, if it is missing, empty, truncated, not a
-      multiple of `dim` values, or holds other than `num_points` points.
+      multiple of `dim` values, holds NaN, inf or values beyond float32's
+      range, or holds other than `num_points` points.
   """
   cloud = _read_raw(path, dim, "cloud")
   if num_points is not None and cloud.shape[0] != num_points:
@@ -88,8 +104,9 @@ def read_mpnet_path(
     `[W, dim]` waypoints from the start to the goal.
 
   Raises:
-    ValueError: naming the file, if it is missing, empty, truncated or not a
-      multiple of `dim` values.
+    ValueError: naming the file, if it is missing, empty, truncated, not a
+      multiple of `dim` values, or holds NaN, inf or values beyond float32's
+      range.
   """
   return _read_raw(path, dim, "path").astype(dtype)
 
