@@ -43,7 +43,7 @@ def _boxes(box_centers, box_sizes) -> tuple[np.ndarray, np.ndarray]:
   return centers - sizes / 2, centers + sizes / 2
 
 
-def segments_hit(starts, ends, box_centers, box_sizes) -> np.ndarray:
+def segments_hit(starts, ends, box_centers, box_sizes, bounds=None) -> np.ndarray:
   """Exact float64 segment / closed-box test (slab method).
 
   Args:
@@ -51,14 +51,22 @@ def segments_hit(starts, ends, box_centers, box_sizes) -> np.ndarray:
     ends: `[S, D]` segment ends.
     box_centers: `[K, D]` box centres.
     box_sizes: `[K, D]` full side lengths.
+    bounds: optional `[D, 2]` workspace bounds; a segment with an end outside
+      them counts as a hit.
 
   Returns:
-    `[S]` bool, True where a segment touches a box or has a non-finite end.
+    `[S]` bool, True where a segment touches a box, has a non-finite end or
+    (with `bounds`) leaves the workspace.
   """
   lo, hi = _boxes(box_centers, box_sizes)
   a = np.asarray(starts, np.float64).reshape(-1, lo.shape[-1])
   b = np.asarray(ends, np.float64).reshape(a.shape)
   bad = ~(np.all(np.isfinite(a), axis=-1) & np.all(np.isfinite(b), axis=-1))
+  if bounds is not None:
+    bounds = np.asarray(bounds, np.float64)
+    out = lambda p: np.any((p < bounds[:, 0]) | (p > bounds[:, 1]), axis=-1)
+    with np.errstate(invalid="ignore"):
+      bad = bad | out(a) | out(b)
   if a.shape[0] == 0 or lo.shape[0] == 0:
     return bad
   a3, d = a[:, None, :], (b - a)[:, None, :]
@@ -74,10 +82,10 @@ def segments_hit(starts, ends, box_centers, box_sizes) -> np.ndarray:
   return np.any(enter <= leave, axis=-1) | bad
 
 
-def points_hit(points, box_centers, box_sizes) -> np.ndarray:
-  """`[N]` bool: the point lies in a closed box, or is not finite."""
+def points_hit(points, box_centers, box_sizes, bounds=None) -> np.ndarray:
+  """`[N]` bool: the point lies in a closed box, is not finite, or is out of `bounds`."""
   points = np.asarray(points, np.float64)
-  return segments_hit(points, points, box_centers, box_sizes)
+  return segments_hit(points, points, box_centers, box_sizes, bounds)
 
 
 def path_cost(path) -> float:
@@ -86,13 +94,14 @@ def path_cost(path) -> float:
   return float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
 
 
-def contract(path, box_centers, box_sizes) -> np.ndarray:
+def contract(path, box_centers, box_sizes, bounds=None) -> np.ndarray:
   """Lazy states contraction in float64: from each kept state, jump to the furthest one it sees.
 
   Args:
     path: `[n, D]` waypoints.
     box_centers: `[K, D]`.
     box_sizes: `[K, D]`.
+    bounds: optional `[D, 2]` workspace bounds (see `segments_hit`).
 
   Returns:
     `[m, D]` with `m <= n`, the same first and last states.
@@ -103,7 +112,7 @@ def contract(path, box_centers, box_sizes) -> np.ndarray:
   while i < n - 1:
     later = np.arange(i + 2, n)
     sees = ~segments_hit(
-      np.repeat(path[i : i + 1], len(later), 0), path[later], box_centers, box_sizes
+      np.repeat(path[i : i + 1], len(later), 0), path[later], box_centers, box_sizes, bounds
     )
     i = int(later[sees].max()) if sees.any() else i + 1
     keep.append(i)

@@ -80,12 +80,23 @@ class Plan(NamedTuple):
 # Collision checkers.
 
 
-def box_checker(box_centers: jax.typing.ArrayLike, box_sizes: jax.typing.ArrayLike) -> SegmentFn:
-  """An exact segment checker against closed axis-aligned boxes (slab method).
+def box_checker(
+  box_centers: jax.typing.ArrayLike,
+  box_sizes: jax.typing.ArrayLike,
+  bounds: jax.typing.ArrayLike | None = None,
+) -> SegmentFn:
+  """A segment checker against closed axis-aligned boxes (the slab method).
+
+  The test is exact in the inputs' precision (float32 by default: a segment
+  that grazes a corner to within float32 rounding can be judged either way;
+  `plan_hybrid` and the planner benchmark re-check every path in float64).
 
   Args:
     box_centers: `[K, D]` box centres.
-    box_sizes: `[K, D]` full side lengths.
+    box_sizes: `[K, D]` full side lengths (>= 0).
+    bounds: optional `[D, 2]` workspace bounds; a segment with an end outside
+      them collides (the workspace is convex, so the whole segment is then
+      inside exactly when both ends are).
 
   Returns:
     `segment_collides(a [D], b [D]) -> [] bool`, True when the closed segment
@@ -99,13 +110,25 @@ def box_checker(box_centers: jax.typing.ArrayLike, box_sizes: jax.typing.ArrayLi
     )
   _checks.check_finite("box_centers", box_centers)
   _checks.check_finite("box_sizes", box_sizes)
+  if _checks.is_concrete(box_sizes) and np.any(np.asarray(box_sizes) < 0):
+    raise ValueError("`box_sizes` must be >= 0 (full side lengths); some are negative.")
   centers, sizes = jnp.asarray(box_centers), jnp.asarray(box_sizes)
   dim = centers.shape[-1]
+  if bounds is not None:
+    if np.shape(bounds) != (dim, 2):
+      raise ValueError(f"`bounds` has shape {np.shape(bounds)}, expected ({dim}, 2).")
+    _checks.check_finite("bounds", bounds)
+    bounds = jnp.asarray(bounds)
 
   def segment_collides(a, b):
     a, b = jnp.asarray(a), jnp.asarray(b)
-    chex_dim(a, dim)
-    return metrics.slab_hits(a[None], b[None], centers, sizes)[0]
+    _check_dim(a, dim)
+    hit = metrics.slab_hits(a[None], b[None], centers, sizes)[0]
+    if bounds is not None:
+      lo, hi = bounds[:, 0].astype(a.dtype), bounds[:, 1].astype(a.dtype)
+      inside = jnp.all((a >= lo) & (a <= hi)) & jnp.all((b >= lo) & (b <= hi))
+      hit = hit | ~inside
+    return hit
 
   return segment_collides
 
@@ -141,7 +164,7 @@ def cloud_checker(
 
   def segment_collides(a, b):
     a, b = jnp.asarray(a), jnp.asarray(b)
-    chex_dim(a, dim)
+    _check_dim(a, dim)
     pts = cloud.astype(a.dtype)
     d = b - a
     sq_len = jnp.sum(d * d)
@@ -156,7 +179,7 @@ def cloud_checker(
   return segment_collides
 
 
-def chex_dim(point: jax.Array, dim: int) -> None:
+def _check_dim(point: jax.Array, dim: int) -> None:
   """Raises a ValueError unless `point` has shape `[dim]` (static, safe under jit)."""
   if point.shape != (dim,):
     raise ValueError(f"A checked state has shape {point.shape}, expected ({dim},).")
@@ -281,10 +304,19 @@ def _splice(points, n, flags, policy, free, key, *, num_steps: int, num_segments
   keys = jax.random.split(key, num_segments)
   march = jax.vmap(lambda a, b, key: _march(policy, free, a, b, key, num_steps))(a, b, keys)
   calls = jnp.sum(jnp.where(valid, march.calls, 0))
-  inserted = jnp.where(valid & march.connected, march.count - 2, 0)
-  # Splice in order while the buffer has room; a segment that does not fit stays
-  # unconnected for the next round (after LSC has freed space).
-  inserted = jnp.where(n + jnp.cumsum(inserted) <= w, inserted, 0)
+  # Each connecting march is contracted on its own first, so it needs as few
+  # slots as it can; the path's LSC after the splice can only shorten it more.
+  rows, count = jax.vmap(lambda p, c, b: _contract(p, c, free, b))(march.points, march.count, b)
+  inserted = jnp.where(valid & march.connected, count - 2, 0)
+
+  # Splice in order while the buffer has room; a march that does not fit stays
+  # unconnected for the next round (after LSC has freed space), and a later
+  # one that fits still goes in.
+  def fit(room, size):
+    take = size <= room
+    return room - jnp.where(take, size, 0), jnp.where(take, size, 0)
+
+  _, inserted = jax.lax.scan(fit, w - n, inserted)
   added = jnp.zeros((w,), jnp.int32).at[sel].add(inserted)
   dest = k + jnp.cumsum(added) - added
   out = jnp.broadcast_to(goal, points.shape)
@@ -292,7 +324,7 @@ def _splice(points, n, flags, policy, free, key, *, num_steps: int, num_segments
   j = jnp.arange(num_steps)
   dest_new = dest[sel][:, None] + 1 + j[None, :]
   dest_new = jnp.where(j[None, :] < inserted[:, None], dest_new, w)
-  out = out.at[dest_new].set(march.points[:, 1 : num_steps + 1], mode="drop")
+  out = out.at[dest_new].set(rows[:, 1 : num_steps + 1], mode="drop")
   return out, n + jnp.sum(inserted), calls
 
 
@@ -364,7 +396,12 @@ def plan(
 
   def policy(current, target, key):
     x = jnp.concatenate([encoding, current, target])
-    return apply_fn(params, x, key) if stochastic else apply_fn(params, x)
+    out = apply_fn(params, x, key) if stochastic else apply_fn(params, x)
+    if jnp.shape(out) != start.shape:
+      raise ValueError(
+        f"`apply_fn` returned shape {jnp.shape(out)}; the next waypoint must be {start.shape}."
+      )
+    return out
 
   free = _free_fn(segment_collides, float(goal_tolerance))
   state_free = lambda p: free(p, p)
@@ -443,9 +480,10 @@ def batched_planner(
 
   Args:
     apply_fn: as in `plan` (keep the same object to reuse the compilation).
-    checker: `'box'`: `geometry = (centers [Q, K, D], sizes [Q, K, D])`,
-      checked by `box_checker`; `'cloud'`: `geometry = (cloud [Q, M, D],
-      radius [Q])`, checked by `cloud_checker`.
+    checker: `'box'`: `geometry = (centers [Q, K, D], sizes [Q, K, D])` or
+      `(centers, sizes, bounds [Q, D, 2])`, checked by `box_checker`;
+      `'cloud'`: `geometry = (cloud [Q, M, D], radius [Q])`, checked by
+      `cloud_checker`.
     stochastic: pass a fresh key to `apply_fn` (dropout on).
     params_axis: None when every query shares `params`; 0 when `params`
       has a leading `[Q]` axis; `'env'` when the queries come in `[E, P]`
@@ -492,6 +530,7 @@ def plan_queries(
   *,
   box_centers: jax.typing.ArrayLike | None = None,
   box_sizes: jax.typing.ArrayLike | None = None,
+  bounds: jax.typing.ArrayLike | None = None,
   cloud: jax.typing.ArrayLike | None = None,
   radius: jax.typing.ArrayLike | None = None,
   rng: jax.Array | None,
@@ -514,6 +553,8 @@ def plan_queries(
     goals: `[Q, D]` goals.
     box_centers: `[Q, K, D]` (or `[K, D]`, shared) box centres.
     box_sizes: like `box_centers`.
+    bounds: optional `[D, 2]` (or `[Q, D, 2]`) workspace bounds for the box
+      checker: states outside them collide.
     cloud: `[Q, M, D]` (or `[M, D]`) obstacle clouds, instead of boxes.
     radius: `[Q]` (or `[]`) the cloud checker's radius.
     rng: PRNG key (dropout on) or None.
@@ -540,6 +581,9 @@ def plan_queries(
     checker, names = "box", ("box_centers", "box_sizes")
     geometry = [np.asarray(box_centers, np.float32), np.asarray(box_sizes, np.float32)]
     ranks = (3, 3)
+    if bounds is not None:
+      names, ranks = names + ("bounds",), ranks + (3,)
+      geometry.append(np.asarray(bounds, np.float32))
   else:
     checker, names = "cloud", ("cloud", "radius")
     geometry = [np.asarray(cloud, np.float32), np.asarray(radius, np.float32)]
@@ -552,8 +596,9 @@ def plan_queries(
         f"`{name}` has shape {np.shape(geometry[i])}; expected a leading axis of {q} queries "
         f"(rank {rank}) or a shared array (rank {rank - 1})."
       )
-    if rank == 3 and geometry[i].shape[-1] != dim:
-      raise ValueError(f"`{name}` has dimension {geometry[i].shape[-1]}, expected {dim}.")
+    want = geometry[i].shape[-2] if name == "bounds" else geometry[i].shape[-1]
+    if rank == 3 and want != dim:
+      raise ValueError(f"`{name}` has dimension {want}, expected {dim}.")
     _checks.check_finite(name, geometry[i])
   if checker == "box" and geometry[0].shape != geometry[1].shape:
     raise ValueError(
@@ -610,8 +655,9 @@ def plan_hybrid(
     apply_fn, params, encoding, start, goal, rng: as in `plan`.
     box_centers: `[K, D]` boxes (the exact checker of both stages).
     box_sizes: `[K, D]`.
-    bounds: `[D, 2]` workspace bounds, the classical planner's state space
-      (widened to contain every waypoint).
+    bounds: `[D, 2]` workspace bounds: every state must lie inside them (a
+      state outside counts as colliding), and they are the classical
+      planner's state space.
     fallback: `'rrt_connect'`, `'rrt_star'`, `'informed_rrt_star'` or
       `'bit_star'`.
     fallback_time: seconds per segment for the classical planner.
@@ -636,8 +682,13 @@ def plan_hybrid(
       f"`start` {np.shape(start)}, `goal` {np.shape(goal)} and `bounds` {np.shape(bounds)} "
       f"must be [{dim}], [{dim}] and [{dim}, 2] for {dim}-dimensional boxes."
     )
+  if fallback not in classical.PLANNERS:
+    raise ValueError(f"Unknown fallback {fallback!r}; expected one of {classical.PLANNERS}.")
+  if not fallback_time > 0:
+    raise ValueError(f"`fallback_time` must be > 0 seconds, got {fallback_time!r}.")
   centers = np.asarray(box_centers, np.float64)
   sizes = np.asarray(box_sizes, np.float64)
+  bounds = np.asarray(bounds, np.float64)
   start64, goal64 = np.asarray(start, np.float64), np.asarray(goal, np.float64)
   if neural is None:
     neural = plan(
@@ -646,15 +697,22 @@ def plan_hybrid(
       encoding,
       start,
       goal,
-      segment_collides=box_checker(centers, sizes),
+      segment_collides=box_checker(centers, sizes, bounds),
       rng=rng,
       **options,
     )
   neural = jax.device_get(neural)
   n = int(np.sum(neural.mask))
-  path = np.asarray(neural.points[:n], np.float64)
+  path = np.array(neural.points[:n], np.float64)  # A copy: the caller's plan is not changed.
   path[0], path[-1] = start64, goal64
-  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
+  # States in collision in float64 (or outside the workspace) are dropped
+  # first, as MPNet's replanning does, so that a state the float32 check let
+  # through does not spoil both of its segments.
+  keep = np.ones(n, bool)
+  keep[1:-1] = ~classical.points_hit(path[1:-1], centers, sizes, bounds)
+  path = path[keep]
+  n = len(path)
+  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, bounds)
   fallbacks = 0
 
   def classical_path(a, b):
@@ -678,16 +736,16 @@ def plan_hybrid(
       if found is not None:
         pieces.append(found[1:-1])
       pieces.append(path[k + 1][None])
-    path = classical.contract(np.concatenate(pieces), centers, sizes)
-    hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
+    path = classical.contract(np.concatenate(pieces), centers, sizes, bounds)
+    hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, bounds)
   if hits.any():
     # Some segment's classical plan failed (its ends are neural states OMPL
     # could not join in time): plan the whole query classically instead.
     found = classical_path(start64, goal64)
     if found is not None:
-      path = classical.contract(found, centers, sizes)
-      hits = classical.segments_hit(path[:-1], path[1:], centers, sizes)
-  inside = classical.points_hit(path[[0, -1]], centers, sizes)
+      path = classical.contract(found, centers, sizes, bounds)
+      hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, bounds)
+  inside = classical.points_hit(path[[0, -1]], centers, sizes, bounds)
   width = max(len(neural.mask), len(path))
   points = np.broadcast_to(goal64, (width, path.shape[1])).copy()
   points[: len(path)] = path

@@ -109,12 +109,28 @@ def test_lsc_contracts_a_far_marched_line_to_two_points():
   p = plan_2d(greedy(1.0), [-5.0, 5.0], [5.0, 5.0], goal_tolerance=4.5)
   path = real(p)
   assert bool(p.success)
-  # Greedy from both ends: A at -5,-4,-3,... and B at 5,4,...; they connect when
-  # 4.5 apart; LSC then jumps as far as 4.5 allows: -5 -> -1 (4.0 apart) ...
+  # Greedy from both ends: A at -4, -3, -2 and B at 4, 3, 2 (6 calls); they
+  # connect when at most 4.5 apart; LSC then jumps as far as 4.5 allows:
+  # -5 -> -2 -> 2 -> 5.
   steps = np.linalg.norm(np.diff(path, axis=0), axis=-1)
   assert np.all(steps <= 4.5 + 1e-5)
-  assert len(path) == 4  # ceil(10 / 4.5) = 3 segments.
+  np.testing.assert_allclose(path[:, 0], [-5.0, -2.0, 2.0, 5.0], atol=1e-6)
   assert int(p.num_calls) == 6
+
+
+def test_march_then_lsc_of_a_greedy_policy_in_free_space_is_two_points():
+  # The march is forced to take steps (a reach of 1.5); LSC with MPNet's
+  # unlimited steering then contracts the marched line to its two ends.
+  fn = greedy(1.0)
+  policy = lambda cur, tgt, key: fn(None, jnp.concatenate([jnp.zeros(3), cur, tgt]))
+  chk = planner.box_checker(BOX_C, BOX_S)
+  a, b = jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])
+  march = planner._march(policy, planner._free_fn(chk, 1.5), a, b, jax.random.PRNGKey(0), 80)
+  # The gap of 10 shrinks by 1 a call: free (at most 1.5) after 9 calls, 11 states.
+  assert bool(march.connected) and int(march.calls) == 9 and int(march.count) == 11
+  pts, n = planner._contract(march.points, march.count, planner._free_fn(chk, np.inf), b)
+  assert int(n) == 2
+  np.testing.assert_array_equal(np.asarray(pts[:2]), [[-5.0, 5.0], [5.0, 5.0]])
 
 
 def test_detour_policy_is_connected_by_the_bidirectional_march():
@@ -382,3 +398,118 @@ def test_env_grouped_batching_equals_per_query_parameters():
     np.testing.assert_allclose(got.reshape(6, *got.shape[2:]), getattr(per_query, field), atol=1e-5)
   with pytest.raises(ValueError, match="params_axis"):
     planner.batched_planner(fn, params_axis=1)
+
+
+def test_jit_equals_eager():
+  kwargs = dict(segment_collides=planner.box_checker(BOX_C, BOX_S), num_replans=3)
+  fn = greedy_nd(1.0, 2, noise=0.8)
+  args = (jnp.zeros(3), jnp.array([-5.0, 0.5]), jnp.array([5.0, -0.5]))
+  key = jax.random.PRNGKey(4)
+  eager = planner.plan(fn, None, *args, rng=key, **kwargs)
+  jitted = jax.jit(lambda e, s, g, k: planner.plan(fn, None, e, s, g, rng=k, **kwargs))(*args, key)
+  for a, b in zip(eager, jitted, strict=True):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_goal_inside_obstacle_or_outside_bounds_fails_without_replanning():
+  p = plan_2d(greedy(1.0), [-5.0, 5.0], [0.0, 0.0], rng=jax.random.PRNGKey(0))
+  assert not bool(p.success) and int(p.num_replans) == 0
+  chk = planner.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0], [-6.0, 6.0]])
+  p = planner.plan(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    jnp.array([-5.0, 5.0]),
+    jnp.array([7.0, 5.0]),
+    segment_collides=chk,
+    rng=None,
+  )
+  assert not bool(p.success)
+
+
+def test_box_checker_bounds_and_bad_sizes():
+  chk = planner.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0], [-6.0, 6.0]])
+  assert not bool(chk(jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])))
+  assert bool(chk(jnp.array([-5.0, 5.0]), jnp.array([6.5, 5.0])))
+  with pytest.raises(ValueError, match="box_sizes"):
+    planner.box_checker(BOX_C, -BOX_S)
+  with pytest.raises(ValueError, match="bounds"):
+    planner.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0]])
+
+
+def test_wrong_policy_output_shape_is_a_clear_error():
+  bad = lambda params, x, key=None: jnp.zeros(3)
+  with pytest.raises(ValueError, match="apply_fn` returned shape"):
+    plan_2d(bad, [-5.0, 0.0], [5.0, 0.0])
+
+
+def test_cloud_checker_inside_batched_planning():
+  # A dense cloud filling the box: the cloud-checked plans go around it too.
+  g = np.linspace(-2.0, 2.0, 21)
+  cloud = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+  starts = np.array([[-5.0, 0.0], [-5.0, 5.0]])
+  goals = np.array([[5.0, 0.0], [5.0, 5.0]])
+  out = planner.plan_queries(
+    detour(1.0), None, np.zeros((2, 3)), starts, goals, cloud=cloud, radius=0.15, rng=None
+  )
+  assert np.asarray(out.success).all()
+  for q in range(2):
+    row = jax.tree_util.tree_map(lambda x, q=q: np.asarray(x)[q], out)
+    assert_valid_success(row, starts[q], goals[q], BOX_C, BOX_S)
+  with pytest.raises(ValueError, match="either"):
+    planner.plan_queries(detour(1.0), None, np.zeros((2, 3)), starts, goals, rng=None)
+
+
+def test_a_connecting_replan_march_is_contracted_to_fit_a_small_buffer():
+  # Two calls cannot get around the box, so the first plan is [start, goal];
+  # the replanning march connects with 8 states, more than the 4 free slots,
+  # but contracted it needs only 2 of them.
+  p = plan_2d(
+    detour(1.0),
+    [-5.0, 0.0],
+    [5.0, 0.0],
+    max_steps=2,
+    max_waypoints=6,
+    replan_steps=20,
+    num_replans=1,
+  )
+  assert bool(p.success) and int(p.num_replans) == 1
+  assert_valid_success(p, [-5.0, 0.0], [5.0, 0.0], BOX_C, BOX_S)
+
+
+def test_plan_hybrid_start_in_obstacle_fails_and_enclosed_state_falls_back_to_whole_query():
+  pytest.importorskip("ompl")
+  kwargs = dict(box_centers=BOX_C, box_sizes=BOX_S, bounds=BOUNDS_2D, rng=None, num_replans=1)
+  h = planner.plan_hybrid(greedy(1.0), None, jnp.zeros(3), [0.5, 0.5], [5.0, 5.0], **kwargs)
+  assert not bool(h.success)
+  # A free state enclosed by four walls: no classical plan reaches it, so the
+  # whole query is planned classically.
+  walls_c = np.array([[0.0, 3.0], [0.0, -3.0], [3.0, 0.0], [-3.0, 0.0]])
+  walls_s = np.array([[8.0, 2.0], [8.0, 2.0], [2.0, 8.0], [2.0, 8.0]])
+  start, goal = np.array([-10.0, -10.0]), np.array([10.0, 10.0])
+  w = 82
+  points = np.concatenate([start[None], [[0.0, 0.0]], np.repeat(goal[None], w - 2, 0)])
+  neural = planner.Plan(
+    points=points,
+    mask=np.arange(w) < 3,
+    success=np.asarray(False),
+    free=np.zeros(w, bool),
+    num_replans=np.asarray(0),
+    num_calls=np.asarray(0),
+  )
+  h = planner.plan_hybrid(
+    None,
+    None,
+    None,
+    start,
+    goal,
+    box_centers=walls_c,
+    box_sizes=walls_s,
+    bounds=BOUNDS_2D,
+    rng=None,
+    neural=neural,
+    fallback_time=0.2,
+  )
+  assert bool(h.success) and int(h.num_fallbacks) == 3  # Two segments, then the whole query.
+  assert_valid_success(h, start, goal, walls_c, walls_s)
+  np.testing.assert_array_equal(neural.points[1], [0.0, 0.0])  # The caller's plan is unchanged.
