@@ -39,7 +39,7 @@ def test_default_planner_config_is_mpnets():
   planning.check_planner_config(config)
   opts = planning.plan_options(config)
   assert opts == dict(
-    max_steps=80, num_replans=10, replan_steps=50, replan_segments=8, max_waypoints=None
+    max_steps=80, num_replans=10, replan_steps=50, replan_segments=2, max_waypoints=None
   )
   assert config.planner.queries_per_env == 0 and config.planner.classical_time == 5.0
 
