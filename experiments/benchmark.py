@@ -89,7 +89,9 @@ import numpy as np
 import optax
 from absl import app, flags
 
-from mpnet_jax import adaptation, meta, models
+import mpnet_jax
+from experiments.configs import simple2d
+from mpnet_jax import adaptation, meta, models, problems
 
 METHODS = ("fomaml", "maml", "metasgd")
 ENCODING_DIM = 28  # MPNet's 2D ENet code size.
@@ -97,9 +99,6 @@ DIM = 2
 NUM_BOXES = 7  # Simple2D: seven 5x5 boxes.
 BOX_SIZE = 5.0
 BOUND = 20.0  # Workspace [-20, 20]^2.
-ALPHA = 1e-4  # The seed's inner step size.
-CLIPNORM = 25.0  # The seed's inner global-norm clip.
-RHO = 1.0
 # Targets of the performance issue, and the PyTorch reference's MAML meta-step.
 TARGET_FOMAML_RATIO = 0.75  # Achieved over matmul GFLOP/s.
 TARGET_MAML_PEAK_RSS_GB = 8.0
@@ -306,13 +305,31 @@ class Workload:
 _DEFAULT_WORKLOAD = Workload()
 
 
+def benchmark_config(method: str, workload: Workload):
+  """The paper's Simple2D config with the workload's sizes and `method` in `config.meta`.
+
+  The inner step size, clipping and rho are the paper's (`config.adapt`,
+  `config.meta.rho`), as in training.
+  """
+  w = workload
+  config = simple2d.get_config("paper")
+  config.pnet.update(hidden=w.hidden, num_dropout_layers=0)
+  config.rollout.update(num_steps=w.rollout_steps, num_points=w.num_points)
+  config.meta.update(
+    method=method, inner_steps=w.inner_steps, metasgd_order=w.metasgd_order, remat=w.remat_rollout
+  )
+  return config
+
+
 def build_meta_step(
   method: str, workload: Workload
 ) -> tuple[Any, tuple[Any, adaptation.PathTask], int]:
   """The meta-step of `method` and its arguments, ready to `jax.jit`.
 
-  PNet is freshly initialised (dropout off, as in adaptation). Meta-SGD's
-  learning rates start at the inner step size everywhere.
+  The losses, the inner loop (clipped SGD, or clipped Meta-SGD) and the
+  meta-parameters come from `problems.make_meta_problem`, as in training. PNet
+  is freshly initialised (dropout off, as in adaptation). Meta-SGD's learning
+  rates start at the inner step size everywhere.
 
   Args:
     method: one of `METHODS`.
@@ -325,15 +342,11 @@ def build_meta_step(
   if method not in METHODS:
     raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
   w = workload
-  order = {"fomaml": 1, "maml": 2, "metasgd": w.metasgd_order}[method]
-  pnet = models.PNet(out_dim=DIM, hidden=w.hidden, num_dropout_layers=0)
-  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  config = benchmark_config(method, w)
+  problem = problems.make_meta_problem(config)
+  pnet = problems.build_pnet(config)
   theta = pnet.init(jax.random.PRNGKey(w.seed), jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
-  spec = adaptation.RolloutSpec(
-    num_steps=w.rollout_steps, num_points=w.num_points, remat=w.remat_rollout
-  )
-  adapt_loss = adaptation.make_adapt_loss(apply_fn, spec, rho=RHO)
-  meta_loss = adaptation.make_meta_loss(apply_fn, spec)
+  params = problems.init_meta_params(config, theta)
   tasks = make_tasks(
     w.seed,
     num_tasks=w.num_tasks,
@@ -341,31 +354,22 @@ def build_meta_step(
     num_points=w.num_points,
     cloud_size=w.cloud_size,
   )
-  if method == "metasgd":
-    params = (theta, jax.tree_util.tree_map(lambda p: jnp.full_like(p, ALPHA), theta))
-    inner_tx = lambda p: (
-      p[0],
-      optax.chain(optax.clip_by_global_norm(CLIPNORM), meta.meta_sgd(p[1])),
-    )
-  else:
-    params = theta
-    inner_tx = adaptation.inner_optimizer(ALPHA, CLIPNORM)
 
   def step(params, tasks):
     return meta.meta_value_and_grad(
-      adapt_loss,
-      meta_loss,
+      problem.adapt_loss,
+      problem.meta_loss,
       params,
       tasks,
-      inner_tx=inner_tx,
+      inner_tx=problem.split,
       num_steps=w.inner_steps,
-      order=order,
+      order=problem.order,
       checkpoint=w.checkpoint_inner,
       task_batching=w.task_batching,
       task_batch_size=w.task_batch_size,
     )
 
-  return step, (params, tasks), order
+  return step, (params, tasks), problem.order
 
 
 def measure_method(
@@ -487,7 +491,10 @@ def _measure_isolated(method: str, workload: Workload, kwargs: dict[str, Any]) -
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ)
   env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-  code = "import sys; from experiments import benchmark; benchmark._child_main(*sys.argv[1:])"
+  code = (
+    "import sys, mpnet_jax; mpnet_jax.apply_cpu_workarounds(); "
+    "from experiments import benchmark; benchmark._child_main(*sys.argv[1:])"
+  )
   with tempfile.TemporaryDirectory() as tmp:
     out_path = os.path.join(tmp, "record.json")
     payload = json.dumps({"method": method, "workload": dataclasses.asdict(workload), **kwargs})
@@ -583,6 +590,7 @@ def target_summary(records: Sequence[dict[str, Any]]) -> list[str]:
 def main(argv: Sequence[str]) -> None:
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}.")
+  mpnet_jax.apply_cpu_workarounds()
   try:
     hidden = tuple(int(w) for w in FLAGS.pnet_hidden) if FLAGS.pnet_hidden else models.PNET_HIDDEN
   except ValueError as e:

@@ -1,94 +1,96 @@
 """mpnet_jax: meta-learning MPNet path-planning networks in JAX.
 
-Modules (flat, noun-named):
-  splines      polyharmonic splines, equidistant path resampling
-  rollout      PNet rollouts as a fixed-length `lax.scan`
-  losses       unsupervised path loss, supervised L2, PNet / ENet losses
-  metrics      collision measures and exact box checks
-  models       ENet, PNet, RNet, CNet (flax)
-  meta         MAML / FOMAML / Reptile / Meta-SGD core
-  checkpointing  Orbax behind one small class
-  adaptation   test-time refinement of PNet ("Adapted PNet")
-  data         environments, expert planners, datasets (NumPy)
-  train        pre-training loops (ENet, PNet, CNet) with Orbax resume
-  meta_training  meta-training loop (environments as tasks) with Orbax resume
-  evaluation   adapt-and-evaluate loops, result tables
-  figures      the study's plots (matplotlib)
+`import mpnet_jax` re-exports the pure API only (lazily) and has no side
+effects: it changes no environment variable and imports neither the loops nor
+Orbax, tqdm or matplotlib. Import the loops from their modules (`from mpnet_jax import
+train`). Programs that run the library's loops on XLA:CPU call
+`mpnet_jax.apply_cpu_workarounds()` first (see `mpnet_jax/_xla_flags.py`).
+
+Layers, each importing only those below it:
+
+  pure math    splines, rollout, losses, metrics, models, meta, adaptation,
+               planner, classical, seeds
+  data         data/ (environments, geometry, experts, MPNet files, datasets)
+  problems     config -> models, optimisers, specs, task arrays, states
+  workdir      folder layout, stage names, logs, checkpoints, encodings
+               (checkpointing: Orbax behind one class)
+  loops        figures, reporting, train, meta_training, evaluation, planning
   pipeline     every stage in order (`--mode=all`)
 
 `mpnet_jax.rollout` is the module; call `mpnet_jax.rollout.rollout(...)`.
-
-Importing the package sets one XLA:CPU flag in `XLA_FLAGS` (unless it is
-already there) that avoids a deadlock of XLA:CPU's scheduler; see
-`mpnet_jax/_xla_flags.py`. Import `mpnet_jax` before running any JAX
-computation for it to take effect.
 """
 
-from mpnet_jax._xla_flags import apply_cpu_workarounds
+import importlib
+from typing import Any
 
-apply_cpu_workarounds()
+# The pure API, re-exported lazily (PEP 562): `import mpnet_jax` itself imports
+# nothing, so it neither loads JAX (which sets TF_CPP_MIN_LOG_LEVEL and
+# TPU_SKIP_MDS_QUERY in `os.environ` on import) nor anything else until a name is used.
+_MODULES = ("data", "losses", "meta", "metrics", "models", "rollout", "splines")
+_NAMES = {
+  "apply_cpu_workarounds": "_xla_flags",
+  **dict.fromkeys(
+    (
+      "collision_term",
+      "enet_loss",
+      "nearest_distance",
+      "path_length",
+      "pnet_mse",
+      "supervised_l2",
+      "unsupervised_loss",
+    ),
+    "losses",
+  ),
+  **dict.fromkeys(
+    ("InnerSplit", "meta_sgd", "meta_value_and_grad", "msl_weights", "reptile_update"), "meta"
+  ),
+  **dict.fromkeys(
+    (
+      "collision_percentage",
+      "collision_rate",
+      "path_in_collision",
+      "point_cloud_epsilon",
+      "points_in_boxes",
+      "segments_in_collision",
+    ),
+    "metrics",
+  ),
+  **dict.fromkeys(
+    ("CNet", "ENet", "PNet", "PositionalEncoding", "RNet", "positional_encoding"), "models"
+  ),
+  "Rollout": "rollout",
+  "interpolate_spline": "splines",
+  "resample_path": "splines",
+}
 
-from mpnet_jax import (
-  adaptation,
-  checkpointing,
-  data,
-  evaluation,
-  figures,
-  losses,
-  meta,
-  meta_training,
-  metrics,
-  models,
-  pipeline,
-  rollout,
-  splines,
-  train,
-)
-from mpnet_jax.checkpointing import Checkpointer
-from mpnet_jax.losses import (
-  collision_term,
-  enet_loss,
-  nearest_distance,
-  path_length,
-  pnet_mse,
-  supervised_l2,
-  unsupervised_loss,
-)
-from mpnet_jax.meta import InnerSplit, meta_sgd, meta_value_and_grad, msl_weights, reptile_update
-from mpnet_jax.metrics import (
-  collision_percentage,
-  collision_rate,
-  path_in_collision,
-  point_cloud_epsilon,
-  points_in_boxes,
-  segments_in_collision,
-)
-from mpnet_jax.models import CNet, ENet, PNet, PositionalEncoding, RNet, positional_encoding
-from mpnet_jax.rollout import Rollout
-from mpnet_jax.splines import interpolate_spline, resample_path
+
+def __getattr__(name: str) -> Any:
+  if name in _MODULES:
+    return importlib.import_module(f"mpnet_jax.{name}")
+  if name in _NAMES:
+    return getattr(importlib.import_module(f"mpnet_jax.{_NAMES[name]}"), name)
+  raise AttributeError(f"module 'mpnet_jax' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+  return sorted(set(globals()) | set(__all__))
+
 
 __version__ = "0.1.0"
 
 __all__ = [
-  "adaptation",
-  "data",
-  "evaluation",
-  "figures",
-  "meta_training",
-  "pipeline",
-  "train",
   "CNet",
-  "Checkpointer",
-  "InnerSplit",
   "ENet",
+  "InnerSplit",
   "PNet",
   "PositionalEncoding",
   "RNet",
   "Rollout",
-  "checkpointing",
+  "apply_cpu_workarounds",
   "collision_percentage",
   "collision_rate",
   "collision_term",
+  "data",
   "enet_loss",
   "interpolate_spline",
   "losses",

@@ -1,4 +1,4 @@
-"""XLA:CPU settings this library needs, applied when `mpnet_jax` is imported.
+"""XLA:CPU settings the library's loops need; programs apply them with `apply_cpu_workarounds()`.
 
 XLA:CPU's concurrency-optimised scheduler (the default in this jaxlib) can
 leave a program that runs a `lax.map`/`while` loop beside other work waiting
@@ -13,8 +13,11 @@ finished 7 of 7 times and full Reptile and FOMAML meta-trainings ran through;
 help. The flag selects the order XLA:CPU schedules a program's instructions
 in (other backends do not read it). XLA parses `XLA_FLAGS` when JAX first
 creates a backend (an unknown flag set after `import jax` but before the first
-computation is rejected then), so setting it at import works unless a
-computation ran before.
+computation is rejected then), so it must be set before the first JAX
+computation: `experiments/main.py`, `experiments/benchmark.py` and the
+notebooks' first code cell call `mpnet_jax.apply_cpu_workarounds()` first.
+Importing `mpnet_jax` does not set it (a library import changes no
+environment variable).
 
 To opt out, set the flag yourself in `XLA_FLAGS` (e.g. `=true`).
 """
@@ -47,11 +50,11 @@ def apply_cpu_workarounds(environ=os.environ) -> str:
   environ["XLA_FLAGS"] = flags
   if added and environ is os.environ and _backends_initialized():
     warnings.warn(
-      f"mpnet_jax was imported after JAX created its backends, so {' '.join(added)} "
-      "(which avoids an XLA:CPU deadlock) has no effect in this process. Import "
-      "mpnet_jax before running JAX computations, or set the flag in XLA_FLAGS.",
+      f"apply_cpu_workarounds() ran after JAX created its backends, so {' '.join(added)} "
+      "(which avoids an XLA:CPU deadlock) has no effect in this process. Call it "
+      "before running JAX computations, or set the flag in XLA_FLAGS.",
       RuntimeWarning,
-      stacklevel=3,
+      stacklevel=2,
     )
   return flags
 

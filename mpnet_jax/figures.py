@@ -1,4 +1,4 @@
-"""Figures of the study (matplotlib, Agg): each function returns a Figure.
+"""Figures of the study: each function returns a `matplotlib.figure.Figure`, never touching pyplot.
 
 - `collision_vs_gamma`: collision rate against gamma, one curve per method
   (the seed's Figures 4.1, 4.3, 4.4).
@@ -88,48 +88,63 @@ def collision_vs_gamma(
 def learning_curves(
   curves: Mapping[str, Sequence[Mapping[str, Any]]],
   *,
-  key: str,
+  key: str | Sequence[str],
   ylabel: str = "validation loss",
   title: str = "",
   x_key: str = "epoch",
-  panels: Sequence[tuple[str, Sequence[str]]] | None = None,
+  panels: Sequence[tuple[str, Sequence[str]]] | str | None = None,
+  yscale: str | None = None,
 ) -> Figure:
-  """One curve per label from JSON-lines log rows (rows lacking `key` are skipped).
+  """One curve per label (and key) from JSON-lines log rows (rows lacking a key are skipped).
+
+  The one learning-curve plotter: a stage's training and validation losses,
+  the validation `L_meta` of several meta-learning runs, or both.
 
   Args:
     curves: label -> log rows.
-    key: the logged value to plot.
+    key: the logged value to plot, or several (then each label draws one
+      curve per key, labelled by the key alone when there is one label).
     ylabel: y-axis label.
     title: figure title (the axes title when there is one panel).
     x_key: the logged x value.
     panels: optional `(panel title, labels)` per side-by-side axes, e.g. the
       seed's Figure 4.2 (MAML, FOMAML, Reptile) beside 4.9 (FOMAML with fixed
       rho, RNet, CNet); labels missing from `curves` are skipped, and so are
-      panels left empty. None draws every curve on one axes.
+      panels left empty. `'by_key'` draws one panel per key with every label.
+      None draws every curve on one axes.
+    yscale: optional y-axis scale, e.g. 'log'.
 
   Returns:
     A Figure.
   """
-  if panels is None:
-    panels = [(title, list(curves))]
-  panels = [(t, [lb for lb in labels if lb in curves]) for t, labels in panels]
-  panels = [(t, labels) for t, labels in panels if labels] or [(title, [])]
-  fig = Figure(figsize=(5.5 * len(panels), 3.8))
-  axes = fig.subplots(1, len(panels), squeeze=False)[0]
-  for ax, (panel_title, labels) in zip(axes, panels, strict=True):
+  keys = (key,) if isinstance(key, str) else tuple(key)
+  if panels == "by_key":
+    panel_keys = [(k, list(curves), (k,)) for k in keys]
+  else:
+    if panels is None:
+      panels = [(title, list(curves))]
+    panel_keys = [(t, [lb for lb in labels if lb in curves], keys) for t, labels in panels]
+    panel_keys = [(t, labels, keys) for t, labels, _ in panel_keys if labels] or [(title, [], keys)]
+  fig = Figure(figsize=(5.5 * len(panel_keys), 3.8))
+  axes = fig.subplots(1, len(panel_keys), squeeze=False)[0]
+  for ax, (panel_title, labels, these) in zip(axes, panel_keys, strict=True):
     for label in labels:
-      pts = [(r[x_key], r[key]) for r in curves[label] if key in r and r[key] is not None]
-      if pts:
-        xs, ys = zip(*pts, strict=True)
-        ax.plot(xs, ys, marker="o", ms=3, label=label)
+      for k in these:
+        pts = [(r[x_key], r[k]) for r in curves[label] if k in r and r[k] is not None]
+        if pts:
+          xs, ys = zip(*pts, strict=True)
+          name = label if len(these) == 1 else (k if len(curves) == 1 else f"{label} {k}")
+          ax.plot(xs, ys, marker="o", ms=3, label=name)
     ax.set_xlabel(x_key)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel(ylabel)
+    if yscale:
+      ax.set_yscale(yscale)
     ax.set_title(panel_title)
     if labels:
       ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-  if len(panels) > 1 and title:
+  if len(panel_keys) > 1 and title:
     fig.suptitle(title)
   return fig
 

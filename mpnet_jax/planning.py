@@ -25,7 +25,7 @@ MPNet's `.dat`, as `.npy`, and as a PNG/PDF plot under `<workdir>/plans/`.
 
 from __future__ import annotations
 
-import json
+import functools
 import math
 import os
 import time
@@ -39,12 +39,10 @@ import numpy as np
 from absl import logging
 from tqdm.auto import tqdm
 
-from mpnet_jax import classical, evaluation, meta_training, planner, train
-
-Params = Any
-
-MODEL_LABELS = {"pnet": "PNet", "adapted": "Adapted PNet"}
-_PLANNER_SEED_STREAM = 0x504C414E  # "PLAN": the planner's PRNG stream of config.seed.
+from mpnet_jax import classical, planner, problems, reporting, seeds
+from mpnet_jax import workdir as workdir_lib
+from mpnet_jax.meta import Params
+from mpnet_jax.problems import MetaParams, SplitProblems
 
 
 class PlanningModel(NamedTuple):
@@ -109,45 +107,26 @@ def plan_options(config: ml_collections.ConfigDict) -> dict[str, Any]:
   )
 
 
-def planning_apply_fn(config: ml_collections.ConfigDict) -> Callable[..., jax.Array]:
-  """`apply_fn(params, x[, key])` of the configured PNet: dropout on when a key is given."""
-  pnet = train.build_pnet(config)
-
-  def apply_fn(params, x, key=None):
-    if key is None:
-      return pnet.apply({"params": params}, x)
-    return pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
-
-  return apply_fn
-
-
-def planner_key(config: ml_collections.ConfigDict) -> jax.Array:
-  """The planner's named PRNG stream of `config.seed`."""
-  return jax.random.fold_in(jax.random.PRNGKey(config.seed), _PLANNER_SEED_STREAM)
-
-
-def best_meta_stage(config: ml_collections.ConfigDict, workdir: str) -> str | None:
+def best_meta_stage(workdir: str) -> str | None:
   """The meta-trained stage of `workdir` with the lowest final seen validation `L_meta`."""
   best, best_loss = None, math.inf
-  for method, collision, msl in evaluation.meta_variants(workdir):
-    stage = meta_training.meta_stage_name(evaluation.with_meta(config, method, collision, msl))
-    log = train.read_log(workdir, stage)
+  for variant in workdir_lib.meta_variants(workdir):
+    log = workdir_lib.read_log(workdir, variant.stage_name)
     loss = log[-1].get("val_seen_loss", math.inf) if log else math.inf
     if np.isfinite(loss) and loss < best_loss:
-      best, best_loss = stage, loss
+      best, best_loss = variant.stage_name, loss
   return best
 
 
-def _meta_from_stage(workdir: str, stage: str) -> tuple[str, str, bool]:
-  for variant in evaluation.meta_variants(workdir):
-    method, collision, msl = variant
-    name = f"meta_{method}" + ("" if collision == "analytic" else f"_{collision}")
-    if name + ("_msl" if msl else "") == stage:
-      return variant
-  raise ValueError(
-    f"No meta-trained model {stage!r} in {workdir}/checkpoints; have "
-    f"{[v[0] for v in evaluation.meta_variants(workdir)]}."
-  )
+def _meta_from_stage(workdir: str, stage: str) -> problems.MetaVariant:
+  variants = workdir_lib.meta_variants(workdir)
+  variant = problems.MetaVariant.from_stage_name(stage)
+  if variant is None or variant not in variants:
+    raise ValueError(
+      f"No meta-trained model {stage!r} in {workdir}/checkpoints; have "
+      f"{[v.method for v in variants]}."
+    )
+  return variant
 
 
 def load_models(
@@ -160,38 +139,37 @@ def load_models(
   (Adapted PNet at `rho = config.meta.rho`), as `--mode=evaluate` does.
   `'best_meta'` is skipped when the workdir has no meta-trained model.
   """
-  pnet_params = train.restore_params(workdir, "pnet", train.pnet_template(config))
-  apply_fn = evaluation.pnet_apply_fn(config)
-  spec = evaluation.rollout_spec(config)
+  pnet_params = workdir_lib.restore_pnet(config, workdir)
   steps, rho = int(config.meta.inner_steps), float(config.meta.rho)
   out = []
   for key in keys:
     if key == "best_meta":
-      key = best_meta_stage(config, workdir)
+      key = best_meta_stage(workdir)
       if key is None:
         logging.warning("No meta-trained model in %s: the planner skips 'best_meta'.", workdir)
         continue
     if key == "pnet":
       out.append(PlanningModel("pnet", "PNet", None, pnet_params))
     elif key == "adapted":
-      adapt = evaluation.adapted_pnet_fn(apply_fn, spec, config)
-      fn = jax.jit(lambda task, adapt=adapt: adapt(pnet_params, task, rho, steps)[0])
+      problem, meta_params = problems.pnet_problem(config, rho), MetaParams(pnet=pnet_params)
+      fn = jax.jit(functools.partial(_adapted, problem, meta_params, steps=steps))
       out.append(PlanningModel("adapted", f"Adapted PNet (A={steps})", fn, None))
     elif key.startswith("meta_"):
-      method, collision, msl = _meta_from_stage(workdir, key)
-      cfg = evaluation.with_meta(config, method, collision, msl)
-      problem = meta_training.make_meta_problem(cfg, remat=False)
-      meta_params = meta_training.restore_meta_params(cfg, workdir)
-      adapt = evaluation.meta_learned_fn(problem)
-      fn = jax.jit(lambda task, adapt=adapt, mp=meta_params: adapt(mp, task, rho, steps)[0])
-      label = f"{evaluation.meta_label(method, collision, msl)} (A={steps})"
-      out.append(PlanningModel(key, label, fn, None))
+      variant = _meta_from_stage(workdir, key)
+      problem = problems.make_meta_problem(variant.configure(config), variant, remat=False)
+      meta_params = workdir_lib.restore_meta_params(config, workdir, variant)
+      fn = jax.jit(functools.partial(_adapted, problem, meta_params, steps=steps))
+      out.append(PlanningModel(key, f"{variant.label} (A={steps})", fn, None))
     else:
       raise ValueError(
         f"Unknown planning model {key!r}; expected 'pnet', 'adapted', 'best_meta' or a meta "
         "stage name such as 'meta_fomaml'."
       )
   return out
+
+
+def _adapted(problem, meta_params, task, *, steps: int) -> Params:
+  return problems.adapt(problem, meta_params, task, steps=steps)[0]
 
 
 # ---------------------------------------------------------------------------
@@ -214,7 +192,7 @@ class Queries(NamedTuple):
   radius: np.ndarray  # [Q] cloud checker radius
 
 
-def split_queries(split, problems: dict[str, Any], config) -> Queries:
+def split_queries(split, split_problems: SplitProblems, config) -> Queries:
   """The first `config.planner.queries_per_env` test queries of each environment (0: all)."""
   per_env = int(config.planner.queries_per_env)
   rows, paths = [], []
@@ -224,14 +202,14 @@ def split_queries(split, problems: dict[str, Any], config) -> Queries:
       rows.append((e, p))
       paths.append(split.paths[e, p, : split.path_lengths[e, p]].astype(np.float64))
   e_idx = np.array([r[0] for r in rows], int)
-  task = problems["task"]
+  task = split_problems.task
   if split.box_centers is None:
     raise ValueError("Planner benchmarks need the dataset's obstacle boxes (exact checks).")
   clouds = np.asarray(split.clouds, np.float32)
   if config.planner.cloud_radius:
     radius = np.full(len(clouds), config.planner.cloud_radius, np.float32)
   else:
-    radius = 2.0 * np.asarray(problems["epsilon"], np.float32)  # Mean nearest-neighbour spacing.
+    radius = 2.0 * np.asarray(split_problems.epsilon, np.float32)  # Mean nearest-neighbour spacing.
   return Queries(
     env_row=e_idx,
     env_ids=np.asarray(split.env_ids)[e_idx],
@@ -247,15 +225,16 @@ def split_queries(split, problems: dict[str, Any], config) -> Queries:
   )
 
 
-def _model_params(model: PlanningModel, problems, queries: Queries) -> tuple[Params, float, bool]:
+def _model_params(
+  model: PlanningModel, split_problems: SplitProblems, queries: Queries
+) -> tuple[Params, float, bool]:
   """`(params, adaptation seconds per environment, per_query)` for the queries."""
   if model.env_params is None:
     return model.params, 0.0, False
-  task = problems["task"]
   envs = sorted(set(queries.env_row.tolist()))
   per_env, seconds = {}, []
   for e in envs:
-    env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
+    env_task = split_problems.env_task(e)
     t0 = time.perf_counter()
     per_env[e] = jax.block_until_ready(model.env_params(env_task))
     seconds.append(time.perf_counter() - t0)
@@ -313,10 +292,10 @@ class _Curve(NamedTuple):
   ok: np.ndarray
 
 
-def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds, bar):
+def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, bounds, bar):
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
-  params, adapt_s, per_query = _model_params(model, problems, queries)
+  params, adapt_s, per_query = _model_params(model, split_problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
   fn = planner.batched_planner(
@@ -374,7 +353,7 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
       fallback=config.planner.fallback,
       fallback_time=config.planner.fallback_time,
       neural=one,
-      seed=config.seed + i,
+      seed=seeds.hybrid_seed(config.seed, i),
     )
     hr_t.append(dt + time.perf_counter() - t0)
     ok_h = _exact_ok(hybrid.points, hybrid.mask, hybrid.success, queries, i)
@@ -500,7 +479,7 @@ def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
         bounds=bounds,
         time_limit=budget,
         cost_threshold=float(thresholds[i]),
-        seed=config.seed * 100003 + i,
+        seed=seeds.classical_seed(config.seed, i),
       )
       good = r.path is not None and r.cost <= thresholds[i] * (1 + 1e-9)
       t.append(r.time_s)
@@ -527,36 +506,6 @@ def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
   return rows, curves
 
 
-PLANNER_COLUMNS = (
-  ("success_rate", "success"),
-  ("time_mean_s", "mean s"),
-  ("time_median_s", "median s"),
-  ("time_p95_s", "p95 s"),
-  ("cost_ratio", "cost / expert"),
-  ("throughput_qps", "batched queries/s"),
-)
-
-
-def planners_table(records: Sequence[dict[str, Any]]) -> str:
-  """Markdown: one row per planner, model and target, per split."""
-  header = ["planner", "model / target", "split", "queries"] + [t for _, t in PLANNER_COLUMNS]
-  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-  fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-  for split in ("seen", "unseen"):
-    rows = [r for r in records if r["split"] == split]
-    for r in rows:
-      cells = [r["planner"], r["model"], split, str(r["num_queries"])]
-      cells += [fmt(r.get(k)) for k, _ in PLANNER_COLUMNS]
-      lines.append("| " + " | ".join(cells) + " |")
-    if rows:
-      cost = rows[0]["expert_cost_mean"]
-      lines.append(
-        f"| expert | dataset ({cost:.3f} mean cost) | {split} | {rows[0]['num_queries']} |"
-        + " |" * len(PLANNER_COLUMNS)
-      )
-  return "\n".join(lines) + "\n"
-
-
 def benchmark_planners(
   config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
 ) -> list[dict[str, Any]]:
@@ -566,16 +515,16 @@ def benchmark_planners(
     The records of `planners.json`.
   """
   check_planner_config(config)
-  ds = train.load_workdir_dataset(config, workdir)
+  ds = workdir_lib.load_dataset(config, workdir)
   models = load_models(config, workdir, config.planner.models)
   if not models:
     raise ValueError("config.planner.models selects no model to plan with.")
-  apply_fn = planning_apply_fn(config)
+  apply_fn = problems.pnet_apply_fn(config)
   bounds = np.asarray(ds.bounds, np.float64)
-  key = planner_key(config)
+  key = seeds.planner_key(config.seed)
   records, curves = [], {}
-  for g, (group, split, problems) in enumerate(evaluation.iter_test_splits(ds, workdir)):
-    queries = split_queries(split, problems, config)
+  for g, (group, split, split_problems) in enumerate(workdir_lib.test_splits(ds, workdir)):
+    queries = split_queries(split, split_problems, config)
     num = len(queries.starts)
     per_query = len(models) + sum(
       3 if c in classical.OPTIMAL_PLANNERS else 1 for c in config.planner.classical
@@ -587,7 +536,7 @@ def benchmark_planners(
       rows, cv, hr_cost = _neural_rows(
         apply_fn,
         model,
-        problems,
+        split_problems,
         queries,
         group,
         config,
@@ -610,40 +559,11 @@ def benchmark_planners(
       records += rows
       group_curves += cv
     bar.close()
-    curves[group] = group_curves
-  write_planner_results(config, workdir, records, curves)
-  logging.info("Planner benchmark:\n%s", planners_table(records))
-  return records
-
-
-def write_planner_results(config, workdir: str, records, curves) -> list[str]:
-  """Writes `results/planners.{json,csv,md}` and the success-vs-time figures."""
-  from mpnet_jax import figures
-
-  directory = os.path.join(workdir, "results")
-  os.makedirs(directory, exist_ok=True)
-  evaluation.atomic_text(os.path.join(directory, "planners.json"), json.dumps(records, indent=2))
-  keys = list(dict.fromkeys(k for r in records for k in r))
-  lines = [",".join(keys)]
-  for r in records:
-    lines.append(
-      ",".join(
-        "" if r.get(k) is None else f'"{r[k]}"' if isinstance(r.get(k), str) else str(r[k])
-        for k in keys
-      )
-    )
-  evaluation.atomic_text(os.path.join(directory, "planners.csv"), "\n".join(lines) + "\n")
-  evaluation.atomic_text(os.path.join(directory, "planners.md"), planners_table(records))
-  written = []
+    curves[group] = {c.label: (c.times, c.ok) for c in group_curves}
   budget = float(config.planner.classical_time)
-  for group, cv in curves.items():
-    fig = figures.success_vs_time(
-      {c.label: (c.times, c.ok) for c in cv}, budget=budget, title=f"{group} environments"
-    )
-    written += figures.save(
-      fig, os.path.join(workdir, "figures", f"planners_success_vs_time_{group}")
-    )
-  return written
+  reporting.write_planner_results(workdir, records, curves, budget=budget)
+  logging.info("Planner benchmark:\n%s", reporting.planners_table(records))
+  return records
 
 
 # ---------------------------------------------------------------------------
@@ -667,7 +587,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
 
   check_planner_config(config)
   c = config.plan
-  ds = train.load_workdir_dataset(config, workdir)
+  ds = workdir_lib.load_dataset(config, workdir)
   env_id = int(c.env_id)
   groups = {int(e): "seen" for e in ds.seen_envs} | {int(e): "unseen" for e in ds.unseen_envs}
   if env_id not in groups:
@@ -676,7 +596,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     )
   split = ds.split("test", groups[env_id])
   row = int(np.nonzero(np.asarray(split.env_ids) == env_id)[0][0])
-  problems = evaluation.split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
+  split_problems = workdir_lib.split_problems(workdir, ds, "test", groups[env_id])
   expert = None
   if len(c.start) or len(c.goal):
     start, goal = np.asarray(c.start, np.float64), np.asarray(c.goal, np.float64)
@@ -701,11 +621,11 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     expert = split.paths[row, p, : split.path_lengths[row, p]].astype(np.float64)
     start, goal = expert[0], expert[-1]
   (model,) = load_models(config, workdir, [c.model])
-  task = jax.tree_util.tree_map(lambda a: a[row], problems["task"])
+  task = split_problems.env_task(row)
   params = model.params if model.env_params is None else model.env_params(task)
-  apply_fn = planning_apply_fn(config)
+  apply_fn = problems.pnet_apply_fn(config)
   centers, sizes = split.box_centers[row], split.box_sizes[row]
-  key = planner_key(config)
+  key = seeds.planner_key(config.seed)
   t0 = time.perf_counter()
   result = planner.plan(
     apply_fn,
@@ -733,7 +653,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
       fallback=config.planner.fallback,
       fallback_time=config.planner.fallback_time,
       neural=result,
-      seed=config.seed,
+      seed=seeds.hybrid_seed(config.seed, 0),
     )
   else:
     result = _as_numpy(result, start, goal)
@@ -742,9 +662,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     bool(result.success) and not classical.segments_hit(path[:-1], path[1:], centers, sizes).any()
   )
   stem = c.name or f"env{env_id}_{model.key}{'_hybrid' if c.hybrid else ''}"
-  out_dir = os.path.join(workdir, "plans")
-  os.makedirs(out_dir, exist_ok=True)
-  base = os.path.join(out_dir, stem)
+  base = os.path.join(workdir_lib.plans_dir(workdir), stem)
   data.write_mpnet_path(base + ".dat", path)
   np.save(base + ".npy", path)
   fig = figures.planned_path(
@@ -775,7 +693,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     "neural_seconds_with_compile": neural_s,
     "files": [base + ".dat", base + ".npy", *written],
   }
-  evaluation.atomic_text(base + ".json", json.dumps(summary, indent=2))
+  workdir_lib.write_json(base + ".json", summary)
   logging.info("Planned: %s", summary)
   return summary
 

@@ -187,21 +187,3 @@ def test_shortcut_never_longer_and_stays_valid():
   # At least the optimum around the box.
   assert data.path_cost(out) >= 2 * math.hypot(7.5, 2.5) + 5.0
   assert not bool(np.asarray(metrics.path_in_collision(out, np.zeros((1, 2)), sizes)))
-
-
-def test_compare_experts_reports_shared_means():
-  env = data.simple2d_environment(5)
-  starts, goals = _queries(env, 6, seed=9)
-  report = data.compare_experts(
-    env,
-    starts,
-    goals,
-    {"visibility": {}, "roadmap": {"num_nodes": 300}, "rrt_star": {"max_iterations": 300}},
-  )
-  assert set(report) == {"visibility", "roadmap", "rrt_star"}
-  assert report["visibility"]["solved"] == 1.0
-  n = report["visibility"]["num_shared"]
-  assert n >= 4 and all(r["num_shared"] == n for r in report.values())
-  vis = report["visibility"]["mean_length"]
-  assert vis <= report["roadmap"]["mean_length"] + 1e-2
-  assert vis <= report["rrt_star"]["mean_length"] + 1e-2

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from mpnet_jax import train
+from mpnet_jax import workdir as workdir_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = [
@@ -65,7 +65,7 @@ def test_pretraining_outputs(workdir):
   with np.load(workdir / "dataset" / "encodings.npz") as z:
     assert z["encodings"].shape == (6, 28)
     np.testing.assert_array_equal(z["env_ids"], np.arange(6))
-  log = train.read_log(str(workdir), "pnet")
+  log = workdir_lib.read_log(str(workdir), "pnet")
   assert [r["epoch"] for r in log] == list(range(16))
   assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"]
   for stage in ("enet", "pnet"):
@@ -120,7 +120,7 @@ def test_killed_pnet_run_resumes(workdir, tmp_path):
   final = killed_at + 3
   _launch(wd, "pretrain_pnet", f"--config.pnet.epochs={final}", "--config.pnet.checkpoint_every=1")
   # Lines the killed run logged past its last checkpoint were dropped and redone.
-  epochs = [r["epoch"] for r in train.read_log(str(wd), "pnet")]
+  epochs = [r["epoch"] for r in workdir_lib.read_log(str(wd), "pnet")]
   assert epochs == list(range(final + 1)), epochs
 
 
@@ -149,7 +149,7 @@ def test_meta_train_from_launcher(workdir):
   # Two FOMAML steps (the cheapest method): the launcher wires config.meta to the stage.
   short = ["--config.meta.epochs=1", "--config.meta.steps_per_epoch=2"]
   _launch(workdir, "meta_train", *short, "--config.meta.paths_per_task=4")
-  log = train.read_log(str(workdir), "meta_fomaml")
+  log = workdir_lib.read_log(str(workdir), "meta_fomaml")
   assert [r["epoch"] for r in log] == [0, 1] and log[-1]["step"] == 2
   for key in ("val_seen_loss", "val_unseen_loss", "train_loss"):
     assert np.isfinite(log[-1][key]), key

@@ -26,7 +26,8 @@ import pytest
 from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.configs import simple2d
-from mpnet_jax import adaptation, data, meta, meta_training, train
+from mpnet_jax import adaptation, data, meta, meta_training, problems, seeds, train
+from mpnet_jax import workdir as workdir_lib
 
 # Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
 META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
@@ -73,16 +74,20 @@ def _linked_workdir(src: str, dst: str, *, copy_dataset: bool = False) -> str:
   return dst
 
 
-_RUNS = {}
+@pytest.fixture(scope="module")
+def run(workdir):
+  """`run(key, **meta_fields)`: meta-trains once per key in the shared workdir."""
+  runs = {}
 
+  def run_once(key, **meta_fields):
+    if key not in runs:
+      cfg = _config(**meta_fields)
+      state = meta_training.meta_train(cfg, workdir, progress=False)
+      stage = problems.MetaVariant.of(cfg).stage_name
+      runs[key] = (cfg, state, workdir_lib.read_log(workdir, stage))
+    return runs[key]
 
-def _run(workdir, key, **meta_fields):
-  """Meta-trains once per key in the shared workdir (stages differ per method)."""
-  if key not in _RUNS:
-    cfg = _config(**meta_fields)
-    state = meta_training.meta_train(cfg, workdir, progress=False)
-    _RUNS[key] = (cfg, state, train.read_log(workdir, meta_training.meta_stage_name(cfg)))
-  return _RUNS[key]
+  return run_once
 
 
 # ---------------------------------------------------------------------------
@@ -100,20 +105,22 @@ def cnet_workdir(workdir):
 
 def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
   cfg = _config()
-  log = train.read_log(cnet_workdir, "cnet")
+  log = workdir_lib.read_log(cnet_workdir, "cnet")
   assert [r["epoch"] for r in log] == list(range(21))
-  ds = train.load_workdir_dataset(cfg, cnet_workdir)
+  ds = workdir_lib.load_dataset(cfg, cnet_workdir)
   kw = dict(lines_per_env=cfg.cnet.lines_per_env, points_per_line=cfg.cnet.points_per_line)
   # A constant predictor's MSE is the variance of the targets.
-  ids = train.cnet_env_ids(cfg, ds)
+  ids = problems.cnet_env_ids(cfg, ds)
   envs = [data.make_environment(cfg.env, int(i)) for i in ids]
   clouds = np.stack([data.datasets.environment_cloud(ds.config, int(i)) for i in ids])
-  *_, train_targets = train.cnet_samples(envs, clouds, seed=cfg.seed, **kw)
+  *_, train_targets = problems.cnet_samples(envs, clouds, seed=cfg.seed, **kw)
   assert log[-1]["train_loss"] < 0.6 * float(np.var(train_targets))
   # Validation is on the unseen environments, which CNet never saw.
   rows = np.flatnonzero(np.isin(ds.env_ids, ds.unseen_envs))
   envs = [data.make_environment(cfg.env, int(ds.env_ids[r])) for r in rows]
-  *_, val_targets = train.cnet_samples(envs, ds.clouds[rows], seed=cfg.seed + 1, **kw)
+  seed = seeds.sample_seed(cfg.seed, "cnet_val")
+  assert seed == cfg.seed + 1  # The value used before the seed streams had names.
+  *_, val_targets = problems.cnet_samples(envs, ds.clouds[rows], seed=seed, **kw)
   assert log[-1]["val_loss"] < 0.1 * log[0]["val_loss"]
   assert log[-1]["val_loss"] < float(np.var(val_targets))
   assert os.path.exists(os.path.join(cnet_workdir, "plots", "cnet_curve.png"))
@@ -132,11 +139,11 @@ CASES = {
 
 
 @pytest.mark.parametrize("key", sorted(CASES))
-def test_meta_train_lowers_validation_loss(workdir, request, key):
+def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   if CASES[key].get("collision") == "cnet":
     request.getfixturevalue("cnet_workdir")
-  cfg, state, log = _run(workdir, key, **CASES[key])
-  stage = meta_training.meta_stage_name(cfg)
+  cfg, state, log = run(key, **CASES[key])
+  stage = problems.MetaVariant.of(cfg).stage_name
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
   assert [r["step"] for r in log] == [0, 12, 24, 36]
   assert log[-1]["skipped"] == 0 and int(state.skipped) == 0
@@ -148,31 +155,32 @@ def test_meta_train_lowers_validation_loss(workdir, request, key):
     r["val_seen_loss"] for r in log
   ]
   # Checkpoint, restore and test-time adaptation.
-  restored = meta_training.restore_meta_params(cfg, workdir)
+  restored = workdir_lib.restore_meta_params(cfg, workdir)
   chex.assert_trees_all_equal(restored, state.params)
   start = meta_training.init_meta_state(cfg, workdir).params
-  extras = {"metasgd_cnet": {"pnet", "alpha", "cnet"}, "reptile_rnet": {"pnet", "rnet"}}
-  assert set(restored) == extras.get(key, {"pnet"})
-  for name in restored:  # Every meta-parameter was learned.
+  # `loss` holds the learned collision term (RNet's or CNet's).
+  extras = {"metasgd_cnet": {"pnet", "alpha", "loss"}, "reptile_rnet": {"pnet", "loss"}}
+  assert set(problems.as_mapping(restored)) == extras.get(key, {"pnet"})
+  for name in problems.as_mapping(restored):  # Every meta-parameter was learned.
     diff = jax.tree_util.tree_map(
-      lambda a, b: float(jnp.max(jnp.abs(a - b))), restored[name], start[name]
+      lambda a, b: float(jnp.max(jnp.abs(a - b))), getattr(restored, name), getattr(start, name)
     )
     assert max(jax.tree_util.tree_leaves(diff)) > 0, name
-  if "rnet" in restored:  # Zero-initialised output layer, now non-zero.
-    assert float(jnp.max(jnp.abs(restored["rnet"]["output"]["kernel"]))) > 0
-  problem = meta_training.make_meta_problem(cfg)
-  ds = train.load_workdir_dataset(cfg, workdir)
-  problems = meta_training.load_split_problems(workdir, ds, "val", "unseen")
-  task = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), problems["task"])
-  adapted, losses = jax.jit(lambda p: meta_training.meta_adapt(problem, p, task, steps=2))(restored)
-  chex.assert_trees_all_equal_shapes(adapted, restored["pnet"])
-  assert np.all(np.isfinite(np.asarray(losses)))
+  if cfg.meta.collision == "rnet":  # Zero-initialised output layer, now non-zero.
+    assert float(jnp.max(jnp.abs(restored.loss["output"]["kernel"]))) > 0
+  problem = problems.make_meta_problem(cfg)
+  ds = workdir_lib.load_dataset(cfg, workdir)
+  split = workdir_lib.split_problems(workdir, ds, "val", "unseen", as_numpy=True)
+  task = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), split.task)
+  adapted, before, after = jax.jit(lambda p: problems.adapt(problem, p, task, steps=2))(restored)
+  chex.assert_trees_all_equal_shapes(adapted, restored.pnet)
+  assert np.all(np.isfinite(np.asarray([before, after])))
   for plot in (f"{stage}_curve.png", "meta_val_curves.png"):
     assert os.path.exists(os.path.join(workdir, "plots", plot))
 
 
-def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
-  _, full, _ = _run(workdir, "fomaml", **CASES["fomaml"])
+def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path):
+  _, full, _ = run("fomaml", **CASES["fomaml"])
   wd = _linked_workdir(workdir, str(tmp_path / "resume"))
   first = meta_training.meta_train(_config(epochs=2), wd, progress=False)
   assert int(first.epoch) == 2 and int(first.step) == 24
@@ -180,7 +188,7 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
   with open(os.path.join(wd, "logs", "meta_fomaml.jsonl"), "a") as f:
     f.write('{"epoch": 3, "step": 36, "val_seen_loss": -1.0}\n')
   resumed = meta_training.meta_train(_config(epochs=3), wd, progress=False)
-  log = train.read_log(wd, "meta_fomaml")
+  log = workdir_lib.read_log(wd, "meta_fomaml")
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
   assert all(r["val_seen_loss"] > 0 for r in log)
   # Batches depend only on (seed, step): resumed == uninterrupted.
@@ -189,7 +197,7 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
   # Nothing left to do at the same number of epochs.
   again = meta_training.meta_train(_config(epochs=3), wd, progress=False)
   chex.assert_trees_all_equal(again.params, full.params)
-  assert len(train.read_log(wd, "meta_fomaml")) == 4
+  assert len(workdir_lib.read_log(wd, "meta_fomaml")) == 4
 
 
 # ---------------------------------------------------------------------------
@@ -201,11 +209,11 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, tmp_path):
 def test_meta_step_skips_a_non_finite_batch(workdir, key):
   cfg = _config(**CASES[key])  # The end-to-end runs' step: compiled once.
   m = cfg.meta
-  step = jax.jit(meta_training.meta_step_from_config(cfg, meta_training.make_meta_problem(cfg)))
-  ds = train.load_workdir_dataset(cfg, workdir)
-  problems = meta_training.load_split_problems(workdir, ds, "train", "seen")
-  batch, mask = meta_training.sample_meta_batch(
-    problems, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
+  step = jax.jit(meta_training.meta_step_from_config(cfg, problems.make_meta_problem(cfg)))
+  ds = workdir_lib.load_dataset(cfg, workdir)
+  split = workdir_lib.split_problems(workdir, ds, "train", "seen", as_numpy=True)
+  batch, mask = problems.sample_meta_batch(
+    split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
   )
   tasks = jax.tree_util.tree_map(jnp.asarray, batch)
   tasks = tasks._replace(
@@ -237,7 +245,7 @@ def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path):
   arrays["paths"][0, 1] = np.nan
   np.savez(env_path, **arrays)
   state = meta_training.meta_train(_config(epochs=1), wd, progress=False)
-  log = train.read_log(wd, "meta_fomaml")
+  log = workdir_lib.read_log(wd, "meta_fomaml")
   assert 0 < log[-1]["skipped"] < 12
   assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped)
   assert np.isfinite(log[-1]["train_loss"]) and np.isfinite(log[-1]["val_seen_loss"])

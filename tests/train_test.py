@@ -18,7 +18,8 @@ import optax
 import pytest
 
 from experiments.configs import simple2d
-from mpnet_jax import adaptation, data, meta, meta_training, models, train
+from mpnet_jax import adaptation, data, meta, models, problems, train
+from mpnet_jax import workdir as workdir_lib
 
 
 def test_pnet_samples_hand_values():
@@ -28,7 +29,7 @@ def test_pnet_samples_hand_values():
   paths[0, 1, :2] = [[5, 5], [6, 6]]  # 2 waypoints -> 1 transition
   paths[1, 0, :4] = [[0, 1], [0, 2], [0, 3], [0, 4]]  # 3 transitions
   lengths = np.array([[3, 2], [4, 0]])  # path (1, 1) is absent
-  inputs, targets = train.pnet_samples(enc, paths, lengths)
+  inputs, targets = problems.pnet_samples(enc, paths, lengths)
   assert inputs.shape == (6, 1 + 4) and targets.shape == (6, 2)
   np.testing.assert_array_equal(inputs[0], [1, 0, 0, 2, 0])
   np.testing.assert_array_equal(targets[0], [1, 0])
@@ -37,25 +38,25 @@ def test_pnet_samples_hand_values():
   np.testing.assert_array_equal(inputs[5], [2, 0, 3, 0, 4])
   np.testing.assert_array_equal(targets[5], [0, 4])
   with pytest.raises(ValueError, match="encodings"):
-    train.pnet_samples(enc[:1], paths, lengths)
+    problems.pnet_samples(enc[:1], paths, lengths)
 
 
 def test_make_optimizer_choices_and_error():
   cfg = ml_collections.ConfigDict({"optimizer": "adam", "learning_rate": 0.1, "clipnorm": 1.0})
-  tx = train.make_optimizer(cfg)
+  tx = problems.make_optimizer(cfg)
   g = {"w": jnp.array([30.0, 40.0])}
   updates, _ = tx.update(g, tx.init(g))
   assert np.all(np.isfinite(np.asarray(updates["w"])))
   cfg.optimizer = "lamb2"
   with pytest.raises(ValueError, match="optimizer"):
-    train.make_optimizer(cfg)
+    problems.make_optimizer(cfg)
 
 
 def _regression_setup(seed=0):
   pnet = models.PNet(out_dim=2, hidden=(16,), num_dropout_layers=1, dropout_rate=0.1)
   tx = optax.adam(5e-2)
   params = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((1, 5)))["params"]
-  state = train.TrainState(
+  state = problems.TrainState(
     params,
     tx.init(params),
     jnp.zeros((), jnp.int32),
@@ -72,25 +73,22 @@ def _regression_setup(seed=0):
 
 def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
   state, step, data, eval_fn = _regression_setup()
-  kw = dict(
-    stage="toy",
-    train_step=step,
-    train_data=data,
-    eval_fn=eval_fn,
-    batch_size=16,
-    seed=3,
-    progress=False,
+  batches = train.shuffled_batches(data, 16, 3)
+  kw = dict(stage="toy", progress=False)
+  full = train.fit(
+    step, batches, eval_fn, workdir=str(tmp_path / "a"), state=state, num_epochs=6, **kw
   )
-  full = train.fit(workdir=str(tmp_path / "a"), state=state, num_epochs=6, **kw)
   # Interrupted: 3 epochs, then a new process-like call continues to 6.
-  train.fit(workdir=str(tmp_path / "b"), state=state, num_epochs=3, **kw)
-  resumed = train.fit(workdir=str(tmp_path / "b"), state=state, num_epochs=6, **kw)
+  train.fit(step, batches, eval_fn, workdir=str(tmp_path / "b"), state=state, num_epochs=3, **kw)
+  resumed = train.fit(
+    step, batches, eval_fn, workdir=str(tmp_path / "b"), state=state, num_epochs=6, **kw
+  )
   assert int(resumed.step) == int(full.step) == 6 * 4
   for a, b in zip(
     jax.tree_util.tree_leaves(full.params), jax.tree_util.tree_leaves(resumed.params), strict=True
   ):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  log = train.read_log(str(tmp_path / "b"), "toy")
+  log = workdir_lib.read_log(str(tmp_path / "b"), "toy")
   assert [r["epoch"] for r in log] == list(range(7))
   assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"]
   assert os.path.exists(tmp_path / "b" / "plots" / "toy_curve.png")
@@ -98,48 +96,38 @@ def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
 
 def test_fit_ignores_half_written_checkpoint_and_stale_log(tmp_path):
   state, step, data, eval_fn = _regression_setup()
-  kw = dict(
-    stage="toy",
-    train_step=step,
-    train_data=data,
-    eval_fn=eval_fn,
-    batch_size=16,
-    seed=3,
-    progress=False,
-    workdir=str(tmp_path),
-  )
-  train.fit(state=state, num_epochs=2, **kw)
+  batches = train.shuffled_batches(data, 16, 3)
+  kw = dict(stage="toy", progress=False, workdir=str(tmp_path))
+  train.fit(step, batches, eval_fn, state=state, num_epochs=2, **kw)
   ckpt_dir = tmp_path / "checkpoints" / "toy"
   # A run killed while writing epoch 3: a temporary folder and a logged line.
   (ckpt_dir / "3.orbax-checkpoint-tmp").mkdir()
   (ckpt_dir / "3.orbax-checkpoint-tmp" / "junk").write_text("partial")
   with open(tmp_path / "logs" / "toy.jsonl", "a") as f:
     f.write(json.dumps({"epoch": 3, "train_loss": 123.0}) + "\n")
-  out = train.fit(state=state, num_epochs=3, **kw)
+  out = train.fit(step, batches, eval_fn, state=state, num_epochs=3, **kw)
   assert int(out.epoch) == 3
-  epochs = [r["epoch"] for r in train.read_log(str(tmp_path), "toy")]
+  epochs = [r["epoch"] for r in workdir_lib.read_log(str(tmp_path), "toy")]
   assert epochs == [0, 1, 2, 3]
-  assert all(r.get("train_loss") != 123.0 for r in train.read_log(str(tmp_path), "toy"))
+  assert all(r.get("train_loss") != 123.0 for r in workdir_lib.read_log(str(tmp_path), "toy"))
 
 
 def test_restore_into_other_shape_names_the_leaf(tmp_path):
   state, step, data, eval_fn = _regression_setup()
   train.fit(
+    step,
+    train.shuffled_batches(data, 16, 0),
+    None,
     stage="pnet",
     workdir=str(tmp_path),
     state=state,
-    train_step=step,
-    train_data=data,
-    eval_fn=None,
     num_epochs=1,
-    batch_size=16,
-    seed=0,
     progress=False,
   )
   other = models.PNet(out_dim=2, hidden=(9,), num_dropout_layers=1)
   params = other.init(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
   tx = optax.adam(1e-2)
-  target = train.TrainState(
+  target = problems.TrainState(
     params,
     tx.init(params),
     jnp.zeros((), jnp.int32),
@@ -147,9 +135,9 @@ def test_restore_into_other_shape_names_the_leaf(tmp_path):
     jax.random.PRNGKey(1),
   )
   with pytest.raises(ValueError, match="dense_0"):
-    train.restore_params(str(tmp_path), "pnet", target)
+    workdir_lib.restore_params(str(tmp_path), "pnet", target)
   with pytest.raises(FileNotFoundError, match="pretrain_enet"):
-    train.restore_params(str(tmp_path), "enet", target)
+    workdir_lib.restore_params(str(tmp_path), "enet", target)
 
 
 def test_stage_errors_name_missing_inputs(tmp_path):
@@ -159,7 +147,7 @@ def test_stage_errors_name_missing_inputs(tmp_path):
   with pytest.raises(FileNotFoundError, match="generate"):
     train.pretrain_pnet(cfg, str(tmp_path))
   with pytest.raises(FileNotFoundError, match="pretrain_enet"):
-    train.load_encodings(str(tmp_path), np.array([0]))
+    workdir_lib.load_encodings(str(tmp_path), np.array([0]))
 
 
 # ---------------------------------------------------------------------------
@@ -180,16 +168,18 @@ def _fd_setup(method, collision, seed=0):
   cfg.rnet.num_frequencies = cfg.cnet.num_frequencies = 2
   cfg.rollout.num_steps, cfg.rollout.num_points = 3, 8
   cfg.rollout.goal_tolerance = 0.0  # Never reached: no snap-to-goal padding.
-  cfg.meta.update(method=method, collision=collision, metasgd_order=1, temperature=0.5)
-  cfg.meta.update(inner_steps=2, alpha=2e-2, inner_clipnorm=0.0)
-  problem = meta_training.make_meta_problem(cfg, remat=False)
+  cfg.meta.update(method=method, collision=collision, metasgd_order=1, inner_steps=2)
+  cfg.adapt.update(alpha=2e-2, clipnorm=0.0, temperature=0.5)
+  problem = problems.make_meta_problem(cfg, remat=False)
   rng = np.random.default_rng(seed)
   f64 = lambda x: jnp.asarray(x, jnp.float64)
-  params = jax.tree_util.tree_map(f64, meta_training.meta_params_template(cfg))
+  params = jax.tree_util.tree_map(f64, problems.meta_state_template(cfg).params)
   # Random (not zero) output layers, so every mixed derivative is exercised.
   params = jax.tree_util.tree_map(lambda x: x + f64(0.2 * rng.normal(size=x.shape)), params)
   if method == "metasgd":
-    params["alpha"] = jax.tree_util.tree_map(lambda p: jnp.full_like(p, 2e-2), params["pnet"])
+    params = params._replace(
+      alpha=jax.tree_util.tree_map(lambda p: jnp.full_like(p, 2e-2), params.pnet)
+    )
   num_tasks, num_paths = 1, 2
   starts = rng.uniform(-15, -5, (num_tasks, num_paths, 2))
   goals = rng.uniform(5, 15, (num_tasks, num_paths, 2))
@@ -265,11 +255,14 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
   np.testing.assert_allclose(float(loss), float(reference(params)), rtol=1e-9)
   rng = np.random.default_rng(1)
   eps = 1e-6
-  for part in [collision, "pnet"] + (["alpha"] if method == "metasgd" else []):
+  for part in ["loss", "pnet"] + (["alpha"] if method == "metasgd" else []):
     for _ in range(2):
-      # A unit direction over one block of the meta-parameters.
+      # A unit direction over one block of the meta-parameters (`loss`: RNet's or CNet's).
       v = jax.tree_util.tree_map(jnp.zeros_like, params)
-      v[part] = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=x.shape)), v[part])
+      block = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(rng.normal(size=x.shape)), getattr(v, part)
+      )
+      v = v._replace(**{part: block})
       scale = 1.0 / _norm(v)
       v = jax.tree_util.tree_map(lambda x, c=scale: c * x, v)
       plus = jax.tree_util.tree_map(lambda p, d: p + eps * d, params, v)
@@ -281,7 +274,7 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
       )
       np.testing.assert_allclose(float(analytic), float(fd), rtol=1e-5, atol=1e-7, err_msg=part)
   # The learned term's parameters get a real gradient, at either order.
-  assert float(_norm(grads[collision])) > 1e-4
+  assert float(_norm(grads.loss)) > 1e-4
 
 
 # ---------------------------------------------------------------------------
@@ -292,7 +285,7 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
 def test_cnet_samples_hand_values():
   env = data.make_environment("simple2d", 0)
   cloud = np.array([[0.0, 0.0], [10.0, 0.0]], np.float32)
-  index, points, goals, targets = train.cnet_samples(
+  index, points, goals, targets = problems.cnet_samples(
     [env, env], np.stack([cloud, cloud]), lines_per_env=3, points_per_line=4, seed=0
   )
   chex.assert_shape([index, points, goals, targets], [(24,), (24, 2), (24, 2), (24,)])
@@ -304,17 +297,18 @@ def test_cnet_samples_hand_values():
   steps = np.linalg.norm(np.diff(points.reshape(6, 4, 2), axis=1), axis=-1)
   np.testing.assert_allclose(steps, steps[:, :1].repeat(3, 1), rtol=1e-5)
   with pytest.raises(ValueError, match="points_per_line"):
-    train.cnet_samples([env], cloud[None], lines_per_env=1, points_per_line=1, seed=0)
+    problems.cnet_samples([env], cloud[None], lines_per_env=1, points_per_line=1, seed=0)
+
+
+def _stage_name(cfg):
+  return problems.check_meta_config(cfg).stage_name
 
 
 def test_stage_names_and_config_errors():
-  assert meta_training.meta_stage_name(_meta_config()) == "meta_fomaml"
-  assert meta_training.meta_stage_name(_meta_config(collision="rnet")) == "meta_fomaml_rnet"
-  assert meta_training.meta_stage_name(_meta_config(method="maml", msl=True)) == "meta_maml_msl"
-  assert (
-    meta_training.meta_stage_name(_meta_config(method="metasgd", collision="cnet"))
-    == "meta_metasgd_cnet"
-  )
+  assert _stage_name(_meta_config()) == "meta_fomaml"
+  assert _stage_name(_meta_config(collision="rnet")) == "meta_fomaml_rnet"
+  assert _stage_name(_meta_config(method="maml", msl=True)) == "meta_maml_msl"
+  assert _stage_name(_meta_config(method="metasgd", collision="cnet")) == "meta_metasgd_cnet"
   for fields, match in [
     (dict(method="anil"), "config.meta.method"),
     (dict(collision="sdf"), "config.meta.collision"),
@@ -323,7 +317,7 @@ def test_stage_names_and_config_errors():
     (dict(metasgd_order=3), "config.meta.metasgd_order"),
   ]:
     with pytest.raises(ValueError, match=match):
-      meta_training.meta_stage_name(_meta_config(**fields))
+      _stage_name(_meta_config(**fields))
 
 
 def _meta_config(**meta_fields):

@@ -1,17 +1,53 @@
-"""Tests of the XLA:CPU flags set when mpnet_jax is imported."""
+"""Tests of the XLA:CPU workaround (`apply_cpu_workarounds`) and of a side-effect-free import."""
 
 import os
+import subprocess
+import sys
 import warnings
 
 import pytest
 
-import mpnet_jax
 from mpnet_jax import _xla_flags
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-def test_import_sets_the_scheduler_flag():
-  assert mpnet_jax is not None
-  assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
+
+def _python(code: str, **env) -> subprocess.CompletedProcess:
+  environ = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  environ.update(JAX_PLATFORMS="cpu", **env)
+  return subprocess.run(
+    [sys.executable, "-c", code], cwd=ROOT, env=environ, capture_output=True, text=True
+  )
+
+
+def test_import_has_no_side_effects():
+  code = (
+    "import os, sys; before = dict(os.environ); import mpnet_jax; "
+    "print(dict(os.environ) == before, "
+    "sorted(m for m in sys.modules if m.split('.')[0] in ('matplotlib', 'orbax', 'tqdm')))"
+  )
+  proc = _python(code)
+  assert proc.returncode == 0, proc.stderr
+  assert proc.stdout.split() == ["True", "[]"]
+
+
+def test_apply_sets_the_scheduler_flag_and_xla_reads_it():
+  # XLA parses XLA_FLAGS when JAX creates its backend and aborts on a flag it
+  # does not know: a computation that runs after `apply_cpu_workarounds()` shows
+  # that this XLA read (and accepted) the flag in this process.
+  code = (
+    "import os, mpnet_jax; mpnet_jax.apply_cpu_workarounds(); import jax.numpy as jnp; "
+    "jnp.zeros(1).block_until_ready(); print(os.environ['XLA_FLAGS'])"
+  )
+  proc = _python(code)
+  assert proc.returncode == 0, proc.stderr
+  assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in proc.stdout
+  # The same check fails for a flag this XLA does not know.
+  bad = _python(
+    "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()",
+    XLA_FLAGS="--xla_cpu_enable_concurrency_optimized_schedulr=false",
+  )
+  assert bad.returncode != 0
 
 
 def test_flags_are_appended_once_and_user_settings_win():

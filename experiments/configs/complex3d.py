@@ -1,6 +1,7 @@
 """Complex3D (MPNet's 3D box worlds) experiment config.
 
-Variants (`--config=experiments/configs/complex3d.py:<variant>`):
+`get_config()` holds the paper's numbers; variants are overrides on it
+(`--config=experiments/configs/complex3d.py:<variant>`):
 
 - `default` / `paper`: MPNet's counts (100 seen environments with
   4000/100/500 train/val/test paths, 10 unseen with 100/500, 30000 ENet
@@ -13,26 +14,41 @@ Variants (`--config=experiments/configs/complex3d.py:<variant>`):
 
 import ml_collections
 
-from experiments.configs import simple2d
-from experiments.configs.training import add_training_configs
-
-VARIANTS = simple2d.VARIANTS
+from experiments.configs import simple2d, training
 
 
-def get_config(variant: str = "default") -> ml_collections.ConfigDict:
-  """Returns the config of `variant` ('default', 'paper', 'small' or 'tiny')."""
-  variant = variant or "default"
-  if variant not in VARIANTS:
-    raise ValueError(f"Unknown complex3d config variant {variant!r}; expected one of {VARIANTS}.")
+def paper() -> ml_collections.ConfigDict:
+  """The paper's config (MPNet's counts and expert)."""
   config = ml_collections.ConfigDict()
   config.seed = 0
   config.dim = 3
   config.env = "complex3d"
   config.data = simple2d.get_data_config()
   config.data.roadmap.num_nodes = 2000
-  simple2d.set_data_counts(config.data, variant)
-  if variant in ("small", "tiny"):
-    config.data.expert = "roadmap"
-  if variant == "tiny":
-    config.data.roadmap.num_nodes = 500
-  return add_training_configs(config, variant)
+  return training.add_training_configs(config)
+
+
+def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  simple2d.small_data(config.data)
+  config.data.expert = "roadmap"
+  return training.small(config)
+
+
+def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  simple2d.tiny_data(config.data)
+  config.data.expert = "roadmap"
+  config.data.roadmap.num_nodes = 500
+  return training.tiny(config)
+
+
+VARIANTS = {"default": lambda c: c, "paper": lambda c: c, "small": small, "tiny": tiny}
+
+
+def get_config(variant: str = "default") -> ml_collections.ConfigDict:
+  """The paper's config with the overrides of `variant` ('default', 'paper', 'small', 'tiny')."""
+  variant = variant or "default"
+  if variant not in VARIANTS:
+    raise ValueError(
+      f"Unknown complex3d config variant {variant!r}; expected one of {tuple(VARIANTS)}."
+    )
+  return VARIANTS[variant](paper())

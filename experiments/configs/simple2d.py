@@ -1,6 +1,7 @@
 """Simple2D (MPNet's 2D box worlds) experiment config.
 
-Variants (`--config=experiments/configs/simple2d.py:<variant>`):
+`get_config()` holds the paper's numbers; variants are overrides on it
+(`--config=experiments/configs/simple2d.py:<variant>`):
 
 - `default` / `paper`: MPNet's counts (100 seen environments with
   4000/100/500 train/val/test paths, 10 unseen with 100/500, 30000 ENet
@@ -13,9 +14,7 @@ Variants (`--config=experiments/configs/simple2d.py:<variant>`):
 
 import ml_collections
 
-from experiments.configs.training import add_training_configs
-
-VARIANTS = ("default", "paper", "small", "tiny")
+from experiments.configs import training
 
 
 def get_data_config() -> ml_collections.ConfigDict:
@@ -57,40 +56,64 @@ def get_data_config() -> ml_collections.ConfigDict:
   return data
 
 
-# (seen, unseen, train, val, test, unseen val, unseen test, ENet clouds) per variant.
-_COUNTS = {
-  "small": (20, 5, 200, 20, 20, 20, 20, 1000),
-  "tiny": (4, 2, 20, 5, 5, 5, 5, 50),
-}
+def small_data(data: ml_collections.ConfigDict) -> None:
+  """The data overrides of `small`: 20 seen x (200/20/20), 5 unseen x (20/20)."""
+  data.update(
+    num_seen_envs=20,
+    num_unseen_envs=5,
+    num_train_paths=200,
+    num_val_paths=20,
+    num_test_paths=20,
+    num_unseen_val_paths=20,
+    num_unseen_test_paths=20,
+    num_enet_clouds=1000,
+  )
 
 
-def set_data_counts(data: ml_collections.ConfigDict, variant: str) -> None:
-  """Shrinks the environment and path counts of `data` for the small variants."""
-  if variant not in _COUNTS:
-    return
-  (
-    data.num_seen_envs,
-    data.num_unseen_envs,
-    data.num_train_paths,
-    data.num_val_paths,
-    data.num_test_paths,
-    data.num_unseen_val_paths,
-    data.num_unseen_test_paths,
-    data.num_enet_clouds,
-  ) = _COUNTS[variant]
+def tiny_data(data: ml_collections.ConfigDict) -> None:
+  """The data overrides of `tiny`: 4 seen x (20/5/5), 2 unseen x (5/5)."""
+  data.update(
+    num_seen_envs=4,
+    num_unseen_envs=2,
+    num_train_paths=20,
+    num_val_paths=5,
+    num_test_paths=5,
+    num_unseen_val_paths=5,
+    num_unseen_test_paths=5,
+    num_enet_clouds=50,
+  )
 
 
-def get_config(variant: str = "default") -> ml_collections.ConfigDict:
-  """Returns the config of `variant` ('default', 'paper', 'small' or 'tiny')."""
-  variant = variant or "default"
-  if variant not in VARIANTS:
-    raise ValueError(f"Unknown simple2d config variant {variant!r}; expected one of {VARIANTS}.")
+def paper() -> ml_collections.ConfigDict:
+  """The paper's config (MPNet's counts and expert)."""
   config = ml_collections.ConfigDict()
   config.seed = 0
   config.dim = 2
   config.env = "simple2d"
   config.data = get_data_config()
-  set_data_counts(config.data, variant)
-  if variant in ("small", "tiny"):
-    config.data.expert = "visibility"
-  return add_training_configs(config, variant)
+  return training.add_training_configs(config)
+
+
+def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  small_data(config.data)
+  config.data.expert = "visibility"
+  return training.small(config)
+
+
+def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  tiny_data(config.data)
+  config.data.expert = "visibility"
+  return training.tiny(config)
+
+
+VARIANTS = {"default": lambda c: c, "paper": lambda c: c, "small": small, "tiny": tiny}
+
+
+def get_config(variant: str = "default") -> ml_collections.ConfigDict:
+  """The paper's config with the overrides of `variant` ('default', 'paper', 'small', 'tiny')."""
+  variant = variant or "default"
+  if variant not in VARIANTS:
+    raise ValueError(
+      f"Unknown simple2d config variant {variant!r}; expected one of {tuple(VARIANTS)}."
+    )
+  return VARIANTS[variant](paper())

@@ -1,25 +1,31 @@
-"""Training, adaptation and evaluation sub-configs shared by every environment.
+"""Training, adaptation, evaluation and planning sub-configs shared by every environment.
 
-`add_training_configs(config, variant)` adds `enet`, `pnet`, `rollout`,
-`adapt`, `eval`, `meta`, `rnet` and `cnet` to a config whose `dim` is set. The
-`paper` values are the seed's: ENet 400 epochs, PNet 500 epochs, adaptation
-alpha = 1e-4, clipnorm 25, rho in {0.5, 1, 2}, A in {1, 5, 10}; meta-learning
-(section 4.3.1) beta = 1e-4, alpha = 1e-4, global-norm clipping 25, A = 5;
-CNet pre-trained on 5000 environments. `small` and `tiny` shrink models and
-epochs so the pipeline runs on 2 CPU cores in minutes (small) or seconds (tiny).
+`add_training_configs(config)` adds `enet`, `pnet`, `rollout`, `adapt`,
+`eval`, `meta`, `rnet`, `cnet`, `planner`, `plan` and `pipeline` with the
+paper's values to a config whose `dim` is set: ENet 400 epochs, PNet 500
+epochs, adaptation alpha = 1e-4, clipnorm 25, rho in {0.5, 1, 2}, A in
+{1, 5, 10}; meta-learning (section 4.3.1) beta = 1e-4, global-norm clipping 25,
+A = 5, with the inner loop of adaptation (`adapt.alpha`, `adapt.clipnorm`,
+`adapt.temperature`); CNet pre-trained on 5000 environments. MPNet's network
+widths come from `mpnet_jax.models`.
+
+`small(config)` and `tiny(config)` shrink models and epochs so the pipeline
+runs on 2 CPU cores in minutes (small) or seconds (tiny).
 """
 
 import ml_collections
 
-# MPNet's network sizes (Qureshi et al., 2019).
-_ENET = {2: ((512, 256, 128), 28), 3: ((786, 512, 256), 60)}
-_PNET_HIDDEN = (1280, 1024, 896, 768, 512, 384, 256, 256, 128, 64, 32)
+from mpnet_jax import models
+
+# MPNet's ENet widths and code size per dimension (Qureshi et al., 2019).
+_ENET = {
+  2: (models.ENET_2D_HIDDEN, models.ENET_2D_LATENT),
+  3: (models.ENET_3D_HIDDEN, models.ENET_3D_LATENT),
+}
 
 
-def add_training_configs(
-  config: ml_collections.ConfigDict, variant: str
-) -> ml_collections.ConfigDict:
-  """Adds the pre-training, rollout, adaptation and evaluation fields."""
+def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Adds the pre-training, rollout, adaptation, evaluation and planning fields (paper values)."""
   hidden, latent = _ENET[config.dim]
 
   config.enet = ml_collections.ConfigDict()
@@ -33,7 +39,7 @@ def add_training_configs(
   config.enet.checkpoint_every = 10
 
   config.pnet = ml_collections.ConfigDict()
-  config.pnet.hidden = _PNET_HIDDEN
+  config.pnet.hidden = models.PNET_HIDDEN
   config.pnet.dropout_rate = 0.5
   config.pnet.num_dropout_layers = 10
   config.pnet.epochs = 500
@@ -45,16 +51,20 @@ def add_training_configs(
   config.rollout = ml_collections.ConfigDict()
   config.rollout.num_steps = 50
   config.rollout.goal_tolerance = 1.0
-  config.rollout.num_points = 256  # Equidistant points of L_adapt / L_meta.
+  config.rollout.num_points = 256  # Equidistant points of the losses L_adapt / L_meta.
   config.rollout.order = 2  # Thin-plate spline.
 
+  # Test-time adaptation; its inner loop (alpha, clipnorm, temperature) is also
+  # meta-learning's (Meta-SGD starts its per-parameter rates at alpha).
   config.adapt = ml_collections.ConfigDict()
-  config.adapt.alpha = 1e-4
-  config.adapt.clipnorm = 25.0
+  config.adapt.alpha = 1e-4  # Inner SGD step.
+  config.adapt.clipnorm = 25.0  # Global-norm clip of the inner gradients (0: off).
   config.adapt.rhos = (0.5, 1.0, 2.0)
   config.adapt.steps = (1, 5, 10)
   config.adapt.temperature = 0.0  # > 0 switches the collision term to a soft-min.
 
+  # Metrics; `num_points_l2` is the resolution of the measured L2 and length,
+  # which need not be the losses' (`rollout.num_points`; `small` uses 128 and 256).
   config.eval = ml_collections.ConfigDict()
   config.eval.num_points_l2 = 256
   config.eval.num_points_collision = 1000
@@ -67,10 +77,7 @@ def add_training_configs(
   config.meta.msl = False  # MAML++ multi-step loss (gradient methods only).
   config.meta.msl_epochs = 15  # Epochs of MSL annealing (MAML++'s default).
   config.meta.inner_steps = 5  # A.
-  config.meta.alpha = 1e-4  # Inner SGD step (Meta-SGD: the initial per-parameter rate).
-  config.meta.inner_clipnorm = 25.0  # Global-norm clip of the inner gradients (0: off).
   config.meta.rho = 1.0  # Analytic collision weight (RNet and CNet drop it).
-  config.meta.temperature = 0.0  # > 0: soft-min collision term.
   config.meta.outer_optimizer = "adam"  # optax chain(clip_by_global_norm, adam(beta)).
   config.meta.beta = 1e-4  # Outer learning rate.
   config.meta.clipnorm = 25.0  # Global-norm clip of the meta-gradient (0: off).
@@ -105,54 +112,6 @@ def add_training_configs(
   config.cnet.learning_rate = 1e-3
   config.cnet.checkpoint_every = 5
 
-  if variant == "small":
-    config.enet.epochs = 60
-    config.pnet.hidden = (256, 256, 128, 64)
-    config.pnet.num_dropout_layers = 3
-    config.pnet.dropout_rate = 0.1
-    config.pnet.epochs = 60
-    config.pnet.optimizer = "adam"
-    config.pnet.learning_rate = 1e-3
-    config.rollout.num_steps = 30
-    config.rollout.num_points = 128
-    config.meta.epochs = 10
-    config.meta.steps_per_epoch = 20
-    config.meta.paths_per_task = 20
-    config.meta.metasgd_order = 1
-    config.rnet.hidden = (128,) * 3
-    config.cnet.hidden = (128,) * 3
-    config.cnet.num_envs = 1000
-    config.cnet.epochs = 20
-  elif variant == "tiny":
-    config.enet.hidden = (64, 32)
-    config.enet.epochs = 60
-    config.enet.batch_size = 25
-    config.enet.checkpoint_every = 5
-    config.pnet.hidden = (64, 64, 32)
-    config.pnet.num_dropout_layers = 2
-    config.pnet.dropout_rate = 0.1
-    config.pnet.epochs = 30
-    config.pnet.batch_size = 32
-    config.pnet.optimizer = "adam"
-    config.pnet.learning_rate = 2e-3
-    config.pnet.checkpoint_every = 5
-    config.rollout.num_steps = 12
-    config.rollout.num_points = 48
-    config.eval.num_points_l2 = 48
-    config.eval.num_points_collision = 200
-    config.meta.epochs = 3
-    config.meta.steps_per_epoch = 4
-    config.meta.tasks_per_step = 2
-    config.meta.paths_per_task = 8
-    config.meta.metasgd_order = 1
-    config.rnet.hidden = (32, 32)
-    config.cnet.hidden = (32, 32)
-    config.cnet.num_envs = 50
-    config.cnet.lines_per_env = 8
-    config.cnet.points_per_line = 12
-    config.cnet.epochs = 5
-    config.cnet.batch_size = 64
-    config.cnet.checkpoint_every = 1
   # MPNet's online planner (`--mode=plan`, `--mode=benchmark_planners`; the seed's section 2.3).
   config.planner = ml_collections.ConfigDict()
   config.planner.max_steps = 80  # Network calls of the first bidirectional march (MPNet).
@@ -180,14 +139,6 @@ def add_training_configs(
   config.plan.hybrid = True  # OMPL fallback for segments neural replanning cannot connect.
   config.plan.name = ""  # Output stem; '' derives one from the env and model.
 
-  if variant == "small":
-    config.planner.queries_per_env = 5
-    config.planner.classical_time = 2.0
-  elif variant == "tiny":
-    config.planner.queries_per_env = 2
-    config.planner.classical_time = 0.5
-    config.planner.fallback_time = 0.5
-
   # `--mode=all`: the meta-learning variants to train and evaluate, 'method[:collision][:msl]'.
   config.pipeline = ml_collections.ConfigDict()
   config.pipeline.meta_variants = (
@@ -198,4 +149,55 @@ def add_training_configs(
     "fomaml:rnet",
     "fomaml:cnet",
   )
+  return config
+
+
+def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Overrides for `small`: smaller PNet and rollouts, fewer epochs (minutes on 2 cores)."""
+  config.enet.epochs = 60
+  config.pnet.update(
+    hidden=(256, 256, 128, 64),
+    num_dropout_layers=3,
+    dropout_rate=0.1,
+    epochs=60,
+    optimizer="adam",
+    learning_rate=1e-3,
+  )
+  config.rollout.update(num_steps=30, num_points=128)
+  config.meta.update(epochs=10, steps_per_epoch=20, paths_per_task=20, metasgd_order=1)
+  config.rnet.hidden = (128,) * 3
+  config.cnet.update(hidden=(128,) * 3, num_envs=1000, epochs=20)
+  config.planner.update(queries_per_env=5, classical_time=2.0)
+  return config
+
+
+def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Overrides for `tiny`: toy models and counts (seconds; for tests and smoke runs)."""
+  config.enet.update(hidden=(64, 32), epochs=60, batch_size=25, checkpoint_every=5)
+  config.pnet.update(
+    hidden=(64, 64, 32),
+    num_dropout_layers=2,
+    dropout_rate=0.1,
+    epochs=30,
+    batch_size=32,
+    optimizer="adam",
+    learning_rate=2e-3,
+    checkpoint_every=5,
+  )
+  config.rollout.update(num_steps=12, num_points=48)
+  config.eval.update(num_points_l2=48, num_points_collision=200)
+  config.meta.update(
+    epochs=3, steps_per_epoch=4, tasks_per_step=2, paths_per_task=8, metasgd_order=1
+  )
+  config.rnet.hidden = (32, 32)
+  config.cnet.update(
+    hidden=(32, 32),
+    num_envs=50,
+    lines_per_env=8,
+    points_per_line=12,
+    epochs=5,
+    batch_size=64,
+    checkpoint_every=1,
+  )
+  config.planner.update(queries_per_env=2, classical_time=0.5, fallback_time=0.5)
   return config

@@ -48,6 +48,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from mpnet_jax import seeds
 from mpnet_jax.data import environments, experts
 
 FORMAT = "mpnet_jax.dataset"
@@ -55,9 +56,6 @@ VERSION = 1
 SPLITS = ("train", "val", "test")
 ENV_GROUPS = ("seen", "unseen", "all")
 ENET_CHUNK = 1000
-
-# Seed streams of SeedSequence([seed, env_id, stream]).
-_CLOUD_STREAM, _QUERY_STREAM, _EXPERT_STREAM = 0, 1, 2
 
 _DATA_FIELDS = {
   "env_seed": int,
@@ -334,15 +332,10 @@ def _group_counts(data: Mapping[str, Any]) -> dict[str, tuple[int, int, int]]:
   }
 
 
-def env_seed(seed: int, env_id: int, stream: int) -> np.random.SeedSequence:
-  """The seed of stream `stream` (0 cloud, 1 queries, 2 expert) of environment `env_id`."""
-  return np.random.SeedSequence([int(seed), int(env_id), int(stream)])
-
-
 def environment_cloud(spec: Mapping[str, Any], env_id: int) -> np.ndarray:
   """The `[M, D]` cloud of environment `env_id` under a generation spec."""
   env = environments.make_environment(spec["env"], env_id, spec["data"]["env_seed"])
-  return env.sample_cloud(env_seed(spec["seed"], env_id, _CLOUD_STREAM))
+  return env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
 
 
 def generate_environment(
@@ -370,13 +363,13 @@ def generate_environment(
   """
   data = spec["data"]
   env = environments.make_environment(spec["env"], env_id, data["env_seed"])
-  cloud = env.sample_cloud(env_seed(spec["seed"], env_id, _CLOUD_STREAM))
+  cloud = env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
   clearance = float(data["clearance"])
-  expert_seed = int(env_seed(spec["seed"], env_id, _EXPERT_STREAM).generate_state(1)[0])
+  expert_seed = int(seeds.env_sequence(spec["seed"], env_id, "expert").generate_state(1)[0])
   expert = experts.make_expert(
     data["expert"], env, clearance=clearance, seed=expert_seed, options=_expert_options(data)
   )
-  rng = np.random.default_rng(env_seed(spec["seed"], env_id, _QUERY_STREAM))
+  rng = np.random.default_rng(seeds.env_sequence(spec["seed"], env_id, "query"))
   need = int(sum(counts))
   width = int(data["max_waypoints"])
   sizes = env.box_sizes + 2 * clearance

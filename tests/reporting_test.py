@@ -1,8 +1,8 @@
-"""Tests of the table builders of mpnet_jax.evaluation on hand-made records."""
+"""Tests of the table builders of mpnet_jax.reporting on hand-made records."""
 
 import pytest
 
-from mpnet_jax import evaluation
+from mpnet_jax import reporting
 
 
 def _record(method, rho, steps, split, length):
@@ -30,7 +30,7 @@ RECORDS = [
 
 
 def test_markdown_tables_rows_are_methods_and_columns_rho_by_split():
-  md = evaluation.markdown_tables(RECORDS, metric_names=[("path_length", "Path length")])
+  md = reporting.markdown_tables(RECORDS, metric_names=[("path_length", "Path length")])
   lines = md.strip().splitlines()
   assert lines[0] == "### Path length"
   assert lines[2] == "| Method | rho=0.5 seen | rho=0.5 unseen | rho=1 seen | rho=1 unseen |"
@@ -41,7 +41,7 @@ def test_markdown_tables_rows_are_methods_and_columns_rho_by_split():
 
 
 def test_summary_table_one_row_per_method_and_split_at_one_rho():
-  md = evaluation.summary_table(RECORDS, 1.0)
+  md = reporting.summary_table(RECORDS, 1.0)
   lines = md.strip().splitlines()
   assert lines[0] == "### Summary at rho = 1"
   assert lines[2].startswith("| Method | split | Path length | L2 to expert |")
@@ -54,4 +54,4 @@ def test_summary_table_one_row_per_method_and_split_at_one_rho():
     "| FOMAML w/ 5 adapt steps | unseen | 6.000 | 12.000 | 0.500 | 0.250 | 1.000 |",
   ]
   with pytest.raises(ValueError, match="rho=2"):
-    evaluation.summary_table(RECORDS, 2.0)
+    reporting.summary_table(RECORDS, 2.0)

@@ -1,0 +1,309 @@
+"""The workdir: the one place that knows folder layout, stage names, logs, checkpoints, encodings.
+
+Layout of an experiment directory `DIR`:
+
+- `DIR/dataset/` the dataset (`mpnet_jax.data`), and `dataset/encodings.npz`
+  (ENet's encodings of its environments: `env_ids [E]`, `encodings [E, L]`);
+- `DIR/checkpoints/<stage>/<step>/` Orbax checkpoints of each stage (`enet`,
+  `pnet`, `cnet`, and `MetaVariant.stage_name`s such as `meta_fomaml_rnet`);
+- `DIR/logs/<stage>.jsonl` one JSON object per epoch;
+- `DIR/plots/<stage>_curve.png` and `plots/meta_val_curves.png`;
+- `DIR/results/` tables (`.json`, `.csv`, `.md`);
+- `DIR/figures/` the study's figures; `DIR/plans/` planned paths.
+
+A stage resumes from its last complete checkpoint (Orbax writes each step to a
+temporary folder and renames it when complete); log lines past that
+checkpoint are dropped so the curves never hold duplicates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+from mpnet_jax import problems
+from mpnet_jax.meta import Params
+
+# Hints for a missing checkpoint, by stage (meta stages share one).
+_HINTS = {"enet": "--mode=pretrain_enet", "pnet": "--mode=pretrain_pnet"}
+
+
+def dataset_dir(workdir: str) -> str:
+  return os.path.join(workdir, "dataset")
+
+
+def encodings_path(workdir: str) -> str:
+  """Where ENet's encodings of the dataset environments are stored (beside the dataset)."""
+  return os.path.join(dataset_dir(workdir), "encodings.npz")
+
+
+def checkpoint_dir(workdir: str, stage: str) -> str:
+  return os.path.join(workdir, "checkpoints", stage)
+
+
+def log_path(workdir: str, stage: str) -> str:
+  return os.path.join(workdir, "logs", f"{stage}.jsonl")
+
+
+def plot_path(workdir: str, name: str) -> str:
+  """`DIR/plots/<name>.png`, its folder created."""
+  path = os.path.join(workdir, "plots", f"{name}.png")
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  return path
+
+
+def results_path(workdir: str, name: str) -> str:
+  """`DIR/results/<name>`, its folder created."""
+  os.makedirs(os.path.join(workdir, "results"), exist_ok=True)
+  return os.path.join(workdir, "results", name)
+
+
+def figure_stem(workdir: str, name: str) -> str:
+  """`DIR/figures/<name>` (without suffix)."""
+  return os.path.join(workdir, "figures", name)
+
+
+def plans_dir(workdir: str) -> str:
+  path = os.path.join(workdir, "plans")
+  os.makedirs(path, exist_ok=True)
+  return path
+
+
+def atomic_text(path: str, text: str) -> None:
+  """Writes `text` to `path` through a temporary file and a rename (never half-written)."""
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    f.write(text)
+  os.replace(tmp, path)
+
+
+def write_json(path: str, value: Any) -> None:
+  atomic_text(path, json.dumps(value, indent=2))
+
+
+# ---------------------------------------------------------------------------
+# Dataset and encodings.
+
+
+def load_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_enet: bool = False):
+  """Loads `DIR/dataset`, checking it exists and matches `config.dim`."""
+  from mpnet_jax import data  # The data layer is only needed by the stages.
+
+  directory = dataset_dir(workdir)
+  if not os.path.exists(os.path.join(directory, "dataset.json")):
+    raise FileNotFoundError(f"No dataset in {directory}; run --mode=generate first.")
+  ds = data.load_dataset(directory, load_enet=load_enet)
+  if ds.dim != config.dim:
+    raise ValueError(
+      f"config.dim is {config.dim} but the dataset in {directory} has dimension {ds.dim}."
+    )
+  return ds
+
+
+def dataset_complete(workdir: str) -> bool:
+  """True when `DIR/dataset` is there and readable."""
+  from mpnet_jax import data
+
+  directory = dataset_dir(workdir)
+  if not os.path.exists(os.path.join(directory, "dataset.json")):
+    return False
+  try:
+    data.load_dataset(directory, load_enet=False)
+  except ValueError:
+    return False
+  return True
+
+
+def save_encodings(workdir: str, env_ids: np.ndarray, encodings: np.ndarray) -> None:
+  path = encodings_path(workdir)
+  tmp = path + ".tmp.npz"
+  np.savez(tmp, env_ids=env_ids, encodings=np.asarray(encodings, np.float32))
+  os.replace(tmp, path)
+
+
+def load_encodings(workdir: str, env_ids: np.ndarray) -> np.ndarray:
+  """`[len(env_ids), latent]` encodings of the given environments."""
+  path = encodings_path(workdir)
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"No ENet encodings at {path}; run --mode=pretrain_enet first.")
+  with np.load(path) as z:
+    ids, codes = z["env_ids"], z["encodings"]
+  rows = {int(e): i for i, e in enumerate(ids)}
+  missing = [int(e) for e in env_ids if int(e) not in rows]
+  if missing:
+    raise ValueError(f"{path} has no encodings for environments {missing}; rerun pretrain_enet.")
+  return codes[[rows[int(e)] for e in env_ids]]
+
+
+def split_problems(
+  workdir: str, ds, name: str, group: str, *, as_numpy: bool = False
+) -> problems.SplitProblems:
+  """The `SplitProblems` of split `name` over environment group `group`, with their encodings."""
+  split = ds.split(name, group)
+  return problems.split_problems(split, load_encodings(workdir, split.env_ids), as_numpy=as_numpy)
+
+
+def test_splits(ds, workdir: str):
+  """Yields `(group, split, problems)` for the seen and (when present) unseen test paths."""
+  for group in ("seen", "unseen"):
+    if group == "unseen" and not len(ds.unseen_envs):
+      continue
+    split = ds.split("test", group)
+    yield group, split, problems.split_problems(split, load_encodings(workdir, split.env_ids))
+
+
+# ---------------------------------------------------------------------------
+# Logs.
+
+
+def read_log(workdir: str, stage: str) -> list[dict[str, Any]]:
+  """Reads a stage's JSON-lines metrics (empty when absent)."""
+  path = log_path(workdir, stage)
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+def truncate_log(workdir: str, stage: str, last_epoch: int) -> None:
+  """Drops log lines past `last_epoch` (left by a run killed after logging)."""
+  rows = [r for r in read_log(workdir, stage) if r["epoch"] <= last_epoch]
+  path = log_path(workdir, stage)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    f.writelines(json.dumps(r) + "\n" for r in rows)
+  os.replace(tmp, path)
+
+
+def append_log(workdir: str, stage: str, row: Mapping[str, Any]) -> None:
+  with open(log_path(workdir, stage), "a") as f:
+    f.write(json.dumps(row) + "\n")
+
+
+# ---------------------------------------------------------------------------
+# Checkpoints.
+
+
+def checkpointer(workdir: str, stage: str, **kwargs):
+  """The `checkpointing.Checkpointer` of `DIR/checkpoints/<stage>` (Orbax is imported here)."""
+  from mpnet_jax import checkpointing
+
+  return checkpointing.Checkpointer(checkpoint_dir(workdir, stage), **kwargs)
+
+
+def latest_step(workdir: str, stage: str) -> int | None:
+  """The newest finalised checkpoint step of `stage`, or None."""
+  if not os.path.isdir(checkpoint_dir(workdir, stage)):
+    return None
+  ckpt = checkpointer(workdir, stage)
+  latest = ckpt.latest_step()
+  ckpt.close()
+  return latest
+
+
+def finished(workdir: str, stage: str, epochs: int) -> bool:
+  """True when `stage` has a checkpoint at epoch `epochs` or later."""
+  latest = latest_step(workdir, stage)
+  return latest is not None and latest >= epochs
+
+
+def resume(workdir: str, stage: str, state):
+  """Opens `DIR/checkpoints/<stage>` and restores its latest checkpoint into `state`.
+
+  Log lines past the restored epoch (left by a killed run) are dropped. The
+  state is committed to the first local device, like the outputs of the jitted
+  steps, so that a step is compiled once and not again for its own outputs.
+
+  Returns:
+    `(checkpointer, state, start_epoch)`; `state` keeps its values (epoch 0)
+    when there is no checkpoint yet.
+  """
+  ckpt = checkpointer(workdir, stage, max_to_keep=2)
+  latest = ckpt.latest_step()
+  if latest is not None:
+    state = ckpt.restore(state, latest)
+  state = jax.device_put(state, jax.local_devices()[0])
+  start_epoch = int(state.epoch)
+  truncate_log(workdir, stage, start_epoch)
+  return ckpt, state, start_epoch
+
+
+def restore(workdir: str, stage: str, target):
+  """The latest checkpoint of `stage` restored into `target`, with a clear error when absent."""
+  directory = checkpoint_dir(workdir, stage)
+  ckpt = checkpointer(workdir, stage)
+  if ckpt.latest_step() is None:
+    hint = _HINTS.get(stage, f"--mode=pretrain_{stage}")
+    if problems.MetaVariant.from_stage_name(stage) is not None:
+      hint = "--mode=meta_train with this config"
+    raise FileNotFoundError(f"No {stage!r} checkpoint in {directory}; run {hint} first.")
+  state = ckpt.restore(target)
+  ckpt.close()
+  return state
+
+
+def restore_params(workdir: str, stage: str, target) -> Params:
+  """Params of the latest checkpoint of `stage` (a pre-training stage)."""
+  return restore(workdir, stage, target).params
+
+
+def restore_pnet(config: ml_collections.ConfigDict, workdir: str) -> Params:
+  """The pre-trained PNet's parameters."""
+  return restore_params(workdir, "pnet", jax.eval_shape(lambda: problems.pnet_template(config)))
+
+
+def restore_cnet(config: ml_collections.ConfigDict, workdir: str) -> Params:
+  """The pre-trained CNet's parameters."""
+  return restore_params(workdir, "cnet", jax.eval_shape(lambda: problems.cnet_template(config)))
+
+
+def restore_meta_params(
+  config: ml_collections.ConfigDict, workdir: str, variant: problems.MetaVariant | None = None
+) -> problems.MetaParams:
+  """The `MetaParams` of the latest checkpoint of `variant` (default: `config.meta`'s).
+
+  Adapt them with `problems.adapt(problems.make_meta_problem(config, variant), params, task,
+  steps=A)`.
+
+  Raises:
+    FileNotFoundError: if there is no such checkpoint.
+  """
+  if variant is not None:
+    config = variant.configure(config)
+  variant = problems.check_meta_config(config)
+  target = jax.eval_shape(lambda: problems.meta_state_template(config))
+  return restore(workdir, variant.stage_name, target).params
+
+
+def meta_variants(workdir: str) -> list[problems.MetaVariant]:
+  """The `MetaVariant` of every meta-training checkpoint folder in `workdir`, by stage name."""
+  root = os.path.join(workdir, "checkpoints")
+  names = sorted(os.listdir(root)) if os.path.isdir(root) else []
+  return [v for v in map(problems.MetaVariant.from_stage_name, names) if v is not None]
+
+
+def meta_log_stages(workdir: str) -> list[str]:
+  """Stage names of every `logs/meta_*.jsonl` of `workdir`."""
+  root = os.path.join(workdir, "logs")
+  names = sorted(os.listdir(root)) if os.path.isdir(root) else []
+  return [n[: -len(".jsonl")] for n in names if n.startswith("meta_") and n.endswith(".jsonl")]
+
+
+def newer_than_checkpoints(path: str, workdir: str) -> bool:
+  """True when `path` exists and is newer than every checkpoint folder."""
+  if not os.path.exists(path):
+    return False
+  root = os.path.join(workdir, "checkpoints")
+  stamps = (
+    [os.path.getmtime(os.path.join(root, d)) for d in os.listdir(root)]
+    if os.path.isdir(root)
+    else []
+  )
+  return os.path.getmtime(path) > max(stamps, default=0.0)
