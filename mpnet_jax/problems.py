@@ -19,6 +19,7 @@ Nothing here touches the file system; seeds come from `mpnet_jax.seeds`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -58,8 +59,9 @@ class TrainState(NamedTuple):
   rng: jax.Array  # [2]
 
 
-class MetaParams(NamedTuple):
-  """The meta-learned parameters.
+@dataclasses.dataclass(frozen=True)
+class MetaParams:
+  """The meta-learned parameters (a pytree).
 
   Attributes:
     pnet: PNet's (initial) parameters, adapted by the inner loop.
@@ -67,11 +69,38 @@ class MetaParams(NamedTuple):
       the other methods).
     loss: the learned collision term's parameters, RNet's or CNet's (None for
       the analytic term).
+    loss_name: 'rnet' or 'cnet' (static). The leaves are ordered by the names
+      `alpha`, `pnet` and `loss_name`, as in the dict these parameters were
+      before they had a type: global-norm clipping sums the leaves in this
+      order, so the numbers of every run stay the same.
   """
 
   pnet: Params
   alpha: Params | None = None
   loss: Params | None = None
+  loss_name: str = "loss"
+
+  def _replace(self, **fields) -> MetaParams:
+    return dataclasses.replace(self, **fields)
+
+  def _asdict(self) -> dict[str, Params]:
+    return {"pnet": self.pnet, "alpha": self.alpha, "loss": self.loss}
+
+
+def _meta_params_order(params: MetaParams) -> tuple[str, ...]:
+  names = {"pnet": "pnet", "alpha": "alpha", "loss": params.loss_name}
+  return tuple(sorted(names, key=names.get))
+
+
+jax.tree_util.register_pytree_with_keys(
+  MetaParams,
+  lambda p: (
+    [(jax.tree_util.GetAttrKey(f), getattr(p, f)) for f in _meta_params_order(p)],
+    (_meta_params_order(p), p.loss_name),
+  ),
+  lambda aux, children: MetaParams(**dict(zip(aux[0], children, strict=True)), loss_name=aux[1]),
+  lambda p: ([getattr(p, f) for f in _meta_params_order(p)], (_meta_params_order(p), p.loss_name)),
+)
 
 
 class MetaState(NamedTuple):
@@ -682,7 +711,8 @@ def init_meta_params(
     loss = build_rnet(config).init(key, *point_net_inputs(config))["params"]
   elif variant.collision == "cnet":
     loss = cnet
-  return MetaParams(pnet, alpha, loss)
+  loss_name = variant.collision if loss is not None else "loss"
+  return MetaParams(pnet, alpha, loss, loss_name)
 
 
 def meta_state(config: ml_collections.ConfigDict, params: MetaParams) -> MetaState:
