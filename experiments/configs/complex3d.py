@@ -29,13 +29,13 @@ def paper() -> ml_collections.ConfigDict:
 
 
 def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  simple2d.small_data(config.data)
+  config.data.update(simple2d.SMALL_COUNTS)
   config.data.expert = "roadmap"
   return training.small(config)
 
 
 def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  simple2d.tiny_data(config.data)
+  config.data.update(simple2d.TINY_COUNTS)
   config.data.expert = "roadmap"
   config.data.roadmap.num_nodes = 500
   return training.tiny(config)

@@ -56,32 +56,28 @@ def get_data_config() -> ml_collections.ConfigDict:
   return data
 
 
-def small_data(data: ml_collections.ConfigDict) -> None:
-  """The data overrides of `small`: 20 seen x (200/20/20), 5 unseen x (20/20)."""
-  data.update(
-    num_seen_envs=20,
-    num_unseen_envs=5,
-    num_train_paths=200,
-    num_val_paths=20,
-    num_test_paths=20,
-    num_unseen_val_paths=20,
-    num_unseen_test_paths=20,
-    num_enet_clouds=1000,
-  )
-
-
-def tiny_data(data: ml_collections.ConfigDict) -> None:
-  """The data overrides of `tiny`: 4 seen x (20/5/5), 2 unseen x (5/5)."""
-  data.update(
-    num_seen_envs=4,
-    num_unseen_envs=2,
-    num_train_paths=20,
-    num_val_paths=5,
-    num_test_paths=5,
-    num_unseen_val_paths=5,
-    num_unseen_test_paths=5,
-    num_enet_clouds=50,
-  )
+# Environment and path counts of the small variants (the paper's are in `get_data_config`).
+SMALL_COUNTS = dict(
+  num_seen_envs=20,
+  num_unseen_envs=5,
+  num_train_paths=200,
+  num_val_paths=20,
+  num_test_paths=20,
+  num_unseen_val_paths=20,
+  num_unseen_test_paths=20,
+  num_enet_clouds=1000,
+)
+TINY_COUNTS = dict(
+  SMALL_COUNTS,
+  num_seen_envs=4,
+  num_unseen_envs=2,
+  num_train_paths=20,
+  num_val_paths=5,
+  num_test_paths=5,
+  num_unseen_val_paths=5,
+  num_unseen_test_paths=5,
+  num_enet_clouds=50,
+)
 
 
 def paper() -> ml_collections.ConfigDict:
@@ -95,13 +91,13 @@ def paper() -> ml_collections.ConfigDict:
 
 
 def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  small_data(config.data)
+  config.data.update(SMALL_COUNTS)
   config.data.expert = "visibility"
   return training.small(config)
 
 
 def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  tiny_data(config.data)
+  config.data.update(TINY_COUNTS)
   config.data.expert = "visibility"
   return training.tiny(config)
 

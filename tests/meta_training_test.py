@@ -1,7 +1,7 @@
 """End-to-end tests of meta-training (`meta_training.meta_train`, `train.pretrain_cnet`).
 
 (Finite-difference checks of the meta-gradient with RNet / CNet and the
-smaller pieces are in `train_test.py`.)
+smaller pieces are in `problems_test.py`.)
 
 * End-to-end runs on the tiny config, further shrunk: every method and every
   collision variant lowers the validation `L_meta` of the starting PNet.

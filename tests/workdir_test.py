@@ -1,0 +1,67 @@
+"""Tests for mpnet_jax.workdir: the layout, stage discovery, logs and missing-input errors."""
+
+import os
+
+import numpy as np
+import pytest
+
+from experiments.configs import simple2d
+from mpnet_jax import problems
+from mpnet_jax import workdir as workdir_lib
+
+
+def test_layout_paths(tmp_path):
+  wd = str(tmp_path)
+  assert workdir_lib.checkpoint_dir(wd, "pnet") == os.path.join(wd, "checkpoints", "pnet")
+  assert workdir_lib.log_path(wd, "meta_maml") == os.path.join(wd, "logs", "meta_maml.jsonl")
+  assert workdir_lib.encodings_path(wd) == os.path.join(wd, "dataset", "encodings.npz")
+  assert workdir_lib.results_path(wd, "x.md") == os.path.join(wd, "results", "x.md")
+  assert os.path.isdir(os.path.join(wd, "results"))
+
+
+def test_meta_variants_are_read_from_stage_folders(tmp_path):
+  names = ("pnet", "meta_fomaml", "meta_maml_msl", "meta_fomaml_rnet", "meta_anil", "meta_x_y_z")
+  for name in names:
+    os.makedirs(tmp_path / "checkpoints" / name)
+  assert workdir_lib.meta_variants(str(tmp_path)) == [
+    problems.MetaVariant("fomaml"),
+    problems.MetaVariant("fomaml", "rnet"),
+    problems.MetaVariant("maml", "analytic", True),
+  ]
+  assert workdir_lib.meta_variants(str(tmp_path / "empty")) == []
+
+
+def test_logs_append_read_and_truncate(tmp_path):
+  wd = str(tmp_path)
+  os.makedirs(tmp_path / "logs")
+  assert workdir_lib.read_log(wd, "toy") == []
+  for epoch in range(4):
+    workdir_lib.append_log(wd, "toy", {"epoch": epoch, "loss": float(epoch)})
+  workdir_lib.truncate_log(wd, "toy", 2)
+  assert [r["epoch"] for r in workdir_lib.read_log(wd, "toy")] == [0, 1, 2]
+
+
+def test_missing_inputs_name_the_mode_to_run(tmp_path):
+  cfg = simple2d.get_config("tiny")
+  wd = str(tmp_path)
+  with pytest.raises(FileNotFoundError, match="--mode=generate"):
+    workdir_lib.load_dataset(cfg, wd)
+  with pytest.raises(FileNotFoundError, match="--mode=pretrain_pnet"):
+    workdir_lib.restore_pnet(cfg, wd)
+  with pytest.raises(FileNotFoundError, match="--mode=meta_train"):
+    workdir_lib.restore_meta_params(cfg, wd, problems.MetaVariant("maml"))
+  with pytest.raises(FileNotFoundError, match="--mode=pretrain_enet"):
+    workdir_lib.load_encodings(wd, np.array([0]))
+  assert workdir_lib.latest_step(wd, "pnet") is None
+  assert not workdir_lib.finished(wd, "pnet", 1)
+  assert not workdir_lib.dataset_complete(wd)
+
+
+def test_encodings_round_trip_in_the_requested_order(tmp_path):
+  os.makedirs(tmp_path / "dataset")
+  codes = np.arange(6, dtype=np.float32).reshape(3, 2)
+  workdir_lib.save_encodings(str(tmp_path), np.array([4, 7, 9]), codes)
+  got = workdir_lib.load_encodings(str(tmp_path), np.array([9, 4]))
+  np.testing.assert_array_equal(got, codes[[2, 0]])
+  with pytest.raises(ValueError, match=r"\[5\]"):
+    workdir_lib.load_encodings(str(tmp_path), np.array([5]))
