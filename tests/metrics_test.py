@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_checks import assert_transforms_agree
 
 from mpnet_jax import metrics
 
@@ -101,9 +102,9 @@ def test_path_in_collision_with_mask_and_jit():
 def test_vmap_equals_loop():
   rng = np.random.default_rng(3)
   paths = rng.uniform(-8, 8, (6, 5, 2))
-  got = jax.vmap(lambda p: metrics.path_in_collision(p, CENTERS, SIZES))(paths)
-  loop = [bool(metrics.path_in_collision(p, CENTERS, SIZES)) for p in paths]
-  np.testing.assert_array_equal(np.asarray(got), loop)
+  fn = lambda p: metrics.path_in_collision(p, CENTERS, SIZES)
+  loop, got = assert_transforms_agree(fn, (paths,), vmap_axes=0)  # Booleans: equal.
+  assert loop.dtype == bool and loop.any() and not loop.all()
 
 
 @pytest.mark.parametrize(

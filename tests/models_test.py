@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_checks import assert_transforms_agree
 
 from mpnet_jax import models
 
@@ -142,10 +143,8 @@ def test_enet_matches_numpy_jit_vmap():
   ref_recon = _np_prelu_mlp(p["decoder"], ref_code, 2)
   np.testing.assert_allclose(code, ref_code, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(recon, ref_recon, rtol=1e-5, atol=1e-5)
-  jcode, jrecon = jax.jit(enet.apply)(variables, x)
-  np.testing.assert_allclose(jcode, code, rtol=1e-5, atol=1e-6)
-  np.testing.assert_allclose(jrecon, recon, rtol=1e-5, atol=1e-6)
-  vcode, vrecon = jax.jit(jax.vmap(lambda c: enet.apply(variables, c)))(x)
+  assert_transforms_agree(enet.apply, (variables, x))
+  _, (vcode, vrecon) = assert_transforms_agree(enet.apply, (variables, x), vmap_axes=(None, 0))
   np.testing.assert_allclose(vcode, code, rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(vrecon, recon, rtol=1e-5, atol=1e-6)
   encode = jax.jit(lambda v, c: enet.apply(v, c, method=enet.encode))
@@ -226,19 +225,17 @@ def test_pnet_matches_numpy_any_batch_vmap_jit():
     out, _np_prelu_mlp(_np(params), np.asarray(x), 3), rtol=1e-5, atol=1e-5
   )
   japply = jax.jit(apply_fn)
-  np.testing.assert_allclose(japply(params, x), out, rtol=1e-5, atol=1e-6)
+  assert_transforms_agree(apply_fn, (params, x))
   x3 = x.reshape(5, 1, 7) * jnp.ones((1, 3, 1))
   out3 = japply(params, x3)
   chex.assert_shape(out3, (5, 3, 2))
   np.testing.assert_allclose(out3, np.repeat(np.asarray(out)[:, None], 3, 1), rtol=1e-5, atol=1e-6)
   chex.assert_shape(japply(params, x[0]), (2,))
-  np.testing.assert_allclose(
-    jax.jit(jax.vmap(apply_fn, (None, 0)))(params, x), out, rtol=1e-5, atol=1e-6
-  )
+  _, vmapped = assert_transforms_agree(apply_fn, (params, x), vmap_axes=(None, 0))
+  np.testing.assert_allclose(vmapped, out, rtol=1e-5, atol=1e-6)
   # Dropout path: jit == non-jit with the same key.
   drop = lambda p, v, k: pnet.apply({"params": p}, v, deterministic=False, rngs={"dropout": k})
-  k = jax.random.key(3)
-  np.testing.assert_allclose(jax.jit(drop)(params, x, k), drop(params, x, k), rtol=1e-5, atol=1e-6)
+  assert_transforms_agree(drop, (params, x, jax.random.key(3)))
 
 
 def test_pnet_dropout_determinism():
@@ -414,15 +411,14 @@ def test_rnet_cnet_match_numpy_broadcast_vmap_jit():
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
     assert np.std(np.asarray(out)) > 1e-3  # Depends on the point.
     japply = jax.jit(net.apply)
-    np.testing.assert_allclose(japply(variables, enc, point, goal), out, rtol=1e-5, atol=1e-6)
+    assert_transforms_agree(net.apply, (variables, enc, point, goal))
     # Explicitly broadcast inputs give the same values.
     full = japply(
       variables, np.broadcast_to(enc, (3, 6, 4)), point, np.broadcast_to(goal, point.shape)
     )
     np.testing.assert_allclose(full, out, rtol=1e-5, atol=1e-6)
-    vmapped = jax.jit(jax.vmap(lambda p, g, net=net, v=variables: net.apply(v, enc, p, g)))(
-      point, goal
-    )
+    fn = lambda p, g, net=net, v=variables: net.apply(v, enc, p, g)
+    _, vmapped = assert_transforms_agree(fn, (point, goal), vmap_axes=0)
     np.testing.assert_allclose(vmapped, out, rtol=1e-5, atol=1e-6)
 
 

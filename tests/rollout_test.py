@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_checks import assert_transforms_agree
 
 from mpnet_jax import rollout as rollout_lib
 
@@ -78,14 +79,8 @@ def test_rollout_vmap_equals_loop_and_jit():
   rng = np.random.default_rng(0)
   starts = jnp.asarray(rng.uniform(-3, 3, (4, 2)))
   goals = jnp.asarray(rng.uniform(-3, 3, (4, 2)))
-  batched = jax.vmap(fn)(starts, goals)
-  jitted = jax.jit(jax.vmap(fn))(starts, goals)
-  for i in range(4):
-    single = fn(starts[i], goals[i])
-    np.testing.assert_allclose(np.asarray(batched.points[i]), np.asarray(single.points), atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(batched.mask[i]), np.asarray(single.mask))
-    np.testing.assert_array_equal(np.asarray(jitted.mask[i]), np.asarray(single.mask))
-  np.testing.assert_allclose(np.asarray(jitted.points), np.asarray(batched.points), atol=1e-6)
+  # Points within 1e-6, masks and `reached` equal, vmapped or not, jitted or not.
+  assert_transforms_agree(fn, (starts, goals), vmap_axes=0, rtol=1e-7, atol=1e-6)
 
 
 def test_rollout_gradient_flows_through_chain_and_remat_agrees():

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_checks import assert_transforms_agree
 from scipy.interpolate import RBFInterpolator
 
 from mpnet_jax import splines
@@ -113,12 +114,8 @@ def test_resample_jit_and_vmap_agree():
   batch = jnp.asarray(np.cumsum(rng.uniform(0.2, 1.0, (3, 6, 2)), axis=1))
   masks = jnp.array([[1, 1, 1, 1, 1, 1], [1, 1, 1, 1, 0, 0], [1, 0, 1, 1, 1, 0]], bool)
   fn = lambda p, m: splines.resample_path(p, 20, m)
-  vm = jax.vmap(fn)(batch, masks)
-  jitted = jax.jit(jax.vmap(fn))(batch, masks)
-  loop = jnp.stack([fn(batch[i], masks[i]) for i in range(3)])
+  _, vm = assert_transforms_agree(fn, (batch, masks), vmap_axes=0, rtol=1e-7, atol=1e-5)
   chex.assert_shape(vm, (3, 20, 2))
-  np.testing.assert_allclose(np.asarray(vm), np.asarray(loop), atol=1e-5)
-  np.testing.assert_allclose(np.asarray(jitted), np.asarray(loop), atol=1e-5)
 
 
 @pytest.mark.parametrize(
