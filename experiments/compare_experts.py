@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mpnet_jax import seeds
-from mpnet_jax.data import environments
+from mpnet_jax.data import environments, geometry
 from mpnet_jax.data import experts as experts_lib
 
 
@@ -54,7 +54,7 @@ def compare_experts(
     t1 = time.perf_counter()
     paths = expert.plan(starts, goals)
     t2 = time.perf_counter()
-    lengths[name] = np.array([np.nan if p is None else experts_lib.path_cost(p) for p in paths])
+    lengths[name] = np.array([np.nan if p is None else geometry.path_cost(p) for p in paths])
     results[name] = {
       "solved": float(np.mean([p is not None for p in paths])),
       "build_seconds": t1 - t0,

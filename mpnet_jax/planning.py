@@ -172,10 +172,6 @@ def _adapted(problem, meta_params, task, *, steps: int) -> Params:
   return problems.adapt(problem, meta_params, task, steps=steps)[0]
 
 
-# ---------------------------------------------------------------------------
-# Queries.
-
-
 class Queries(NamedTuple):
   """The planning queries of one split (Q of them), with everything a planner needs."""
 
@@ -243,10 +239,6 @@ def _model_params(
   idx = jnp.asarray([where[e] for e in queries.env_row.tolist()])
   # The first environment's time includes compilation; report the median.
   return jax.tree_util.tree_map(lambda x: x[idx], stacked), float(np.median(seconds)), True
-
-
-# ---------------------------------------------------------------------------
-# Statistics and records.
 
 
 def _stats(times: np.ndarray, ok: np.ndarray) -> dict[str, float]:
@@ -564,10 +556,6 @@ def benchmark_planners(
   reporting.write_planner_results(workdir, records, curves, budget=budget)
   logging.info("Planner benchmark:\n%s", reporting.planners_table(records))
   return records
-
-
-# ---------------------------------------------------------------------------
-# `--mode=plan`.
 
 
 def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:

@@ -1,26 +1,15 @@
 """Config to objects: models, optimisers, rollout specs, apply functions, task arrays and states.
 
-Everything a loop needs from an `ml_collections` config is built here, once:
-
-- models (`build_enet`, `build_pnet`, `build_rnet`, `build_cnet`) and their
-  freshly initialised `TrainState`s (`enet_template`, ...), which are also the
-  restore targets of their checkpoints;
-- optimisers (`make_optimizer`, `meta_outer_optimizer`);
-- the rollout spec and PNet's `apply_fn`;
-- the arrays of a split (`SplitProblems`) and the samples of each stage
-  (`pnet_samples`, `cnet_samples`, `sample_meta_batch`);
-- the meta-learning problem of a `MetaVariant`: its `L_adapt`, `L_meta` and
-  inner loop (`make_meta_problem`), its `MetaParams` and `MetaState`, and the
-  one `adapt` entry point that every test-time adaptation goes through
-  (Adapted PNet is the analytic-collision problem with plain clipped SGD).
-
-Nothing here touches the file system; seeds come from `mpnet_jax.seeds`.
+Every loop builds what it needs from a config here, once; nothing here touches
+the file system. The meta problem of a `MetaVariant` (`make_meta_problem`) and
+`adapt`, the one test-time adaptation entry point, serve training and test time
+alike: Adapted PNet is the analytic-collision problem (`pnet_problem`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -35,10 +24,6 @@ from mpnet_jax.meta import Params
 META_METHODS = ("maml", "fomaml", "reptile", "metasgd")
 META_COLLISIONS = ("analytic", "rnet", "cnet")
 _METHOD_LABELS = {"maml": "MAML", "fomaml": "FOMAML", "reptile": "Reptile", "metasgd": "Meta-SGD"}
-
-
-# ---------------------------------------------------------------------------
-# States.
 
 
 class TrainState(NamedTuple):
@@ -119,10 +104,6 @@ class MetaState(NamedTuple):
   step: jax.Array  # []
   epoch: jax.Array  # []
   skipped: jax.Array  # []
-
-
-# ---------------------------------------------------------------------------
-# Models and optimisers.
 
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
@@ -230,10 +211,6 @@ def pnet_apply_fn(config: ml_collections.ConfigDict) -> Callable[..., jax.Array]
     return pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
 
   return apply_fn
-
-
-# ---------------------------------------------------------------------------
-# Samples and task arrays.
 
 
 def pnet_samples(
@@ -448,10 +425,6 @@ def sample_meta_batch(
   return batch, pick(problems.expert_mask)
 
 
-# ---------------------------------------------------------------------------
-# Meta-learning variants and problems.
-
-
 class MetaVariant(NamedTuple):
   """One meta-learning variant: the method, the collision term and the multi-step loss.
 
@@ -533,11 +506,6 @@ class MetaVariant(NamedTuple):
     cfg = ml_collections.ConfigDict(config.to_dict())
     cfg.meta.method, cfg.meta.collision, cfg.meta.msl = self.method, self.collision, self.msl
     return cfg
-
-  @property
-  def order(self) -> int | None:
-    """The meta-gradient's order (None: Meta-SGD's comes from `config.meta.metasgd_order`)."""
-    return {"maml": 2, "fomaml": 1, "reptile": 1, "metasgd": None}[self.method]
 
 
 def check_meta_config(config: ml_collections.ConfigDict) -> MetaVariant:
@@ -635,7 +603,7 @@ def make_meta_problem(
     meta_loss=adaptation.make_meta_loss(apply_fn, spec),
     path_l2=lambda theta, task: adaptation.path_l2(apply_fn, theta, task, spec),
     split=split,
-    order=variant.order or m.metasgd_order,
+    order={"maml": 2, "fomaml": 1, "reptile": 1}.get(variant.method, m.metasgd_order),
   )
 
 
@@ -727,8 +695,3 @@ def meta_state_template(config: ml_collections.ConfigDict) -> MetaState:
   check_meta_config(config)
   cnet = cnet_template(config).params if config.meta.collision == "cnet" else None
   return meta_state(config, init_meta_params(config, pnet_template(config).params, cnet))
-
-
-def as_mapping(params: MetaParams) -> Mapping[str, Params]:
-  """The non-None fields of `params` by name (for display and heatmaps)."""
-  return {k: v for k, v in params._asdict().items() if v is not None}

@@ -215,10 +215,6 @@ def fit(
   return state
 
 
-# ---------------------------------------------------------------------------
-# Stages run by the launcher: `(config, workdir)`.
-
-
 def _flat(clouds: np.ndarray) -> np.ndarray:
   return clouds.reshape(clouds.shape[0], -1).astype(np.float32)
 
@@ -306,7 +302,7 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   `plots/cnet_curve.png`.
   """
   from mpnet_jax import data
-  from mpnet_jax.data import datasets
+  from mpnet_jax.data import generation
 
   ds = workdir_lib.load_dataset(config, workdir)
   if "env" not in ds.config:
@@ -325,7 +321,7 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   )
   ids = problems.cnet_env_ids(config, ds)
   envs = [data.make_environment(config.env, int(i), env_seed) for i in ids]
-  clouds = np.stack([datasets.environment_cloud(ds.config, int(i)) for i in ids])
+  clouds = np.stack([generation.environment_cloud(ds.config, int(i)) for i in ids])
   codes = encode(jnp.asarray(_flat(clouds)))
   c = config.cnet
   kw = dict(lines_per_env=c.lines_per_env, points_per_line=c.points_per_line)

@@ -87,10 +87,6 @@ def write_json(path: str, value: Any) -> None:
   atomic_text(path, json.dumps(value, indent=2))
 
 
-# ---------------------------------------------------------------------------
-# Dataset and encodings.
-
-
 def load_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_enet: bool = False):
   """Loads `DIR/dataset`, checking it exists and matches `config.dim`."""
   from mpnet_jax import data  # The data layer is only needed by the stages.
@@ -158,10 +154,6 @@ def test_splits(ds, workdir: str):
     yield group, split, problems.split_problems(split, load_encodings(workdir, split.env_ids))
 
 
-# ---------------------------------------------------------------------------
-# Logs.
-
-
 def read_log(workdir: str, stage: str) -> list[dict[str, Any]]:
   """Reads a stage's JSON-lines metrics (empty when absent)."""
   path = log_path(workdir, stage)
@@ -185,10 +177,6 @@ def truncate_log(workdir: str, stage: str, last_epoch: int) -> None:
 def append_log(workdir: str, stage: str, row: Mapping[str, Any]) -> None:
   with open(log_path(workdir, stage), "a") as f:
     f.write(json.dumps(row) + "\n")
-
-
-# ---------------------------------------------------------------------------
-# Checkpoints.
 
 
 def checkpointer(workdir: str, stage: str, **kwargs):

@@ -1,4 +1,4 @@
-"""Tests of dataset generation, resumption, loading and splits."""
+"""Tests of dataset generation (`generation`), resumption, loading and splits (`datasets`)."""
 
 import glob
 import json
@@ -11,7 +11,7 @@ import pytest
 
 from experiments.configs import complex3d, simple2d
 from mpnet_jax import data, metrics
-from mpnet_jax.data import datasets
+from mpnet_jax.data import generation
 
 
 def _config(seen=3, unseen=2, enet=5, family=simple2d):
@@ -63,7 +63,7 @@ def test_contract_shapes_and_splits(tiny):
   for row, env_id in enumerate(ds.env_ids):
     env = data.simple2d_environment(int(env_id))
     np.testing.assert_array_equal(ds.box_centers[row], env.box_centers)
-    np.testing.assert_array_equal(ds.clouds[row], datasets.environment_cloud(ds.config, env_id))
+    np.testing.assert_array_equal(ds.clouds[row], generation.environment_cloud(ds.config, env_id))
   train = ds.split("train")
   assert train.paths.shape == (3, 6, 32, 2) and train.mask.all()
   np.testing.assert_array_equal(train.env_ids, [0, 1, 2])

@@ -112,7 +112,7 @@ def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
   # A constant predictor's MSE is the variance of the targets.
   ids = problems.cnet_env_ids(cfg, ds)
   envs = [data.make_environment(cfg.env, int(i)) for i in ids]
-  clouds = np.stack([data.datasets.environment_cloud(ds.config, int(i)) for i in ids])
+  clouds = np.stack([data.generation.environment_cloud(ds.config, int(i)) for i in ids])
   *_, train_targets = problems.cnet_samples(envs, clouds, seed=cfg.seed, **kw)
   assert log[-1]["train_loss"] < 0.6 * float(np.var(train_targets))
   # Validation is on the unseen environments, which CNet never saw.
@@ -138,6 +138,10 @@ CASES = {
 }
 
 
+def _fields(params: problems.MetaParams) -> set[str]:
+  return {k for k, v in params._asdict().items() if v is not None}
+
+
 @pytest.mark.parametrize("key", sorted(CASES))
 def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   if CASES[key].get("collision") == "cnet":
@@ -160,8 +164,8 @@ def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   start = meta_training.init_meta_state(cfg, workdir).params
   # `loss` holds the learned collision term (RNet's or CNet's).
   extras = {"metasgd_cnet": {"pnet", "alpha", "loss"}, "reptile_rnet": {"pnet", "loss"}}
-  assert set(problems.as_mapping(restored)) == extras.get(key, {"pnet"})
-  for name in problems.as_mapping(restored):  # Every meta-parameter was learned.
+  assert set(_fields(restored)) == extras.get(key, {"pnet"})
+  for name in _fields(restored):  # Every meta-parameter was learned.
     diff = jax.tree_util.tree_map(
       lambda a, b: float(jnp.max(jnp.abs(a - b))), getattr(restored, name), getattr(start, name)
     )

@@ -270,7 +270,7 @@ def test_meta_params_leaves_follow_the_former_dict_order():
   q = jax.tree_util.tree_map(lambda x: x + 1, p)
   assert isinstance(q, problems.MetaParams) and q.loss_name == "cnet"
   assert float(q.loss["w"][0]) == 4.0
-  assert set(problems.as_mapping(problems.MetaParams(leaf(1.0)))) == {"pnet"}
+  assert problems.MetaParams(leaf(1.0))._asdict()["alpha"] is None
 
 
 def test_seed_streams_keep_the_former_values():

@@ -1,21 +1,11 @@
-"""Data layer: environments, expert planners, MPNet files and datasets (NumPy).
+"""The data layer (NumPy): environments, expert planners, dataset generation and on-disk formats.
 
 Everything here is deterministic from a seed. The exact collision checks come
 from `mpnet_jax.metrics`; plotting lives in `mpnet_jax.data.plotting` (import
 it explicitly, it pulls in matplotlib).
 """
 
-from mpnet_jax.data.datasets import (
-  Dataset,
-  GenerateResult,
-  Split,
-  enet_env_ids,
-  generate_dataset,
-  generate_environment,
-  load_dataset,
-  pad_path,
-  save_dataset,
-)
+from mpnet_jax.data.datasets import Dataset, Split, load_dataset, pad_path, save_dataset
 from mpnet_jax.data.environments import (
   COMPLEX3D_BOX_SIZES,
   Environment,
@@ -30,10 +20,15 @@ from mpnet_jax.data.experts import (
   RRTStarExpert,
   VisibilityExpert,
   make_expert,
-  path_cost,
-  paths_collide,
   shortcut_paths,
 )
+from mpnet_jax.data.generation import (
+  GenerateResult,
+  enet_env_ids,
+  generate_dataset,
+  generate_environment,
+)
+from mpnet_jax.data.geometry import path_cost, paths_collide
 from mpnet_jax.data.mpnet_format import (
   read_mpnet_cloud,
   read_mpnet_folder,

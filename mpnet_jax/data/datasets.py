@@ -1,4 +1,6 @@
-"""Datasets of environments, clouds and expert paths: format, generation, loading.
+"""The on-disk dataset format: its types (`Dataset`, `Split`), and loading and saving them.
+
+Generation (environments, experts, the process pool) is in `generation`.
 
 **On disk** (`directory/`):
 
@@ -25,11 +27,6 @@ environments have `(num_train, num_val, num_test)` paths, unseen ones
 clouds come from the first `num_enet_clouds` ids that are not unseen (so they
 include the seen environments, with the same clouds, as MPNet's ENet set did).
 
-**Determinism.** Everything about environment `i` (its cloud, its queries, its
-expert's randomness) is seeded from `SeedSequence([seed, i, stream])`, so the
-output does not depend on the number of workers or on the order of work. With
-`expert='rrt_star'` and a `time_limit`, paths depend on timing and are not
-reproducible; the iteration budget is.
 """
 
 from __future__ import annotations
@@ -38,39 +35,17 @@ import dataclasses
 import glob
 import hashlib
 import json
-import multiprocessing
 import os
-import time
 from collections.abc import Mapping
-from concurrent import futures
-from concurrent.futures.process import BrokenProcessPool
 from typing import Any, NamedTuple
 
 import numpy as np
-
-from mpnet_jax import seeds
-from mpnet_jax.data import environments, experts
 
 FORMAT = "mpnet_jax.dataset"
 VERSION = 1
 SPLITS = ("train", "val", "test")
 ENV_GROUPS = ("seen", "unseen", "all")
 ENET_CHUNK = 1000
-
-_DATA_FIELDS = {
-  "env_seed": int,
-  "num_seen_envs": int,
-  "num_unseen_envs": int,
-  "num_train_paths": int,
-  "num_val_paths": int,
-  "num_test_paths": int,
-  "num_unseen_val_paths": int,
-  "num_unseen_test_paths": int,
-  "num_enet_clouds": int,
-  "expert": str,
-  "clearance": float,
-  "max_waypoints": int,
-}
 
 
 def pad_path(path: np.ndarray, width: int) -> np.ndarray:
@@ -220,67 +195,6 @@ class Dataset:
     )
 
 
-def _to_dict(config) -> dict[str, Any]:
-  if hasattr(config, "to_dict"):
-    config = config.to_dict()
-  if not isinstance(config, Mapping):
-    raise ValueError(f"`config` must be a ConfigDict or a mapping, got {type(config).__name__}.")
-  return json.loads(json.dumps(dict(config), sort_keys=True, default=str))
-
-
-def _generation_spec(config) -> dict[str, Any]:
-  """Validates a full config and returns the JSON-able part that fixes the output."""
-  config = _to_dict(config)
-  for field in ("seed", "env", "dim", "data"):
-    if field not in config:
-      raise ValueError(f"`config.{field}` is missing; expected the fields seed, env, dim, data.")
-  env, dim, data = config["env"], config["dim"], dict(config["data"])
-  if env not in environments.ENV_NAMES:
-    raise ValueError(f"`config.env` is {env!r}; expected one of {environments.ENV_NAMES}.")
-  if dim != environments.env_dim(env):
-    raise ValueError(
-      f"`config.dim` is {dim}, but environment {env!r} has dim {environments.env_dim(env)}."
-    )
-  for field, kind in _DATA_FIELDS.items():
-    if field not in data:
-      raise ValueError(f"`config.data.{field}` is missing.")
-    if kind is int and (isinstance(data[field], bool) or not isinstance(data[field], int)):
-      raise ValueError(f"`config.data.{field}` must be an int, got {data[field]!r}.")
-  for field in _DATA_FIELDS:
-    if _DATA_FIELDS[field] is int and field != "env_seed" and data[field] < 0:
-      raise ValueError(f"`config.data.{field}` must be >= 0, got {data[field]}.")
-  if data["num_seen_envs"] + data["num_unseen_envs"] == 0:
-    raise ValueError("`config.data.num_seen_envs` and `num_unseen_envs` are both 0.")
-  if data["max_waypoints"] < 2:
-    raise ValueError(f"`config.data.max_waypoints` must be >= 2, got {data['max_waypoints']}.")
-  if data["clearance"] < 0:
-    raise ValueError(f"`config.data.clearance` must be >= 0, got {data['clearance']}.")
-  if data["expert"] not in experts.EXPERTS:
-    raise ValueError(
-      f"`config.data.expert` is {data['expert']!r}; expected one of {experts.EXPERTS}."
-    )
-  if data["expert"] == "visibility" and dim != 2:
-    raise ValueError(f"`config.data.expert` 'visibility' is 2D only, but `config.dim` is {dim}.")
-  total = environments.num_environments(env)
-  used = data["num_seen_envs"] + data["num_unseen_envs"]
-  if used > total:
-    raise ValueError(
-      f"`config.data.num_seen_envs` + `num_unseen_envs` = {data['num_seen_envs']} + "
-      f"{data['num_unseen_envs']} = {used}, but {env!r} has only {total} environments."
-    )
-  if data["num_enet_clouds"] > total - data["num_unseen_envs"]:
-    raise ValueError(
-      f"`config.data.num_enet_clouds` = {data['num_enet_clouds']}, but {env!r} has only "
-      f"{total - data['num_unseen_envs']} environments besides the unseen ones."
-    )
-  # Neither the worker count nor the options of other experts change the output.
-  data.pop("num_workers", None)
-  for name in experts.EXPERTS:
-    if name != data["expert"]:
-      data.pop(name, None)
-  return {"seed": int(config["seed"]), "env": env, "dim": int(dim), "data": data}
-
-
 def _fingerprint(spec: Mapping[str, Any]) -> str:
   return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -320,313 +234,8 @@ def _env_done(path: str, fingerprint: str) -> bool:
     return False
 
 
-def _expert_options(data: Mapping[str, Any]) -> dict[str, Any]:
-  options = data.get(data["expert"], {}) or {}
-  return dict(options)
-
-
-def _group_counts(data: Mapping[str, Any]) -> dict[str, tuple[int, int, int]]:
-  return {
-    "seen": (data["num_train_paths"], data["num_val_paths"], data["num_test_paths"]),
-    "unseen": (0, data["num_unseen_val_paths"], data["num_unseen_test_paths"]),
-  }
-
-
-def environment_cloud(spec: Mapping[str, Any], env_id: int) -> np.ndarray:
-  """The `[M, D]` cloud of environment `env_id` under a generation spec."""
-  env = environments.make_environment(spec["env"], env_id, spec["data"]["env_seed"])
-  return env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
-
-
-def generate_environment(
-  spec: Mapping[str, Any], env_id: int, counts: tuple[int, int, int]
-) -> dict[str, np.ndarray]:
-  """Builds one environment's arrays: cloud, boxes and validated expert paths.
-
-  Queries are sampled uniformly in free space (outside the boxes inflated by
-  clearance plus the expert's margin) in rounds; queries the expert cannot
-  solve, or whose path has more than `max_waypoints` waypoints, are replaced
-  by fresh samples. Every path is cast to float32 and checked exactly against
-  the boxes with `mpnet_jax.metrics.segments_in_collision` (inflated by
-  `clearance`) before it is kept.
-
-  Args:
-    spec: A validated generation spec (see `generate_dataset`).
-    env_id: The environment id.
-    counts: (train, val, test) path counts.
-
-  Returns:
-    The arrays of an env file (see the module docstring).
-
-  Raises:
-    RuntimeError: if the expert keeps failing (e.g. a fully blocked workspace).
-  """
-  data = spec["data"]
-  env = environments.make_environment(spec["env"], env_id, data["env_seed"])
-  cloud = env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
-  clearance = float(data["clearance"])
-  expert_seed = int(seeds.env_sequence(spec["seed"], env_id, "expert").generate_state(1)[0])
-  expert = experts.make_expert(
-    data["expert"], env, clearance=clearance, seed=expert_seed, options=_expert_options(data)
-  )
-  rng = np.random.default_rng(seeds.env_sequence(spec["seed"], env_id, "query"))
-  need = int(sum(counts))
-  width = int(data["max_waypoints"])
-  sizes = env.box_sizes + 2 * clearance
-  kept: list[np.ndarray] = []
-  sample_clearance = clearance + 2 * getattr(expert, "margin", experts.DEFAULT_MARGIN)
-  for _ in range(50):
-    if len(kept) >= need:
-      break
-    num = need - len(kept)
-    starts = env.sample_free(rng, num, sample_clearance)
-    goals = env.sample_free(rng, num, sample_clearance)
-    found = expert.plan(starts, goals)
-    candidates = []
-    for q, path in enumerate(found):
-      if path is None or len(path) > width:
-        continue
-      path = np.asarray(path, np.float32)
-      if not (np.array_equal(path[0], starts[q]) and np.array_equal(path[-1], goals[q])):
-        continue
-      candidates.append(path)
-    bad = experts.paths_collide(candidates, env.box_centers, sizes)
-    inside = [bool(np.all(env.in_bounds(p))) for p in candidates]
-    kept.extend(p for p, b, ok in zip(candidates, bad, inside, strict=True) if ok and not b)
-  if len(kept) < need:
-    raise RuntimeError(
-      f"The {data['expert']} expert found only {len(kept)} of {need} paths in environment "
-      f"{spec['env']}:{env_id} after 50 rounds of queries."
-    )
-  kept = kept[:need]
-  paths = np.zeros((need, width, env.dim), np.float32)
-  lengths = np.zeros(need, np.int32)
-  for j, path in enumerate(kept):
-    paths[j] = pad_path(path, width)
-    lengths[j] = len(path)
-  return {
-    "env_id": np.int64(env_id),
-    "cloud": cloud,
-    "box_centers": env.box_centers.astype(np.float64),
-    "box_sizes": env.box_sizes.astype(np.float64),
-    "paths": paths,
-    "path_lengths": lengths,
-    "split_counts": np.asarray(counts, np.int32),
-  }
-
-
-def _worker_init() -> None:
-  """Keeps pool workers on the CPU: many processes must not share one accelerator."""
-  import jax
-
-  jax.config.update("jax_platforms", "cpu")
-
-
-def _env_task(args) -> int:
-  """Pool worker: generates and writes one environment file."""
-  spec, fingerprint, directory, env_id, counts = args
-  arrays = generate_environment(spec, env_id, counts)
-  arrays["fingerprint"] = np.array(fingerprint)
-  _write_env(env_file(directory, env_id), arrays)
-  return env_id
-
-
-class GenerateResult(NamedTuple):
-  """What `generate_dataset` did."""
-
-  directory: str
-  num_generated: int  # Environment files written in this call.
-  num_skipped: int  # Finished environment files found and kept.
-  enet_chunks_generated: int
-  seconds: float
-
-
-def _num_workers(requested: int) -> int:
-  if requested and requested > 0:
-    return int(requested)
-  return max(os.cpu_count() or 1, 1)
-
-
-_DEAD_WORKER = (
-  "A worker process of generate_dataset died before finishing its environment. The "
-  "usual cause is a script without an `if __name__ == '__main__':` guard: each "
-  "'spawn' worker re-runs such a script on import, and it cannot start processes of "
-  "its own. Guard the script's entry point, or pass num_workers=1. A worker can also "
-  "be killed from outside (out of memory, a signal). Its own traceback, if any, is "
-  "printed above; finished environment files are kept and a rerun resumes."
-)
-
-
-def _run_pool(tasks: list, workers: int, bar) -> None:
-  """Runs `_env_task` over `tasks` in a 'spawn' process pool.
-
-  A `concurrent.futures` pool, unlike `multiprocessing.Pool`, reports a worker
-  that dies (e.g. an unguarded script re-run by spawn) instead of replacing it
-  forever and hanging.
-  """
-  context = multiprocessing.get_context("spawn")
-  ex = futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
-  try:
-    for future in futures.as_completed([ex.submit(_env_task, task) for task in tasks]):
-      future.result()
-      bar.update(1)
-  except BrokenProcessPool as err:
-    raise RuntimeError(_DEAD_WORKER) from err
-  finally:
-    # On an error, drop the queued environments instead of running them first.
-    ex.shutdown(wait=True, cancel_futures=True)
-
-
-def generate_dataset(
-  config,
-  directory: str | os.PathLike,
-  *,
-  num_workers: int | None = None,
-  progress: bool = True,
-) -> GenerateResult:
-  """Generates (or finishes) a dataset in `directory`.
-
-  Resumable: finished environment files (and ENet chunks) made with the same
-  config are kept; missing, damaged or temporary ones are (re)made. Each file
-  is written to a temporary name and renamed, so a killed run never leaves a
-  partial file under a final name. Environments are spread over a 'spawn'
-  process pool whose workers run JAX on the CPU; the output does not depend
-  on the number of workers. As with any spawn pool, a script that calls this
-  with several workers needs an `if __name__ == "__main__":` guard; without
-  one, the dead workers are reported as a RuntimeError saying so.
-
-  Args:
-    config: The full experiment config (ConfigDict or mapping) with fields
-      `seed`, `env` ('simple2d' or 'complex3d'), `dim` and `data` (see
-      `experiments/configs/simple2d.py` for the `data` fields). The expert's
-      options are read from `data.<expert>` (e.g. `data.roadmap.num_nodes`).
-    directory: Output folder.
-    num_workers: Processes; by default `config.data.num_workers`, where 0
-      means one per CPU core. 1 runs in this process.
-    progress: Whether to show a tqdm progress bar.
-
-  Returns:
-    A `GenerateResult`.
-
-  Raises:
-    ValueError: for an invalid config (e.g. more environments than exist), or
-      a directory that holds a dataset made with another config.
-  """
-  t0 = time.perf_counter()
-  full = _to_dict(config)
-  spec = _generation_spec(full)
-  fingerprint = _fingerprint(spec)
-  data = spec["data"]
-  directory = os.fspath(directory)
-  os.makedirs(os.path.join(directory, "envs"), exist_ok=True)
-  meta_path = os.path.join(directory, "dataset.json")
-  if os.path.exists(meta_path):
-    with open(meta_path) as f:
-      old = json.load(f)
-    if old.get("fingerprint") != fingerprint:
-      raise ValueError(
-        f"{meta_path!r} was generated with another config (fingerprint "
-        f"{old.get('fingerprint')!r}, now {fingerprint!r}); use a new directory or delete it."
-      )
-  num_seen, num_unseen = data["num_seen_envs"], data["num_unseen_envs"]
-  seen = list(range(num_seen))
-  unseen = list(range(num_seen, num_seen + num_unseen))
-  counts = _group_counts(data)
-  bounds = environments.make_environment(spec["env"], 0, data["env_seed"]).bounds
-  meta = {
-    "format": FORMAT,
-    "version": VERSION,
-    "config": spec,
-    "seed": spec["seed"],
-    "fingerprint": fingerprint,
-    "dim": spec["dim"],
-    "bounds": bounds.tolist(),
-    "seen_envs": seen,
-    "unseen_envs": unseen,
-    "split_counts": {k: list(v) for k, v in counts.items()},
-    "num_enet_clouds": data["num_enet_clouds"],
-    "enet_chunk_size": ENET_CHUNK,
-    "has_boxes": True,
-  }
-  _write_json(meta_path, meta)
-  for stale in glob.glob(os.path.join(directory, "envs", "*.tmp*")):
-    os.remove(stale)
-
-  tasks = []
-  skipped = 0
-  for env_id in seen + unseen:
-    if _env_done(env_file(directory, env_id), fingerprint):
-      skipped += 1
-      continue
-    group = "seen" if env_id < num_seen else "unseen"
-    tasks.append((spec, fingerprint, directory, env_id, counts[group]))
-
-  workers = _num_workers(
-    num_workers if num_workers is not None else full["data"].get("num_workers", 0)
-  )
-  workers = min(workers, max(len(tasks), 1))
-  from tqdm import auto as tqdm
-
-  bar = tqdm.tqdm(total=len(tasks), desc="environments", unit="env", disable=not progress)
-  if workers <= 1:
-    for task in tasks:
-      _env_task(task)
-      bar.update(1)
-  else:
-    _run_pool(tasks, workers, bar)
-  bar.close()
-  chunks = _generate_enet(spec, fingerprint, directory, unseen, progress)
-  return GenerateResult(directory, len(tasks), skipped, chunks, time.perf_counter() - t0)
-
-
-def enet_env_ids(spec: Mapping[str, Any]) -> np.ndarray:
-  """Ids of ENet's clouds: the first `num_enet_clouds` ids that are not unseen."""
-  data = spec["data"]
-  n = data["num_enet_clouds"]
-  lo, hi = data["num_seen_envs"], data["num_seen_envs"] + data["num_unseen_envs"]
-  ids = np.arange(n + (hi - lo), dtype=np.int64)
-  return ids[(ids < lo) | (ids >= hi)][:n]
-
-
 def _enet_dir(directory: str) -> str:
   return os.path.join(directory, "enet")
-
-
-def _generate_enet(
-  spec: Mapping[str, Any], fingerprint: str, directory: str, unseen: list[int], progress: bool
-) -> int:
-  """Writes missing ENet cloud chunks; returns how many were written."""
-  ids = enet_env_ids(spec)
-  if not len(ids):
-    return 0
-  out = _enet_dir(directory)
-  os.makedirs(out, exist_ok=True)
-  for stale in glob.glob(os.path.join(out, "*.tmp*")):
-    os.remove(stale)
-  ids_path = os.path.join(out, "env_ids.npy")
-  try:
-    ids_done = np.array_equal(np.load(ids_path), ids)
-  except Exception:  # Missing or damaged.
-    ids_done = False
-  if not ids_done:
-    _atomic_write(ids_path, lambda f: np.save(f, ids))
-  num_chunks = -(-len(ids) // ENET_CHUNK)
-  from tqdm import auto as tqdm
-
-  written = 0
-  for c in tqdm.tqdm(range(num_chunks), desc="enet clouds", unit="chunk", disable=not progress):
-    path = os.path.join(out, f"clouds_{c:05d}.npy")
-    chunk_ids = ids[c * ENET_CHUNK : (c + 1) * ENET_CHUNK]
-    if os.path.exists(path):
-      try:
-        if np.load(path, mmap_mode="r").shape[0] == len(chunk_ids):
-          continue
-      except Exception:  # A damaged chunk is rewritten.
-        pass
-    clouds = np.stack([environment_cloud(spec, int(i)) for i in chunk_ids])
-    _atomic_write(path, lambda f, clouds=clouds: np.save(f, clouds))
-    written += 1
-  return written
 
 
 def _load_npz(path: str) -> dict[str, np.ndarray]:
