@@ -221,6 +221,13 @@ def split_queries(split, split_problems: SplitProblems, config) -> Queries:
   )
 
 
+def _timed(fn, *args) -> tuple[Any, float]:
+  """`(fn(*args), wall seconds)`, waiting for the result."""
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(fn(*args))
+  return out, time.perf_counter() - t0
+
+
 def _model_params(
   model: PlanningModel, split_problems: SplitProblems, queries: Queries
 ) -> tuple[Params, float, bool]:
@@ -230,10 +237,8 @@ def _model_params(
   envs = sorted(set(queries.env_row.tolist()))
   per_env, seconds = {}, []
   for e in envs:
-    env_task = split_problems.env_task(e)
-    t0 = time.perf_counter()
-    per_env[e] = jax.block_until_ready(model.env_params(env_task))
-    seconds.append(time.perf_counter() - t0)
+    per_env[e], dt = _timed(model.env_params, split_problems.env_task(e))
+    seconds.append(dt)
   stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[per_env[e] for e in envs])
   where = {e: i for i, e in enumerate(envs)}
   idx = jnp.asarray([where[e] for e in queries.env_row.tolist()])
@@ -302,26 +307,17 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     jnp.asarray(queries.starts, jnp.float32),
     jnp.asarray(queries.goals, jnp.float32),
   )
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn(params, *args, geometry, keys))
-  compile_batch = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  batch = jax.device_get(jax.block_until_ready(fn(params, *args, geometry, keys)))
-  batch_s = time.perf_counter() - t0
+  batched = lambda: jax.device_get(fn(params, *args, geometry, keys))
+  (_, compile_batch), (batch, batch_s) = _timed(batched), _timed(batched)
 
   take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i : i + 1], tree)
   single_params = (lambda i: take(params, i)) if per_query else (lambda i: params)
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn(single_params(0), *take(args, 0), take(geometry, 0), keys[:1]))
-  compile_single = time.perf_counter() - t0
+  single = lambda i: fn(single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
+  _, compile_single = _timed(single, 0)
   nr_t, nr_ok, nr_cost, hr_t, hr_ok, hr_cost, calls, replans, fallbacks = ([] for _ in range(9))
   batch_ok = []
   for i in range(num):
-    t0 = time.perf_counter()
-    one = jax.block_until_ready(
-      fn(single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
-    )
-    dt = time.perf_counter() - t0
+    one, dt = _timed(single, i)
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], jax.device_get(one))
     ok = _exact_ok(one.points, one.mask, one.success, queries, i)
     nr_t.append(dt)
@@ -410,12 +406,7 @@ def _cloud_row(apply_fn, model, queries, group, config, key):
     (jnp.asarray(queries.clouds), jnp.asarray(queries.radius)),
     keys,
   )
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn(*args))
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  out = jax.device_get(jax.block_until_ready(fn(*args)))
-  batch_s = time.perf_counter() - t0
+  (_, compile_s), (out, batch_s) = _timed(fn, *args), _timed(lambda: jax.device_get(fn(*args)))
   claimed = np.asarray(out.success, bool)
   ok = np.array(
     [_exact_ok(out.points[i], out.mask[i], out.success[i], queries, i) for i in range(num)]

@@ -22,20 +22,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mpnet_jax import seeds
-from mpnet_jax.data import environments, experts, geometry
-from mpnet_jax.data.datasets import (
-  ENET_CHUNK,
-  FORMAT,
-  VERSION,
-  _atomic_write,
-  _enet_dir,
-  _env_done,
-  _fingerprint,
-  _write_env,
-  _write_json,
-  env_file,
-  pad_path,
-)
+from mpnet_jax.data import datasets, environments, experts, geometry
 
 _DATA_FIELDS = {
   "env_seed": int,
@@ -196,7 +183,7 @@ def generate_environment(
   paths = np.zeros((need, width, env.dim), np.float32)
   lengths = np.zeros(need, np.int32)
   for j, path in enumerate(kept):
-    paths[j] = pad_path(path, width)
+    paths[j] = datasets.pad_path(path, width)
     lengths[j] = len(path)
   return {
     "env_id": np.int64(env_id),
@@ -221,7 +208,7 @@ def _env_task(args) -> int:
   spec, fingerprint, directory, env_id, counts = args
   arrays = generate_environment(spec, env_id, counts)
   arrays["fingerprint"] = np.array(fingerprint)
-  _write_env(env_file(directory, env_id), arrays)
+  datasets._write_env(datasets.env_file(directory, env_id), arrays)
   return env_id
 
 
@@ -309,7 +296,7 @@ def generate_dataset(
   t0 = time.perf_counter()
   full = _to_dict(config)
   spec = _generation_spec(full)
-  fingerprint = _fingerprint(spec)
+  fingerprint = datasets._fingerprint(spec)
   data = spec["data"]
   directory = os.fspath(directory)
   os.makedirs(os.path.join(directory, "envs"), exist_ok=True)
@@ -328,8 +315,8 @@ def generate_dataset(
   counts = _group_counts(data)
   bounds = environments.make_environment(spec["env"], 0, data["env_seed"]).bounds
   meta = {
-    "format": FORMAT,
-    "version": VERSION,
+    "format": datasets.FORMAT,
+    "version": datasets.VERSION,
     "config": spec,
     "seed": spec["seed"],
     "fingerprint": fingerprint,
@@ -339,17 +326,17 @@ def generate_dataset(
     "unseen_envs": unseen,
     "split_counts": {k: list(v) for k, v in counts.items()},
     "num_enet_clouds": data["num_enet_clouds"],
-    "enet_chunk_size": ENET_CHUNK,
+    "enet_chunk_size": datasets.ENET_CHUNK,
     "has_boxes": True,
   }
-  _write_json(meta_path, meta)
+  datasets._write_json(meta_path, meta)
   for stale in glob.glob(os.path.join(directory, "envs", "*.tmp*")):
     os.remove(stale)
 
   tasks = []
   skipped = 0
   for env_id in seen + unseen:
-    if _env_done(env_file(directory, env_id), fingerprint):
+    if datasets._env_done(datasets.env_file(directory, env_id), fingerprint):
       skipped += 1
       continue
     group = "seen" if env_id < num_seen else "unseen"
@@ -389,7 +376,7 @@ def _generate_enet(
   ids = enet_env_ids(spec)
   if not len(ids):
     return 0
-  out = _enet_dir(directory)
+  out = datasets._enet_dir(directory)
   os.makedirs(out, exist_ok=True)
   for stale in glob.glob(os.path.join(out, "*.tmp*")):
     os.remove(stale)
@@ -399,14 +386,14 @@ def _generate_enet(
   except Exception:  # Missing or damaged.
     ids_done = False
   if not ids_done:
-    _atomic_write(ids_path, lambda f: np.save(f, ids))
-  num_chunks = -(-len(ids) // ENET_CHUNK)
+    datasets._atomic_write(ids_path, lambda f: np.save(f, ids))
+  num_chunks = -(-len(ids) // datasets.ENET_CHUNK)
   from tqdm import auto as tqdm
 
   written = 0
   for c in tqdm.tqdm(range(num_chunks), desc="enet clouds", unit="chunk", disable=not progress):
     path = os.path.join(out, f"clouds_{c:05d}.npy")
-    chunk_ids = ids[c * ENET_CHUNK : (c + 1) * ENET_CHUNK]
+    chunk_ids = ids[c * datasets.ENET_CHUNK : (c + 1) * datasets.ENET_CHUNK]
     if os.path.exists(path):
       try:
         if np.load(path, mmap_mode="r").shape[0] == len(chunk_ids):
@@ -414,6 +401,6 @@ def _generate_enet(
       except Exception:  # A damaged chunk is rewritten.
         pass
     clouds = np.stack([environment_cloud(spec, int(i)) for i in chunk_ids])
-    _atomic_write(path, lambda f, clouds=clouds: np.save(f, clouds))
+    datasets._atomic_write(path, lambda f, clouds=clouds: np.save(f, clouds))
     written += 1
   return written
