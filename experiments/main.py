@@ -4,8 +4,8 @@
         --workdir=DIR --mode=generate
 
 Modes map to library functions taking `(config, workdir)`; all logic lives in
-`mpnet_jax` (and `experiments.compare_experts`). The launcher applies the
-XLA:CPU workaround before any JAX computation and prints the tables of the
+`mpnet_jax` (and the `experiments.compare_experts` study). The launcher applies
+the XLA:CPU workaround before any JAX computation and prints the tables of the
 evaluation modes.
 """
 
@@ -15,50 +15,26 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 import mpnet_jax
+from experiments import compare_experts
+from mpnet_jax import data, evaluation, meta_training, pipeline, planning, train
 
-
-def _print_table(name: str):
-  def after(config, workdir: str) -> None:
-    with open(os.path.join(workdir, "results", f"{name}.md")) as f:
-      print(f.read())
-
-  return after
-
-
-def _modes():
-  """`{mode: (run(config, workdir), after(config, workdir) or None)}`."""
-  from experiments import compare_experts
-  from mpnet_jax import data, evaluation, meta_training, pipeline, planning, train
-
-  generate = lambda config, workdir: data.generate_dataset(config, os.path.join(workdir, "dataset"))
-  return {
-    "generate": (generate, None),
-    "compare_experts": (compare_experts.run, None),
-    "pretrain_enet": (train.pretrain_enet, None),
-    "pretrain_pnet": (train.pretrain_pnet, None),
-    "pretrain_cnet": (train.pretrain_cnet, None),
-    "adapt_eval": (evaluation.adapt_eval, _print_table("adapt_eval")),
-    "meta_train": (meta_training.meta_train, None),
-    "evaluate": (evaluation.evaluate, _print_table("results")),
-    "plan": (planning.plan_query, None),
-    "benchmark_planners": (planning.benchmark_planners, None),
-    "all": (lambda config, workdir: pipeline.run_all(config, workdir, log=print), None),
-  }
-
-
-MODES = (
-  "generate",
-  "compare_experts",
-  "pretrain_enet",
-  "pretrain_pnet",
-  "pretrain_cnet",
-  "adapt_eval",
-  "meta_train",
-  "evaluate",
-  "plan",
-  "benchmark_planners",
-  "all",
-)
+MODES = {
+  "generate": lambda config, workdir: data.generate_dataset(
+    config, os.path.join(workdir, "dataset")
+  ),
+  "compare_experts": compare_experts.run,
+  "pretrain_enet": train.pretrain_enet,
+  "pretrain_pnet": train.pretrain_pnet,
+  "pretrain_cnet": train.pretrain_cnet,
+  "adapt_eval": evaluation.adapt_eval,
+  "meta_train": meta_training.meta_train,
+  "evaluate": evaluation.evaluate,
+  "plan": planning.plan_query,
+  "benchmark_planners": planning.benchmark_planners,
+  "all": lambda config, workdir: pipeline.run_all(config, workdir, log=print),
+}
+# The Markdown tables each mode prints when it is done.
+TABLES = {"adapt_eval": "adapt_eval.md", "evaluate": "results.md"}
 
 FLAGS = flags.FLAGS
 config_flags.DEFINE_config_file("config", None, "Config file, `path.py:variant`.", lock_config=True)
@@ -73,10 +49,10 @@ def main(argv):
   mpnet_jax.apply_cpu_workarounds()
   if not FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO.
-  run, after = _modes()[FLAGS.mode]
-  run(FLAGS.config, FLAGS.workdir)
-  if after is not None:
-    after(FLAGS.config, FLAGS.workdir)
+  MODES[FLAGS.mode](FLAGS.config, FLAGS.workdir)
+  if FLAGS.mode in TABLES:
+    with open(os.path.join(FLAGS.workdir, "results", TABLES[FLAGS.mode])) as f:
+      print(f.read())
 
 
 if __name__ == "__main__":
