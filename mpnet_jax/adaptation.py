@@ -20,7 +20,7 @@ whose parameters are passed to the loss as a third argument:
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import chex
 import jax
@@ -29,8 +29,8 @@ import optax
 
 from mpnet_jax import _checks, losses, meta, models, splines
 from mpnet_jax import rollout as rollout_lib
+from mpnet_jax.meta import Params
 
-Params = Any
 ApplyFn = Callable[[Params, jax.Array], jax.Array]
 # (loss_params, task, resampled path [N, D], goal [D]) -> [] extra per-path term.
 CollisionFn = Callable[[Params, "PathTask", jax.Array, jax.Array], jax.Array]
