@@ -35,6 +35,19 @@ def test_learning_curves_skip_rows_without_the_key():
   np.testing.assert_array_equal(line.get_xdata(), [0, 2])
 
 
+def test_learning_curves_several_keys_and_panels_by_key():
+  rows = [{"epoch": 0, "val": 3.0}, {"epoch": 1, "train": 2.0, "val": 1.0}]
+  # One log, several keys: one curve per key, named by the key (a stage's curve).
+  fig = figures.learning_curves({"pnet": rows}, key=("train", "val"), yscale="log")
+  assert [ln.get_label() for ln in fig.axes[0].get_lines()] == ["train", "val"]
+  assert fig.axes[0].get_yscale() == "log"
+  # Several logs: one panel per key, one curve per log (the meta runs' curves).
+  fig = figures.learning_curves({"a": rows, "b": rows}, key=("train", "val"), panels="by_key")
+  assert [ax.get_title() for ax in fig.axes] == ["train", "val"]
+  assert [ln.get_label() for ln in fig.axes[1].get_lines()] == ["a", "b"]
+  np.testing.assert_array_equal(fig.axes[0].get_lines()[0].get_xdata(), [1])
+
+
 def test_workspace_grid_and_heatmap():
   xs, ys, pts = figures.workspace_grid(np.array([[-2.0, 2.0], [0.0, 4.0], [-1.0, 1.0]]), 5, z=0.5)
   assert pts.shape == (25, 3)
