@@ -3,35 +3,26 @@
     python -m experiments.main --config=experiments/configs/simple2d.py:tiny \
         --workdir=DIR --mode=generate
 
-Modes map to library functions taking `(config, workdir)`; later stages add
-theirs to `MODES`. All logic lives in `mpnet_jax`.
+Modes map to library functions taking `(config, workdir)`; all logic lives in
+`mpnet_jax` (and the `experiments.compare_experts` study). The launcher applies
+the XLA:CPU workaround before any JAX computation and prints the tables of the
+evaluation modes.
 """
 
-import json
 import os
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+import mpnet_jax
+from experiments import compare_experts
 from mpnet_jax import data, evaluation, meta_training, pipeline, planning, train
 
-
-def generate(config, workdir: str) -> None:
-  """Writes the dataset to `workdir/dataset/`."""
-  data.generate_dataset(config, os.path.join(workdir, "dataset"))
-
-
-def compare_experts(config, workdir: str) -> None:
-  """Writes expert path costs on shared queries to `workdir/results/compare_experts.json`."""
-  report = data.compare_on_environments(config)
-  os.makedirs(os.path.join(workdir, "results"), exist_ok=True)
-  with open(os.path.join(workdir, "results", "compare_experts.json"), "w") as f:
-    json.dump(report, f, indent=2)
-
-
 MODES = {
-  "generate": generate,
-  "compare_experts": compare_experts,
+  "generate": lambda config, workdir: data.generate_dataset(
+    config, os.path.join(workdir, "dataset")
+  ),
+  "compare_experts": compare_experts.run,
   "pretrain_enet": train.pretrain_enet,
   "pretrain_pnet": train.pretrain_pnet,
   "pretrain_cnet": train.pretrain_cnet,
@@ -40,8 +31,10 @@ MODES = {
   "evaluate": evaluation.evaluate,
   "plan": planning.plan_query,
   "benchmark_planners": planning.benchmark_planners,
-  "all": pipeline.run_all,
+  "all": lambda config, workdir: pipeline.run_all(config, workdir, log=print),
 }
+# The Markdown tables each mode prints when it is done.
+TABLES = {"adapt_eval": "adapt_eval.md", "evaluate": "results.md"}
 
 FLAGS = flags.FLAGS
 config_flags.DEFINE_config_file("config", None, "Config file, `path.py:variant`.", lock_config=True)
@@ -53,9 +46,13 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}.")
+  mpnet_jax.apply_cpu_workarounds()
   if not FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO.
   MODES[FLAGS.mode](FLAGS.config, FLAGS.workdir)
+  if FLAGS.mode in TABLES:
+    with open(os.path.join(FLAGS.workdir, "results", TABLES[FLAGS.mode])) as f:
+      print(f.read())
 
 
 if __name__ == "__main__":

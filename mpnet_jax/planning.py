@@ -10,8 +10,7 @@ figure `<workdir>/figures/planners_success_vs_time_<split>.{png,pdf}`.
 Timing (wall clock, after compilation):
 - MPNet per query: one jitted call on a batch of 1, per query; HR adds its
   OMPL fallback. The compile time is reported separately.
-- MPNet throughput: all queries of a split in one vmapped call (HR: that
-  call, then the OMPL fallback of every query that needs one, one by one).
+- MPNet throughput: all queries of a split in one vmapped call.
 - OMPL: the wall time of `solve` (its set-up is not counted), stopping at the
   first solution (`cost_threshold = inf`); the asymptotically optimal
   planners are also run with the cost threshold `config.planner.cost_target
@@ -26,7 +25,7 @@ MPNet's `.dat`, as `.npy`, and as a PNG/PDF plot under `<workdir>/plans/`.
 
 from __future__ import annotations
 
-import json
+import functools
 import math
 import os
 import time
@@ -40,11 +39,10 @@ import numpy as np
 from absl import logging
 from tqdm.auto import tqdm
 
-from mpnet_jax import classical, evaluation, meta_training, planner, train
-
-Params = Any
-
-_PLANNER_SEED_STREAM = 0x504C414E  # "PLAN": the planner's PRNG stream of config.seed.
+from mpnet_jax import classical, planner, problems, reporting, seeds
+from mpnet_jax import workdir as workdir_lib
+from mpnet_jax.meta import Params
+from mpnet_jax.problems import MetaParams, SplitProblems
 
 
 class PlanningModel(NamedTuple):
@@ -109,45 +107,26 @@ def plan_options(config: ml_collections.ConfigDict) -> dict[str, Any]:
   )
 
 
-def planning_apply_fn(config: ml_collections.ConfigDict) -> Callable[..., jax.Array]:
-  """`apply_fn(params, x[, key])` of the configured PNet: dropout on when a key is given."""
-  pnet = train.build_pnet(config)
-
-  def apply_fn(params, x, key=None):
-    if key is None:
-      return pnet.apply({"params": params}, x)
-    return pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
-
-  return apply_fn
-
-
-def planner_key(config: ml_collections.ConfigDict) -> jax.Array:
-  """The planner's named PRNG stream of `config.seed`."""
-  return jax.random.fold_in(jax.random.PRNGKey(config.seed), _PLANNER_SEED_STREAM)
-
-
-def best_meta_stage(config: ml_collections.ConfigDict, workdir: str) -> str | None:
+def best_meta_stage(workdir: str) -> str | None:
   """The meta-trained stage of `workdir` with the lowest final seen validation `L_meta`."""
   best, best_loss = None, math.inf
-  for method, collision, msl in evaluation.meta_variants(workdir):
-    stage = meta_training.meta_stage_name(evaluation.with_meta(config, method, collision, msl))
-    log = train.read_log(workdir, stage)
+  for variant in workdir_lib.meta_variants(workdir):
+    log = workdir_lib.read_log(workdir, variant.stage_name)
     loss = log[-1].get("val_seen_loss", math.inf) if log else math.inf
     if np.isfinite(loss) and loss < best_loss:
-      best, best_loss = stage, loss
+      best, best_loss = variant.stage_name, loss
   return best
 
 
-def _meta_from_stage(workdir: str, stage: str) -> tuple[str, str, bool]:
-  for variant in evaluation.meta_variants(workdir):
-    method, collision, msl = variant
-    name = f"meta_{method}" + ("" if collision == "analytic" else f"_{collision}")
-    if name + ("_msl" if msl else "") == stage:
-      return variant
-  raise ValueError(
-    f"No meta-trained model {stage!r} in {workdir}/checkpoints; have "
-    f"{[v[0] for v in evaluation.meta_variants(workdir)]}."
-  )
+def _meta_from_stage(workdir: str, stage: str) -> problems.MetaVariant:
+  variants = workdir_lib.meta_variants(workdir)
+  variant = problems.MetaVariant.from_stage_name(stage)
+  if variant is None or variant not in variants:
+    raise ValueError(
+      f"No meta-trained model {stage!r} in {workdir}/checkpoints; have "
+      f"{[v.method for v in variants]}."
+    )
+  return variant
 
 
 def load_models(
@@ -160,32 +139,27 @@ def load_models(
   (Adapted PNet at `rho = config.meta.rho`), as `--mode=evaluate` does.
   `'best_meta'` is skipped when the workdir has no meta-trained model.
   """
-  pnet_params = train.restore_params(workdir, "pnet", train.pnet_template(config))
-  apply_fn = evaluation.pnet_apply_fn(config)
-  spec = evaluation.rollout_spec(config)
+  pnet_params = workdir_lib.restore_pnet(config, workdir)
   steps, rho = int(config.meta.inner_steps), float(config.meta.rho)
   out = []
   for key in keys:
     if key == "best_meta":
-      key = best_meta_stage(config, workdir)
+      key = best_meta_stage(workdir)
       if key is None:
         logging.warning("No meta-trained model in %s: the planner skips 'best_meta'.", workdir)
         continue
     if key == "pnet":
       out.append(PlanningModel("pnet", "PNet", None, pnet_params))
     elif key == "adapted":
-      adapt = evaluation.adapted_pnet_fn(apply_fn, spec, config)
-      fn = jax.jit(lambda task, adapt=adapt: adapt(pnet_params, task, rho, steps)[0])
+      problem, meta_params = problems.pnet_problem(config, rho), MetaParams(pnet=pnet_params)
+      fn = jax.jit(functools.partial(_adapted, problem, meta_params, steps=steps))
       out.append(PlanningModel("adapted", f"Adapted PNet (A={steps})", fn, None))
     elif key.startswith("meta_"):
-      method, collision, msl = _meta_from_stage(workdir, key)
-      cfg = evaluation.with_meta(config, method, collision, msl)
-      problem = meta_training.make_meta_problem(cfg, remat=False)
-      meta_params = meta_training.restore_meta_params(cfg, workdir)
-      adapt = evaluation.meta_learned_fn(problem)
-      fn = jax.jit(lambda task, adapt=adapt, mp=meta_params: adapt(mp, task, rho, steps)[0])
-      label = f"{evaluation.meta_label(method, collision, msl)} (A={steps})"
-      out.append(PlanningModel(key, label, fn, None))
+      variant = _meta_from_stage(workdir, key)
+      problem = problems.make_meta_problem(variant.configure(config), variant, remat=False)
+      meta_params = workdir_lib.restore_meta_params(config, workdir, variant)
+      fn = jax.jit(functools.partial(_adapted, problem, meta_params, steps=steps))
+      out.append(PlanningModel(key, f"{variant.label} (A={steps})", fn, None))
     else:
       raise ValueError(
         f"Unknown planning model {key!r}; expected 'pnet', 'adapted', 'best_meta' or a meta "
@@ -194,8 +168,8 @@ def load_models(
   return out
 
 
-# ---------------------------------------------------------------------------
-# Queries.
+def _adapted(problem, meta_params, task, *, steps: int) -> Params:
+  return problems.adapt(problem, meta_params, task, steps=steps)[0]
 
 
 class Queries(NamedTuple):
@@ -214,7 +188,7 @@ class Queries(NamedTuple):
   radius: np.ndarray  # [Q] cloud checker radius
 
 
-def split_queries(split, problems: dict[str, Any], config) -> Queries:
+def split_queries(split, split_problems: SplitProblems, config) -> Queries:
   """The first `config.planner.queries_per_env` test queries of each environment (0: all)."""
   per_env = int(config.planner.queries_per_env)
   rows, paths = [], []
@@ -224,14 +198,14 @@ def split_queries(split, problems: dict[str, Any], config) -> Queries:
       rows.append((e, p))
       paths.append(split.paths[e, p, : split.path_lengths[e, p]].astype(np.float64))
   e_idx = np.array([r[0] for r in rows], int)
-  task = problems["task"]
+  task = split_problems.task
   if split.box_centers is None:
     raise ValueError("Planner benchmarks need the dataset's obstacle boxes (exact checks).")
   clouds = np.asarray(split.clouds, np.float32)
   if config.planner.cloud_radius:
     radius = np.full(len(clouds), config.planner.cloud_radius, np.float32)
   else:
-    radius = 2.0 * np.asarray(problems["epsilon"], np.float32)  # Mean nearest-neighbour spacing.
+    radius = 2.0 * np.asarray(split_problems.epsilon, np.float32)  # Mean nearest-neighbour spacing.
   return Queries(
     env_row=e_idx,
     env_ids=np.asarray(split.env_ids)[e_idx],
@@ -247,24 +221,31 @@ def split_queries(split, problems: dict[str, Any], config) -> Queries:
   )
 
 
+def _timed(fn, *args) -> tuple[Any, float]:
+  """`(fn(*args), wall seconds)`, waiting for the result."""
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(fn(*args))
+  return out, time.perf_counter() - t0
+
+
 class _ModelParams(NamedTuple):
   params: Params  # shared, or stacked per environment with a leading [E_q] axis
   env_pos: np.ndarray | None  # [Q] row of each query's environment in `params`
   adapt_s: float  # median adaptation seconds per environment
 
 
-def _model_params(model: PlanningModel, problems, queries: Queries) -> _ModelParams:
+def _model_params(
+  model: PlanningModel, split_problems: SplitProblems, queries: Queries
+) -> _ModelParams:
   """The model's parameters for the queries (adapted once per environment)."""
   if model.env_params is None:
     return _ModelParams(model.params, None, 0.0)
-  task = problems["task"]
   envs = sorted(set(queries.env_row.tolist()))
   per_env, seconds = [], []
   for e in envs:
-    env_task = jax.tree_util.tree_map(lambda a, e=e: a[e], task)
-    t0 = time.perf_counter()
-    per_env.append(jax.block_until_ready(model.env_params(env_task)))
-    seconds.append(time.perf_counter() - t0)
+    params, dt = _timed(model.env_params, split_problems.env_task(e))
+    per_env.append(params)
+    seconds.append(dt)
   stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per_env)
   where = {e: i for i, e in enumerate(envs)}
   env_pos = np.array([where[e] for e in queries.env_row.tolist()])
@@ -279,8 +260,11 @@ def _env_blocks(env_pos: np.ndarray) -> int | None:
   return int(counts[0]) if blocked and np.all(counts == counts[0]) else None
 
 
-# ---------------------------------------------------------------------------
-# Statistics and records.
+def _compiled(fn, *args) -> tuple[Any, float]:
+  """`(fn` compiled ahead of time for `args`, compile seconds`)`: a real compile each time."""
+  t0 = time.perf_counter()
+  compiled = fn.lower(*args).compile()
+  return compiled, time.perf_counter() - t0
 
 
 def _stats(times: np.ndarray, ok: np.ndarray) -> dict[str, float]:
@@ -312,11 +296,13 @@ def _record(planner_name, model, split, times, ok, costs, expert_cost, **extra) 
   }
 
 
-def _exact_ok(points: np.ndarray, mask: np.ndarray, success, q: Queries, i: int) -> bool:
-  path = np.asarray(points, np.float64)[np.asarray(mask, bool)]
+def _exact_ok(points, mask, success, q: Queries, i: int, bounds: np.ndarray) -> bool:
+  """The plan's claim re-checked in float64, with the query's exact ends and the bounds."""
+  path = np.array(np.asarray(points, np.float64)[np.asarray(mask, bool)])
   if not bool(success) or len(path) < 2 or not np.all(np.isfinite(path)):
     return False
-  hits = classical.segments_hit(path[:-1], path[1:], q.box_centers[i], q.box_sizes[i])
+  path[0], path[-1] = q.starts[i], q.goals[i]
+  hits = classical.segments_hit(path[:-1], path[1:], q.box_centers[i], q.box_sizes[i], bounds)
   return not hits.any()
 
 
@@ -324,17 +310,36 @@ class _Curve(NamedTuple):
   label: str
   times: np.ndarray
   ok: np.ndarray
+  costs: np.ndarray
 
 
-def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds, bar):
+def _hybrid(apply_fn, neural, queries: Queries, i: int, config, bounds) -> planner.Plan:
+  return planner.plan_hybrid(
+    apply_fn,
+    None,
+    None,
+    queries.starts[i],
+    queries.goals[i],
+    box_centers=queries.box_centers[i],
+    box_sizes=queries.box_sizes[i],
+    bounds=bounds,
+    rng=None,
+    fallback=config.planner.fallback,
+    fallback_time=config.planner.fallback_time,
+    neural=neural,
+    seed=seeds.hybrid_seed(config.seed, i),
+  )
+
+
+def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, bounds, bar):
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
-  mp = _model_params(model, problems, queries)
+  mp = _model_params(model, split_problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
-  geometry = (
-    jnp.asarray(queries.box_centers, jnp.float32),
-    jnp.asarray(queries.box_sizes, jnp.float32),
+  bounds_q = np.broadcast_to(np.asarray(bounds, np.float32), (num, *np.shape(bounds)))
+  geometry = tuple(
+    jnp.asarray(g, jnp.float32) for g in (queries.box_centers, queries.box_sizes, bounds_q)
   )
   args = (
     jnp.asarray(queries.encodings, jnp.float32),
@@ -343,81 +348,59 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
   )
   per_query = mp.env_pos is not None
   take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i : i + 1], tree)
-  if per_query:
-    single_params = lambda i: jax.tree_util.tree_map(lambda x: x[mp.env_pos[i]][None], mp.params)
-  else:
-    single_params = lambda i: mp.params
   block = _env_blocks(mp.env_pos) if per_query else None
-  if block:  # Each environment's queries share its parameters: nested vmap.
-    fn_batch = planner.batched_planner(
+  if block:  # Each environment's queries share its parameters: a nested vmap.
+    blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(-1, block, *x.shape[1:]), tree)
+    batch_fn = planner.batched_planner(
       apply_fn, checker="box", stochastic=True, params_axis="env", **opts
     )
-    blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(-1, block, *x.shape[1:]), tree)
     batch_args = (mp.params, *blocks(args), blocks(geometry), blocks(keys))
   else:
-    fn_batch = planner.batched_planner(
+    batch_fn = planner.batched_planner(
       apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
     )
     params_q = (
       jax.tree_util.tree_map(lambda x: x[mp.env_pos], mp.params) if per_query else mp.params
     )
     batch_args = (params_q, *args, geometry, keys)
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn_batch(*batch_args))
-  compile_batch = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  batch = jax.device_get(jax.block_until_ready(fn_batch(*batch_args)))
-  batch_s = time.perf_counter() - t0
+  batch_fn, compile_batch = _compiled(batch_fn, *batch_args)
+  batch, batch_s = _timed(batch_fn, *batch_args)
+  batch = jax.device_get(batch)
   batch = jax.tree_util.tree_map(lambda x: x.reshape(num, *x.shape[2 if block else 1 :]), batch)
 
-  fn = planner.batched_planner(
+  if per_query:
+    single_params = lambda i: jax.tree_util.tree_map(lambda x: x[mp.env_pos[i]][None], mp.params)
+  else:
+    single_params = lambda i: mp.params
+  inputs = lambda i: (single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
+  single_fn = planner.batched_planner(
     apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
   )
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn(single_params(0), *take(args, 0), take(geometry, 0), keys[:1]))
-  compile_single = time.perf_counter() - t0
+  single_fn, compile_single = _compiled(single_fn, *inputs(0))
   nr_t, nr_ok, nr_cost, hr_t, hr_ok, hr_cost, calls, replans, fallbacks = ([] for _ in range(9))
-  fallback_s = 0.0
-  batch_ok = []
+  batch_ok, claimed, batch_fallback_s = [], [], 0.0
   for i in range(num):
-    # The query's inputs are sliced before the clock starts.
-    inputs = (single_params(i), *take(args, i), take(geometry, i), keys[i : i + 1])
-    jax.block_until_ready(inputs)
-    t0 = time.perf_counter()
-    one = jax.block_until_ready(fn(*inputs))
-    dt = time.perf_counter() - t0
+    query = jax.block_until_ready(inputs(i))  # Sliced before the clock starts.
+    one, dt = _timed(single_fn, *query)
     one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], jax.device_get(one))
-    ok = _exact_ok(one.points, one.mask, one.success, queries, i)
+    ok = _exact_ok(one.points, one.mask, one.success, queries, i, bounds)
     nr_t.append(dt)
     nr_ok.append(ok)
+    claimed.append(bool(one.success))
     nr_cost.append(classical.path_cost(one.points[one.mask]) if ok else math.inf)
     calls.append(int(one.num_calls))
     replans.append(int(one.num_replans))
-    b_i = jax.tree_util.tree_map(lambda x, i=i: x[i], batch)
-    batch_ok.append(_exact_ok(b_i.points, b_i.mask, b_i.success, queries, i))
-    t0 = time.perf_counter()
-    hybrid = planner.plan_hybrid(
-      apply_fn,
-      None,
-      None,
-      queries.starts[i],
-      queries.goals[i],
-      box_centers=queries.box_centers[i],
-      box_sizes=queries.box_sizes[i],
-      bounds=bounds,
-      rng=None,
-      fallback=config.planner.fallback,
-      fallback_time=config.planner.fallback_time,
-      neural=one,
-      seed=config.seed + i,
-    )
-    hybrid_s = time.perf_counter() - t0
-    fallback_s += hybrid_s
+    hybrid, hybrid_s = _timed(_hybrid, apply_fn, one, queries, i, config, bounds)
     hr_t.append(dt + hybrid_s)
-    ok_h = _exact_ok(hybrid.points, hybrid.mask, hybrid.success, queries, i)
+    ok_h = _exact_ok(hybrid.points, hybrid.mask, hybrid.success, queries, i, bounds)
     hr_ok.append(ok_h)
     hr_cost.append(classical.path_cost(hybrid.points[hybrid.mask]) if ok_h else math.inf)
     fallbacks.append(int(hybrid.num_fallbacks))
+    # The batched HR throughput: the batch's own plan of this query, then its fallback.
+    b_i = jax.tree_util.tree_map(lambda x, i=i: x[i], batch)
+    batch_ok.append(_exact_ok(b_i.points, b_i.mask, b_i.success, queries, i, bounds))
+    if not batch_ok[-1]:
+      batch_fallback_s += _timed(_hybrid, apply_fn, b_i, queries, i, config, bounds)[1]
     bar.update(1)
   common = dict(
     checker="box",
@@ -440,6 +423,7 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
       throughput_qps=num / batch_s,
       batch_time_s=batch_s,
       batch_success_rate=float(np.mean(batch_ok)),
+      claimed_success_rate=float(np.mean(claimed)),
       **common,
     ),
     _record(
@@ -451,19 +435,18 @@ def _neural_rows(apply_fn, model, problems, queries, group, config, key, bounds,
       hr_cost,
       queries.expert_cost,
       mean_fallbacks=float(np.mean(fallbacks)),
-      # The batched neural call, then the host fallback of every query that needs one.
-      throughput_qps=num / (batch_s + fallback_s),
+      throughput_qps=num / (batch_s + batch_fallback_s),
       **common,
     ),
   ]
   curves = [
-    _Curve(f"MPNet NR, {model.label}", np.array(nr_t), np.array(nr_ok)),
-    _Curve(f"MPNet HR, {model.label}", np.array(hr_t), np.array(hr_ok)),
+    _Curve(f"MPNet NR, {model.label}", np.array(nr_t), np.array(nr_ok), np.array(nr_cost)),
+    _Curve(f"MPNet HR, {model.label}", np.array(hr_t), np.array(hr_ok), np.array(hr_cost)),
   ]
   return rows, curves, np.array(hr_cost)
 
 
-def _cloud_row(apply_fn, model, queries, group, config, key):
+def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
   """MPNet NR with the cloud checker (batched), judged by the exact box check."""
   fn = planner.batched_planner(
     apply_fn, checker="cloud", stochastic=True, params_axis=None, **plan_options(config)
@@ -478,15 +461,12 @@ def _cloud_row(apply_fn, model, queries, group, config, key):
     (jnp.asarray(queries.clouds), jnp.asarray(queries.radius)),
     keys,
   )
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn(*args))
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  out = jax.device_get(jax.block_until_ready(fn(*args)))
-  batch_s = time.perf_counter() - t0
+  fn, compile_s = _compiled(fn, *args)
+  out, batch_s = _timed(fn, *args)
+  out = jax.device_get(out)
   claimed = np.asarray(out.success, bool)
   ok = np.array(
-    [_exact_ok(out.points[i], out.mask[i], out.success[i], queries, i) for i in range(num)]
+    [_exact_ok(out.points[i], out.mask[i], out.success[i], queries, i, bounds) for i in range(num)]
   )
   cost = [
     classical.path_cost(out.points[i][out.mask[i]]) if ok[i] else math.inf for i in range(num)
@@ -539,7 +519,7 @@ def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
         bounds=bounds,
         time_limit=budget,
         cost_threshold=float(thresholds[i]),
-        seed=config.seed * 100003 + i,
+        seed=seeds.classical_seed(config.seed, i),
       )
       good = r.path is not None and r.cost <= thresholds[i] * (1 + 1e-9)
       t.append(r.time_s)
@@ -547,53 +527,42 @@ def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
       cost.append(r.cost)
       bar.update(1)
     extra = {"checker": "box", "target": target, "budget_s": budget}
+    # A cost target exists only where MPNet HR found a path: rates are over those queries.
+    has = np.isfinite(thresholds) if target != "first" else np.ones(num, bool)
     if target != "first":
-      extra["num_with_target"] = int(np.isfinite(thresholds).sum())
+      extra["num_with_target"] = int(has.sum())
+    t, ok, cost = np.array(t), np.array(ok), np.array(cost)
+    label = "first solution" if target == "first" else target
     rows.append(
-      _record(
-        name,
-        "first solution" if target == "first" else target,
-        group,
-        t,
-        ok,
-        cost,
-        queries.expert_cost,
-        **extra,
-      )
+      _record(name, label, group, t[has], ok[has], cost[has], queries.expert_cost[has], **extra)
     )
     if target == "first":
-      curves.append(_Curve(name, np.array(t), np.array(ok)))
+      curves.append(_Curve(name, t, ok, cost))
   return rows, curves
 
 
-PLANNER_COLUMNS = (
-  ("success_rate", "success"),
-  ("time_mean_s", "mean s"),
-  ("time_median_s", "median s"),
-  ("time_p95_s", "p95 s"),
-  ("cost_ratio", "cost / expert"),
-  ("throughput_qps", "batched queries/s"),
-)
+def _add_common_cost_ratio(records, group, group_curves, expert_cost) -> None:
+  """Adds `cost_ratio_common`: the mean cost ratio over the queries every planner solved.
 
-
-def planners_table(records: Sequence[dict[str, Any]]) -> str:
-  """Markdown: one row per planner, model and target, per split."""
-  header = ["planner", "model / target", "split", "queries"] + [t for _, t in PLANNER_COLUMNS]
-  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-  fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-  for split in ("seen", "unseen"):
-    rows = [r for r in records if r["split"] == split]
-    for r in rows:
-      cells = [r["planner"], r["model"], split, str(r["num_queries"])]
-      cells += [fmt(r.get(k)) for k, _ in PLANNER_COLUMNS]
-      lines.append("| " + " | ".join(cells) + " |")
-    if rows:
-      cost = rows[0]["expert_cost_mean"]
-      lines.append(
-        f"| expert | dataset ({cost:.3f} mean cost) | {split} | {rows[0]['num_queries']} |"
-        + " |" * len(PLANNER_COLUMNS)
-      )
-  return "\n".join(lines) + "\n"
+  `cost_ratio` averages over each planner's own successes, so a planner that
+  fails the hard queries looks cheaper; this column compares all of them on
+  the same queries (first-solution rows only).
+  """
+  solved = np.logical_and.reduce([c.ok for c in group_curves])
+  by_label = {c.label: c for c in group_curves}
+  for r in records:
+    if r["split"] != group or r.get("target") != "first" or r.get("checker") != "box":
+      continue
+    label = (
+      r["planner"]
+      if r["planner"] not in ("mpnet_nr", "mpnet_hr")
+      else (f"MPNet {'NR' if r['planner'] == 'mpnet_nr' else 'HR'}, {r['model']}")
+    )
+    curve = by_label.get(label)
+    if curve is None or not solved.any():
+      continue
+    r["cost_ratio_common"] = float(np.mean(curve.costs[solved] / expert_cost[solved]))
+    r["num_common"] = int(solved.sum())
 
 
 def benchmark_planners(
@@ -605,16 +574,16 @@ def benchmark_planners(
     The records of `planners.json`.
   """
   check_planner_config(config)
-  ds = train.load_workdir_dataset(config, workdir)
+  ds = workdir_lib.load_dataset(config, workdir)
   models = load_models(config, workdir, config.planner.models)
   if not models:
     raise ValueError("config.planner.models selects no model to plan with.")
-  apply_fn = planning_apply_fn(config)
+  apply_fn = problems.pnet_apply_fn(config)
   bounds = np.asarray(ds.bounds, np.float64)
-  key = planner_key(config)
+  key = seeds.planner_key(config.seed)
   records, curves = [], {}
-  for g, (group, split, problems) in enumerate(evaluation.iter_test_splits(ds, workdir)):
-    queries = split_queries(split, problems, config)
+  for g, (group, split, split_problems) in enumerate(workdir_lib.test_splits(ds, workdir)):
+    queries = split_queries(split, split_problems, config)
     num = len(queries.starts)
     per_query = len(models) + sum(
       3 if c in classical.OPTIMAL_PLANNERS else 1 for c in config.planner.classical
@@ -626,7 +595,7 @@ def benchmark_planners(
       rows, cv, hr_cost = _neural_rows(
         apply_fn,
         model,
-        problems,
+        split_problems,
         queries,
         group,
         config,
@@ -636,12 +605,18 @@ def benchmark_planners(
       )
       records += rows
       group_curves += cv
-      if mpnet_cost is None:
-        mpnet_cost = hr_cost  # The cost target comes from MPNet HR with the first model (PNet).
+      if model.key == "pnet" or (mpnet_cost is None and m == len(models) - 1):
+        mpnet_cost = hr_cost  # The cost target: MPNet HR with PNet (or the last model).
       if model.key == "pnet":
         records.append(
           _cloud_row(
-            apply_fn, model, queries, group, config, jax.random.fold_in(key, 1000 * g + 999)
+            apply_fn,
+            model,
+            queries,
+            group,
+            config,
+            jax.random.fold_in(key, 1000 * g + 999),
+            bounds,
           )
         )
     for name in config.planner.classical:
@@ -649,44 +624,12 @@ def benchmark_planners(
       records += rows
       group_curves += cv
     bar.close()
-    curves[group] = group_curves
-  write_planner_results(config, workdir, records, curves)
-  logging.info("Planner benchmark:\n%s", planners_table(records))
-  return records
-
-
-def write_planner_results(config, workdir: str, records, curves) -> list[str]:
-  """Writes `results/planners.{json,csv,md}` and the success-vs-time figures."""
-  from mpnet_jax import figures
-
-  directory = os.path.join(workdir, "results")
-  os.makedirs(directory, exist_ok=True)
-  evaluation.atomic_text(os.path.join(directory, "planners.json"), json.dumps(records, indent=2))
-  keys = list(dict.fromkeys(k for r in records for k in r))
-  lines = [",".join(keys)]
-  for r in records:
-    lines.append(
-      ",".join(
-        "" if r.get(k) is None else f'"{r[k]}"' if isinstance(r.get(k), str) else str(r[k])
-        for k in keys
-      )
-    )
-  evaluation.atomic_text(os.path.join(directory, "planners.csv"), "\n".join(lines) + "\n")
-  evaluation.atomic_text(os.path.join(directory, "planners.md"), planners_table(records))
-  written = []
+    _add_common_cost_ratio(records, group, group_curves, queries.expert_cost)
+    curves[group] = {c.label: (c.times, c.ok) for c in group_curves}
   budget = float(config.planner.classical_time)
-  for group, cv in curves.items():
-    fig = figures.success_vs_time(
-      {c.label: (c.times, c.ok) for c in cv}, budget=budget, title=f"{group} environments"
-    )
-    written += figures.save(
-      fig, os.path.join(workdir, "figures", f"planners_success_vs_time_{group}")
-    )
-  return written
-
-
-# ---------------------------------------------------------------------------
-# `--mode=plan`.
+  reporting.write_planner_results(workdir, records, curves, budget=budget)
+  logging.info("Planner benchmark:\n%s", reporting.planners_table(records))
+  return records
 
 
 def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
@@ -706,7 +649,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
 
   check_planner_config(config)
   c = config.plan
-  ds = train.load_workdir_dataset(config, workdir)
+  ds = workdir_lib.load_dataset(config, workdir)
   env_id = int(c.env_id)
   groups = {int(e): "seen" for e in ds.seen_envs} | {int(e): "unseen" for e in ds.unseen_envs}
   if env_id not in groups:
@@ -715,7 +658,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     )
   split = ds.split("test", groups[env_id])
   row = int(np.nonzero(np.asarray(split.env_ids) == env_id)[0][0])
-  problems = evaluation.split_problems(ds, split, train.load_encodings(workdir, split.env_ids))
+  split_problems = workdir_lib.split_problems(workdir, ds, "test", groups[env_id])
   expert = None
   if len(c.start) or len(c.goal):
     start, goal = np.asarray(c.start, np.float64), np.asarray(c.goal, np.float64)
@@ -740,11 +683,11 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     expert = split.paths[row, p, : split.path_lengths[row, p]].astype(np.float64)
     start, goal = expert[0], expert[-1]
   (model,) = load_models(config, workdir, [c.model])
-  task = jax.tree_util.tree_map(lambda a: a[row], problems["task"])
+  task = split_problems.env_task(row)
   params = model.params if model.env_params is None else model.env_params(task)
-  apply_fn = planning_apply_fn(config)
+  apply_fn = problems.pnet_apply_fn(config)
   centers, sizes = split.box_centers[row], split.box_sizes[row]
-  key = planner_key(config)
+  key = seeds.planner_key(config.seed)
   t0 = time.perf_counter()
   result = planner.plan(
     apply_fn,
@@ -752,7 +695,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     np.asarray(task.encoding),
     start.astype(np.float32),
     goal.astype(np.float32),
-    segment_collides=planner.box_checker(centers, sizes),
+    segment_collides=planner.box_checker(centers, sizes, ds.bounds),
     rng=key,
     **plan_options(config),
   )
@@ -772,18 +715,15 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
       fallback=config.planner.fallback,
       fallback_time=config.planner.fallback_time,
       neural=result,
-      seed=config.seed,
+      seed=seeds.hybrid_seed(config.seed, 0),
     )
   else:
     result = _as_numpy(result, start, goal)
   path = np.asarray(result.points)[np.asarray(result.mask)]
-  ok = (
-    bool(result.success) and not classical.segments_hit(path[:-1], path[1:], centers, sizes).any()
-  )
+  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, ds.bounds)
+  ok = bool(result.success) and not hits.any()
   stem = c.name or f"env{env_id}_{model.key}{'_hybrid' if c.hybrid else ''}"
-  out_dir = os.path.join(workdir, "plans")
-  os.makedirs(out_dir, exist_ok=True)
-  base = os.path.join(out_dir, stem)
+  base = os.path.join(workdir_lib.plans_dir(workdir), stem)
   data.write_mpnet_path(base + ".dat", path)
   np.save(base + ".npy", path)
   fig = figures.planned_path(
@@ -814,7 +754,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     "neural_seconds_with_compile": neural_s,
     "files": [base + ".dat", base + ".npy", *written],
   }
-  evaluation.atomic_text(base + ".json", json.dumps(summary, indent=2))
+  workdir_lib.write_json(base + ".json", summary)
   logging.info("Planned: %s", summary)
   return summary
 

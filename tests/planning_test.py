@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from experiments.configs import simple2d
-from mpnet_jax import planning
+from mpnet_jax import planning, reporting
 
 
 @pytest.mark.parametrize(
@@ -61,8 +61,41 @@ def test_record_statistics_are_over_solved_queries():
 
 def test_planners_table_has_a_row_per_record_and_the_expert():
   r = planning._record("mpnet_hr", "PNet", "seen", [0.5], [True], [2.0], np.array([2.0]))
-  md = planning.planners_table([r])
+  md = reporting.planners_table([r])
   lines = md.strip().splitlines()
   assert lines[0].startswith("| planner | model / target | split | queries | success |")
-  assert lines[2].startswith("| mpnet_hr | PNet | seen | 1 | 1 | 0.5 | 0.5 | 0.5 | 1 |")
+  assert lines[2] == "| mpnet_hr | PNet | seen | 1 | 1 | 0.5 | 0.5 | 0.5 | 1 |  |  |"
   assert lines[3].startswith("| expert | dataset (2.000 mean cost) | seen | 1 |")
+
+
+def test_common_cost_ratio_is_over_the_queries_every_planner_solved():
+  expert = np.array([10.0, 10.0, 10.0])
+  curves = [
+    planning._Curve(
+      "MPNet NR, PNet", np.zeros(3), np.array([True, False, True]), np.array([11.0, np.inf, 15.0])
+    ),
+    planning._Curve(
+      "bit_star", np.zeros(3), np.array([True, True, True]), np.array([10.0, 30.0, 12.0])
+    ),
+  ]
+  records = [
+    {"planner": "mpnet_nr", "model": "PNet", "split": "seen", "target": "first", "checker": "box"},
+    {
+      "planner": "bit_star",
+      "model": "first solution",
+      "split": "seen",
+      "target": "first",
+      "checker": "box",
+    },
+    {
+      "planner": "bit_star",
+      "model": "1.05x expert cost",
+      "split": "seen",
+      "target": "x",
+      "checker": "box",
+    },
+  ]
+  planning._add_common_cost_ratio(records, "seen", curves, expert)
+  np.testing.assert_allclose(records[0]["cost_ratio_common"], 1.3)  # Queries 0 and 2 only.
+  np.testing.assert_allclose(records[1]["cost_ratio_common"], 1.1)
+  assert records[0]["num_common"] == 2 and "cost_ratio_common" not in records[2]
