@@ -306,8 +306,13 @@ def _splice(points, n, flags, policy, free, key, *, num_steps: int, num_segments
   calls = jnp.sum(jnp.where(valid, march.calls, 0))
   # Each connecting march is contracted on its own first, so it needs as few
   # slots as it can; the path's LSC after the splice can only shorten it more.
-  rows, count = jax.vmap(lambda p, c, b: _contract(p, c, free, b))(march.points, march.count, b)
-  inserted = jnp.where(valid & march.connected, count - 2, 0)
+  # Marches that did not connect are not spliced: give them two states, so
+  # that their contraction stops at once instead of walking every state.
+  use = valid & march.connected
+  rows, count = jax.vmap(lambda p, c, b: _contract(p, c, free, b))(
+    march.points, jnp.where(use, march.count, 2), b
+  )
+  inserted = jnp.where(use, count - 2, 0)
 
   # Splice in order while the buffer has room; a march that does not fit stays
   # unconnected for the next round (after LSC has freed space), and a later
@@ -343,6 +348,7 @@ def plan(
   replan_steps: int = 50,
   replan_segments: int = 2,
   max_waypoints: int | None = None,
+  bounds: jax.typing.ArrayLike | None = None,
 ) -> Plan:
   """Plans a path from `start` to `goal` with MPNet's neural planner.
 
@@ -368,6 +374,10 @@ def plan(
       MPNet replans all of them, here the others wait for the next round).
     max_waypoints: buffer size W (default `max_steps + 2`, the most the first
       march can produce).
+    bounds: optional `[D, 2]` workspace bounds: a state outside them counts
+      as colliding (checked once per state, which is cheaper than
+      `box_checker(..., bounds)` checking both ends of every segment; the
+      workspace is convex, so the two agree on which paths succeed).
 
   Returns:
     A `Plan`.
@@ -404,7 +414,14 @@ def plan(
     return out
 
   free = _free_fn(segment_collides, float(goal_tolerance))
-  state_free = lambda p: free(p, p)
+  if bounds is None:
+    state_free = lambda p: free(p, p)
+  else:
+    if np.shape(bounds) != (start.shape[0], 2):
+      raise ValueError(f"`bounds` has shape {np.shape(bounds)}, expected ({start.shape[0]}, 2).")
+    _checks.check_finite("bounds", bounds)
+    lo, hi = jnp.asarray(bounds, start.dtype)[:, 0], jnp.asarray(bounds, start.dtype)[:, 1]
+    state_free = lambda p: free(p, p) & jnp.all((p >= lo) & (p <= hi))
   width = int(width)
 
   def finish(points, n):
@@ -481,7 +498,8 @@ def batched_planner(
   Args:
     apply_fn: as in `plan` (keep the same object to reuse the compilation).
     checker: `'box'`: `geometry = (centers [Q, K, D], sizes [Q, K, D])` or
-      `(centers, sizes, bounds [Q, D, 2])`, checked by `box_checker`;
+      `(centers, sizes, bounds [Q, D, 2])`, checked by `box_checker` (and the
+      bounds by `plan`'s `bounds`);
       `'cloud'`: `geometry = (cloud [Q, M, D], radius [Q])`, checked by
       `cloud_checker`.
     stochastic: pass a fresh key to `apply_fn` (dropout on).
@@ -501,13 +519,16 @@ def batched_planner(
   make_checker = box_checker if checker == "box" else cloud_checker
 
   def one(params, encoding, start, goal, geometry, key):
+    # A third box geometry entry is the workspace bounds, checked per state.
+    extra = {"bounds": geometry[2]} if checker == "box" and len(geometry) == 3 else {}
     return plan(
       apply_fn,
       params,
       encoding,
       start,
       goal,
-      segment_collides=make_checker(*geometry),
+      segment_collides=make_checker(*geometry[:2]),
+      **extra,
       rng=key if stochastic else None,
       **options,
     )
@@ -697,8 +718,9 @@ def plan_hybrid(
       encoding,
       start,
       goal,
-      segment_collides=box_checker(centers, sizes, bounds),
+      segment_collides=box_checker(centers, sizes),
       rng=rng,
+      bounds=bounds,
       **options,
     )
   neural = jax.device_get(neural)

@@ -695,8 +695,9 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     np.asarray(task.encoding),
     start.astype(np.float32),
     goal.astype(np.float32),
-    segment_collides=planner.box_checker(centers, sizes, ds.bounds),
+    segment_collides=planner.box_checker(centers, sizes),
     rng=key,
+    bounds=ds.bounds,
     **plan_options(config),
   )
   result = jax.device_get(result)

@@ -73,14 +73,26 @@ class MetaParams:
 
 
 def _meta_params_order(params: MetaParams) -> tuple[str, ...]:
+  """The fields that are set, ordered by their saved names (see `MetaParams`)."""
   names = {"pnet": "pnet", "alpha": "alpha", "loss": params.loss_name}
-  return tuple(sorted(names, key=names.get))
+  present = [f for f in names if getattr(params, f) is not None]
+  return tuple(sorted(present, key=names.get))
+
+
+def _meta_params_key(params: MetaParams, field: str) -> str:
+  # The learned term is saved under its own name ('rnet' / 'cnet'), and unset
+  # fields are left out, so checkpoints keep the keys of the former dict
+  # ({'pnet'}, {'alpha', 'pnet'}, {'pnet', 'rnet'}, ...) and older ones restore.
+  return params.loss_name if field == "loss" else field
 
 
 jax.tree_util.register_pytree_with_keys(
   MetaParams,
   lambda p: (
-    [(jax.tree_util.GetAttrKey(f), getattr(p, f)) for f in _meta_params_order(p)],
+    [
+      (jax.tree_util.GetAttrKey(_meta_params_key(p, f)), getattr(p, f))
+      for f in _meta_params_order(p)
+    ],
     (_meta_params_order(p), p.loss_name),
   ),
   lambda aux, children: MetaParams(**dict(zip(aux[0], children, strict=True)), loss_name=aux[1]),

@@ -427,6 +427,18 @@ def test_goal_inside_obstacle_or_outside_bounds_fails_without_replanning():
   assert not bool(p.success)
 
 
+def test_plan_bounds_drop_states_outside_the_workspace():
+  # A detour policy that swings wide (via y = 3) in a workspace capped at y = 2.2:
+  # every state above the cap is dropped, so it must fail; with room it succeeds.
+  for top, ok in ((2.2, False), (6.0, True)):
+    bounds = np.array([[-6.0, 6.0], [-6.0, top]])
+    p = plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=bounds, num_replans=2)
+    assert bool(p.success) == ok
+    assert np.all(real(p)[:, 1] <= top)
+  with pytest.raises(ValueError, match="bounds"):
+    plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=np.zeros((3, 2)))
+
+
 def test_box_checker_bounds_and_bad_sizes():
   chk = planner.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0], [-6.0, 6.0]])
   assert not bool(chk(jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])))

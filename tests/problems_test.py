@@ -334,3 +334,20 @@ def test_adapt_is_adapted_pnet_for_the_analytic_problem():
   chex.assert_trees_all_equal(same, params)
   np.testing.assert_allclose(b0, a0)
   np.testing.assert_allclose(b0, reference.losses[0], rtol=1e-6)
+
+
+def test_meta_params_keep_the_former_dict_keys_in_checkpoints():
+  # Unset fields are left out and the learned term is keyed by its own name, so
+  # the saved tree has the keys of the dict the parameters were before (and
+  # checkpoints written then restore).
+  keys = lambda p: [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(p)[0]]
+  leaf = jnp.zeros(2)
+  assert keys(problems.MetaParams(pnet={"w": leaf})) == [".pnet['w']"]
+  assert keys(problems.MetaParams(pnet={"w": leaf}, alpha={"w": leaf})) == [
+    ".alpha['w']",
+    ".pnet['w']",
+  ]
+  rnet = problems.MetaParams(pnet={"w": leaf}, loss={"v": leaf}, loss_name="rnet")
+  assert keys(rnet) == [".pnet['w']", ".rnet['v']"]
+  back = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(rnet), [leaf, leaf + 1])
+  assert back.loss_name == "rnet" and float(back.loss["v"][0]) == 1.0
