@@ -95,7 +95,9 @@ jax.tree_util.register_pytree_with_keys(
     ],
     (_meta_params_order(p), p.loss_name),
   ),
-  lambda aux, children: MetaParams(**dict(zip(aux[0], children, strict=True)), loss_name=aux[1]),
+  lambda aux, children: MetaParams(
+    **{"pnet": None, **dict(zip(aux[0], children, strict=True))}, loss_name=aux[1]
+  ),
   lambda p: ([getattr(p, f) for f in _meta_params_order(p)], (_meta_params_order(p), p.loss_name)),
 )
 
