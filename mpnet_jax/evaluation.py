@@ -100,14 +100,19 @@ def summarize(
   keep = np.concatenate([np.asarray(m, bool) for m in path_masks])
   cat = lambda field: np.concatenate([np.asarray(getattr(m, field)) for m in per_path])[keep]
   frac = cat("collision_fraction")
+  finite = cat("finite").astype(bool)
+  # Non-finite paths count as colliding and not reached (see `PathMetrics`);
+  # lengths and L2 are averaged over the finite ones, and the others counted.
+  finite_mean = lambda x: float(np.mean(x[finite])) if finite.any() else float("nan")
   row = {
-    "path_length": float(np.mean(cat("path_length"))),
-    "l2": float(np.mean(cat("l2"))),
+    "path_length": finite_mean(cat("path_length")),
+    "l2": finite_mean(cat("l2")),
     "collision_rate_gamma0": float(np.mean(frac > 0.0)),
     "exact_collision_rate": float(np.mean(cat("exact_collision"))),
     "reached_rate": float(np.mean(cat("reached"))),
     "collision_percentage": float(np.mean(frac)),
     "num_paths": int(keep.sum()),
+    "non_finite_paths": int((~finite).sum()),
   }
   row["collision_rate_by_gamma"] = {f"{g:g}": float(np.mean(frac > g)) for g in gammas}
   return row

@@ -245,6 +245,10 @@ class PathMetrics(NamedTuple):
       boxes are given. The spline resample can cut corners that the
       waypoints avoid, so this is checked on the waypoints.
     reached: `[P]` bool, the rollout reached the goal.
+    finite: `[P]` bool, every real waypoint is finite. A non-finite path
+      counts as colliding (`collision_fraction = 1`, `exact_collision`) and
+      not reached; its length and L2 are NaN (`evaluation.summarize`
+      averages them over the finite paths and counts the others).
   """
 
   path_length: jax.Array  # [P]
@@ -252,6 +256,7 @@ class PathMetrics(NamedTuple):
   collision_fraction: jax.Array  # [P]
   exact_collision: jax.Array  # [P]
   reached: jax.Array  # [P]
+  finite: jax.Array  # [P]
 
 
 def evaluate_paths(
@@ -309,4 +314,10 @@ def evaluate_paths(
     exact = jnp.zeros(frac.shape, bool)
   else:
     exact = jax.vmap(lambda p, m: path_in_collision(p, box_centers, box_sizes, m))(points, mask)
-  return PathMetrics(lengths, l2, frac, exact, jnp.asarray(reached, bool))
+  # A NaN waypoint would otherwise look collision-free (NaN <= eps is False).
+  real = jnp.asarray(mask, bool)[..., None]
+  finite = jnp.all(jnp.isfinite(jnp.where(real, jnp.asarray(points), 0.0)), axis=(-2, -1))
+  frac = jnp.where(finite, frac, 1.0)
+  exact = jnp.where(finite, exact, True)
+  reached = jnp.asarray(reached, bool) & finite
+  return PathMetrics(lengths, l2, frac, exact, reached, finite)

@@ -26,6 +26,7 @@ from typing import Any
 import jax
 import ml_collections
 import numpy as np
+from absl import logging
 
 from mpnet_jax import problems
 from mpnet_jax.meta import Params
@@ -155,12 +156,28 @@ def test_splits(ds, workdir: str):
 
 
 def read_log(workdir: str, stage: str) -> list[dict[str, Any]]:
-  """Reads a stage's JSON-lines metrics (empty when absent)."""
+  """Reads a stage's JSON-lines metrics (empty when absent).
+
+  A torn last line (a run killed while writing it) is skipped with a warning:
+  the resume that follows rewrites the log from the checkpointed epochs.
+  A damaged line before the last one raises a ValueError naming the file and
+  line.
+  """
   path = log_path(workdir, stage)
   if not os.path.exists(path):
     return []
   with open(path) as f:
-    return [json.loads(line) for line in f if line.strip()]
+    lines = [(i, line) for i, line in enumerate(f, 1) if line.strip()]
+  rows = []
+  for k, (i, line) in enumerate(lines):
+    try:
+      rows.append(json.loads(line))
+    except json.JSONDecodeError as e:
+      if k == len(lines) - 1:
+        logging.warning("%s: line %d is torn (%s); it is ignored.", path, i, e.msg)
+        break
+      raise ValueError(f"{path}: line {i} is not valid JSON ({e.msg}); the log is damaged.") from e
+  return rows
 
 
 def truncate_log(workdir: str, stage: str, last_epoch: int) -> None:

@@ -124,3 +124,35 @@ def test_vmap_equals_loop():
 def test_bad_input(call, match):
   with pytest.raises(ValueError, match=match):
     call()
+
+
+def test_a_non_finite_path_is_a_colliding_failure_not_a_free_path():
+  from mpnet_jax import evaluation
+
+  cloud = jnp.array([[10.0, 10.0], [11.0, 10.0]])
+  good = jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+  bad = good.at[1, 1].set(jnp.nan)
+  pts = jnp.stack([good, bad])
+  mask = jnp.ones((2, 3), bool)
+  m = metrics.evaluate_paths(
+    pts,
+    mask,
+    jnp.array([True, True]),
+    jnp.stack([good, good]),
+    mask,
+    cloud,
+    0.1,
+    jnp.array([[5.0, 5.0]]),
+    jnp.array([[1.0, 1.0]]),
+    num_points_l2=8,
+    num_points_collision=16,
+  )
+  np.testing.assert_array_equal(np.asarray(m.finite), [True, False])
+  np.testing.assert_array_equal(np.asarray(m.collision_fraction), [0.0, 1.0])
+  np.testing.assert_array_equal(np.asarray(m.exact_collision), [False, True])
+  np.testing.assert_array_equal(np.asarray(m.reached), [True, False])
+  row = evaluation.summarize([jax.device_get(m)], [np.ones(2, bool)], gammas=(0.0,))
+  assert row["non_finite_paths"] == 1
+  np.testing.assert_allclose(row["path_length"], 2.0, rtol=1e-5)  # The finite path only.
+  assert row["collision_rate_gamma0"] == 0.5 and row["exact_collision_rate"] == 0.5
+  assert row["reached_rate"] == 0.5

@@ -41,6 +41,29 @@ def test_logs_append_read_and_truncate(tmp_path):
   assert [r["epoch"] for r in workdir_lib.read_log(wd, "toy")] == [0, 1, 2]
 
 
+def test_a_torn_last_log_line_is_dropped_and_a_damaged_one_is_an_error(tmp_path):
+  wd = str(tmp_path)
+  os.makedirs(tmp_path / "logs")
+  for epoch in range(3):
+    workdir_lib.append_log(wd, "toy", {"epoch": epoch, "loss": float(epoch)})
+  path = workdir_lib.log_path(wd, "toy")
+  with open(path, "a") as f:
+    f.write('{"epoch": 3, "lo')  # A run killed while writing its last line.
+  assert [r["epoch"] for r in workdir_lib.read_log(wd, "toy")] == [0, 1, 2]
+  workdir_lib.truncate_log(wd, "toy", 2)  # What resume does: the log is clean again.
+  with open(path) as f:
+    assert f.read().count("\n") == 3
+  workdir_lib.append_log(wd, "toy", {"epoch": 3, "loss": 3.0})
+  assert [r["epoch"] for r in workdir_lib.read_log(wd, "toy")] == [0, 1, 2, 3]
+  with open(path) as f:
+    lines = f.readlines()
+  lines[1] = "not json\n"
+  with open(path, "w") as f:
+    f.writelines(lines)
+  with pytest.raises(ValueError, match="line 2 is not valid JSON"):
+    workdir_lib.read_log(wd, "toy")
+
+
 def test_missing_inputs_name_the_mode_to_run(tmp_path):
   cfg = simple2d.get_config("tiny")
   wd = str(tmp_path)
