@@ -45,17 +45,27 @@ def apply_gradients(
 def make_train_step(
   loss_fn: Callable[..., jax.Array], tx: optax.GradientTransformation, *, dropout: bool = False
 ) -> StepFn:
-  """The pure `train_step(state, batch) -> (state, {'loss'})` of `loss_fn(params, batch[, key])`.
+  """The pure `train_step(state, batch) -> (state, metrics)` of `loss_fn(params, batch[, key])`.
 
   With `dropout`, `loss_fn` also takes a PRNG key: the state's key with the
-  step count folded in.
+  step count folded in. `metrics` holds `loss` and `finite`: a step whose
+  loss or gradient is not finite leaves the parameters and optimiser state as
+  they were (`fit` counts it and stops a stage whose whole epoch is
+  non-finite).
   """
 
   def train_step(state: TrainState, batch):
     args = (batch, jax.random.fold_in(state.rng, state.step)) if dropout else (batch,)
     loss, grads = jax.value_and_grad(loss_fn)(state.params, *args)
     params, opt_state = apply_gradients(tx, grads, state.opt_state, state.params)
-    return state._replace(params=params, opt_state=opt_state, step=state.step + 1), {"loss": loss}
+    finite = jnp.isfinite(loss) & jnp.all(
+      jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
+    )
+    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
+    params = keep(params, state.params)
+    opt_state = keep(opt_state, state.opt_state)
+    state = state._replace(params=params, opt_state=opt_state, step=state.step + 1)
+    return state, {"loss": loss, "finite": finite}
 
   return train_step
 
@@ -189,16 +199,30 @@ def fit(
     t0, before = time.time(), state
     if scan:
       state, metrics = run(state, batches(epoch))
-      train_loss = float(jnp.mean(metrics["loss"]))
+      losses_ = np.asarray(metrics["loss"])
+      finite = np.asarray(metrics.get("finite", np.isfinite(losses_)), bool)
+      step_losses = list(losses_[finite])
+      num_steps = int(finite.size)
     else:
-      step_losses = []
+      step_losses, num_steps = [], 0
       for batch in batches(epoch):
         state, metrics = run(state, batch)
+        num_steps += 1
         if bool(metrics.get("finite", True)):
           step_losses.append(float(metrics["loss"]))
-      train_loss = float(np.mean(step_losses)) if step_losses else None
+    train_loss = float(np.mean(step_losses)) if step_losses else None
+    skipped = num_steps - len(step_losses)
+    if num_steps and not step_losses:
+      ckpt.close()
+      raise FloatingPointError(
+        f"Stage {stage!r}: every one of the {num_steps} steps of epoch {epoch + 1} had a "
+        "non-finite loss or gradient (NaN or inf in the data or a diverging model); "
+        "stopped without saving this epoch."
+      )
     state = state._replace(epoch=state.epoch + 1)
     row = {"epoch": epoch + 1, "step": int(state.step), "train_loss": train_loss}
+    if skipped:
+      row["skipped_steps"] = skipped
     if epoch_stats is not None:
       row.update(epoch_stats(before, state))
     row.update(evaluate(state.params))

@@ -59,6 +59,45 @@ def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
   assert os.path.exists(tmp_path / "b" / "plots" / "toy_curve.png")
 
 
+def test_fit_skips_and_counts_non_finite_steps_and_stops_when_all_are(tmp_path):
+  state, step, (x, y), eval_fn = _regression_setup()
+  bad_x = x.copy()
+  bad_x[:16] = np.nan  # The first of the four batches of 16 is poisoned.
+  batches = lambda epoch: jax.tree_util.tree_map(
+    lambda a: jnp.asarray(a).reshape(4, 16, *a.shape[1:]), (bad_x, y)
+  )
+  out = train.fit(
+    step,
+    batches,
+    eval_fn,
+    stage="nan",
+    workdir=str(tmp_path / "a"),
+    state=state,
+    num_epochs=2,
+    progress=False,
+  )
+  log = workdir_lib.read_log(str(tmp_path / "a"), "nan")
+  assert [r.get("skipped_steps") for r in log[1:]] == [1, 1]
+  assert np.isfinite(log[-1]["train_loss"]) and log[-1]["val_loss"] < log[0]["val_loss"]
+  assert all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree_util.tree_leaves(out.params))
+  # Every step non-finite: a clear error, and nothing saved for the epoch.
+  all_bad = lambda epoch: jax.tree_util.tree_map(
+    lambda a: jnp.full((4, 16, *a.shape[1:]), jnp.nan), (x, y)
+  )
+  with pytest.raises(FloatingPointError, match="every one of the 4 steps of epoch 1"):
+    train.fit(
+      step,
+      all_bad,
+      eval_fn,
+      stage="nan",
+      workdir=str(tmp_path / "b"),
+      state=state,
+      num_epochs=2,
+      progress=False,
+    )
+  assert workdir_lib.latest_step(str(tmp_path / "b"), "nan") is None
+
+
 def test_fit_ignores_half_written_checkpoint_and_stale_log(tmp_path):
   state, step, data, eval_fn = _regression_setup()
   batches = train.shuffled_batches(data, 16, 3)
