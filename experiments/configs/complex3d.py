@@ -46,9 +46,4 @@ VARIANTS = {"default": lambda c: c, "paper": lambda c: c, "small": small, "tiny"
 
 def get_config(variant: str = "default") -> ml_collections.ConfigDict:
   """The paper's config with the overrides of `variant` ('default', 'paper', 'small', 'tiny')."""
-  variant = variant or "default"
-  if variant not in VARIANTS:
-    raise ValueError(
-      f"Unknown complex3d config variant {variant!r}; expected one of {tuple(VARIANTS)}."
-    )
-  return VARIANTS[variant](paper())
+  return training.select_variant("complex3d", paper, VARIANTS, variant)

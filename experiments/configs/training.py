@@ -24,6 +24,16 @@ _ENET = {
 }
 
 
+def select_variant(env: str, paper, variants, variant: str) -> ml_collections.ConfigDict:
+  """`variants[variant](paper())`, the one `get_config` of every environment's config file."""
+  variant = variant or "default"
+  if variant not in variants:
+    raise ValueError(
+      f"Unknown {env} config variant {variant!r}; expected one of {tuple(variants)}."
+    )
+  return variants[variant](paper())
+
+
 def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """Adds the pre-training, rollout, adaptation, evaluation and planning fields (paper values)."""
   hidden, latent = _ENET[config.dim]
