@@ -64,6 +64,8 @@ class RolloutSpec(NamedTuple):
     num_points: equidistant points the losses are computed on.
     order: polyharmonic spline order.
     remat: `jax.checkpoint` each rollout step (bounds memory under grad).
+    merge_fraction: `splines.resample_path`'s merge distance for close
+      waypoints, a fraction of the output spacing (0: keep all).
   """
 
   num_steps: int = 50
@@ -71,6 +73,7 @@ class RolloutSpec(NamedTuple):
   num_points: int = 256
   order: int = 2
   remat: bool = False
+  merge_fraction: float = splines.DEFAULT_MERGE_FRACTION
 
 
 _DEFAULT_SPEC = RolloutSpec()
@@ -110,9 +113,15 @@ def rollout_batch(
   return jax.vmap(fn)(task.starts, task.goals)
 
 
-def resample_rollouts(out: rollout_lib.Rollout, num_points: int, order: int = 2) -> jax.Array:
+def resample_rollouts(
+  out: rollout_lib.Rollout,
+  num_points: int,
+  order: int = 2,
+  merge_fraction: float = splines.DEFAULT_MERGE_FRACTION,
+) -> jax.Array:
   """`[P, num_points, D]` equidistant resamples of a batch of rollouts."""
-  return jax.vmap(lambda p, m: splines.resample_path(p, num_points, m, order))(out.points, out.mask)
+  fn = lambda p, m: splines.resample_path(p, num_points, m, order, merge_fraction=merge_fraction)
+  return jax.vmap(fn)(out.points, out.mask)
 
 
 def make_adapt_loss(
@@ -154,7 +163,7 @@ def make_adapt_loss(
     if collision_fn is not None and loss_params is None:
       raise ValueError("This L_adapt has a learned collision term; pass its `loss_params`.")
     resampled = resample_rollouts(
-      rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order
+      rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order, spec.merge_fraction
     )
 
     def per_path(path, goal):
@@ -199,7 +208,8 @@ def path_l2(apply_fn: ApplyFn, params: Params, task: PathTask, spec: RolloutSpec
     raise ValueError("L_meta needs `task.expert` [P, N, D]; got None.")
   chex.assert_rank(task.expert, 3)
   num_points = task.expert.shape[-2]
-  pred = resample_rollouts(rollout_batch(apply_fn, params, task, spec), num_points, spec.order)
+  out = rollout_batch(apply_fn, params, task, spec)
+  pred = resample_rollouts(out, num_points, spec.order, spec.merge_fraction)
   return jax.vmap(losses.supervised_l2)(pred, task.expert)
 
 
@@ -215,7 +225,11 @@ def make_meta_loss(apply_fn: ApplyFn, spec: RolloutSpec) -> Callable[[Params, Pa
 
 
 def resample_experts(
-  paths: jax.typing.ArrayLike, mask: jax.typing.ArrayLike, num_points: int, order: int = 2
+  paths: jax.typing.ArrayLike,
+  mask: jax.typing.ArrayLike,
+  num_points: int,
+  order: int = 2,
+  merge_fraction: float = splines.DEFAULT_MERGE_FRACTION,
 ) -> jax.Array:
   """Resamples padded expert paths to `num_points` equidistant points each.
 
@@ -224,6 +238,7 @@ def resample_experts(
     mask: `[..., W]` bool, True for real waypoints (at least two per path).
     num_points: points per resampled path.
     order: polyharmonic spline order.
+    merge_fraction: see `splines.resample_path`.
 
   Returns:
     `[..., num_points, D]`.
@@ -234,7 +249,9 @@ def resample_experts(
       f"`mask` has shape {mask.shape}, expected {paths.shape[:-1]} to match `paths` {paths.shape}."
     )
   lead, (w, d) = paths.shape[:-2], paths.shape[-2:]
-  fn = jax.vmap(lambda p, m: splines.resample_path(p, num_points, m, order))
+  fn = jax.vmap(
+    lambda p, m: splines.resample_path(p, num_points, m, order, merge_fraction=merge_fraction)
+  )
   out = fn(paths.reshape(-1, w, d), mask.reshape(-1, w))
   return out.reshape(lead + (num_points, d))
 

@@ -79,8 +79,11 @@ def make_env_evaluator(
       num_points_l2=config.eval.num_points_l2,
       num_points_collision=config.eval.num_points_collision,
       order=spec.order,
+      merge_fraction=spec.merge_fraction,
     )
-    resampled = adaptation.resample_rollouts(out, config.eval.num_points_l2, spec.order)
+    resampled = adaptation.resample_rollouts(
+      out, config.eval.num_points_l2, spec.order, spec.merge_fraction
+    )
     return measured, before, after, resampled
 
   return run
@@ -106,6 +109,7 @@ def summarize(
   finite_mean = lambda x: float(np.mean(x[finite])) if finite.any() else float("nan")
   row = {
     "path_length": finite_mean(cat("path_length")),
+    "path_length_resampled": finite_mean(cat("resampled_length")),
     "l2": finite_mean(cat("l2")),
     "collision_rate_gamma0": float(np.mean(frac > 0.0)),
     "exact_collision_rate": float(np.mean(cat("exact_collision"))),
@@ -116,6 +120,42 @@ def summarize(
   }
   row["collision_rate_by_gamma"] = {f"{g:g}": float(np.mean(frac > g)) for g in gammas}
   return row
+
+
+def collision_epsilon(config: ml_collections.ConfigDict, splits: Sequence[SplitProblems]):
+  """The splits with the collision radius of `config.eval.epsilon`.
+
+  'env': each cloud's own `metrics.point_cloud_epsilon` (as the splits hold
+  it); 'dataset': one value, the mean of those over every environment of the
+  splits (the seed quotes one epsilon per dataset); a number > 0: that value.
+
+  Raises:
+    ValueError: for any other value.
+  """
+  choice = config.eval.get("epsilon", "env")
+  if choice == "env":
+    return list(splits)
+  if choice == "dataset":
+    per_env = {}
+    for s in splits:
+      per_env.update(
+        zip(np.asarray(s.env_ids).tolist(), np.asarray(s.epsilon).tolist(), strict=True)
+      )
+    value = float(np.mean(list(per_env.values())))
+  elif isinstance(choice, (int, float)) and not isinstance(choice, bool) and choice > 0:
+    value = float(choice)
+  else:
+    raise ValueError(
+      f"config.eval.epsilon is {choice!r}; expected 'env', 'dataset' or a number > 0."
+    )
+  return [s._replace(epsilon=np.full_like(s.epsilon, value)) for s in splits]
+
+
+def _test_splits(config, ds, workdir: str):
+  """`workdir.test_splits` with `config.eval.epsilon` applied."""
+  groups = list(workdir_lib.test_splits(ds, workdir))
+  splits = collision_epsilon(config, [p for _, _, p in groups])
+  return [(g, s, p) for (g, s, _), p in zip(groups, splits, strict=True)]
 
 
 def evaluate_method(
@@ -210,7 +250,7 @@ def adapt_eval(
   ds = workdir_lib.load_dataset(config, workdir)
   params, run = workdir_lib.restore_pnet(config, workdir), pnet_evaluator(config)
   records = []
-  for group, _, split in workdir_lib.test_splits(ds, workdir):
+  for group, _, split in _test_splits(config, ds, workdir):
     records += pnet_records(run, params, split, config, group=group, progress=progress)[0]
   md = reporting.write_results(workdir, "adapt_eval", records, extra={"config": config.to_dict()})
   logging.info("adapt_eval:\n%s", md)
@@ -225,6 +265,7 @@ def expert_record(split: SplitProblems, config, *, group: str, label: str) -> di
       num_points_l2=config.eval.num_points_l2,
       num_points_collision=config.eval.num_points_collision,
       order=config.rollout.order,
+      merge_fraction=config.rollout.merge_fraction,
     )
   )
   per_path = []
@@ -247,8 +288,11 @@ def expert_record(split: SplitProblems, config, *, group: str, label: str) -> di
 
 def resampled_experts(split: SplitProblems, config) -> np.ndarray:
   """`[P, num_points_l2, D]` resampled expert paths of the split's first environment."""
+  r = config.rollout
   fn = jax.vmap(
-    lambda p, m: splines.resample_path(p, config.eval.num_points_l2, m, config.rollout.order)
+    lambda p, m: splines.resample_path(
+      p, config.eval.num_points_l2, m, r.order, merge_fraction=r.merge_fraction
+    )
   )
   return np.asarray(fn(split.expert[0], split.expert_mask[0]))
 
@@ -271,7 +315,8 @@ def evaluate(
   Rows: the expert paths (reference), PNet, Adapted PNet (each rho in
   `config.adapt.rhos`, each A in `config.adapt.steps`) and every meta-learned
   model found under `checkpoints/meta_*` (adapted with its own `L_adapt`,
-  `config.meta.inner_steps` steps, in the column `rho = config.meta.rho`).
+  `config.meta.inner_steps` steps, in the column of the rho it was trained at;
+  RNet and CNet models in `rho = config.meta.rho`'s).
   Writes `results/results.{json,csv,md}` (`results.json` holds the config and
   every record) and the figures under `figures/` (PNG and PDF).
 
@@ -283,10 +328,13 @@ def evaluate(
   models = load_meta_models(config, workdir)
   rhos = [float(r) for r in config.adapt.rhos]
   meta_rho, meta_steps = float(config.meta.rho), int(config.meta.inner_steps)
+  # A model trained at its own rho is adapted there and shown in that rho's column;
+  # RNet and CNet models (no analytic weight) in `config.meta.rho`'s.
+  model_rho = lambda m: meta_rho if m.variant.rho is None else float(m.variant.rho)
   max_steps = max(config.adapt.steps)
   expert_label = f"Expert ({ds.config.get('data', {}).get('expert', 'dataset')})"
   records, examples = [], {}
-  for group, split, problems_ in workdir_lib.test_splits(ds, workdir):
+  for group, split, problems_ in _test_splits(config, ds, workdir):
     expert = expert_record(problems_, config, group=group, label=expert_label)
     rows = [dict(expert, rho=rho) for rho in rhos]
     paths = {"expert": resampled_experts(problems_, config)}
@@ -299,22 +347,21 @@ def evaluate(
         name = "PNet" if steps == 0 else "Adapted PNet"
         paths[reporting.method_label(name, steps)] = firsts[meta_rho, steps]
     for model in models:
-      label = model.variant.label
+      label, rho = model.variant.label, model_rho(model)
       per_path, before, after, first = evaluate_method(
         model.run,
         model.params,
         problems_,
-        rho=meta_rho,
+        rho=rho,
         steps=meta_steps,
         desc=f"{group} {label}",
         progress=progress,
       )
       rows.append(
-        method_record(
-          label, meta_rho, meta_steps, group, per_path, problems_, config, before, after
-        )
+        method_record(label, rho, meta_steps, group, per_path, problems_, config, before, after)
       )
-      paths[reporting.method_label(label, meta_steps)] = first
+      if rho == meta_rho:
+        paths[reporting.method_label(label, meta_steps)] = first
     records += rows
     examples[group] = (split, problems_, paths)
   result = {"config": config.to_dict(), "records": records}

@@ -131,6 +131,7 @@ def unsupervised_loss(
   order: int = 2,
   cloud_mask: jax.typing.ArrayLike | None = None,
   temperature: float | None = None,
+  merge_fraction: float = splines.DEFAULT_MERGE_FRACTION,
 ) -> jax.Array:
   """`L_adapt`: resampled path length plus `rho` times the collision term.
 
@@ -143,12 +144,13 @@ def unsupervised_loss(
     order: spline order.
     cloud_mask: optional `[M]` bool for padded clouds.
     temperature: optional soft-min temperature.
+    merge_fraction: see `splines.resample_path`.
 
   Returns:
     `[]` loss.
   """
   _checks.check_nonnegative("rho", rho)
-  resampled = splines.resample_path(points, num_points, mask, order)
+  resampled = splines.resample_path(points, num_points, mask, order, merge_fraction=merge_fraction)
   return path_length(resampled) + rho * collision_term(
     resampled, cloud, cloud_mask, temperature=temperature
   )

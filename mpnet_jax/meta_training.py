@@ -29,7 +29,7 @@ def make_meta_step(
   method: str,
   inner_steps: int,
   msl_epochs: float | None = None,
-  reptile_step_size: float = 1.0,
+  reptile_step_size: float = 1e-4,
   task_batch_size: int | None = None,
 ):
   """The pure meta-step `meta_step(state, tasks) -> (state, metrics)`.
@@ -178,7 +178,8 @@ def meta_train(
   """Meta-trains PNet from its pre-trained checkpoint (`--mode=meta_train`).
 
   Each meta-step samples `meta.tasks_per_step` seen training environments and
-  `meta.paths_per_task` of their training paths, whose expert paths are
+  `meta.paths_per_task` of their training paths (from the first
+  `meta.paths_per_env` of each), whose expert paths are
   resampled to `rollout.num_points` equidistant points; `meta.inner_steps`
   steps of `L_adapt` adapt PNet per environment, and the outer step follows
   `meta.method` (see `make_meta_step`). Batches depend only on
@@ -204,8 +205,12 @@ def meta_train(
   problem = problems.make_meta_problem(config)
   state = init_meta_state(config, workdir)
   train_problems = workdir_lib.split_problems(workdir, ds, "train", "seen", as_numpy=True)
-  num_points, order = config.rollout.num_points, config.rollout.order
-  resample = jax.jit(lambda p, mask: adaptation.resample_experts(p, mask, num_points, order))
+  spec = problems.rollout_spec(config)
+  resample = jax.jit(
+    lambda p, mask: adaptation.resample_experts(
+      p, mask, spec.num_points, spec.order, spec.merge_fraction
+    )
+  )
   # Seen and unseen validation environments in one call (one compilation).
   val = workdir_lib.split_problems(workdir, ds, "val", "all", as_numpy=True)
   val_task = val.task._replace(expert=resample(val.expert, val.expert_mask))
@@ -227,7 +232,7 @@ def meta_train(
     for step in range(epoch * m.steps_per_epoch, (epoch + 1) * m.steps_per_epoch):
       rng = seeds.epoch_rng(config.seed, step)
       batch, mask = problems.sample_meta_batch(
-        train_problems, rng, m.tasks_per_step, m.paths_per_task
+        train_problems, rng, m.tasks_per_step, m.paths_per_task, m.get("paths_per_env", 0)
       )
       yield batch._replace(expert=resample(batch.expert, mask))
 

@@ -236,7 +236,9 @@ class PathMetrics(NamedTuple):
   """Per-path evaluation measures (the seed's section 4.1.3).
 
   Attributes:
-    path_length: `[P]` length of the resampled predicted path.
+    path_length: `[P]` length of the polyline through the predicted real
+      waypoints (the seed's eq. 4.1).
+    resampled_length: `[P]` length of the spline-resampled predicted path.
     l2: `[P]` `sum_i ||pred_i - expert_i||` with both resampled alike.
     collision_fraction: `[P]` fraction of the dense resample within epsilon of
       the cloud (`collision_percentage`).
@@ -252,6 +254,7 @@ class PathMetrics(NamedTuple):
   """
 
   path_length: jax.Array  # [P]
+  resampled_length: jax.Array  # [P]
   l2: jax.Array  # [P]
   collision_fraction: jax.Array  # [P]
   exact_collision: jax.Array  # [P]
@@ -273,6 +276,7 @@ def evaluate_paths(
   num_points_l2: int = 100,
   num_points_collision: int = 1000,
   order: int = 2,
+  merge_fraction: float = splines.DEFAULT_MERGE_FRACTION,
 ) -> PathMetrics:
   """Measures a batch of predicted paths of one environment against experts.
 
@@ -289,6 +293,7 @@ def evaluate_paths(
     num_points_l2: equidistant points for length and L2 (both paths alike).
     num_points_collision: equidistant points for the collision fraction.
     order: spline order.
+    merge_fraction: see `splines.resample_path`.
 
   Returns:
     `PathMetrics` with `[P]` fields.
@@ -302,11 +307,16 @@ def evaluate_paths(
   _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
   _checks.check_last_dim("expert", expert, jnp.shape(cloud)[-1], other="`cloud`")
   cloud = jnp.asarray(cloud)
-  resample = lambda n: jax.vmap(lambda p, m: splines.resample_path(p, n, m, order))
+  resample = lambda n: jax.vmap(
+    lambda p, m: splines.resample_path(p, n, m, order, merge_fraction=merge_fraction)
+  )
   pred = resample(num_points_l2)(points, mask)
   ref = resample(num_points_l2)(expert, expert_mask)
   dense = resample(num_points_collision)(points, mask)
   lengths = jax.vmap(losses.path_length)(pred)
+  # Padded (masked) waypoints may hold anything; only real ones enter the length.
+  real_points = jnp.where(jnp.asarray(mask, bool)[..., None], jnp.asarray(points), 0.0)
+  waypoint_lengths = jax.vmap(losses.path_length)(real_points, mask)
   l2 = jax.vmap(losses.supervised_l2)(pred, ref)
   # A few paths at a time: the dense [N, M, D] differences dominate memory.
   frac = jax.lax.map(lambda d: collision_percentage(d, cloud, epsilon), dense, batch_size=8)
@@ -320,4 +330,4 @@ def evaluate_paths(
   frac = jnp.where(finite, frac, 1.0)
   exact = jnp.where(finite, exact, True)
   reached = jnp.asarray(reached, bool) & finite
-  return PathMetrics(lengths, l2, frac, exact, reached, finite)
+  return PathMetrics(waypoint_lengths, lengths, l2, frac, exact, reached, finite)

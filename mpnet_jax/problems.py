@@ -208,6 +208,7 @@ def rollout_spec(
     num_points=r.num_points,
     order=r.order,
     remat=remat,
+    merge_fraction=r.merge_fraction,
   )
 
 
@@ -401,18 +402,24 @@ def split_problems(split, encodings: np.ndarray, *, as_numpy: bool = False) -> S
 
 
 def sample_meta_batch(
-  problems: SplitProblems, rng: np.random.Generator, num_tasks: int, num_paths: int
+  problems: SplitProblems,
+  rng: np.random.Generator,
+  num_tasks: int,
+  num_paths: int,
+  paths_per_env: int = 0,
 ) -> tuple[adaptation.PathTask, np.ndarray]:
   """Samples `num_tasks` environments and `num_paths` real paths of each.
 
   Environments are drawn without replacement (with, when there are fewer),
-  and so are the paths of each.
+  and so are the paths of each, from the first `paths_per_env` real paths of
+  the environment (0: all of them).
 
   Args:
     problems: a training split's `SplitProblems` (host arrays).
     rng: NumPy generator.
     num_tasks: T.
     num_paths: K.
+    paths_per_env: the pool of paths of each environment (0: all).
 
   Returns:
     `(task, expert_mask)`: a `PathTask` of `[T, ...]` arrays whose `expert` is
@@ -424,6 +431,8 @@ def sample_meta_batch(
   paths = []
   for e in envs:
     real = np.flatnonzero(path_mask[e])
+    if paths_per_env:
+      real = real[:paths_per_env]
     if not real.size:
       raise ValueError(f"Training environment row {e} has no training paths.")
     paths.append(rng.choice(real, num_paths, replace=num_paths > real.size))
@@ -439,16 +448,84 @@ def sample_meta_batch(
   return batch, pick(problems.expert_mask)
 
 
-class MetaVariant(NamedTuple):
-  """One meta-learning variant: the method, the collision term and the multi-step loss.
+# The study options a variant may set, by the key its spec and stage name use, with the
+# `config.meta` field each sets and the seed's value (a variant that leaves an option out
+# runs at the seed's value; an option at that value is left out of the name).
+VARIANT_OPTIONS = {
+  "rho": ("rho", 1.0),
+  "t": ("temperature", 0.0),
+  "step": ("reptile_step_size", 1e-4),
+  "opt": ("outer_optimizer", "sgd"),
+}
+_OPTION_LABELS = {"t": "soft-min T={:g}", "step": "step={:g}", "opt": "{}", "rho": "rho={:g}"}
+_OUTER_OPTIMIZERS = ("sgd", "adam", "adagrad")
 
-  Its stage name (`meta_<method>[_<collision>][_msl]`) names its checkpoints
-  and log; its label names its table rows.
+
+def _option_applies(key: str, method: str, collision: str) -> bool:
+  """Whether option `key` changes anything for this method and collision term."""
+  if key == "rho":
+    return collision == "analytic"  # RNet and CNet fix their analytic weight.
+  if key == "step":
+    return method == "reptile"
+  if key == "opt":
+    # Reptile's outer optimiser only moves a learned collision term.
+    return method != "reptile" or collision != "analytic"
+  return True
+
+
+def _format_option(key: str, value: Any) -> str:
+  return value if isinstance(value, str) else f"{float(value):g}"
+
+
+def _parse_option(key: str, text: str, where: str) -> Any:
+  field, _ = VARIANT_OPTIONS[key]
+  if key == "opt":
+    if text not in _OUTER_OPTIMIZERS:
+      raise ValueError(f"{where}: opt={text!r}; expected one of {_OUTER_OPTIMIZERS}.")
+    return text
+  try:
+    value = float(text)
+  except ValueError:
+    raise ValueError(f"{where}: {key}={text!r} ({field}) is not a number.") from None
+  if not np.isfinite(value) or value < 0:
+    raise ValueError(f"{where}: {key}={text!r} ({field}) must be finite and >= 0.")
+  return value
+
+
+class MetaVariant(NamedTuple):
+  """One meta-learning variant: method, collision term, multi-step loss and study options.
+
+  `options` are `(key, value)` pairs of `VARIANT_OPTIONS` (sorted by key, only
+  those that differ from the seed's value and apply to the method): `rho`
+  (analytic collision weight), `t` (soft-min temperature of the collision
+  term, 0 is the hard min), `step` (Reptile's outer step) and `opt` (the outer
+  optimiser). Its stage name (`meta_<method>[_<collision>][_msl][_<key><value>...]`,
+  e.g. `meta_fomaml_rho0.5`, `meta_maml_t0.1`, `meta_reptile_step1`) names its
+  checkpoints and log, so runs that differ in an option do not overwrite each
+  other; its label names its table rows (rho is the tables' column, not part
+  of the label).
   """
 
   method: str = "fomaml"  # One of META_METHODS.
   collision: str = "analytic"  # One of META_COLLISIONS.
   msl: bool = False
+  options: tuple[tuple[str, Any], ...] = ()
+
+  @classmethod
+  def make(cls, method: str, collision: str = "analytic", msl: bool = False, **options):
+    """A variant with its options canonicalised (seed values and inapplicable ones dropped)."""
+    kept = []
+    for key in sorted(options):
+      if key not in VARIANT_OPTIONS:
+        raise ValueError(f"Unknown meta variant option {key!r}; expected {tuple(VARIANT_OPTIONS)}.")
+      value = options[key]
+      if value != VARIANT_OPTIONS[key][1] and _option_applies(key, method, collision):
+        kept.append((key, value if isinstance(value, str) else float(value)))
+    return cls(method, collision, msl, tuple(kept))
+
+  def option(self, key: str) -> Any:
+    """The value of option `key` (the seed's when not set)."""
+    return dict(self.options).get(key, VARIANT_OPTIONS[key][1])
 
   def check(self) -> MetaVariant:
     """Returns self, or raises a ValueError naming the bad `config.meta` field."""
@@ -462,63 +539,109 @@ class MetaVariant(NamedTuple):
       raise ValueError(f"config.meta.msl must be a bool, got {self.msl!r}.")
     if self.msl and self.method == "reptile":
       raise ValueError("config.meta.msl=True needs a gradient method; Reptile has no outer loss.")
+    for key, value in self.options:
+      _parse_option(key, _format_option(key, value), f"config.meta.{VARIANT_OPTIONS[key][0]}")
     return self
 
   @property
   def stage_name(self) -> str:
-    """Checkpoint and log name, e.g. 'meta_fomaml', 'meta_fomaml_rnet', 'meta_maml_msl'."""
+    """Checkpoint and log name, e.g. 'meta_fomaml', 'meta_fomaml_rnet', 'meta_maml_t0.1'."""
     name = f"meta_{self.method}"
     if self.collision != "analytic":
       name += f"_{self.collision}"
-    return name + ("_msl" if self.msl else "")
+    name += "_msl" if self.msl else ""
+    return name + "".join(f"_{k}{_format_option(k, v)}" for k, v in self.options)
 
   @classmethod
   def from_stage_name(cls, name: str) -> MetaVariant | None:
     """The variant whose `stage_name` is `name`, or None when `name` names none."""
     if not name.startswith("meta_"):
       return None
-    parts = name[len("meta_") :].split("_")
-    msl = parts[-1] == "msl"
-    parts = parts[:-1] if msl else parts
-    if not parts or len(parts) > 2:
+    method, *parts = name[len("meta_") :].split("_")
+    collision, msl, options = "analytic", False, {}
+    if parts and parts[0] in META_COLLISIONS[1:]:
+      collision = parts.pop(0)
+    if parts and parts[0] == "msl":
+      msl = parts.pop(0) == "msl"
+    for part in parts:
+      key = next(
+        (k for k in sorted(VARIANT_OPTIONS, key=len, reverse=True) if part.startswith(k)), None
+      )
+      if key is None or key in options:
+        return None
+      try:
+        options[key] = _parse_option(key, part[len(key) :], name)
+      except ValueError:
+        return None
+    if method not in META_METHODS:
       return None
-    variant = cls(parts[0], parts[1] if len(parts) > 1 else "analytic", msl)
-    if variant.method not in META_METHODS or variant.collision not in META_COLLISIONS:
+    try:
+      variant = cls.make(method, collision, msl, **options).check()
+    except ValueError:
       return None
     return variant if variant.stage_name == name else None
 
   @classmethod
   def parse(cls, spec: str) -> MetaVariant:
-    """`'fomaml'`, `'fomaml:rnet'`, `'maml:analytic:msl'`, `'maml:msl'` -> a variant."""
-    parts = spec.split(":")
-    method = parts[0]
-    collision = parts[1] if len(parts) > 1 and parts[1] != "msl" else "analytic"
-    msl = parts[-1] == "msl" and len(parts) > 1
-    if method not in META_METHODS or collision not in META_COLLISIONS:
+    """`'fomaml'`, `'fomaml:rnet'`, `'maml:msl'`, `'fomaml:rho=0.5'`, `'maml:t=0.1'` -> variant."""
+    method, *parts = spec.split(":")
+    collision, msl, options = "analytic", False, {}
+    where = f"config.pipeline.meta_variants has {spec!r}"
+    for part in parts:
+      if part in META_COLLISIONS:
+        collision = part
+      elif part == "msl":
+        msl = True
+      elif "=" in part and part.split("=", 1)[0] in VARIANT_OPTIONS:
+        key, text = part.split("=", 1)
+        options[key] = _parse_option(key, text, where)
+      else:
+        method = None  # Reported below.
+        break
+    if method not in META_METHODS:
       raise ValueError(
-        f"config.pipeline.meta_variants has {spec!r}; expected 'method[:collision][:msl]' with "
-        f"method in {META_METHODS} and collision in {META_COLLISIONS}."
+        f"{where}; expected 'method[:collision][:msl][:key=value...]' with method in "
+        f"{META_METHODS}, collision in {META_COLLISIONS} and keys in {tuple(VARIANT_OPTIONS)}."
       )
-    return cls(method, collision, msl)
+    return cls.make(method, collision, msl, **options).check()
 
   @classmethod
   def of(cls, config: ml_collections.ConfigDict) -> MetaVariant:
     """The variant that `config.meta` names (checked)."""
     m = config.meta
-    return cls(m.method, m.collision, m.msl).check()
+    options = {key: m.get(field, seed) for key, (field, seed) in VARIANT_OPTIONS.items()}
+    return cls.make(m.method, m.collision, m.msl, **options).check()
 
   @property
   def label(self) -> str:
-    """Row label, e.g. 'FOMAML', 'FOMAML + RNet', 'MAML + MSL'."""
+    """Row label, e.g. 'FOMAML', 'FOMAML + RNet', 'MAML + MSL', 'MAML (soft-min T=0.1)'."""
     label = _METHOD_LABELS[self.method]
     if self.collision != "analytic":
       label += " + " + self.collision.upper().replace("NET", "Net")
-    return label + (" + MSL" if self.msl else "")
+    label += " + MSL" if self.msl else ""
+    shown = [_OPTION_LABELS[k].format(v) for k, v in self.options if k != "rho"]
+    return label + (f" ({', '.join(shown)})" if shown else "")
+
+  @property
+  def full_label(self) -> str:
+    """`label` with the rho it trains at when that is an option, e.g. 'FOMAML (rho=0.5)'."""
+    if "rho" not in dict(self.options):
+      return self.label
+    rho = f"rho={self.option('rho'):g}"
+    return self.label[:-1] + f", {rho})" if self.label.endswith(")") else f"{self.label} ({rho})"
+
+  @property
+  def rho(self) -> float | None:
+    """The analytic collision weight the variant trains and adapts with (None: RNet/CNet)."""
+    return self.option("rho") if self.collision == "analytic" else None
 
   def configure(self, config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """A copy of `config` whose `meta` names this variant."""
+    """A copy of `config` whose `meta` names this variant (unset options at the seed's values)."""
     cfg = ml_collections.ConfigDict(config.to_dict())
     cfg.meta.method, cfg.meta.collision, cfg.meta.msl = self.method, self.collision, self.msl
+    for key, (field, _) in VARIANT_OPTIONS.items():
+      if _option_applies(key, self.method, self.collision):
+        cfg.meta[field] = self.option(key)
     return cfg
 
 
@@ -537,6 +660,11 @@ def check_meta_config(config: ml_collections.ConfigDict) -> MetaVariant:
     raise ValueError(f"config.meta.metasgd_order must be 1 or 2, got {m.metasgd_order!r}.")
   if m.msl and not m.msl_epochs > 0:
     raise ValueError(f"config.meta.msl_epochs must be > 0, got {m.msl_epochs!r}.")
+  if m.get("paths_per_env", 0) < 0:
+    raise ValueError(f"config.meta.paths_per_env must be >= 0, got {m.paths_per_env!r}.")
+  for field in ("beta", "reptile_step_size"):
+    if not (isinstance(m[field], (int, float)) and np.isfinite(m[field]) and m[field] > 0):
+      raise ValueError(f"config.meta.{field} must be a finite number > 0, got {m[field]!r}.")
   return variant
 
 
@@ -566,6 +694,7 @@ def make_meta_problem(
   variant: MetaVariant | None = None,
   *,
   rho: Any = None,
+  temperature: float | None = None,
   remat: bool | None = None,
 ) -> MetaProblem:
   """The `L_adapt`, `L_meta` and inner loop of `variant` (default: the one `config.meta` names).
@@ -576,8 +705,11 @@ def make_meta_problem(
   Args:
     config: the experiment config.
     variant: the meta variant; None takes `config.meta`'s.
-    rho: analytic collision weight (default `config.meta.rho`; it may be a
-      traced value); RNet and CNet ignore it (their analytic weight is 1 and 0).
+    rho: analytic collision weight (default: the variant's `rho` option; it
+      may be a traced value); RNet and CNet ignore it (their analytic weight is
+      1 and 0).
+    temperature: soft-min temperature of the collision term, 0 for the hard
+      min (default: the variant's `t` option).
     remat: `jax.checkpoint` the rollout steps (default `config.meta.remat`).
 
   Returns:
@@ -588,10 +720,10 @@ def make_meta_problem(
   m, a = config.meta, config.adapt
   spec = rollout_spec(config, remat=m.remat if remat is None else remat)
   apply_fn = pnet_apply_fn(config)
-  temperature = a.temperature or None
+  temperature = (variant.option("t") if temperature is None else temperature) or None
   if variant.collision == "analytic":
     adapt_loss = adaptation.make_adapt_loss(
-      apply_fn, spec, rho=m.rho if rho is None else rho, temperature=temperature
+      apply_fn, spec, rho=variant.option("rho") if rho is None else rho, temperature=temperature
     )
   else:
     net = build_rnet(config) if variant.collision == "rnet" else build_cnet(config)
@@ -624,10 +756,12 @@ def make_meta_problem(
 def pnet_problem(config: ml_collections.ConfigDict, rho: Any) -> MetaProblem:
   """Adapted PNet's problem: the analytic collision term at `rho`, clipped SGD, no remat.
 
-  It is the analytic-collision meta problem; adapt `MetaParams(pnet=params)`
-  with `adapt`.
+  It is the analytic-collision meta problem, with `config.adapt.temperature`;
+  adapt `MetaParams(pnet=params)` with `adapt`.
   """
-  return make_meta_problem(config, MetaVariant("fomaml", "analytic", False), rho=rho, remat=False)
+  return make_meta_problem(
+    config, MetaVariant("fomaml"), rho=rho, temperature=config.adapt.temperature, remat=False
+  )
 
 
 def adapt(

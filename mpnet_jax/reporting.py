@@ -20,7 +20,8 @@ from mpnet_jax import workdir as workdir_lib
 
 # Metrics shown in tables, with their headings.
 TABLE_METRICS = (
-  ("path_length", "Path length"),
+  ("path_length", "Path length"),  # Through the waypoints (the seed's eq. 4.1).
+  ("path_length_resampled", "Path length (spline)"),
   ("l2", "L2 to expert"),
   ("collision_rate_gamma0", "Collision rate (gamma = 0)"),
   ("exact_collision_rate", "Exact box collision rate"),
@@ -242,14 +243,14 @@ def write_evaluation_figures(config, workdir: str, records, examples, models, bo
     fig = figures.collision_vs_gamma([r for r in records if keep(r)], split=group, rho=rho)
     written += figures.save(fig, workdir_lib.figure_stem(workdir, f"collision_vs_gamma_{group}"))
   variants = workdir_lib.meta_variants(workdir)
-  logs = {v.label: workdir_lib.read_log(workdir, v.stage_name) for v in variants}
+  logs = {v.full_label: workdir_lib.read_log(workdir, v.stage_name) for v in variants}
   panels = [
     # The seed's Figure 4.2 (meta-learning methods, analytic collision term) ...
-    ("meta-learning methods", [v.label for v in variants if v.collision == "analytic"]),
+    ("meta-learning methods", [v.full_label for v in variants if v.collision == "analytic"]),
     # ... and 4.9 (FOMAML with the fixed-rho analytic term, RNet and CNet).
     (
       "FOMAML: fixed rho, RNet, CNet",
-      [v.label for v in variants if v.method == "fomaml" and not v.msl],
+      [v.full_label for v in variants if v.method == "fomaml" and not v.msl],
     ),
   ]
   shown = {label for _, labels in panels for label in labels}

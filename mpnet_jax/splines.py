@@ -29,6 +29,9 @@ from mpnet_jax._numerics import previous_real_index, safe_norm
 # Squared distances below this are treated as zero by the kernel.
 _R2_EPS = 1e-20
 
+# `resample_path`'s merge distance, as a fraction of the output spacing L / N.
+DEFAULT_MERGE_FRACTION = 0.25
+
 
 def _phi(r2: jax.Array, order: int) -> jax.Array:
   """Polyharmonic kernel of squared distance `r2`, safe at `r2 = 0`."""
@@ -57,6 +60,21 @@ def _solve(
   mask: jax.Array | None,  # [B, n] bool or None
 ) -> tuple[jax.Array, jax.Array]:
   """Solves the interpolation system; returns `w [B, n, k]`, `v [B, d+1, k]`."""
+  lhs, values = _system(train_points, train_values, order, regularization_weight, mask)
+  b, n, d = train_points.shape
+  rhs = jnp.concatenate([values, jnp.zeros((b, d + 1, values.shape[-1]), values.dtype)], axis=1)
+  wv = jnp.linalg.solve(lhs, rhs)
+  return wv[:, :n], wv[:, n:]
+
+
+def _system(
+  train_points: jax.Array,  # [B, n, d]
+  train_values: jax.Array,  # [B, n, k]
+  order: int,
+  regularization_weight: float,
+  mask: jax.Array | None,  # [B, n] bool or None
+) -> tuple[jax.Array, jax.Array]:
+  """The `[B, n+d+1, n+d+1]` system matrix and the (masked) `[B, n, k]` values."""
   b, n, d = train_points.shape
   a = _phi(_cross_squared_distance(train_points, train_points), order)
   if regularization_weight > 0:
@@ -80,9 +98,7 @@ def _solve(
     ],
     axis=1,
   )
-  rhs = jnp.concatenate([values, jnp.zeros((b, d + 1, values.shape[-1]), values.dtype)], axis=1)
-  wv = jnp.linalg.solve(lhs, rhs)
-  return wv[:, :n], wv[:, n:]
+  return lhs, values
 
 
 def _evaluate(
@@ -163,6 +179,7 @@ def resample_path(
   *,
   oversample: int = 8,
   regularization_weight: float = 0.0,
+  merge_fraction: float = DEFAULT_MERGE_FRACTION,
 ) -> jax.Array:
   """Resamples a path equidistantly in arc length along a polyharmonic spline.
 
@@ -173,8 +190,17 @@ def resample_path(
   first real waypoint (the start) and the last exactly the last real waypoint
   (the goal). Differentiable in `points`; works under `jit` and `vmap`.
 
-  Consecutive duplicate waypoints are kept apart by a tiny chord floor, so they
-  do not make the system singular; padded waypoints should still be masked.
+  Interior waypoints closer than `merge_fraction * L / num_points` (L the
+  polyline length through the real waypoints) to the previous kept waypoint,
+  or to the goal, are merged away: they are dropped from the fit. A rollout
+  that stalls (steps shrinking towards zero) otherwise puts knots ~1e-4 apart,
+  and the system's condition number grows to ~1e9 (f32 gradients are then
+  noise, and second-order meta-gradients explode). Which waypoints are kept is
+  decided under `stop_gradient`, so shapes stay fixed and gradients flow
+  through the kept waypoints; a path whose waypoints are all farther apart is
+  resampled exactly as without merging. `merge_fraction = 0` fits every real
+  waypoint (the seed's behaviour); coincident knots are then kept apart by a
+  tiny chord floor. Padded waypoints should still be masked.
 
   Args:
     points: `[T, D]` waypoints.
@@ -184,11 +210,14 @@ def resample_path(
     order: polyharmonic order (2 is the thin-plate spline).
     oversample: dense samples per output point used to measure arc length.
     regularization_weight: ridge on the kernel matrix (0 interpolates exactly).
+    merge_fraction: merge interior waypoints closer than this fraction of the
+      output spacing `L / num_points` (0: keep every real waypoint).
 
   Returns:
     `[num_points, D]` points equally spaced in arc length.
   """
   _validate_order(order)
+  _checks.check_nonnegative("merge_fraction", merge_fraction)
   if not _checks.is_int(num_points) or num_points < 2:
     raise ValueError(f"`num_points` must be an integer >= 2, got {num_points!r}.")
   num_points = int(num_points)
@@ -211,10 +240,71 @@ def resample_path(
     if _checks.is_concrete(mask) and int(jnp.sum(jnp.asarray(mask, bool))) < 2:
       raise ValueError("`mask` must mark at least 2 real waypoints (a start and a goal).")
     mask = jnp.asarray(mask, dtype=bool)
-  return _resample(points, mask, num_points, order, oversample, regularization_weight)
+  return _resample(
+    points, mask, num_points, order, oversample, regularization_weight, float(merge_fraction)
+  )
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def merge_close_waypoints(points: jax.Array, mask: jax.Array, min_distance: jax.Array) -> jax.Array:
+  """`[T]` bool: the real waypoints kept when close ones are merged (no gradient).
+
+  Walks the real waypoints in order and keeps one when it lies at least
+  `min_distance` from the last kept one; then drops the kept interior ones
+  within `min_distance` of the goal. The first and last real waypoints (start
+  and goal) are always kept. Shapes are fixed, so it works under `jit` and
+  `vmap`.
+
+  Args:
+    points: `[T, D]` waypoints.
+    mask: `[T]` bool real waypoints.
+    min_distance: `[]` merge distance (0 keeps every real waypoint).
+  """
+  points = jax.lax.stop_gradient(points)
+  min_distance = jax.lax.stop_gradient(min_distance)
+  t_len = points.shape[0]
+  first = jnp.argmax(mask)
+  goal_idx = t_len - 1 - jnp.argmax(mask[::-1])
+  ends = (jnp.arange(t_len) == first) | (jnp.arange(t_len) == goal_idx)
+
+  def walk(last, inputs):
+    p, real, end = inputs
+    keep = real & (end | (safe_norm(p - last) >= min_distance))
+    return jnp.where(keep, p, last), keep
+
+  _, keep = jax.lax.scan(walk, points[first], (points, mask, ends))
+  near_goal = safe_norm(points - points[goal_idx]) < min_distance
+  return keep & (ends | ~near_goal)
+
+
+def _chords(points: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """`[T]` chord from the previous real waypoint (0 where none), and whether there is one."""
+  prev = previous_real_index(mask)
+  has_prev = mask & (prev >= 0)
+  return jnp.where(has_prev, safe_norm(points - points[jnp.maximum(prev, 0)]), 0.0), has_prev
+
+
+def spline_knots(
+  points: jax.Array, mask: jax.Array, num_points: int, merge_fraction: float
+) -> tuple[jax.Array, jax.Array]:
+  """The spline parameters `t [T]` in [0, 1] of `resample_path`, and the `[T]` kept mask.
+
+  `t` is the normalised cumulative chord length through the kept waypoints
+  (`merge_close_waypoints` at `merge_fraction * L / num_points`); masked
+  waypoints get `t = 1` and are masked out of the fit.
+  """
+  if merge_fraction > 0:
+    chord, _ = _chords(points, mask)
+    mask = merge_close_waypoints(points, mask, merge_fraction * jnp.sum(chord) / num_points)
+  chord, has_prev = _chords(points, mask)
+  # A chord floor keeps coincident real knots at distinct parameters.
+  floor = 1e-4 * jnp.sum(chord) + 1e-8
+  seg = jnp.where(has_prev, jnp.maximum(chord, floor), 0.0)
+  t = jnp.cumsum(seg)
+  t = t / t[-1]
+  return jnp.where(mask, t, 1.0), mask
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6))
 def _resample(
   points: jax.Array,  # [T, D]
   mask: jax.Array,  # [T] bool
@@ -222,22 +312,14 @@ def _resample(
   order: int,
   oversample: int,
   regularization_weight: float,
+  merge_fraction: float,
 ) -> jax.Array:
   """Jitted body of `resample_path` (inlined when called under an outer jit)."""
   t_len = points.shape[0]
   dtype = points.dtype
-  prev = previous_real_index(mask)
-  has_prev = mask & (prev >= 0)
   first = jnp.argmax(mask)
   goal_idx = t_len - 1 - jnp.argmax(mask[::-1])
-  chord = jnp.where(has_prev, safe_norm(points - points[jnp.maximum(prev, 0)]), 0.0)
-  # A chord floor keeps coincident real knots at distinct parameters.
-  floor = 1e-4 * jnp.sum(chord) + 1e-8
-  seg = jnp.where(has_prev, jnp.maximum(chord, floor), 0.0)
-  t = jnp.cumsum(seg)
-  t = t / t[-1]
-  t = jnp.where(mask, t, 1.0)
-
+  t, mask = spline_knots(points, mask, num_points, merge_fraction)
   knots = t[None, :, None]
   w, v = _solve(knots, points[None], order, regularization_weight, mask[None])
 

@@ -133,7 +133,8 @@ def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
 CASES = {
   "fomaml": dict(method="fomaml"),
   "maml_msl": dict(method="maml", msl=True),
-  "reptile_rnet": dict(method="reptile", collision="rnet"),
+  # Reptile at step 1 (our option; the seed's step is beta = 1e-4, a 1e4 times smaller move).
+  "reptile_rnet": dict(method="reptile", collision="rnet", reptile_step_size=1.0),
   "metasgd_cnet": dict(method="metasgd", collision="cnet"),
 }
 
@@ -239,19 +240,26 @@ def test_meta_step_skips_a_non_finite_batch(workdir, key):
   assert max(jax.tree_util.tree_leaves(moved)) > 0
 
 
-def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path):
-  wd = _linked_workdir(workdir, str(tmp_path / "nan"), copy_dataset=True)
-  # Poison one training path of the first environment (paths start with the
-  # training ones): every meta-step that samples it has a NaN meta-gradient.
-  env_path = data.datasets.env_file(os.path.join(wd, "dataset"), 0)
-  with np.load(env_path) as z:
-    arrays = dict(z)
-  arrays["paths"][0, 1] = np.nan
-  np.savez(env_path, **arrays)
+def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path, monkeypatch):
+  wd = _linked_workdir(workdir, str(tmp_path / "nan"))
+  # Poison every third meta-batch (a NaN expert waypoint; the dataset itself is
+  # validated on load): each of those steps has a NaN meta-gradient.
+  sample, calls = problems.sample_meta_batch, []
+
+  def poisoned(*args, **kwargs):
+    batch, mask = sample(*args, **kwargs)
+    calls.append(len(calls))
+    if len(calls) % 3 == 1:
+      expert = np.array(batch.expert)
+      expert[0, 0, 1] = np.nan
+      batch = batch._replace(expert=expert)
+    return batch, mask
+
+  monkeypatch.setattr(problems, "sample_meta_batch", poisoned)
   state = meta_training.meta_train(_config(epochs=1), wd, progress=False)
   log = workdir_lib.read_log(wd, "meta_fomaml")
-  assert 0 < log[-1]["skipped"] < 12
-  assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped)
+  assert len(calls) == 12
+  assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped) == 4
   assert np.isfinite(log[-1]["train_loss"]) and np.isfinite(log[-1]["val_seen_loss"])
   assert bool(meta.is_finite_tree(state.params))
   assert log[-1]["val_seen_loss"] != log[0]["val_seen_loss"]  # The finite steps were taken.

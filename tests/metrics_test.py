@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax_checks import assert_transforms_agree
 
-from mpnet_jax import metrics
+from mpnet_jax import losses, metrics, splines
 
 CENTERS = np.array([[0.0, 0.0], [5.0, 5.0], [-6.0, 3.0]])
 SIZES = np.array([[2.0, 2.0], [3.0, 1.0], [1.0, 4.0]])
@@ -156,3 +156,28 @@ def test_a_non_finite_path_is_a_colliding_failure_not_a_free_path():
   np.testing.assert_allclose(row["path_length"], 2.0, rtol=1e-5)  # The finite path only.
   assert row["collision_rate_gamma0"] == 0.5 and row["exact_collision_rate"] == 0.5
   assert row["reached_rate"] == 0.5
+
+
+def test_path_length_is_measured_on_the_waypoints_and_resampled_beside_it():
+  rng = np.random.default_rng(5)
+  pts = rng.uniform(-5, 5, (3, 7, 2))
+  mask = np.ones((3, 7), bool)
+  mask[1, 3] = mask[2, 5:] = False
+  pts[1, 3] = pts[2, 5:] = 1e3  # Padded waypoints hold junk that must not count.
+  m = metrics.evaluate_paths(
+    pts,
+    mask,
+    np.ones(3, bool),
+    pts,
+    mask,
+    rng.uniform(-5, 5, (4, 2)),
+    0.1,
+    num_points_l2=64,
+    num_points_collision=16,
+  )
+  for p in range(3):
+    real = pts[p][mask[p]]
+    ref = np.sum(np.linalg.norm(np.diff(real, axis=0), axis=1))  # The seed's eq. 4.1.
+    np.testing.assert_allclose(float(m.path_length[p]), ref, rtol=1e-5)
+    spline = splines.resample_path(pts[p], 64, mask[p])
+    np.testing.assert_allclose(float(m.resampled_length[p]), float(losses.path_length(spline)))

@@ -150,7 +150,9 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
   reference = jax.jit(lambda p: _reference_meta_loss(problem, p, tasks, num_steps, frozen))
   np.testing.assert_allclose(float(loss), float(reference(params)), rtol=1e-9)
   rng = np.random.default_rng(1)
-  eps = 1e-6
+  # The random PNet's rollouts are strongly curved in its weights: at eps = 1e-6 the
+  # central difference is still 8e-5 off (it converges linearly in eps to the analytic).
+  eps = 1e-7
   for part in ["loss", "pnet"] + (["alpha"] if method == "metasgd" else []):
     for _ in range(2):
       # A unit direction over one block of the meta-parameters (`loss`: RNet's or CNet's).
@@ -227,34 +229,101 @@ def _meta_config(**meta_fields):
 # ---------------------------------------------------------------------------
 
 
+V = problems.MetaVariant
+
+
 @pytest.mark.parametrize(
-  "variant, name, label",
+  "variant, spec, name, label",
   [
-    (problems.MetaVariant("fomaml"), "meta_fomaml", "FOMAML"),
-    (problems.MetaVariant("fomaml", "rnet"), "meta_fomaml_rnet", "FOMAML + RNet"),
-    (problems.MetaVariant("maml", "analytic", True), "meta_maml_msl", "MAML + MSL"),
+    (V("fomaml"), "fomaml", "meta_fomaml", "FOMAML"),
+    (V("fomaml", "rnet"), "fomaml:rnet", "meta_fomaml_rnet", "FOMAML + RNet"),
+    (V("maml", "analytic", True), "maml:msl", "meta_maml_msl", "MAML + MSL"),
     (
-      problems.MetaVariant("metasgd", "cnet", True),
+      V("metasgd", "cnet", True),
+      "metasgd:cnet:msl",
       "meta_metasgd_cnet_msl",
       "Meta-SGD + CNet + MSL",
     ),
-    (problems.MetaVariant("reptile"), "meta_reptile", "Reptile"),
+    (V("reptile"), "reptile", "meta_reptile", "Reptile"),
+    # Study options: rho names the stage but is the tables' column, not the label.
+    (V.make("fomaml", rho=0.5), "fomaml:rho=0.5", "meta_fomaml_rho0.5", "FOMAML"),
+    (V.make("maml", t=0.1), "maml:t=0.1", "meta_maml_t0.1", "MAML (soft-min T=0.1)"),
+    (V.make("reptile", step=1.0), "reptile:step=1", "meta_reptile_step1", "Reptile (step=1)"),
+    (
+      V.make("fomaml", msl=True, opt="adam", rho=2.0),
+      "fomaml:msl:opt=adam:rho=2",
+      "meta_fomaml_msl_optadam_rho2",
+      "FOMAML + MSL (adam)",
+    ),
   ],
 )
-def test_meta_variant_names_round_trip(variant, name, label):
+def test_meta_variant_names_round_trip(variant, spec, name, label):
   assert variant.stage_name == name
   assert problems.MetaVariant.from_stage_name(name) == variant
   assert variant.label == label
-  spec = ":".join([variant.method, variant.collision] + (["msl"] if variant.msl else []))
   assert problems.MetaVariant.parse(spec) == variant
   cfg = variant.configure(simple2d.get_config("tiny"))
   assert problems.MetaVariant.of(cfg) == variant
+  # Options left out run at the seed's values, whatever the config held.
+  assert cfg.meta.outer_optimizer == variant.option("opt")
+  assert cfg.meta.reptile_step_size == variant.option("step")
+
+
+def test_meta_variant_options_are_canonical():
+  # The seed's values, and options that change nothing for the method, are dropped.
+  assert V.make("fomaml", rho=1.0, t=0.0, opt="sgd") == V("fomaml")
+  assert V.make("fomaml", "rnet", rho=2.0).stage_name == "meta_fomaml_rnet"
+  assert V.make("fomaml", step=1.0) == V("fomaml")
+  assert V.make("reptile", opt="adam") == V("reptile")  # Nothing for its outer optimiser to move.
+  assert V.make("fomaml", rho=0.5).rho == 0.5 and V("fomaml", "cnet").rho is None
+  assert V.make("fomaml", rho=0.5).full_label == "FOMAML (rho=0.5)"
+  assert V.make("fomaml", rho=2.0, opt="adam").full_label == "FOMAML (adam, rho=2)"
+  cfg = simple2d.get_config("tiny")
+  cfg.meta.rho = 2.0  # A changed field names the stage, so the run does not overwrite another.
+  assert problems.check_meta_config(cfg).stage_name == "meta_fomaml_rho2"
+  for spec, match in [
+    ("fomaml:rho=-1", "rho"),
+    ("fomaml:rho=x", "not a number"),
+    ("fomaml:opt=rmsprop", "opt"),
+    ("fomaml:lr=1", "meta_variants"),
+  ]:
+    with pytest.raises(ValueError, match=match):
+      V.parse(spec)
+  with pytest.raises(ValueError, match="Unknown meta variant option"):
+    V.make("fomaml", beta=1.0)
+
+
+def test_meta_problem_follows_the_variant_rho_and_temperature(x64):
+  cfg, _, params, tasks = _fd_setup("fomaml", "analytic")
+  task = jax.tree_util.tree_map(lambda x: x[0], tasks)
+  apply_fn, spec = problems.pnet_apply_fn(cfg), problems.rollout_spec(cfg)
+  for variant, rho, temperature in [
+    (V.make("fomaml", rho=2.0), 2.0, None),
+    (V.make("maml", t=0.1), 1.0, 0.1),
+  ]:
+    got = problems.make_meta_problem(cfg, variant, remat=False).adapt_loss(params.pnet, task)
+    ref = adaptation.make_adapt_loss(apply_fn, spec, rho=rho, temperature=temperature)
+    np.testing.assert_allclose(float(got), float(ref(params.pnet, task)), rtol=1e-6)
+  # Adapted PNet takes `adapt.temperature` (0.5 in `_fd_setup`), not a variant's.
+  got = problems.pnet_problem(cfg, 1.0).adapt_loss(params.pnet, task)
+  ref = adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, temperature=0.5)
+  np.testing.assert_allclose(float(got), float(ref(params.pnet, task)), rtol=1e-6)
 
 
 def test_meta_variant_rejects_other_names():
-  for name in ("pnet", "meta_", "meta_anil", "meta_fomaml_sdf", "meta_fomaml_rnet_x", "meta_msl"):
+  for name in (
+    "pnet",
+    "meta_",
+    "meta_anil",
+    "meta_fomaml_sdf",
+    "meta_fomaml_rnet_x",
+    "meta_msl",
+    "meta_fomaml_rho1",  # The seed's value is never in a name.
+    "meta_fomaml_rnet_rho2",  # RNet has no analytic weight.
+    "meta_fomaml_rho2_optadam",  # Options are sorted.
+    "meta_fomaml_rho-1",
+  ):
     assert problems.MetaVariant.from_stage_name(name) is None, name
-  assert problems.MetaVariant.parse("maml:msl") == problems.MetaVariant("maml", "analytic", True)
   with pytest.raises(ValueError, match="meta_variants"):
     problems.MetaVariant.parse("anil")
 

@@ -12,6 +12,7 @@ def _record(method, rho, steps, split, length):
     "adapt_steps": steps,
     "split": split,
     "path_length": length,
+    "path_length_resampled": length + 1,
     "l2": 2 * length,
     "collision_rate_gamma0": 0.5,
     "exact_collision_rate": 0.25,
@@ -44,14 +45,16 @@ def test_summary_table_one_row_per_method_and_split_at_one_rho():
   md = reporting.summary_table(RECORDS, 1.0)
   lines = md.strip().splitlines()
   assert lines[0] == "### Summary at rho = 1"
-  assert lines[2].startswith("| Method | split | Path length | L2 to expert |")
+  assert lines[2].startswith(
+    "| Method | split | Path length | Path length (spline) | L2 to expert |"
+  )
   body = lines[4:]
   assert body == [
-    "| PNet | seen | 10.000 | 20.000 | 0.500 | 0.250 | 1.000 |",
-    "| FOMAML w/ 5 adapt steps | seen | 7.000 | 14.000 | 0.500 | 0.250 | 1.000 |",
-    "| PNet | unseen | 10.000 | 20.000 | 0.500 | 0.250 | 1.000 |",
-    "| Adapted PNet w/ 5 adapt steps | unseen | 8.000 | 16.000 | 0.500 | 0.250 | 1.000 |",
-    "| FOMAML w/ 5 adapt steps | unseen | 6.000 | 12.000 | 0.500 | 0.250 | 1.000 |",
+    "| PNet | seen | 10.000 | 11.000 | 20.000 | 0.500 | 0.250 | 1.000 |",
+    "| FOMAML w/ 5 adapt steps | seen | 7.000 | 8.000 | 14.000 | 0.500 | 0.250 | 1.000 |",
+    "| PNet | unseen | 10.000 | 11.000 | 20.000 | 0.500 | 0.250 | 1.000 |",
+    "| Adapted PNet w/ 5 adapt steps | unseen | 8.000 | 9.000 | 16.000 | 0.500 | 0.250 | 1.000 |",
+    "| FOMAML w/ 5 adapt steps | unseen | 6.000 | 7.000 | 12.000 | 0.500 | 0.250 | 1.000 |",
   ]
   with pytest.raises(ValueError, match="rho=2"):
     reporting.summary_table(RECORDS, 2.0)

@@ -48,13 +48,20 @@ def test_interpolate_spline_regularization_smooths(x64):
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 4])
-def test_kernel_gradient_finite_at_zero_distance(order):
+def test_kernel_gradient_at_zero_distance_matches_central_differences(x64, order):
   x = jnp.array([[[0.0, 0.0], [1.0, 0.5], [0.3, 1.0], [1.2, 1.4]]])
   y = jnp.array([[[1.0], [2.0], [0.0], [1.0]]])
-  # A query exactly on a knot: r = 0 inside the kernel.
+  # Queries exactly on knots: r = 0 inside the kernel. Central differences are
+  # symmetric about the knot, so they also give the cone r (order 1) slope 0.
   f = lambda q: splines.interpolate_spline(x, y, q, order).sum()
-  g = jax.grad(f)(x[:, :2])
-  assert np.all(np.isfinite(np.asarray(g)))
+  q = x[:, :2]
+  g = np.asarray(jax.grad(f)(q))
+  h, fd = 1e-6, np.zeros(q.shape)
+  for idx in np.ndindex(*q.shape):
+    e = np.zeros(q.shape)
+    e[idx] = h
+    fd[idx] = (float(f(q + e)) - float(f(q - e))) / (2 * h)
+  np.testing.assert_allclose(g, fd, atol=1e-6)
 
 
 def test_resample_equal_spacing_on_polylines():
@@ -149,3 +156,77 @@ def test_resample_jit_and_vmap_agree():
 def test_bad_input_raises_clear_errors(call, match):
   with pytest.raises(ValueError, match=match):
     call()
+
+
+def _stalled_rollout(rng, dim=2, steps=12, shrink=0.3):
+  """A rollout whose steps shrink geometrically (it never reaches), then the goal."""
+  start, goal = rng.uniform(-10, -5, dim), rng.uniform(5, 10, dim)
+  pts, p, step = [start], start.copy(), rng.uniform(0.5, 1.5, dim)
+  for _ in range(steps):
+    p = p + step
+    step = step * shrink
+    pts.append(p.copy())
+  return np.array(pts + [goal])
+
+
+def _condition_number(points, num_points, merge_fraction):
+  mask = jnp.ones(points.shape[0], bool)
+  t, kept = splines.spline_knots(jnp.asarray(points), mask, num_points, merge_fraction)
+  lhs, _ = splines._system(t[None, :, None], jnp.asarray(points)[None], 2, 0.0, kept[None])
+  return float(np.linalg.cond(np.asarray(lhs[0]))), np.asarray(kept)
+
+
+def test_merging_bounds_the_condition_number_of_stalled_rollouts(x64):
+  rng = np.random.default_rng(0)
+  for trial in range(5):
+    pts = _stalled_rollout(rng)
+    unmerged, _ = _condition_number(pts, 48, 0.0)
+    merged, kept = _condition_number(pts, 48, splines.DEFAULT_MERGE_FRACTION)
+    assert unmerged > 1e7, (trial, unmerged)  # The defect this guards against.
+    assert merged < 1e5, (trial, merged)
+    assert kept[0] and kept[-1] and kept.sum() < len(pts), trial
+
+
+def test_merging_leaves_well_spread_paths_unchanged():
+  rng = np.random.default_rng(1)
+  for _ in range(5):
+    pts = np.cumsum(rng.uniform(0.3, 1.5, (9, 3)), axis=0)
+    mask = np.ones(9, bool)
+    mask[4] = False  # A padded waypoint: merging only looks at real ones.
+    merged = splines.resample_path(pts, 64, mask, merge_fraction=0.25)
+    plain = splines.resample_path(pts, 64, mask, merge_fraction=0.0)
+    np.testing.assert_array_equal(np.asarray(merged), np.asarray(plain))
+
+
+def _merge_reference(points, mask, min_distance):
+  """Brute-force `merge_close_waypoints` in plain Python."""
+  real = [i for i in range(len(points)) if mask[i]]
+  first, goal = real[0], real[-1]
+  keep, last = np.zeros(len(points), bool), points[first]
+  for i in real:
+    if i in (first, goal) or np.linalg.norm(points[i] - last) >= min_distance:
+      keep[i], last = True, points[i]
+  for i in real:
+    if i not in (first, goal) and np.linalg.norm(points[i] - points[goal]) < min_distance:
+      keep[i] = False
+  return keep
+
+
+def test_merge_close_waypoints_matches_a_python_reference():
+  rng = np.random.default_rng(2)
+  for trial in range(20):
+    pts = np.cumsum(rng.exponential(0.3, (15, 2)) * rng.choice([0.01, 1.0], (15, 1)), axis=0)
+    mask = rng.uniform(size=15) < 0.8
+    mask[rng.choice(15, 2, replace=False)] = True
+    got = splines.merge_close_waypoints(jnp.asarray(pts), jnp.asarray(mask), 0.2)
+    np.testing.assert_array_equal(np.asarray(got), _merge_reference(pts, mask, 0.2), str(trial))
+
+
+def test_merged_resample_gradient_matches_finite_differences_and_skips_dropped(x64):
+  pts = jnp.asarray(_stalled_rollout(np.random.default_rng(3), steps=6))
+  w = jnp.asarray(np.random.default_rng(4).normal(size=(24, 2)))
+  f = lambda p: jnp.sum(w * splines.resample_path(p, 24))
+  chex.assert_numerical_grads(f, (pts,), order=1, atol=1e-4, rtol=1e-4, eps=1e-6)
+  kept = np.asarray(splines.spline_knots(pts, jnp.ones(len(pts), bool), 24, 0.25)[1])
+  assert not kept.all()
+  np.testing.assert_array_equal(np.asarray(jax.grad(f)(pts))[~kept], 0.0)

@@ -63,6 +63,10 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.rollout.goal_tolerance = 1.0
   config.rollout.num_points = 256  # Equidistant points of the losses L_adapt / L_meta.
   config.rollout.order = 2  # Thin-plate spline.
+  # Interior waypoints closer than this fraction of the resampled spacing L / N to the
+  # previous kept one are merged before the spline fit (`splines.resample_path`): stalled
+  # rollouts otherwise make the fit ill-conditioned (README). 0: fit every waypoint (the seed).
+  config.rollout.merge_fraction = 0.25
 
   # Test-time adaptation; its inner loop (alpha, clipnorm, temperature) is also
   # meta-learning's (Meta-SGD starts its per-parameter rates at alpha).
@@ -78,6 +82,10 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.eval = ml_collections.ConfigDict()
   config.eval.num_points_l2 = 256
   config.eval.num_points_collision = 1000
+  # Collision radius of the gamma rates: 'dataset' (one value per dataset, the mean of the
+  # clouds' half nearest-neighbour spacings, as the seed quotes one), 'env' (each cloud's
+  # own) or a number.
+  config.eval.epsilon = "dataset"
   config.eval.gammas = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1)
 
   # Meta-learning (`--mode=meta_train`); environments are tasks.
@@ -87,16 +95,24 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.meta.msl = False  # MAML++ multi-step loss (gradient methods only).
   config.meta.msl_epochs = 15  # Epochs of MSL annealing (MAML++'s default).
   config.meta.inner_steps = 5  # A.
-  config.meta.rho = 1.0  # Analytic collision weight (RNet and CNet drop it).
-  config.meta.outer_optimizer = "adam"  # optax chain(clip_by_global_norm, adam(beta)).
-  config.meta.beta = 1e-4  # Outer learning rate.
+  # The fields below with a variant key ('rho', 't', 'step', 'opt') are study options of
+  # `config.pipeline.meta_variants` (e.g. 'fomaml:rho=0.5'); they name the stage when they
+  # differ from the seed's values given here (problems.VARIANT_OPTIONS).
+  config.meta.rho = 1.0  # 'rho': analytic collision weight (RNet and CNet drop it).
+  config.meta.temperature = 0.0  # 't': > 0 switches the inner collision term to a soft-min.
+  config.meta.outer_optimizer = "sgd"  # 'opt': chain(clip_by_global_norm, sgd(beta)), the seed's.
+  config.meta.beta = 1e-4  # Outer learning rate (the seed's section 4.3.1).
   config.meta.clipnorm = 25.0  # Global-norm clip of the meta-gradient (0: off).
-  config.meta.reptile_step_size = 1.0  # Reptile's epsilon: theta += eps (mean adapted - theta).
+  # 'step': Reptile's theta += step * mean(theta' - theta); the seed's is beta.
+  config.meta.reptile_step_size = 1e-4
   config.meta.metasgd_order = 2  # 2: Meta-SGD through the inner Hessian; 1: first order.
   config.meta.epochs = 20
   config.meta.steps_per_epoch = 50  # Meta-steps per epoch.
   config.meta.tasks_per_step = 4  # Environments per meta-step.
   config.meta.paths_per_task = 100  # Training paths per environment and meta-step.
+  # Meta-training's pool of training paths per environment (the first ones; the seed's
+  # section 4.3 samples 800 of the 4000). 0: all.
+  config.meta.paths_per_env = 800
   config.meta.val_steps = 5  # Adaptation steps before validation L_meta (Figure 4.2).
   config.meta.remat = True  # jax.checkpoint the scanned rollout (see meta.py for the inner steps).
   config.meta.task_batch_size = 0  # Tasks vmapped per lax.map step; 0: one at a time.
@@ -152,12 +168,22 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.plan.hybrid = True  # OMPL fallback for segments neural replanning cannot connect.
   config.plan.name = ""  # Output stem; '' derives one from the env and model.
 
-  # `--mode=all`: the meta-learning variants to train and evaluate, 'method[:collision][:msl]'.
+  # `--mode=all`: the meta-learning variants to train and evaluate,
+  # 'method[:collision][:msl][:key=value...]' with keys rho, t, step, opt (see `config.meta`).
+  # The study: MAML with the seed's hard-min collision term and with a soft min; FOMAML at
+  # each rho of the seed's tables 4.5-4.10 and with MSL; the outer optimiser Adam (our
+  # choice before) beside the seed's SGD; Reptile at the seed's step (beta) and at step 1.
   config.pipeline = ml_collections.ConfigDict()
   config.pipeline.meta_variants = (
     "maml",
+    "maml:t=0.1",
     "fomaml",
+    "fomaml:rho=0.5",
+    "fomaml:rho=2",
+    "fomaml:msl",
+    "fomaml:opt=adam",
     "reptile",
+    "reptile:step=1",
     "metasgd",
     "fomaml:rnet",
     "fomaml:cnet",
