@@ -6,7 +6,10 @@
 Modes map to library functions taking `(config, workdir)`; all logic lives in
 `mpnet_jax` (and the `experiments.compare_experts` study). The launcher applies
 the XLA:CPU workaround before any JAX computation and prints the tables of the
-evaluation modes.
+evaluation modes. Before the mode runs, it rejects out-of-range config values
+and a workdir it cannot write (`mpnet_jax.preflight`). A stage resumed with a
+config that differs from its checkpoint's is refused unless
+`--allow_config_change` is given (see `mpnet_jax.train`).
 """
 
 import os
@@ -16,7 +19,7 @@ from ml_collections import config_flags
 
 import mpnet_jax
 from experiments import compare_experts
-from mpnet_jax import data, evaluation, meta_training, pipeline, planning, train
+from mpnet_jax import data, evaluation, meta_training, pipeline, planning, preflight, train
 
 MODES = {
   "generate": lambda config, workdir: data.generate_dataset(
@@ -40,6 +43,11 @@ FLAGS = flags.FLAGS
 config_flags.DEFINE_config_file("config", None, "Config file, `path.py:variant`.", lock_config=True)
 flags.DEFINE_string("workdir", None, "Directory for the dataset, checkpoints and results.")
 flags.DEFINE_enum("mode", "generate", list(MODES), "Pipeline stage to run.")
+flags.DEFINE_bool(
+  "allow_config_change",
+  False,
+  "Let a resumed stage go on with a config that differs from its checkpoint's.",
+)
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -49,7 +57,10 @@ def main(argv):
   mpnet_jax.apply_cpu_workarounds()
   if not FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO.
-  MODES[FLAGS.mode](FLAGS.config, FLAGS.workdir)
+  preflight.check_config(FLAGS.config)
+  preflight.check_workdir(FLAGS.workdir)
+  with train.config_changes_allowed(FLAGS.allow_config_change):
+    MODES[FLAGS.mode](FLAGS.config, FLAGS.workdir)
   if FLAGS.mode in TABLES:
     with open(os.path.join(FLAGS.workdir, "results", TABLES[FLAGS.mode])) as f:
       print(f.read())

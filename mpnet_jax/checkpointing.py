@@ -36,6 +36,12 @@ Semantics, chosen to stay simple:
 * **PRNG keys.** Raw `uint32` keys (`jax.random.PRNGKey`) are ordinary arrays.
   Typed keys (`jax.random.key`) are stored as their `jax.random.key_data` and
   re-wrapped with the target leaf's key dtype on restore.
+* **Damage.** A finalised step that cannot be read (a file of it deleted or
+  truncated, or an empty step folder) raises `DamagedCheckpointError` (a
+  `ValueError` naming the directory and the step) from `restore`,
+  `restore_metadata` and `verify`, never a bare Orbax or TensorStore error;
+  callers (`mpnet_jax.workdir`) fall back to an older step. A target that does
+  not match an intact step is a plain `ValueError`, not damage.
 * **Devices.** Every restored leaf is a `jax.Array`. A target leaf without a
   sharding is placed on the first local device, so a checkpoint written on a
   GPU can be read on a CPU-only machine and vice versa.
@@ -59,6 +65,18 @@ PyTree = Any
 
 _STATE = "state"
 _METADATA = "metadata"
+
+
+class DamagedCheckpointError(ValueError):
+  """A finalised checkpoint step that cannot be read: a file missing or truncated, or no files."""
+
+
+def _damaged(directory: pathlib.Path, step: int, what: str, err: BaseException):
+  reason = str(err).strip().split("\n")[0][:300] or type(err).__name__
+  return DamagedCheckpointError(
+    f"Checkpoint step {step} in {str(directory)!r} is damaged: its {what} cannot be read "
+    f"({type(err).__name__}: {reason})."
+  )
 
 
 class Checkpointer:
@@ -197,6 +215,7 @@ class Checkpointer:
 
     Raises:
       FileNotFoundError: If there is no such (finalised) checkpoint.
+      DamagedCheckpointError: If the step's files cannot be read.
       ValueError: If `target` differs from the saved tree: the message names
         the directory, the step and every offending leaf path.
     """
@@ -207,10 +226,13 @@ class Checkpointer:
     stored = [(name, _stored_abstract(leaf)) for name, leaf in abstract]
     self._check_against_saved(step, stored)
     stored_target = jax.tree_util.tree_unflatten(treedef, [leaf for _, leaf in stored])
-    restored = self._manager.restore(
-      step,
-      args=ocp.args.Composite(**{_STATE: ocp.args.StandardRestore(stored_target)}),
-    )[_STATE]
+    try:
+      restored = self._manager.restore(
+        step,
+        args=ocp.args.Composite(**{_STATE: ocp.args.StandardRestore(stored_target)}),
+      )[_STATE]
+    except Exception as e:  # Orbax and TensorStore raise many kinds on a damaged file.
+      raise _damaged(self.directory, step, f"{_STATE!r} item", e) from e
     leaves = treedef.flatten_up_to(restored)
     leaves = [_from_storage(x, leaf) for x, (_, leaf) in zip(leaves, abstract, strict=True)]
     return jax.tree_util.tree_unflatten(treedef, leaves)
@@ -219,19 +241,46 @@ class Checkpointer:
     """Returns the JSON metadata saved with `step` (None: `latest_step()`).
 
     Raises:
-      FileNotFoundError: If there is no such (finalised) checkpoint, or it has
-        no metadata item.
+      FileNotFoundError: If there is no such (finalised) checkpoint.
+      DamagedCheckpointError: If its metadata item is missing or unreadable.
     """
     step = self._resolve_step(step)
     try:
       restored = self._manager.restore(
         step, args=ocp.args.Composite(**{_METADATA: ocp.args.JsonRestore()})
       )
-    except (KeyError, ValueError, FileNotFoundError) as e:
-      raise FileNotFoundError(
-        f"Checkpoint step {step} in {str(self.directory)!r} has no readable {_METADATA!r} item: {e}"
-      ) from e
-    return dict(restored[_METADATA])
+      metadata = restored[_METADATA]
+      if not isinstance(metadata, Mapping):
+        raise ValueError(f"the item holds a {type(metadata).__name__}, not a JSON object")
+    except Exception as e:
+      raise _damaged(self.directory, step, f"{_METADATA!r} item", e) from e
+    return dict(metadata)
+
+  def verify(self, step: int | None = None) -> None:
+    """Reads every saved array and the metadata of `step` (None: `latest_step()`).
+
+    Needs no target: the arrays are restored as saved and dropped.
+
+    Raises:
+      FileNotFoundError: If there is no such (finalised) checkpoint.
+      DamagedCheckpointError: If any of its files cannot be read.
+    """
+    step = self._resolve_step(step)
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    try:
+      item = self._manager.item_metadata(step)[_STATE]
+      # The saved tree as its own target, on this machine's first device (the
+      # saved shardings may name devices that this machine does not have).
+      target = jax.tree.map(
+        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
+        getattr(item, "tree", item),
+      )
+      self._manager.restore(
+        step, args=ocp.args.Composite(**{_STATE: ocp.args.StandardRestore(target)})
+      )
+    except Exception as e:
+      raise _damaged(self.directory, step, f"{_STATE!r} item", e) from e
+    self.restore_metadata(step)
 
   def wait(self) -> None:
     """Blocks until pending writes finish (saves are already synchronous)."""
@@ -259,17 +308,24 @@ class Checkpointer:
       )
     return step
 
+  def _saved_leaves(self, step: int) -> dict[str, Any]:
+    """`{leaf path: array metadata}` of the saved state of `step`."""
+    try:
+      item = self._manager.item_metadata(step)[_STATE]
+      tree = getattr(item, "tree", item)
+      if tree is None:
+        raise ValueError(f"no {_STATE!r} item")
+      return {
+        "/".join(str(k) for k in key): leaf
+        for key, leaf in ocp.tree.to_flat_dict(tree).items()
+        if leaf is not None
+      }
+    except Exception as e:  # A KeyError for an empty step folder, a JSON error when truncated.
+      raise _damaged(self.directory, step, f"{_STATE!r} item", e) from e
+
   def _check_against_saved(self, step: int, expected: list[tuple[str, Any]]) -> None:
     """Raises ValueError unless `expected` matches the saved leaves exactly."""
-    item = self._manager.item_metadata(step)[_STATE]
-    tree = getattr(item, "tree", item)
-    if tree is None:
-      raise ValueError(f"Checkpoint step {step} in {str(self.directory)!r} has no {_STATE!r} item.")
-    saved = {
-      "/".join(str(k) for k in key): leaf
-      for key, leaf in ocp.tree.to_flat_dict(tree).items()
-      if leaf is not None
-    }
+    saved = self._saved_leaves(step)
     wanted = dict(expected)
     problems = [
       f"  {name}: expected by the target but missing from the checkpoint"

@@ -10,12 +10,24 @@ from the stage's last checkpoint (see `mpnet_jax.workdir`).
 
 `make_train_step(loss_fn, tx)` is the one gradient step of the library:
 `value_and_grad`, then `apply_gradients`.
+
+**Config drift.** A resumed stage compares the config saved with its
+checkpoint (`metadata['config']`) with the current one, and refuses to go on
+with a ValueError listing every differing dotted field (`old -> new`), unless
+config changes are allowed (`fit(..., allow_config_change=True)`, or
+`with config_changes_allowed():` around a stage, which the launcher's
+`--allow_config_change` does). Some fields may always differ
+(`RESUMABLE_FIELDS`): they do not change what the stage computes.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import fnmatch
+import json
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
 import jax
@@ -23,6 +35,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+from absl import logging
 from tqdm.auto import tqdm
 
 from mpnet_jax import losses, models, problems, reporting, seeds
@@ -32,6 +45,104 @@ from mpnet_jax.problems import TrainState
 
 Batch = Any
 StepFn = Callable[[Any, Batch], tuple[Any, Mapping[str, jax.Array]]]
+
+
+# Config fields that may differ between a checkpoint and the run that resumes
+# it (`fnmatch` patterns on dotted names): more epochs to continue training, the
+# checkpoint cadence and the worker count, and the sections and fields that
+# only evaluation, planning or the pipeline's stage list read (no training
+# stage reads them, so they do not change a stage's results).
+RESUMABLE_FIELDS = (
+  "*.epochs",
+  "*.checkpoint_every",
+  "data.num_workers",
+  "adapt.rhos",
+  "adapt.steps",
+  "eval.*",
+  "plan.*",
+  "planner.*",
+  "pipeline.*",
+)
+
+_ALLOW_CONFIG_CHANGE = contextvars.ContextVar("allow_config_change", default=False)
+
+
+@contextlib.contextmanager
+def config_changes_allowed(allow: bool = True) -> Iterator[None]:
+  """Within the block, resumed stages accept a config that differs from their checkpoint's.
+
+  The launcher's `--allow_config_change` wraps its mode in this, so that
+  meta-training (whose `fit` call takes no such argument) follows it too.
+  """
+  token = _ALLOW_CONFIG_CHANGE.set(bool(allow))
+  try:
+    yield
+  finally:
+    _ALLOW_CONFIG_CHANGE.reset(token)
+
+
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+  if isinstance(tree, Mapping):
+    out = {}
+    for k, v in tree.items():
+      out.update(_flatten(v, f"{prefix}{k}."))
+    return out
+  return {prefix[:-1]: tree}
+
+
+def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+  """The dotted fields where `current` differs from `saved`, as `'field: old -> new'` lines.
+
+  Both are config dicts (`config.to_dict()`; tuples and lists compare equal).
+  Fields matching `RESUMABLE_FIELDS` are left out; a field present on one side
+  only is shown as `<absent>` on the other.
+  """
+  old = _flatten(json.loads(json.dumps(dict(saved), default=str)))
+  new = _flatten(json.loads(json.dumps(dict(current), default=str)))
+  lines = []
+  for name in sorted(set(old) | set(new)):
+    if any(fnmatch.fnmatchcase(name, pattern) for pattern in RESUMABLE_FIELDS):
+      continue
+    a, b = old.get(name, "<absent>"), new.get(name, "<absent>")
+    if a != b:
+      lines.append(f"{name}: {a!r} -> {b!r}")
+  return lines
+
+
+def check_resumed_config(
+  saved: Mapping[str, Any] | None,
+  current: Mapping[str, Any] | None,
+  *,
+  stage: str,
+  where: str,
+  allow: bool,
+) -> None:
+  """Refuses a resume whose config differs from the checkpoint's (see `config_changes`).
+
+  Raises:
+    ValueError: listing each differing field (`old -> new`), unless `allow`,
+      when they are logged as a warning instead.
+  """
+  if not saved or not current:
+    return
+  lines = config_changes(saved, current)
+  if not lines:
+    return
+  listing = "\n  ".join(lines)
+  if allow:
+    logging.warning(
+      "Stage %r resumes from %s with %d changed config field(s) (allowed):\n  %s",
+      stage,
+      where,
+      len(lines),
+      listing,
+    )
+    return
+  raise ValueError(
+    f"Stage {stage!r} resumes from {where}, which was trained with another config; "
+    f"{len(lines)} field(s) differ (saved -> now):\n  {listing}\nRerun with the saved "
+    "values, use a new --workdir, or pass --allow_config_change to go on with the new ones."
+  )
 
 
 def apply_gradients(
@@ -149,6 +260,7 @@ def fit(
   epoch_stats: Callable[[Any, Any], Mapping[str, Any]] | None = None,
   curve_keys: Iterable[str] | None = None,
   progress: bool = True,
+  allow_config_change: bool | None = None,
 ):
   """Trains `state` for `num_epochs` epochs, resuming from `DIR/checkpoints/<stage>`.
 
@@ -174,9 +286,17 @@ def fit(
     curve_keys: the log keys of `DIR/plots/<stage>_curve.png` (default
       `train_loss` and the validation keys).
     progress: show a tqdm bar.
+    allow_config_change: when a resumed stage has epochs left, whether
+      `metadata['config']` may differ from the checkpoint's (beyond
+      `RESUMABLE_FIELDS`); None takes `config_changes_allowed`'s setting
+      (default False).
 
   Returns:
     The final state.
+
+  Raises:
+    ValueError: when resuming with a changed config that is not allowed (see
+      `check_resumed_config`).
   """
 
   def evaluate(params) -> dict[str, float]:
@@ -188,6 +308,21 @@ def fit(
     return {"val_loss": float(value)}
 
   ckpt, state, start_epoch = workdir_lib.resume(workdir, stage, state)
+  if 0 < start_epoch < num_epochs and metadata and "config" in metadata:
+    if allow_config_change is None:
+      allow_config_change = _ALLOW_CONFIG_CHANGE.get()
+    try:
+      saved = ckpt.restore_metadata(ckpt.latest_step()).get("config")
+      check_resumed_config(
+        saved,
+        metadata["config"],
+        stage=stage,
+        where=f"epoch {start_epoch} in {ckpt.directory}",
+        allow=allow_config_change,
+      )
+    except Exception:
+      ckpt.close()
+      raise
   if eval_fn is not None and not workdir_lib.read_log(workdir, stage):
     workdir_lib.append_log(workdir, stage, {"epoch": 0, "step": 0, **evaluate(state.params)})
   if scan:
@@ -230,7 +365,9 @@ def fit(
     workdir_lib.append_log(workdir, stage, row)
     bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k.endswith("loss") and v is not None})
     if (epoch + 1) % checkpoint_every == 0 or epoch + 1 == num_epochs:
-      ckpt.save(epoch + 1, state, metadata=dict(metadata or {}, epoch=epoch + 1), force=True)
+      # `start_epoch`: where this process began (0 for a fresh run), for the record.
+      meta = dict(metadata or {}, epoch=epoch + 1, start_epoch=start_epoch)
+      ckpt.save(epoch + 1, state, metadata=meta, force=True)
   ckpt.close()
   rows = workdir_lib.read_log(workdir, stage)
   if rows:

@@ -14,12 +14,23 @@ Layout of an experiment directory `DIR`:
 A stage resumes from its last complete checkpoint (Orbax writes each step to a
 temporary folder and renames it when complete); log lines past that
 checkpoint are dropped so the curves never hold duplicates.
+
+**Damaged steps.** A finalised step that cannot be read (a file of it deleted
+or truncated, or an empty step folder: `checkpointing.DamagedCheckpointError`)
+is skipped with a warning naming it, and the newest intact step is used
+instead (stages keep two). `resume` also renames the skipped step folder to
+`<step>.damaged` (which Orbax ignores), so that the stage redoes and saves
+that epoch again; `latest_step` and `finished` count only intact steps, so
+`--mode=all` reruns such a stage. When no step is intact, `resume` and
+`restore` raise a `DamagedCheckpointError` naming the folder, and nothing is
+renamed.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Mapping
 from typing import Any
 
@@ -129,13 +140,23 @@ def load_encodings(workdir: str, env_ids: np.ndarray) -> np.ndarray:
   path = encodings_path(workdir)
   if not os.path.exists(path):
     raise FileNotFoundError(f"No ENet encodings at {path}; run --mode=pretrain_enet first.")
-  with np.load(path) as z:
-    ids, codes = z["env_ids"], z["encodings"]
+  try:
+    with np.load(path) as z:
+      ids, codes = z["env_ids"], z["encodings"]
+  except Exception as e:
+    raise ValueError(f"{path} cannot be read ({e}); rerun --mode=pretrain_enet.") from e
   rows = {int(e): i for i, e in enumerate(ids)}
   missing = [int(e) for e in env_ids if int(e) not in rows]
   if missing:
     raise ValueError(f"{path} has no encodings for environments {missing}; rerun pretrain_enet.")
-  return codes[[rows[int(e)] for e in env_ids]]
+  out = codes[[rows[int(e)] for e in env_ids]]
+  bad = ~np.isfinite(out).all(axis=1)
+  if bad.any():
+    raise ValueError(
+      f"{path} has non-finite (NaN or inf) encodings for environments "
+      f"{[int(e) for e in np.asarray(env_ids)[bad]]}; rerun --mode=pretrain_enet."
+    )
+  return out
 
 
 def split_problems(
@@ -203,13 +224,50 @@ def checkpointer(workdir: str, stage: str, **kwargs):
   return checkpointing.Checkpointer(checkpoint_dir(workdir, stage), **kwargs)
 
 
+def _newest_intact(ckpt, stage: str, read) -> tuple[Any, int | None, list[int]]:
+  """`(read(step), step, skipped steps)` for the newest step that `read` can read.
+
+  `read(step)` raises `DamagedCheckpointError` for a damaged step, which is
+  skipped with a warning. `(None, None, [])` when there is no step at all.
+
+  Raises:
+    DamagedCheckpointError: naming the folder, when every step is damaged.
+  """
+  from mpnet_jax import checkpointing
+
+  steps = ckpt.all_steps()
+  skipped, errors = [], []
+  for step in reversed(steps):
+    try:
+      value = read(step)
+    except checkpointing.DamagedCheckpointError as e:
+      logging.warning("%s Stage %r skips it and falls back to an older step.", e, stage)
+      skipped.append(step)
+      errors.append(str(e))
+      continue
+    return value, step, skipped
+  if steps:
+    raise checkpointing.DamagedCheckpointError(
+      f"No intact checkpoint of stage {stage!r} in {str(ckpt.directory)!r}: every step "
+      f"({steps}) is damaged:\n  " + "\n  ".join(errors) + f"\nDelete {str(ckpt.directory)!r} "
+      "to train the stage again from the start."
+    )
+  return None, None, []
+
+
 def latest_step(workdir: str, stage: str) -> int | None:
-  """The newest finalised checkpoint step of `stage`, or None."""
+  """The newest intact (finalised and readable) checkpoint step of `stage`, or None.
+
+  Damaged newer steps are skipped with a warning; when every step is damaged,
+  a `DamagedCheckpointError` naming the folder is raised.
+  """
   if not os.path.isdir(checkpoint_dir(workdir, stage)):
     return None
   ckpt = checkpointer(workdir, stage)
-  latest = ckpt.latest_step()
-  ckpt.close()
+  try:
+    _, latest, _ = _newest_intact(ckpt, stage, ckpt.verify)
+  finally:
+    ckpt.close()
   return latest
 
 
@@ -220,20 +278,42 @@ def finished(workdir: str, stage: str, epochs: int) -> bool:
 
 
 def resume(workdir: str, stage: str, state):
-  """Opens `DIR/checkpoints/<stage>` and restores its latest checkpoint into `state`.
+  """Opens `DIR/checkpoints/<stage>` and restores its newest intact checkpoint into `state`.
 
-  Log lines past the restored epoch (left by a killed run) are dropped. The
-  state is committed to the first local device, like the outputs of the jitted
-  steps, so that a step is compiled once and not again for its own outputs.
+  Damaged newer steps are skipped with a warning and renamed to
+  `<step>.damaged` (see the module docstring). Log lines past the restored
+  epoch (left by a killed run) are dropped. The state is committed to the
+  first local device, like the outputs of the jitted steps, so that a step is
+  compiled once and not again for its own outputs.
 
   Returns:
     `(checkpointer, state, start_epoch)`; `state` keeps its values (epoch 0)
     when there is no checkpoint yet.
+
+  Raises:
+    DamagedCheckpointError: naming the folder, when every step is damaged.
   """
   ckpt = checkpointer(workdir, stage, max_to_keep=2)
-  latest = ckpt.latest_step()
-  if latest is not None:
-    state = ckpt.restore(state, latest)
+
+  def read(step):
+    restored = ckpt.restore(state, step)
+    ckpt.restore_metadata(step)
+    return restored
+
+  try:
+    restored, _, skipped = _newest_intact(ckpt, stage, read)
+  except Exception:
+    ckpt.close()
+    raise
+  for step in skipped:
+    folder = os.path.join(str(ckpt.directory), str(step))
+    aside = folder + ".damaged"
+    if os.path.isdir(aside):
+      shutil.rmtree(aside)
+    os.replace(folder, aside)
+    logging.warning("Renamed the damaged checkpoint step %s to %s.", folder, aside)
+  if restored is not None:
+    state = restored
   state = jax.device_put(state, jax.local_devices()[0])
   start_epoch = int(state.epoch)
   truncate_log(workdir, stage, start_epoch)
@@ -241,16 +321,25 @@ def resume(workdir: str, stage: str, state):
 
 
 def restore(workdir: str, stage: str, target):
-  """The latest checkpoint of `stage` restored into `target`, with a clear error when absent."""
+  """The newest intact checkpoint of `stage` restored into `target`, with a clear error when absent.
+
+  Damaged newer steps are skipped with a warning (and left as they are).
+
+  Raises:
+    FileNotFoundError: naming the mode to run, when there is no checkpoint.
+    DamagedCheckpointError: naming the folder, when every step is damaged.
+  """
   directory = checkpoint_dir(workdir, stage)
   ckpt = checkpointer(workdir, stage)
-  if ckpt.latest_step() is None:
+  try:
+    state, step, _ = _newest_intact(ckpt, stage, lambda step: ckpt.restore(target, step))
+  finally:
+    ckpt.close()
+  if step is None:
     hint = _HINTS.get(stage, f"--mode=pretrain_{stage}")
     if problems.MetaVariant.from_stage_name(stage) is not None:
       hint = "--mode=meta_train with this config"
     raise FileNotFoundError(f"No {stage!r} checkpoint in {directory}; run {hint} first.")
-  state = ckpt.restore(target)
-  ckpt.close()
   return state
 
 

@@ -277,3 +277,48 @@ def test_invalid_arguments_raise_named_value_errors(tmp_path):
     restored = ckpt.restore({"w": jax.ShapeDtypeStruct((2,), jnp.float32), "n": 0})
     assert int(restored["n"]) == 4 and isinstance(restored["n"], jax.Array)
     assert ckpt.all_steps() == [3]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize(
+  "damage",
+  ["data_deleted", "data_truncated", "array_metadata_truncated", "metadata_deleted", "empty"],
+)
+def test_a_damaged_step_raises_damaged_checkpoint_error(tmp_path, damage):
+  directory = tmp_path / "ckpt"
+  with checkpointing.Checkpointer(directory) as ckpt:
+    ckpt.save(1, _trained_state(seed=1), metadata={"note": "one"})
+    ckpt.save(2, _trained_state(seed=2), metadata={"note": "two"})
+  step = directory / "2"
+  data = sorted((step / "state" / "d").iterdir())[0]
+  if damage == "data_deleted":
+    data.unlink()
+  elif damage == "data_truncated":
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+  elif damage == "array_metadata_truncated":
+    meta = step / "state" / "_METADATA"
+    meta.write_text(meta.read_text()[:100])
+  elif damage == "metadata_deleted":
+    (step / "metadata" / "metadata").unlink()
+  else:
+    shutil.rmtree(step)
+    step.mkdir()
+  with checkpointing.Checkpointer(directory) as ckpt:
+    assert ckpt.all_steps() == [1, 2]  # Still listed: finalised, but unreadable.
+    calls = [lambda: ckpt.verify(2), lambda: ckpt.verify()]
+    if damage == "metadata_deleted":
+      calls.append(lambda: ckpt.restore_metadata(2))
+      _assert_bit_equal(ckpt.restore(_abstract(), 2), _trained_state(seed=2))
+    else:
+      calls.append(lambda: ckpt.restore(_abstract(), 2))
+    for call in calls:
+      with pytest.raises(checkpointing.DamagedCheckpointError, match="step 2 in .* is damaged"):
+        call()
+    # The older step is intact.
+    ckpt.verify(1)
+    _assert_bit_equal(ckpt.restore(_abstract(), 1), _trained_state(seed=1))
+    assert ckpt.restore_metadata(1) == {"note": "one"}
+    # A target that does not fit an intact step is a mismatch, not damage.
+    with pytest.raises(ValueError, match="does not match") as err:
+      ckpt.restore(_abstract(hidden=5), 1)
+    assert not isinstance(err.value, checkpointing.DamagedCheckpointError)

@@ -1,8 +1,10 @@
 """Tests of dataset generation (`generation`), resumption, loading and splits (`datasets`)."""
 
+import dataclasses
 import glob
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -11,7 +13,7 @@ import pytest
 
 from experiments.configs import complex3d, simple2d
 from mpnet_jax import data, metrics
-from mpnet_jax.data import generation
+from mpnet_jax.data import datasets, generation
 
 
 def _config(seen=3, unseen=2, enet=5, family=simple2d):
@@ -254,3 +256,181 @@ def test_pad_path():
   )
   with pytest.raises(ValueError, match="more than the pad width"):
     data.pad_path(np.zeros((5, 2)), 4)
+
+
+def _damage_env(directory, env_id, **changes):
+  """Rewrites env file `env_id` of `directory` with some arrays changed in place."""
+  path = datasets.env_file(str(directory), env_id)
+  with np.load(path) as z:
+    record = {k: z[k].copy() for k in z.files}
+  for key, change in changes.items():
+    change(record[key])
+  np.savez(path, **record)
+  return path
+
+
+def _set(index, value):
+  def change(a):
+    a[index] = value
+
+  return change
+
+
+@pytest.mark.parametrize(
+  "field, change, match",
+  [
+    ("paths", _set((2, 3, 0), np.nan), r"`paths` has 1 non-finite value\(s\).*\(2, 3, 0\)"),
+    ("cloud", _set((5, 1), np.inf), r"`cloud` has 1 non-finite value\(s\).*\(5, 1\)"),
+    ("box_centers", _set((0, 0), np.nan), r"`box_centers` has 1 non-finite"),
+    ("box_sizes", _set((1, 1), -np.inf), r"`box_sizes` has 1 non-finite"),
+    ("path_lengths", _set(4, 1), r"`path_lengths`.*outside \[2, 32\].*first 1 for path 4"),
+    ("path_lengths", _set(0, 33), r"`path_lengths`.*outside \[2, 32\].*first 33 for path 0"),
+    ("split_counts", _set(0, 7), r"`split_counts` is \[7, 2, 3\]"),
+  ],
+)
+def test_load_refuses_damaged_arrays_naming_file_env_and_field(
+  tiny, tmp_path, field, change, match
+):
+  directory = tmp_path / "ds"
+  shutil.copytree(tiny[0], directory)
+  path = _damage_env(directory, 1, **{field: change})
+  with pytest.raises(ValueError, match=match) as err:
+    data.load_dataset(directory, load_enet=False)
+  assert f"{path!r} (environment 1)" in str(err.value)
+
+
+def test_load_refuses_a_non_finite_enet_cloud_and_a_truncated_meta(tiny, tmp_path):
+  directory = tmp_path / "ds"
+  shutil.copytree(tiny[0], directory)
+  chunk = directory / "enet" / "clouds_00000.npy"
+  clouds = np.load(chunk)
+  clouds[3, 7, 0] = np.nan
+  np.save(chunk, clouds)
+  data.load_dataset(directory, load_enet=False)  # The ENet set is not read.
+  with pytest.raises(ValueError, match=r"clouds_00000.npy.*non-finite.*\(3, 7, 0\)"):
+    data.load_dataset(directory)
+  text = (directory / "dataset.json").read_text()
+  (directory / "dataset.json").write_text(text[: len(text) // 2])
+  with pytest.raises(ValueError, match=r"dataset.json.*cannot be read.*--mode=generate"):
+    data.load_dataset(directory)
+
+
+def test_generate_repairs_damaged_arrays_and_a_truncated_meta(tiny, tmp_path):
+  directory = tmp_path / "ds"
+  shutil.copytree(tiny[0], directory)
+  reference = data.load_dataset(tiny[0])
+  files = sorted(glob.glob(str(directory / "envs" / "*.npz")))
+  stamps = {f: os.stat(f).st_mtime_ns for f in files}
+  # Every member readable and the fingerprint right: only the values are damaged.
+  damaged = _damage_env(directory, 2, paths=_set((0, 1, 1), np.nan))
+  chunk = directory / "enet" / "clouds_00000.npy"
+  clouds = np.load(chunk)
+  clouds[0, 0, 0] = np.inf
+  np.save(chunk, clouds)
+  text = (directory / "dataset.json").read_text()
+  (directory / "dataset.json").write_text(text[:50])
+  fixed = data.generate_dataset(_config(), directory, progress=False)
+  assert (fixed.num_generated, fixed.num_skipped, fixed.enet_chunks_generated) == (1, 4, 1)
+  assert [f for f in files if os.stat(f).st_mtime_ns != stamps[f]] == [damaged]
+  for key, value in _arrays(data.load_dataset(directory)).items():
+    np.testing.assert_array_equal(value, _arrays(reference)[key], err_msg=key)
+  # A damaged dataset.json in a folder of another config's files is refused, not overwritten.
+  (directory / "dataset.json").write_text(text[:50])
+  other = _config()
+  other.data.num_train_paths = 7
+  with pytest.raises(ValueError, match="another config"):
+    data.generate_dataset(other, directory, progress=False)
+
+
+_LONG_GENERATION = """
+import sys
+from experiments.configs import simple2d
+from mpnet_jax import data
+
+if __name__ == "__main__":
+  config = simple2d.get_config("tiny")
+  config.data.num_seen_envs, config.data.num_unseen_envs, config.data.num_enet_clouds = 400, 0, 0
+  data.generate_dataset(config, sys.argv[1], num_workers=2, progress=False)
+"""
+
+
+def _proc_stat(pid):
+  """`(state, ppid)` of a process from /proc, or None when it is gone."""
+  try:
+    with open(f"/proc/{pid}/stat") as f:
+      text = f.read()
+  except OSError:
+    return None
+  fields = text[text.rindex(")") + 2 :].split()
+  return fields[0], int(fields[1])
+
+
+def _children(pid):
+  out = []
+  for name in os.listdir("/proc"):
+    if name.isdigit():
+      stat = _proc_stat(int(name))
+      if stat and stat[1] == pid and stat[0] != "Z":
+        out.append(int(name))
+  return out
+
+
+def _alive(pid):
+  stat = _proc_stat(pid)
+  return stat is not None and stat[0] != "Z"  # A zombie has exited.
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads processes from /proc")
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM", "SIGINT"])
+def test_no_worker_outlives_a_killed_or_interrupted_generate(tmp_path, sig):
+  import signal
+  import time
+
+  script = tmp_path / "generate.py"
+  script.write_text(_LONG_GENERATION)
+  directory = tmp_path / "dataset"
+  env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
+  proc = subprocess.Popen(
+    [sys.executable, str(script), str(directory)], env=env, stderr=subprocess.PIPE, text=True
+  )
+  try:
+    deadline = time.time() + 120
+    # Both workers started and busy: environment files are appearing.
+    while time.time() < deadline:
+      children = _children(proc.pid)
+      if len(children) >= 3 and len(glob.glob(str(directory / "envs" / "*.npz"))) >= 2:
+        break
+      assert proc.poll() is None, proc.stderr.read()
+      time.sleep(0.1)
+    else:
+      pytest.fail("the pool did not start")
+    descendants = children + [c for child in children for c in _children(child)]
+    proc.send_signal(getattr(signal, sig))
+    returncode = proc.wait(timeout=60)
+    if sig == "SIGTERM":
+      assert returncode == 143
+    elif sig == "SIGINT":
+      assert returncode != 0 and "KeyboardInterrupt" in proc.stderr.read()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(map(_alive, descendants)):
+      time.sleep(0.1)
+    # Workers and the resource tracker are gone, and the run stopped early.
+    assert not [pid for pid in descendants if _alive(pid)]
+    assert len(glob.glob(str(directory / "envs" / "*.npz"))) < 400
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+      proc.wait()
+
+
+def test_save_refuses_what_load_would_refuse(tiny, tmp_path):
+  ds = data.load_dataset(tiny[0], load_enet=False)
+  data.save_dataset(ds, tmp_path / "copy")
+  for key, value in _arrays(data.load_dataset(tmp_path / "copy", load_enet=False)).items():
+    np.testing.assert_array_equal(value, _arrays(ds)[key], err_msg=key)
+  paths = ds.paths.copy()
+  paths[3, 1, 0, 1] = np.inf
+  bad = dataclasses.replace(ds, paths=paths)
+  with pytest.raises(ValueError, match=r"env_000003.npz' \(environment 3\): `paths` has 1 non-fin"):
+    data.save_dataset(bad, tmp_path / "bad")
+  assert not os.path.exists(tmp_path / "bad" / "dataset.json")

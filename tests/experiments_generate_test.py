@@ -63,7 +63,12 @@ def test_launcher_rejects_unknown_mode(tmp_path):
     text=True,
     timeout=120,
   )
-  assert proc.returncode != 0 and "mode" in proc.stderr
+  assert proc.returncode == 1, proc.stderr[-3000:]
+  # absl's flag parser refuses it before main runs (no traceback), listing the modes.
+  assert "Flags parsing error: flag --mode=nonsense: value should be one of <generate|" in (
+    proc.stderr
+  )
+  assert "Traceback" not in proc.stderr and not os.path.exists(tmp_path / "dataset")
 
 
 @pytest.mark.parametrize("module", [simple2d, complex3d])

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -102,8 +103,12 @@ def test_adapt_eval_records(workdir):
 
 
 def test_killed_pnet_run_resumes(workdir, tmp_path):
-  wd = tmp_path / "resume"
-  os.symlink(workdir / "dataset", wd.mkdir() or wd / "dataset")
+  from experiments.configs import simple2d
+
+  wd, reference = tmp_path / "resume", tmp_path / "reference"
+  for folder in (wd, reference):
+    folder.mkdir()
+    os.symlink(workdir / "dataset", folder / "dataset")
   extra = ("--config.pnet.epochs=400", "--config.pnet.checkpoint_every=1")
   proc = _launch(wd, "pretrain_pnet", *extra, wait=False)
   ckpt = wd / "checkpoints" / "pnet"
@@ -118,10 +123,35 @@ def test_killed_pnet_run_resumes(workdir, tmp_path):
   killed_at = max(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
   assert 3 <= killed_at < 400
   final = killed_at + 3
-  _launch(wd, "pretrain_pnet", f"--config.pnet.epochs={final}", "--config.pnet.checkpoint_every=1")
+  again = (f"--config.pnet.epochs={final}", "--config.pnet.checkpoint_every=1")
+  # Resuming with another learning rate is refused, naming the field, before any training.
+  refused = _launch(wd, "pretrain_pnet", *again, "--config.pnet.learning_rate=0.01", check=False)
+  assert refused.returncode == 1
+  assert "1 field(s) differ (saved -> now):\n  pnet.learning_rate: 0.002 -> 0.01" in refused.stderr
+  assert workdir_lib.latest_step(str(wd), "pnet") == killed_at
+  _launch(wd, "pretrain_pnet", *again)
+  # It resumed from the killed run's last checkpoint (not from scratch) ...
+  saved = workdir_lib.checkpointer(str(wd), "pnet").restore_metadata(final)
+  assert saved["start_epoch"] == killed_at and saved["epoch"] == final
+  # ... to the parameters of an undisturbed run of `final` epochs.
+  _launch(reference, "pretrain_pnet", *again)
+  config = simple2d.get_config("tiny")
+  resumed = workdir_lib.restore_pnet(config, str(wd))
+  undisturbed = workdir_lib.restore_pnet(config, str(reference))
+  for a, b in zip(
+    jax.tree_util.tree_leaves(resumed), jax.tree_util.tree_leaves(undisturbed), strict=True
+  ):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   # Lines the killed run logged past its last checkpoint were dropped and redone.
-  epochs = [r["epoch"] for r in workdir_lib.read_log(str(wd), "pnet")]
-  assert epochs == list(range(final + 1)), epochs
+  log = workdir_lib.read_log(str(wd), "pnet")
+  assert [r["epoch"] for r in log] == list(range(final + 1))
+  ref_log = workdir_lib.read_log(str(reference), "pnet")
+  assert [r["val_loss"] for r in log] == [r["val_loss"] for r in ref_log]
+  # With --allow_config_change, training goes on with the new learning rate.
+  more = (f"--config.pnet.epochs={final + 1}", "--config.pnet.learning_rate=0.01")
+  _launch(wd, "pretrain_pnet", *more, "--allow_config_change")
+  saved = workdir_lib.checkpointer(str(wd), "pnet").restore_metadata(final + 1)
+  assert saved["start_epoch"] == final and saved["config"]["pnet"]["learning_rate"] == 0.01
 
 
 def test_adapt_eval_without_pretraining_is_a_clear_error(tmp_path):

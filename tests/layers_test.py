@@ -1,6 +1,7 @@
 """The package's one-way layers: each module imports only modules of its own layer or below.
 
-The layers (README, "What is inside"): pure math < data < problems < workdir <
+The layers (README, "What is inside"): pure math < data < problems < workdir (and
+checkpointing, preflight) <
 loops (figures < reporting < train < meta_training < evaluation < planning) <
 pipeline. The check reads every module's imports, including those inside
 functions, with `ast`.
@@ -34,6 +35,7 @@ RANKS = {
   "problems": 2,
   "checkpointing": 3,
   "workdir": 3,
+  "preflight": 3,
   "figures": 4,
   "reporting": 5,
   "train": 6,

@@ -26,10 +26,13 @@ def test_path_length_hand_values_and_mask():
   np.testing.assert_allclose(float(losses.path_length(pts, mask)), 6.0, rtol=1e-6)
 
 
-def test_path_length_gradient_finite_with_duplicates():
+def test_path_length_gradient_with_duplicates_is_analytic():
+  # dL/dp_i = u_{i-1} - u_i with u_i the unit vector of segment i; a zero-length
+  # segment (the duplicate point) contributes 0 instead of NaN.
   pts = jnp.array([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0], [2.0, 1.0]])
   g = jax.grad(losses.path_length)(pts)
-  assert np.all(np.isfinite(np.asarray(g)))
+  r = 1 / np.sqrt(2)
+  np.testing.assert_allclose(np.asarray(g), [[-r, -r], [r, r], [-1, 0], [1, 0]], rtol=1e-6)
 
 
 def test_collision_term_matches_brute_force():
@@ -93,8 +96,13 @@ def test_all_padded_cloud_is_infinitely_far():
 def test_collision_term_gradient_safe_at_zero_distance():
   cloud = jnp.array([[0.0, 0.0], [1.0, 1.0]])
   pts = jnp.array([[0.0, 0.0], [0.5, 0.2]])
-  g = jax.grad(lambda p: losses.collision_term(p, cloud))(pts)
-  assert np.all(np.isfinite(np.asarray(g)))
+  g = np.asarray(jax.grad(lambda p: losses.collision_term(p, cloud))(pts))
+  # On a cloud point the direction is undefined: the gradient is 0, not NaN.
+  np.testing.assert_array_equal(g[0], [0.0, 0.0])
+  # Elsewhere it is d/dp sigmoid(-|p - o|) = -s (1 - s) (p - o) / |p - o|, o the nearest point.
+  d = np.hypot(0.5, 0.2)
+  sig = 1 / (1 + np.exp(d))
+  np.testing.assert_allclose(g[1], -sig * (1 - sig) * np.array([0.5, 0.2]) / d, rtol=1e-5)
 
 
 def test_soft_min_approaches_hard_min_and_matches_finite_differences(x64):
@@ -114,8 +122,13 @@ def test_unsupervised_loss_is_length_plus_rho_collision():
   expected = losses.path_length(res) + 2.0 * losses.collision_term(res, cloud)
   got = losses.unsupervised_loss(pts, None, cloud, rho=2.0, num_points=32)
   np.testing.assert_allclose(float(got), float(expected), rtol=1e-6)
-  g = jax.grad(lambda p: losses.unsupervised_loss(p, None, cloud, rho=1.0, num_points=32))(pts)
-  assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_unsupervised_loss_gradient_matches_finite_differences(x64):
+  pts = jnp.array([[0.0, 0.0], [1.0, 0.2], [2.0, 1.0], [3.0, 3.0]], jnp.float64)
+  cloud = jnp.asarray(np.random.default_rng(3).uniform(0, 3, (40, 2)))
+  f = lambda p: losses.unsupervised_loss(p, None, cloud, rho=1.0, num_points=32)
+  chex.assert_numerical_grads(f, (pts,), order=1, atol=1e-5, rtol=1e-5)
 
 
 def test_supervised_l2_hand_value():

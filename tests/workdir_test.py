@@ -88,3 +88,8 @@ def test_encodings_round_trip_in_the_requested_order(tmp_path):
   np.testing.assert_array_equal(got, codes[[2, 0]])
   with pytest.raises(ValueError, match=r"\[5\]"):
     workdir_lib.load_encodings(str(tmp_path), np.array([5]))
+  codes[2, 1] = np.nan
+  workdir_lib.save_encodings(str(tmp_path), np.array([4, 7, 9]), codes)
+  np.testing.assert_array_equal(workdir_lib.load_encodings(str(tmp_path), np.array([4])), codes[:1])
+  with pytest.raises(ValueError, match=r"encodings.npz has non-finite.*environments \[9\]"):
+    workdir_lib.load_encodings(str(tmp_path), np.array([4, 9]))

@@ -223,15 +223,99 @@ def _write_env(path: str, arrays: Mapping[str, np.ndarray]) -> None:
   _atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
-def _env_done(path: str, fingerprint: str) -> bool:
-  """True when `path` is a readable env file made with `fingerprint`."""
+def _env_done(path: str, fingerprint: str, env_id: int | None = None) -> bool:
+  """True when `path` is a readable, valid env file made with `fingerprint`.
+
+  Every array is read and checked (`check_env_arrays`), not only the
+  fingerprint, so a file with a damaged member or value is regenerated.
+  """
   if not os.path.exists(path):
     return False
   try:
     with np.load(path) as z:
-      return str(z["fingerprint"]) == fingerprint
+      record = {k: z[k] for k in z.files}
+    if str(record["fingerprint"]) != fingerprint:
+      return False
+    check_env_arrays(record, path=path, env_id=env_id, has_boxes="box_centers" in record)
   except Exception:  # A damaged file is regenerated.
     return False
+  return True
+
+
+_ENV_FIELDS = ("cloud", "paths", "path_lengths", "split_counts")
+_BOX_FIELDS = ("box_centers", "box_sizes")
+
+
+def check_env_arrays(
+  record: Mapping[str, np.ndarray],
+  *,
+  path: str,
+  env_id: int | None = None,
+  has_boxes: bool = True,
+) -> None:
+  """Validates the arrays of one environment file; the host-boundary check of `load_dataset`.
+
+  Args:
+    record: The file's arrays (`cloud [M, D]`, `paths [P, W, D]`,
+      `path_lengths [P]`, `split_counts [3]`, and with `has_boxes` also
+      `box_centers [K, D]`, `box_sizes [K, D]`).
+    path: The file, for the messages.
+    env_id: Its environment id, for the messages.
+    has_boxes: Whether the box arrays are required.
+
+  Raises:
+    ValueError: naming the file, the environment and the field, when a field
+      is missing or has the wrong rank, a cloud, box or waypoint value is NaN
+      or inf, a box size is negative, a waypoint count is below 2 or above
+      the waypoint axis W, or the split counts do not add up to P.
+  """
+  where = f"{path!r}" + ("" if env_id is None else f" (environment {env_id})")
+  hint = "; regenerate it (--mode=generate repairs damaged files)."
+  fields = _ENV_FIELDS + (_BOX_FIELDS if has_boxes else ())
+  missing = [k for k in fields if k not in record]
+  if missing:
+    raise ValueError(f"{where} has no {', '.join(map(repr, missing))}{hint}")
+  ranks = {"cloud": 2, "paths": 3, "path_lengths": 1, "split_counts": 1}
+  ranks.update(dict.fromkeys(_BOX_FIELDS if has_boxes else (), 2))
+  for key, rank in ranks.items():
+    if np.ndim(record[key]) != rank:
+      raise ValueError(
+        f"{where}: `{key}` has shape {np.shape(record[key])}; expected rank {rank}{hint}"
+      )
+  for key in ("cloud", "paths") + (_BOX_FIELDS if has_boxes else ()):
+    value = np.asarray(record[key])
+    if not np.issubdtype(value.dtype, np.number):
+      raise ValueError(f"{where}: `{key}` has dtype {value.dtype}; expected a float array{hint}")
+    bad = ~np.isfinite(value)
+    if bad.any():
+      first = tuple(int(i) for i in np.argwhere(bad)[0])
+      raise ValueError(
+        f"{where}: `{key}` has {int(bad.sum())} non-finite value(s) (NaN or inf), the "
+        f"first at index {first}: {value[first]}{hint}"
+      )
+  if has_boxes and (np.asarray(record["box_sizes"]) < 0).any():
+    raise ValueError(f"{where}: `box_sizes` has a negative size{hint}")
+  paths, lengths = np.asarray(record["paths"]), np.asarray(record["path_lengths"])
+  counts = np.asarray(record["split_counts"])
+  num_paths, width = paths.shape[0], paths.shape[1]
+  if lengths.shape != (num_paths,):
+    raise ValueError(
+      f"{where}: `path_lengths` has shape {lengths.shape}; expected ({num_paths},) like "
+      f"`paths` {paths.shape}{hint}"
+    )
+  if counts.shape != (3,) or (counts < 0).any() or int(counts.sum()) != num_paths:
+    raise ValueError(
+      f"{where}: `split_counts` is {counts.tolist()}; expected 3 non-negative (train, val, "
+      f"test) counts adding up to the {num_paths} paths{hint}"
+    )
+  bad = np.flatnonzero((lengths < 2) | (lengths > width))
+  if bad.size:
+    j = int(bad[0])
+    raise ValueError(
+      f"{where}: `path_lengths` has {bad.size} waypoint count(s) outside [2, {width}] (the "
+      f"waypoint axis W of `paths` {paths.shape}), the first {int(lengths[j])} for path {j}"
+      f"{hint}"
+    )
 
 
 def _enet_dir(directory: str) -> str:
@@ -246,6 +330,42 @@ def _load_npz(path: str) -> dict[str, np.ndarray]:
     raise ValueError(f"Dataset file {path!r} cannot be read ({e}); regenerate it.") from e
 
 
+def read_meta(meta_path: str) -> dict[str, Any]:
+  """The JSON object of a `dataset.json`, or a ValueError naming the file when it is damaged."""
+  try:
+    with open(meta_path) as f:
+      meta = json.load(f)
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ValueError(
+      f"{meta_path!r} cannot be read ({e}); it is damaged (e.g. truncated). Rerun "
+      "generation (--mode=generate rewrites it)."
+    ) from e
+  if not isinstance(meta, dict):
+    raise ValueError(f"{meta_path!r} holds a {type(meta).__name__}; expected a JSON object.")
+  return meta
+
+
+def _load_enet_chunk(path: str) -> np.ndarray:
+  """One ENet cloud chunk `[N, M, D]`, checked readable and finite."""
+  try:
+    chunk = np.load(path)
+  except Exception as e:
+    raise ValueError(f"ENet cloud chunk {path!r} cannot be read ({e}); regenerate it.") from e
+  if chunk.ndim != 3 or not np.issubdtype(chunk.dtype, np.floating):
+    raise ValueError(
+      f"ENet cloud chunk {path!r} has shape {chunk.shape} and dtype {chunk.dtype}; expected "
+      "[N, M, D] floats; regenerate it."
+    )
+  bad = ~np.isfinite(chunk)
+  if bad.any():
+    first = tuple(int(i) for i in np.argwhere(bad)[0])
+    raise ValueError(
+      f"ENet cloud chunk {path!r} has {int(bad.sum())} non-finite value(s) (NaN or inf), the "
+      f"first at index {first} (cloud {first[0]} of the chunk); regenerate it."
+    )
+  return chunk
+
+
 def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dataset:
   """Loads a dataset written by `generate_dataset` or `save_dataset`.
 
@@ -258,14 +378,16 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
 
   Raises:
     ValueError: naming the file, if `dataset.json` or an environment file is
-      missing, unreadable, or disagrees with the others in shape.
+      missing, unreadable, or disagrees with the others in shape; and naming
+      the file, environment and field, if a cloud, box or waypoint value is
+      NaN or inf or a waypoint count is below 2 or above the waypoint axis
+      (`check_env_arrays`), or an ENet cloud chunk is damaged.
   """
   directory = os.fspath(directory)
   meta_path = os.path.join(directory, "dataset.json")
   if not os.path.exists(meta_path):
     raise ValueError(f"{meta_path!r} does not exist; expected a dataset made by generate_dataset.")
-  with open(meta_path) as f:
-    meta = json.load(f)
+  meta = read_meta(meta_path)
   if meta.get("format") != FORMAT or meta.get("version") != VERSION:
     raise ValueError(
       f"{meta_path!r} has format {meta.get('format')!r} version "
@@ -286,6 +408,7 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
         f"{env_file(directory, i)!r} was made with another config than "
         f"{meta_path!r}; regenerate it."
       )
+    check_env_arrays(r, path=env_file(directory, i), env_id=i, has_boxes=meta["has_boxes"])
   first = records[0]
   for i, r in zip(ids, records, strict=True):
     for key in ("cloud",) + (("box_centers",) if meta["has_boxes"] else ()):
@@ -316,8 +439,13 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
         f"{enet_dir!r} holds {len(chunk_paths)} cloud chunks; expected "
         f"{expected}. Rerun generation to finish it."
       )
-    enet = np.concatenate([np.load(p) for p in chunk_paths])
-    enet_ids = np.load(os.path.join(enet_dir, "env_ids.npy"))
+    enet = np.concatenate([_load_enet_chunk(p) for p in chunk_paths])
+    try:
+      enet_ids = np.load(os.path.join(enet_dir, "env_ids.npy"))
+    except Exception as e:
+      raise ValueError(
+        f"{os.path.join(enet_dir, 'env_ids.npy')!r} cannot be read ({e}); regenerate it."
+      ) from e
     if len(enet) != meta["num_enet_clouds"] or len(enet_ids) != len(enet):
       raise ValueError(
         f"{enet_dir!r} holds {len(enet)} clouds and {len(enet_ids)} ids; "
@@ -352,6 +480,11 @@ def save_dataset(dataset: Dataset, directory: str | os.PathLike) -> None:
     dataset: The dataset. Its rows must be its seen environments, then its
       unseen ones.
     directory: Output folder.
+
+  Raises:
+    ValueError: for rows out of order, or an environment whose arrays
+      `load_dataset` would refuse (`check_env_arrays`), before its file is
+      written.
   """
   directory = os.fspath(directory)
   fingerprint = _fingerprint({"config": dataset.config, "seed": dataset.seed})
@@ -374,7 +507,10 @@ def save_dataset(dataset: Dataset, directory: str | os.PathLike) -> None:
     if dataset.box_centers is not None:
       arrays["box_centers"] = dataset.box_centers[row]
       arrays["box_sizes"] = dataset.box_sizes[row]
-    _write_env(env_file(directory, int(env_id)), arrays)
+    path = env_file(directory, int(env_id))
+    # What `load_dataset` would refuse is not written.
+    check_env_arrays(arrays, path=path, env_id=int(env_id), has_boxes="box_centers" in arrays)
+    _write_env(path, arrays)
   num_enet = 0 if dataset.enet_clouds is None else len(dataset.enet_clouds)
   if num_enet:
     out = _enet_dir(directory)

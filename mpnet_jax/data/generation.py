@@ -13,6 +13,8 @@ import glob
 import json
 import multiprocessing
 import os
+import signal
+import threading
 import time
 from collections.abc import Mapping
 from concurrent import futures
@@ -20,6 +22,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, NamedTuple
 
 import numpy as np
+from absl import logging
 
 from mpnet_jax import seeds
 from mpnet_jax.data import datasets, environments, experts, geometry
@@ -196,11 +199,30 @@ def generate_environment(
   }
 
 
-def _worker_init() -> None:
-  """Keeps pool workers on the CPU: many processes must not share one accelerator."""
+def _worker_init(parent_pid: int | None = None) -> None:
+  """Sets a pool worker up: CPU only, SIGINT left to the parent, and exit when the parent dies.
+
+  Many processes must not share one accelerator, so JAX runs on the CPU. A
+  Ctrl-C reaches the whole process group: the workers ignore it and the
+  parent tears the pool down. A thread exits the worker once its parent is
+  gone (killed with SIGKILL, which no handler sees), so no worker is orphaned.
+  """
+  signal.signal(signal.SIGINT, signal.SIG_IGN)
+  if parent_pid is not None:
+    threading.Thread(
+      target=_exit_with_parent, args=(parent_pid,), name="exit-with-parent", daemon=True
+    ).start()
   import jax
 
   jax.config.update("jax_platforms", "cpu")
+
+
+def _exit_with_parent(parent_pid: int, interval: float = 0.5) -> None:
+  """Exits this process (at once, status 1) when its parent is no longer `parent_pid`."""
+  while True:
+    if os.getppid() != parent_pid:
+      os._exit(1)
+    time.sleep(interval)
 
 
 def _env_task(args) -> int:
@@ -238,24 +260,65 @@ _DEAD_WORKER = (
 )
 
 
+class _Terminated(BaseException):
+  """Raised in the main thread by SIGTERM while the pool runs, as KeyboardInterrupt is by SIGINT."""
+
+
+def _raise_terminated(signum, frame):
+  raise _Terminated(signum)
+
+
+def _terminate_pool(ex: futures.ProcessPoolExecutor) -> None:
+  """Stops a pool now: queued work dropped, running workers terminated and joined."""
+  processes = list((getattr(ex, "_processes", None) or {}).values())
+  ex.shutdown(wait=False, cancel_futures=True)
+  for process in processes:
+    if process.is_alive():
+      process.terminate()
+  for process in processes:
+    process.join(timeout=10)
+    if process.is_alive():
+      process.kill()
+      process.join()
+
+
 def _run_pool(tasks: list, workers: int, bar) -> None:
   """Runs `_env_task` over `tasks` in a 'spawn' process pool.
 
   A `concurrent.futures` pool, unlike `multiprocessing.Pool`, reports a worker
   that dies (e.g. an unguarded script re-run by spawn) instead of replacing it
-  forever and hanging.
+  forever and hanging. On SIGINT (KeyboardInterrupt) or SIGTERM the workers are
+  terminated before the exception goes on (SIGTERM becomes `SystemExit(143)`);
+  finished environment files are kept, and a rerun resumes. Workers exit by
+  themselves when this process dies (`_worker_init`).
   """
   context = multiprocessing.get_context("spawn")
-  ex = futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
+  ex = futures.ProcessPoolExecutor(
+    workers, mp_context=context, initializer=_worker_init, initargs=(os.getpid(),)
+  )
+  main = threading.current_thread() is threading.main_thread()
+  previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
+  if previous is None:  # Not set from Python (or not the main thread).
+    previous = signal.SIG_DFL
+  interrupted = False
   try:
     for future in futures.as_completed([ex.submit(_env_task, task) for task in tasks]):
       future.result()
       bar.update(1)
   except BrokenProcessPool as err:
     raise RuntimeError(_DEAD_WORKER) from err
+  except (KeyboardInterrupt, _Terminated) as err:
+    interrupted = True
+    _terminate_pool(ex)
+    if isinstance(err, _Terminated):
+      raise SystemExit(128 + signal.SIGTERM) from None
+    raise
   finally:
-    # On an error, drop the queued environments instead of running them first.
-    ex.shutdown(wait=True, cancel_futures=True)
+    if main:
+      signal.signal(signal.SIGTERM, previous)
+    if not interrupted:
+      # On an error, drop the queued environments instead of running them first.
+      ex.shutdown(wait=True, cancel_futures=True)
 
 
 def generate_dataset(
@@ -268,7 +331,12 @@ def generate_dataset(
   """Generates (or finishes) a dataset in `directory`.
 
   Resumable: finished environment files (and ENet chunks) made with the same
-  config are kept; missing, damaged or temporary ones are (re)made. Each file
+  config are kept; missing, damaged or temporary ones are (re)made. A file is
+  finished only if every array reads back and passes
+  `datasets.check_env_arrays` (finite values, waypoint counts in range), and
+  a chunk only if it reads back finite with the right size. A damaged (e.g.
+  truncated) `dataset.json` is rewritten, unless the environment files were
+  made with another config. Each file
   is written to a temporary name and renamed, so a killed run never leaves a
   partial file under a final name. Environments are spread over a 'spawn'
   process pool whose workers run JAX on the CPU; the output does not depend
@@ -302,12 +370,17 @@ def generate_dataset(
   os.makedirs(os.path.join(directory, "envs"), exist_ok=True)
   meta_path = os.path.join(directory, "dataset.json")
   if os.path.exists(meta_path):
-    with open(meta_path) as f:
-      old = json.load(f)
-    if old.get("fingerprint") != fingerprint:
+    try:
+      old_fingerprint = datasets.read_meta(meta_path).get("fingerprint")
+    except ValueError as e:
+      # A damaged (e.g. truncated) dataset.json is rewritten below, unless the
+      # environment files show that the folder holds another config's dataset.
+      old_fingerprint = _envs_fingerprint(directory, fingerprint)
+      logging.warning("%s; it is rewritten.", e)
+    if old_fingerprint != fingerprint:
       raise ValueError(
         f"{meta_path!r} was generated with another config (fingerprint "
-        f"{old.get('fingerprint')!r}, now {fingerprint!r}); use a new directory or delete it."
+        f"{old_fingerprint!r}, now {fingerprint!r}); use a new directory or delete it."
       )
   num_seen, num_unseen = data["num_seen_envs"], data["num_unseen_envs"]
   seen = list(range(num_seen))
@@ -336,7 +409,7 @@ def generate_dataset(
   tasks = []
   skipped = 0
   for env_id in seen + unseen:
-    if datasets._env_done(datasets.env_file(directory, env_id), fingerprint):
+    if datasets._env_done(datasets.env_file(directory, env_id), fingerprint, env_id):
       skipped += 1
       continue
     group = "seen" if env_id < num_seen else "unseen"
@@ -358,6 +431,23 @@ def generate_dataset(
   bar.close()
   chunks = _generate_enet(spec, fingerprint, directory, unseen, progress)
   return GenerateResult(directory, len(tasks), skipped, chunks, time.perf_counter() - t0)
+
+
+def _envs_fingerprint(directory: str, fingerprint: str) -> str:
+  """The fingerprint of the readable env files of `directory` (`fingerprint` when they agree).
+
+  Used when `dataset.json` is damaged: a folder whose env files were made with
+  another config is then refused instead of overwritten.
+  """
+  for path in sorted(glob.glob(os.path.join(directory, "envs", "env_*.npz"))):
+    try:
+      with np.load(path) as z:
+        other = str(z["fingerprint"])
+    except Exception:  # A damaged file says nothing; it is regenerated.
+      continue
+    if other != fingerprint:
+      return other
+  return fingerprint
 
 
 def enet_env_ids(spec: Mapping[str, Any]) -> np.ndarray:
@@ -396,9 +486,9 @@ def _generate_enet(
     chunk_ids = ids[c * datasets.ENET_CHUNK : (c + 1) * datasets.ENET_CHUNK]
     if os.path.exists(path):
       try:
-        if np.load(path, mmap_mode="r").shape[0] == len(chunk_ids):
+        if datasets._load_enet_chunk(path).shape[0] == len(chunk_ids):
           continue
-      except Exception:  # A damaged chunk is rewritten.
+      except ValueError:  # A damaged chunk (unreadable or non-finite) is rewritten.
         pass
     clouds = np.stack([environment_cloud(spec, int(i)) for i in chunk_ids])
     datasets._atomic_write(path, lambda f, clouds=clouds: np.save(f, clouds))
