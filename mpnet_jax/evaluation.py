@@ -29,7 +29,7 @@ import numpy as np
 from absl import logging
 from tqdm.auto import tqdm
 
-from mpnet_jax import adaptation, metrics, problems, reporting, splines
+from mpnet_jax import adaptation, metrics, problems, reporting, splines, watchdog
 from mpnet_jax import workdir as workdir_lib
 from mpnet_jax.problems import MetaParams, MetaProblem, SplitProblems
 
@@ -187,6 +187,7 @@ def evaluate_method(
       steps=steps,
     )
     per_path.append(jax.device_get(m))
+    watchdog.kick(f"{desc}: environment {e + 1} of {split.num_envs}")
     before.append(float(b))
     after.append(float(a))
     if first_paths is None:
@@ -244,9 +245,17 @@ def adapt_eval(
   mean metrics. Also records the mean `L_adapt` before and after adaptation
   and the fraction of environments where adaptation lowered it.
 
+  A stage that makes no progress for `config.watchdog_seconds` stops the
+  process (`mpnet_jax.watchdog`).
+
   Returns:
     The list of records written to `adapt_eval.json`.
   """
+  with watchdog.watch(config.get("watchdog_seconds", 0), "adapt_eval"):
+    return _adapt_eval(config, workdir, progress=progress)
+
+
+def _adapt_eval(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
   ds = workdir_lib.load_dataset(config, workdir)
   params, run = workdir_lib.restore_pnet(config, workdir), pnet_evaluator(config)
   records = []
@@ -320,9 +329,17 @@ def evaluate(
   Writes `results/results.{json,csv,md}` (`results.json` holds the config and
   every record) and the figures under `figures/` (PNG and PDF).
 
+  A stage that makes no progress for `config.watchdog_seconds` stops the
+  process (`mpnet_jax.watchdog`).
+
   Returns:
     `{"config": ..., "records": [...], "figures": [paths]}`.
   """
+  with watchdog.watch(config.get("watchdog_seconds", 0), "evaluate"):
+    return _evaluate(config, workdir, progress=progress)
+
+
+def _evaluate(config, workdir: str, *, progress: bool) -> dict[str, Any]:
   ds = workdir_lib.load_dataset(config, workdir)
   pnet_params, pnet_run = workdir_lib.restore_pnet(config, workdir), pnet_evaluator(config)
   models = load_meta_models(config, workdir)

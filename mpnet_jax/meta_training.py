@@ -250,6 +250,7 @@ def meta_train(
     scan=False,
     metadata={"config": config.to_dict(), "stage": stage},
     checkpoint_every=m.checkpoint_every,
+    watchdog_seconds=config.get("watchdog_seconds", 0),
     epoch_stats=skips,
     curve_keys=("train_loss", *(f"val_{g}_loss" for g in groups)),
     progress=progress,

@@ -39,7 +39,7 @@ import numpy as np
 from absl import logging
 from tqdm.auto import tqdm
 
-from mpnet_jax import classical, planner, problems, reporting, seeds
+from mpnet_jax import classical, planner, problems, reporting, seeds, watchdog
 from mpnet_jax import workdir as workdir_lib
 from mpnet_jax.meta import Params
 from mpnet_jax.problems import MetaParams, SplitProblems
@@ -402,6 +402,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     if not batch_ok[-1]:
       batch_fallback_s += _timed(_hybrid, apply_fn, b_i, queries, i, config, bounds)[1]
     bar.update(1)
+    watchdog.kick(f"{group}: {bar.n} of {bar.total} planner queries")
   common = dict(
     checker="box",
     target="first",
@@ -509,6 +510,7 @@ def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
         ok.append(False)
         cost.append(math.inf)
         bar.update(1)
+        watchdog.kick(f"{group}: {bar.n} of {bar.total} planner queries")
         continue
       r = classical.plan_classical(
         name,
@@ -526,6 +528,7 @@ def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
       ok.append(good)
       cost.append(r.cost)
       bar.update(1)
+      watchdog.kick(f"{group}: {bar.n} of {bar.total} planner queries")
     extra = {"checker": "box", "target": target, "budget_s": budget}
     # A cost target exists only where MPNet HR found a path: rates are over those queries.
     has = np.isfinite(thresholds) if target != "first" else np.ones(num, bool)
@@ -570,9 +573,17 @@ def benchmark_planners(
 ) -> list[dict[str, Any]]:
   """MPNet NR/HR and OMPL's planners on the same test queries; writes `results/planners.*`.
 
+  A stage that makes no progress for `config.watchdog_seconds` stops the
+  process (`mpnet_jax.watchdog`).
+
   Returns:
     The records of `planners.json`.
   """
+  with watchdog.watch(config.get("watchdog_seconds", 0), "benchmark_planners"):
+    return _benchmark_planners(config, workdir, progress=progress)
+
+
+def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
   check_planner_config(config)
   ds = workdir_lib.load_dataset(config, workdir)
   models = load_models(config, workdir, config.planner.models)

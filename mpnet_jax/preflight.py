@@ -29,6 +29,7 @@ from mpnet_jax import problems
 _RULES: tuple[tuple[str, str, float, bool], ...] = (
   ("seed", "int", 0, True),
   ("dim", "int", 1, True),
+  ("watchdog_seconds", "num", 0, True),
   *(
     rule
     for section in ("enet", "pnet", "cnet")

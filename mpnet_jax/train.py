@@ -38,7 +38,7 @@ import optax
 from absl import logging
 from tqdm.auto import tqdm
 
-from mpnet_jax import losses, models, problems, reporting, seeds
+from mpnet_jax import losses, models, problems, reporting, seeds, watchdog
 from mpnet_jax import workdir as workdir_lib
 from mpnet_jax.meta import Params
 from mpnet_jax.problems import TrainState
@@ -261,6 +261,7 @@ def fit(
   curve_keys: Iterable[str] | None = None,
   progress: bool = True,
   allow_config_change: bool | None = None,
+  watchdog_seconds: float | None = None,
 ):
   """Trains `state` for `num_epochs` epochs, resuming from `DIR/checkpoints/<stage>`.
 
@@ -290,6 +291,9 @@ def fit(
       `metadata['config']` may differ from the checkpoint's (beyond
       `RESUMABLE_FIELDS`); None takes `config_changes_allowed`'s setting
       (default False).
+    watchdog_seconds: stop the process (`mpnet_jax.watchdog`) when no step
+      finishes for this long (a hang); None or 0: no watchdog. With `scan`,
+      an epoch is one step.
 
   Returns:
     The final state.
@@ -323,12 +327,57 @@ def fit(
     except Exception:
       ckpt.close()
       raise
-  if eval_fn is not None and not workdir_lib.read_log(workdir, stage):
-    workdir_lib.append_log(workdir, stage, {"epoch": 0, "step": 0, **evaluate(state.params)})
   if scan:
     run = jax.jit(lambda s, b: jax.lax.scan(step_fn, s, b))
   else:
     run = jax.jit(step_fn)
+  with watchdog.watch(watchdog_seconds, stage) as dog:
+    if eval_fn is not None and not workdir_lib.read_log(workdir, stage):
+      workdir_lib.append_log(workdir, stage, {"epoch": 0, "step": 0, **evaluate(state.params)})
+    dog.kick("epoch 0 validated")
+    state = _epochs(
+      run,
+      batches,
+      evaluate,
+      state,
+      ckpt,
+      dog,
+      stage=stage,
+      workdir=workdir,
+      scan=scan,
+      start_epoch=start_epoch,
+      num_epochs=num_epochs,
+      metadata=metadata,
+      checkpoint_every=checkpoint_every,
+      epoch_stats=epoch_stats,
+      progress=progress,
+    )
+  rows = workdir_lib.read_log(workdir, stage)
+  if rows:
+    keys = curve_keys or ("train_loss", *[k for k in rows[0] if k.startswith("val_")])
+    reporting.write_learning_curves(workdir, stage, tuple(keys))
+  return state
+
+
+def _epochs(
+  run,
+  batches,
+  evaluate,
+  state,
+  ckpt,
+  dog,
+  *,
+  stage,
+  workdir,
+  scan,
+  start_epoch,
+  num_epochs,
+  metadata,
+  checkpoint_every,
+  epoch_stats,
+  progress,
+):
+  """`fit`'s epoch loop; closes `ckpt`."""
   bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
   for epoch in bar:
     t0, before = time.time(), state
@@ -345,6 +394,7 @@ def fit(
         num_steps += 1
         if bool(metrics.get("finite", True)):
           step_losses.append(float(metrics["loss"]))
+        dog.kick(f"epoch {epoch + 1}, step {num_steps}")
     train_loss = float(np.mean(step_losses)) if step_losses else None
     skipped = num_steps - len(step_losses)
     if num_steps and not step_losses:
@@ -360,7 +410,9 @@ def fit(
       row["skipped_steps"] = skipped
     if epoch_stats is not None:
       row.update(epoch_stats(before, state))
+    dog.kick(f"epoch {epoch + 1}, training done")
     row.update(evaluate(state.params))
+    dog.kick(f"epoch {epoch + 1}, validated")
     row["seconds"] = round(time.time() - t0, 3)
     workdir_lib.append_log(workdir, stage, row)
     bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k.endswith("loss") and v is not None})
@@ -369,10 +421,6 @@ def fit(
       meta = dict(metadata or {}, epoch=epoch + 1, start_epoch=start_epoch)
       ckpt.save(epoch + 1, state, metadata=meta, force=True)
   ckpt.close()
-  rows = workdir_lib.read_log(workdir, stage)
-  if rows:
-    keys = curve_keys or ("train_loss", *[k for k in rows[0] if k.startswith("val_")])
-    reporting.write_learning_curves(workdir, stage, tuple(keys))
   return state
 
 
@@ -411,6 +459,7 @@ def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     num_epochs=config.enet.epochs,
     metadata=_metadata(config, "enet"),
     checkpoint_every=config.enet.checkpoint_every,
+    watchdog_seconds=config.get("watchdog_seconds", 0),
   )
   codes = jax.jit(lambda p, x: enet.apply({"params": p}, x, method=enet.encode))(state.params, val)
   workdir_lib.save_encodings(workdir, ds.env_ids, np.asarray(codes, np.float32))
@@ -448,6 +497,7 @@ def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     num_epochs=config.pnet.epochs,
     metadata=_metadata(config, "pnet"),
     checkpoint_every=config.pnet.checkpoint_every,
+    watchdog_seconds=config.get("watchdog_seconds", 0),
   )
 
 
@@ -513,4 +563,5 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     num_epochs=c.epochs,
     metadata=_metadata(config, "cnet", val_group=group),
     checkpoint_every=c.checkpoint_every,
+    watchdog_seconds=config.get("watchdog_seconds", 0),
   )

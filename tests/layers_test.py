@@ -1,7 +1,7 @@
 """The package's one-way layers: each module imports only modules of its own layer or below.
 
 The layers (README, "What is inside"): pure math < data < problems < workdir (and
-checkpointing, preflight) <
+checkpointing, preflight, watchdog) <
 loops (figures < reporting < train < meta_training < evaluation < planning) <
 pipeline. The check reads every module's imports, including those inside
 functions, with `ast`.
@@ -36,6 +36,7 @@ RANKS = {
   "checkpointing": 3,
   "workdir": 3,
   "preflight": 3,
+  "watchdog": 3,
   "figures": 4,
   "reporting": 5,
   "train": 6,

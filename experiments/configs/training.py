@@ -38,6 +38,11 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   """Adds the pre-training, rollout, adaptation, evaluation and planning fields (paper values)."""
   hidden, latent = _ENET[config.dim]
 
+  # A stage with no finished step (or evaluated environment, or planned query) for this
+  # many seconds is taken to hang and stops the process with exit code 75 and every
+  # thread's stack (`mpnet_jax.watchdog`); rerunning resumes it. 0: no watchdog.
+  config.watchdog_seconds = 3600.0
+
   config.enet = ml_collections.ConfigDict()
   config.enet.hidden = hidden
   config.enet.latent = latent
