@@ -80,3 +80,32 @@ def test_warns_when_jax_backends_already_exist(monkeypatch):
   with warnings.catch_warnings():
     warnings.simplefilter("error")
     _xla_flags.apply_cpu_workarounds()
+
+
+_EVALUATION_REPRODUCER = """
+import mpnet_jax
+mpnet_jax.apply_cpu_workarounds()
+import functools, jax, numpy as np
+from mpnet_jax import metrics, watchdog
+# The reproducer that hung 4 of 4 times without the workaround: the evaluation's
+# `lax.map` over dense resamples, once per environment, 20 environments.
+rng = np.random.default_rng(0)
+measure = jax.jit(functools.partial(
+  metrics.evaluate_paths, num_points_l2=64, num_points_collision=400, order=2))
+with watchdog.watch(240, "evaluation reproducer"):
+  for env in range(20):
+    pts = np.cumsum(rng.uniform(0.2, 1.0, (20, 14, 2)), axis=1) - 10.0
+    mask = np.ones((20, 14), bool)
+    cloud = rng.uniform(-20, 20, (1400, 2)).astype(np.float32)
+    m = measure(pts, mask, np.ones(20, bool), pts, mask, cloud, 0.2)
+    jax.block_until_ready(m)
+    watchdog.kick(f"environment {env}")
+print("finished", env + 1)
+"""
+
+
+def test_the_evaluation_reproducer_finishes_under_the_workaround():
+  # The watchdog turns a deadlock into exit code 75 instead of a test that waits forever.
+  proc = _python(_EVALUATION_REPRODUCER)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert proc.stdout.split() == ["finished", "20"]
