@@ -390,8 +390,14 @@ def test_no_worker_outlives_a_killed_or_interrupted_generate(tmp_path, sig):
   script.write_text(_LONG_GENERATION)
   directory = tmp_path / "dataset"
   env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
+  # A pytest-xdist worker ignores SIGINT, and a child that starts with SIGINT ignored
+  # never installs Python's KeyboardInterrupt handler: restore the default first.
   proc = subprocess.Popen(
-    [sys.executable, str(script), str(directory)], env=env, stderr=subprocess.PIPE, text=True
+    [sys.executable, str(script), str(directory)],
+    env=env,
+    stderr=subprocess.PIPE,
+    text=True,
+    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
   )
   try:
     deadline = time.time() + 120
