@@ -246,6 +246,14 @@ _ENV_FIELDS = ("cloud", "paths", "path_lengths", "split_counts")
 _BOX_FIELDS = ("box_centers", "box_sizes")
 
 
+def _non_finite(value: np.ndarray) -> tuple[int, tuple[int, ...]] | None:
+  """`(count, index of the first)` of the NaN/inf entries of `value`, or None."""
+  bad = ~np.isfinite(value)
+  if not bad.any():
+    return None
+  return int(bad.sum()), tuple(int(i) for i in np.argwhere(bad)[0])
+
+
 def check_env_arrays(
   record: Mapping[str, np.ndarray],
   *,
@@ -286,11 +294,11 @@ def check_env_arrays(
     value = np.asarray(record[key])
     if not np.issubdtype(value.dtype, np.number):
       raise ValueError(f"{where}: `{key}` has dtype {value.dtype}; expected a float array{hint}")
-    bad = ~np.isfinite(value)
-    if bad.any():
-      first = tuple(int(i) for i in np.argwhere(bad)[0])
+    found = _non_finite(value)
+    if found:
+      count, first = found
       raise ValueError(
-        f"{where}: `{key}` has {int(bad.sum())} non-finite value(s) (NaN or inf), the "
+        f"{where}: `{key}` has {count} non-finite value(s) (NaN or inf), the "
         f"first at index {first}: {value[first]}{hint}"
       )
   if has_boxes and (np.asarray(record["box_sizes"]) < 0).any():
@@ -356,11 +364,11 @@ def _load_enet_chunk(path: str) -> np.ndarray:
       f"ENet cloud chunk {path!r} has shape {chunk.shape} and dtype {chunk.dtype}; expected "
       "[N, M, D] floats; regenerate it."
     )
-  bad = ~np.isfinite(chunk)
-  if bad.any():
-    first = tuple(int(i) for i in np.argwhere(bad)[0])
+  found = _non_finite(chunk)
+  if found:
+    count, first = found
     raise ValueError(
-      f"ENet cloud chunk {path!r} has {int(bad.sum())} non-finite value(s) (NaN or inf), the "
+      f"ENet cloud chunk {path!r} has {count} non-finite value(s) (NaN or inf), the "
       f"first at index {first} (cloud {first[0]} of the chunk); regenerate it."
     )
   return chunk
