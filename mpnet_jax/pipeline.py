@@ -5,8 +5,10 @@ variant is asked for) -> adapt_eval -> meta_train of every variant in
 `config.pipeline.meta_variants` -> evaluate (tables and figures) ->
 benchmark_planners (MPNet's planner against OMPL's).
 
-A stage counts as done when its final checkpoint (or its result file) is
-there; an interrupted stage resumes from its last checkpoint.
+A stage counts as done when its final checkpoint is there; `evaluate` and
+`benchmark_planners` when their results are newer than every checkpoint and
+were computed with this config (`results.json` and `planners_meta.json` hold
+it). An interrupted stage resumes from its last checkpoint.
 """
 
 from __future__ import annotations
@@ -20,6 +22,41 @@ from absl import logging
 
 from mpnet_jax import evaluation, meta_training, planning, problems, train
 from mpnet_jax import workdir as workdir_lib
+
+# Config fields that change neither `evaluate`'s nor the planner benchmark's results.
+_RESULT_NEUTRAL_FIELDS = (
+  "plan.*",
+  "pipeline.*",
+  "data.num_workers",
+  "watchdog_seconds",
+  "*.checkpoint_every",
+)
+
+
+def _same_config(meta_path, config, log, stage="adapt_eval") -> bool:
+  """Whether the JSON file `meta_path` holds `config` (its `"config"`; none: False)."""
+  changes = workdir_lib.results_config_changes(meta_path, config, ignore=_RESULT_NEUTRAL_FIELDS)
+  if changes is None:
+    log(f"[all] {stage}: {meta_path} holds no config; rerun")
+    return False
+  if changes:
+    log(f"[all] {stage}: the config changed since {meta_path} ({'; '.join(changes)}); rerun")
+    return False
+  return True
+
+
+def _up_to_date(path, meta_path, config, workdir, log, stage) -> bool:
+  """Whether `path` is newer than every checkpoint and its saved config is `config`'s.
+
+  The config is read from the JSON file `meta_path` (its `"config"`); a file
+  without one counts as stale.
+  """
+  if not workdir_lib.newer_than_checkpoints(path, workdir):
+    return False
+  if not _same_config(meta_path, config, log, stage):
+    return False
+  log(f"[all] {stage}: {path} is newer than every checkpoint and has this config, skipped")
+  return True
 
 
 def run_all(
@@ -63,7 +100,10 @@ def run_all(
   stages.append(
     (
       "adapt_eval",
-      lambda: os.path.exists(workdir_lib.results_path(workdir, "adapt_eval.json")),
+      lambda: (
+        os.path.exists(workdir_lib.results_path(workdir, "adapt_eval.json"))
+        and _same_config(workdir_lib.results_path(workdir, "adapt_eval_meta.json"), config, log)
+      ),
       lambda: evaluation.adapt_eval(config, workdir),
     )
   )
@@ -83,17 +123,15 @@ def run_all(
     log(f"[all] {name} ...")
     run()
   results = workdir_lib.results_path(workdir, "results.json")
-  if workdir_lib.newer_than_checkpoints(results, workdir):
-    log(f"[all] evaluate: {results} is newer than every checkpoint, skipped")
+  if _up_to_date(results, results, config, workdir, log, "evaluate"):
     with open(results) as f:
       result = json.load(f)
   else:
     log("[all] evaluate ...")
     result = evaluation.evaluate(config, workdir)
   planners = workdir_lib.results_path(workdir, "planners.json")
-  if workdir_lib.newer_than_checkpoints(planners, workdir):
-    log(f"[all] benchmark_planners: {planners} is newer than every checkpoint, skipped")
-  else:
+  planners_meta = workdir_lib.results_path(workdir, "planners_meta.json")
+  if not _up_to_date(planners, planners_meta, config, workdir, log, "benchmark_planners"):
     log("[all] benchmark_planners ...")
     planning.benchmark_planners(config, workdir)
   return result

@@ -639,6 +639,10 @@ def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[st
     curves[group] = {c.label: (c.times, c.ok) for c in group_curves}
   budget = float(config.planner.classical_time)
   reporting.write_planner_results(workdir, records, curves, budget=budget)
+  # The config the records came from (`--mode=all` reruns the benchmark when it changes).
+  workdir_lib.write_json(
+    workdir_lib.results_path(workdir, "planners_meta.json"), {"config": config.to_dict()}
+  )
   logging.info("Planner benchmark:\n%s", reporting.planners_table(records))
   return records
 

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import fnmatch
-import json
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
@@ -81,32 +79,14 @@ def config_changes_allowed(allow: bool = True) -> Iterator[None]:
     _ALLOW_CONFIG_CHANGE.reset(token)
 
 
-def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
-  if isinstance(tree, Mapping):
-    out = {}
-    for k, v in tree.items():
-      out.update(_flatten(v, f"{prefix}{k}."))
-    return out
-  return {prefix[:-1]: tree}
-
-
 def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
   """The dotted fields where `current` differs from `saved`, as `'field: old -> new'` lines.
 
   Both are config dicts (`config.to_dict()`; tuples and lists compare equal).
   Fields matching `RESUMABLE_FIELDS` are left out; a field present on one side
-  only is shown as `<absent>` on the other.
+  only is shown as `<absent>` on the other (`workdir.config_diff`).
   """
-  old = _flatten(json.loads(json.dumps(dict(saved), default=str)))
-  new = _flatten(json.loads(json.dumps(dict(current), default=str)))
-  lines = []
-  for name in sorted(set(old) | set(new)):
-    if any(fnmatch.fnmatchcase(name, pattern) for pattern in RESUMABLE_FIELDS):
-      continue
-    a, b = old.get(name, "<absent>"), new.get(name, "<absent>")
-    if a != b:
-      lines.append(f"{name}: {a!r} -> {b!r}")
-  return lines
+  return workdir_lib.config_diff(saved, current, ignore=RESUMABLE_FIELDS)
 
 
 def check_resumed_config(

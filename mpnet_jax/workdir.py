@@ -28,6 +28,7 @@ renamed.
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import shutil
@@ -388,6 +389,50 @@ def meta_log_stages(workdir: str) -> list[str]:
   root = os.path.join(workdir, "logs")
   names = sorted(os.listdir(root)) if os.path.isdir(root) else []
   return [n[: -len(".jsonl")] for n in names if n.startswith("meta_") and n.endswith(".jsonl")]
+
+
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+  if isinstance(tree, Mapping):
+    out = {}
+    for k, v in tree.items():
+      out.update(_flatten(v, f"{prefix}{k}."))
+    return out
+  return {prefix[:-1]: tree}
+
+
+def config_diff(
+  saved: Mapping[str, Any], current: Mapping[str, Any], *, ignore: tuple[str, ...] = ()
+) -> list[str]:
+  """The dotted fields where two config dicts differ, as `'field: old -> new'` lines.
+
+  Tuples and lists compare equal (both go through JSON); fields matching an
+  `fnmatch` pattern of `ignore` are left out; a field on one side only is
+  shown as `<absent>` on the other.
+  """
+  old = _flatten(json.loads(json.dumps(dict(saved), default=str)))
+  new = _flatten(json.loads(json.dumps(dict(current), default=str)))
+  lines = []
+  for name in sorted(set(old) | set(new)):
+    if any(fnmatch.fnmatchcase(name, pattern) for pattern in ignore):
+      continue
+    a, b = old.get(name, "<absent>"), new.get(name, "<absent>")
+    if a != b:
+      lines.append(f"{name}: {a!r} -> {b!r}")
+  return lines
+
+
+def results_config_changes(
+  path: str, config: ml_collections.ConfigDict, *, ignore: tuple[str, ...] = ()
+) -> list[str] | None:
+  """How `config` differs from the `"config"` saved in the JSON file `path` (None: none saved)."""
+  try:
+    with open(path) as f:
+      saved = json.load(f)
+  except (OSError, ValueError):
+    return None
+  if not isinstance(saved, Mapping) or not isinstance(saved.get("config"), Mapping):
+    return None
+  return config_diff(saved["config"], config.to_dict(), ignore=ignore)
 
 
 def newer_than_checkpoints(path: str, workdir: str) -> bool:

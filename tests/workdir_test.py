@@ -93,3 +93,15 @@ def test_encodings_round_trip_in_the_requested_order(tmp_path):
   np.testing.assert_array_equal(workdir_lib.load_encodings(str(tmp_path), np.array([4])), codes[:1])
   with pytest.raises(ValueError, match=r"encodings.npz has non-finite.*environments \[9\]"):
     workdir_lib.load_encodings(str(tmp_path), np.array([4, 9]))
+
+
+def test_config_diff_names_each_changed_field_and_ignores_patterns():
+  saved = {"a": {"b": (1, 2), "c": 1.0}, "d": "x", "gone": 1}
+  now = {"a": {"b": [1, 2], "c": 2.0}, "d": "y", "new": True}
+  assert workdir_lib.config_diff(saved, now) == [
+    "a.c: 1.0 -> 2.0",
+    "d: 'x' -> 'y'",
+    "gone: 1 -> '<absent>'",
+    "new: '<absent>' -> True",
+  ]
+  assert workdir_lib.config_diff(saved, now, ignore=("a.*", "gone", "new")) == ["d: 'x' -> 'y'"]
