@@ -96,17 +96,22 @@ def test_resample_endpoints_exact_and_shapes():
   np.testing.assert_array_equal(np.asarray(out[-1]), np.asarray(pts[-1]))
 
 
-def test_resample_padding_matches_unpadded_and_has_finite_grads():
+def test_resample_padding_matches_unpadded_with_the_unpadded_gradient(x64):
   pts = jnp.array([[0.0, 0.0], [1.0, 0.3], [2.0, 1.5], [2.5, 3.0], [4.0, 4.0]])
   ref = splines.resample_path(pts, 30)
   # Padding by goal repeats at the end and junk in the middle, both masked.
-  padded = jnp.concatenate([pts[:2], jnp.array([[9.0, 9.0]]), pts[2:], jnp.repeat(pts[-1:], 4, 0)])
+  pad = lambda p: jnp.concatenate([p[:2], jnp.array([[9.0, 9.0]]), p[2:], jnp.repeat(p[-1:], 4, 0)])
+  padded = pad(pts)
   mask = jnp.array([1, 1, 0, 1, 1, 1, 0, 0, 0, 0], bool)
   out = splines.resample_path(padded, 30, mask)
-  np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-4)
-  grad = jax.grad(lambda p: jnp.sum(splines.resample_path(p, 30, mask) ** 2))(padded)
-  assert np.all(np.isfinite(np.asarray(grad)))
-  np.testing.assert_array_equal(np.asarray(grad[~np.asarray(mask)]), 0.0)
+  np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-10)
+  loss = lambda p, m=None: jnp.sum(splines.resample_path(p, 30, m) ** 2)
+  grad = np.asarray(jax.grad(loss)(padded, mask))
+  np.testing.assert_array_equal(grad[~np.asarray(mask)], 0.0)
+  # The real waypoints' gradient is the unpadded path's, which matches finite differences.
+  unpadded = jax.grad(loss)(pts)
+  np.testing.assert_allclose(grad[np.asarray(mask)], np.asarray(unpadded), atol=1e-8)
+  chex.assert_numerical_grads(loss, (pts,), order=1, atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
 def test_resample_gradient_matches_finite_differences(x64):
