@@ -242,29 +242,7 @@ def write_evaluation_figures(config, workdir: str, records, examples, models, bo
   for group in examples:
     fig = figures.collision_vs_gamma([r for r in records if keep(r)], split=group, rho=rho)
     written += figures.save(fig, workdir_lib.figure_stem(workdir, f"collision_vs_gamma_{group}"))
-  variants = workdir_lib.meta_variants(workdir)
-  logs = {v.full_label: workdir_lib.read_log(workdir, v.stage_name) for v in variants}
-  panels = [
-    # The seed's Figure 4.2 (meta-learning methods, analytic collision term) ...
-    ("meta-learning methods", [v.full_label for v in variants if v.collision == "analytic"]),
-    # ... and 4.9 (FOMAML with the fixed-rho analytic term, RNet and CNet).
-    (
-      "FOMAML: fixed rho, RNet, CNet",
-      [v.full_label for v in variants if v.method == "fomaml" and not v.msl],
-    ),
-  ]
-  shown = {label for _, labels in panels for label in labels}
-  panels.append(("other variants", [lb for lb in logs if lb not in shown]))
-  if logs:
-    for group in examples:
-      fig = figures.learning_curves(
-        logs,
-        key=f"val_{group}_loss",
-        ylabel="validation L_meta",
-        title=f"{group} environments",
-        panels=panels,
-      )
-      written += figures.save(fig, workdir_lib.figure_stem(workdir, f"learning_curves_{group}"))
+  written += write_study_learning_curves(workdir, list(examples))
   for group, (split, _, paths) in examples.items():
     n = min(4, paths["expert"].shape[0])
     fig = figures.example_paths(
@@ -278,6 +256,40 @@ def write_evaluation_figures(config, workdir: str, records, examples, models, bo
     written += figures.save(fig, workdir_lib.figure_stem(workdir, f"example_paths_{group}"))
   split, split_problems, _ = examples["seen"]
   written += _heatmaps(config, workdir, split, split_problems, models, bounds)
+  return written
+
+
+def write_study_learning_curves(workdir: str, groups: Sequence[str]) -> list[str]:
+  """`figures/learning_curves_<group>.{png,pdf}`: validation `L_meta` of every meta run.
+
+  Two panels, as the seed's Figures 4.2 (the methods with the analytic term)
+  and 4.9 (FOMAML with fixed rho, RNet and CNet), plus one for the rest; log
+  scale, so one diverging run does not flatten the others.
+  """
+  variants = workdir_lib.meta_variants(workdir)
+  logs = {v.full_label: workdir_lib.read_log(workdir, v.stage_name) for v in variants}
+  if not logs:
+    return []
+  panels = [
+    ("meta-learning methods", [v.full_label for v in variants if v.collision == "analytic"]),
+    (
+      "FOMAML: fixed rho, RNet, CNet",
+      [v.full_label for v in variants if v.method == "fomaml" and not v.msl],
+    ),
+  ]
+  shown = {label for _, labels in panels for label in labels}
+  panels.append(("other variants", [lb for lb in logs if lb not in shown]))
+  written = []
+  for group in groups:
+    fig = figures.learning_curves(
+      logs,
+      key=f"val_{group}_loss",
+      ylabel="validation L_meta",
+      title=f"{group} environments",
+      panels=panels,
+      yscale="log",
+    )
+    written += figures.save(fig, workdir_lib.figure_stem(workdir, f"learning_curves_{group}"))
   return written
 
 
