@@ -343,7 +343,12 @@ def test_generate_repairs_damaged_arrays_and_a_truncated_meta(tiny, tmp_path):
 
 
 _LONG_GENERATION = """
+import signal
 import sys
+
+# A process started with SIGINT ignored (a background job of a non-interactive shell,
+# as CI may run the suite) never installs Python's KeyboardInterrupt handler.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from experiments.configs import simple2d
 from mpnet_jax import data
 
@@ -390,14 +395,8 @@ def test_no_worker_outlives_a_killed_or_interrupted_generate(tmp_path, sig):
   script.write_text(_LONG_GENERATION)
   directory = tmp_path / "dataset"
   env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
-  # A pytest-xdist worker ignores SIGINT, and a child that starts with SIGINT ignored
-  # never installs Python's KeyboardInterrupt handler: restore the default first.
   proc = subprocess.Popen(
-    [sys.executable, str(script), str(directory)],
-    env=env,
-    stderr=subprocess.PIPE,
-    text=True,
-    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    [sys.executable, str(script), str(directory)], env=env, stderr=subprocess.PIPE, text=True
   )
   try:
     deadline = time.time() + 120
