@@ -315,92 +315,55 @@ def fit(
     if eval_fn is not None and not workdir_lib.read_log(workdir, stage):
       workdir_lib.append_log(workdir, stage, {"epoch": 0, "step": 0, **evaluate(state.params)})
     dog.kick("epoch 0 validated")
-    state = _epochs(
-      run,
-      batches,
-      evaluate,
-      state,
-      ckpt,
-      dog,
-      stage=stage,
-      workdir=workdir,
-      scan=scan,
-      start_epoch=start_epoch,
-      num_epochs=num_epochs,
-      metadata=metadata,
-      checkpoint_every=checkpoint_every,
-      epoch_stats=epoch_stats,
-      progress=progress,
-    )
+    bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
+    for epoch in bar:
+      t0, before = time.time(), state
+      if scan:
+        state, metrics = run(state, batches(epoch))
+        losses_ = np.asarray(metrics["loss"])
+        finite = np.asarray(metrics.get("finite", np.isfinite(losses_)), bool)
+        step_losses = list(losses_[finite])
+        num_steps = int(finite.size)
+      else:
+        step_losses, num_steps = [], 0
+        for batch in batches(epoch):
+          state, metrics = run(state, batch)
+          num_steps += 1
+          if bool(metrics.get("finite", True)):
+            step_losses.append(float(metrics["loss"]))
+          dog.kick(f"epoch {epoch + 1}, step {num_steps}")
+      train_loss = float(np.mean(step_losses)) if step_losses else None
+      skipped = num_steps - len(step_losses)
+      if num_steps and not step_losses:
+        ckpt.close()
+        raise FloatingPointError(
+          f"Stage {stage!r}: every one of the {num_steps} steps of epoch {epoch + 1} had a "
+          "non-finite loss or gradient (NaN or inf in the data or a diverging model); "
+          "stopped without saving this epoch."
+        )
+      state = state._replace(epoch=state.epoch + 1)
+      row = {"epoch": epoch + 1, "step": int(state.step), "train_loss": train_loss}
+      if skipped:
+        row["skipped_steps"] = skipped
+      if epoch_stats is not None:
+        row.update(epoch_stats(before, state))
+      dog.kick(f"epoch {epoch + 1}, training done")
+      row.update(evaluate(state.params))
+      dog.kick(f"epoch {epoch + 1}, validated")
+      row["seconds"] = round(time.time() - t0, 3)
+      workdir_lib.append_log(workdir, stage, row)
+      bar.set_postfix(
+        {k: f"{v:.4g}" for k, v in row.items() if k.endswith("loss") and v is not None}
+      )
+      if (epoch + 1) % checkpoint_every == 0 or epoch + 1 == num_epochs:
+        # `start_epoch`: where this process began (0 for a fresh run), for the record.
+        meta = dict(metadata or {}, epoch=epoch + 1, start_epoch=start_epoch)
+        ckpt.save(epoch + 1, state, metadata=meta, force=True)
+    ckpt.close()
   rows = workdir_lib.read_log(workdir, stage)
   if rows:
     keys = curve_keys or ("train_loss", *[k for k in rows[0] if k.startswith("val_")])
     reporting.write_learning_curves(workdir, stage, tuple(keys))
-  return state
-
-
-def _epochs(
-  run,
-  batches,
-  evaluate,
-  state,
-  ckpt,
-  dog,
-  *,
-  stage,
-  workdir,
-  scan,
-  start_epoch,
-  num_epochs,
-  metadata,
-  checkpoint_every,
-  epoch_stats,
-  progress,
-):
-  """`fit`'s epoch loop; closes `ckpt`."""
-  bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
-  for epoch in bar:
-    t0, before = time.time(), state
-    if scan:
-      state, metrics = run(state, batches(epoch))
-      losses_ = np.asarray(metrics["loss"])
-      finite = np.asarray(metrics.get("finite", np.isfinite(losses_)), bool)
-      step_losses = list(losses_[finite])
-      num_steps = int(finite.size)
-    else:
-      step_losses, num_steps = [], 0
-      for batch in batches(epoch):
-        state, metrics = run(state, batch)
-        num_steps += 1
-        if bool(metrics.get("finite", True)):
-          step_losses.append(float(metrics["loss"]))
-        dog.kick(f"epoch {epoch + 1}, step {num_steps}")
-    train_loss = float(np.mean(step_losses)) if step_losses else None
-    skipped = num_steps - len(step_losses)
-    if num_steps and not step_losses:
-      ckpt.close()
-      raise FloatingPointError(
-        f"Stage {stage!r}: every one of the {num_steps} steps of epoch {epoch + 1} had a "
-        "non-finite loss or gradient (NaN or inf in the data or a diverging model); "
-        "stopped without saving this epoch."
-      )
-    state = state._replace(epoch=state.epoch + 1)
-    row = {"epoch": epoch + 1, "step": int(state.step), "train_loss": train_loss}
-    if skipped:
-      row["skipped_steps"] = skipped
-    if epoch_stats is not None:
-      row.update(epoch_stats(before, state))
-    dog.kick(f"epoch {epoch + 1}, training done")
-    row.update(evaluate(state.params))
-    dog.kick(f"epoch {epoch + 1}, validated")
-    row["seconds"] = round(time.time() - t0, 3)
-    workdir_lib.append_log(workdir, stage, row)
-    bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k.endswith("loss") and v is not None})
-    if (epoch + 1) % checkpoint_every == 0 or epoch + 1 == num_epochs:
-      # `start_epoch`: where this process began (0 for a fresh run), for the record.
-      meta = dict(metadata or {}, epoch=epoch + 1, start_epoch=start_epoch)
-      ckpt.save(epoch + 1, state, metadata=meta, force=True)
-  ckpt.close()
   return state
 
 
