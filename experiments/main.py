@@ -10,6 +10,13 @@ evaluation modes. Before the mode runs, it rejects out-of-range config values
 and a workdir it cannot write (`mpnet_jax.preflight`). A stage resumed with a
 config that differs from its checkpoint's is refused unless
 `--allow_config_change` is given (see `mpnet_jax.train`).
+
+Multi-host training: start the same command on every host with
+`--distributed` (and, outside SLURM, Open MPI or a TPU pod, where JAX finds the
+cluster by itself, `--coordinator_address=HOST:PORT --num_processes=N
+--process_id=I`). `jax.distributed.initialize()` then runs before anything
+else, the training stages split their batches over every host's devices
+(`config.num_devices`, `mpnet_jax.sharding`) and only process 0 writes logs.
 """
 
 import os
@@ -48,13 +55,37 @@ flags.DEFINE_bool(
   False,
   "Let a resumed stage go on with a config that differs from its checkpoint's.",
 )
+flags.DEFINE_bool(
+  "distributed",
+  False,
+  "Call jax.distributed.initialize() first (one process per host of a multi-host run).",
+)
+flags.DEFINE_string("coordinator_address", None, "With --distributed: HOST:PORT of process 0.")
+flags.DEFINE_integer("num_processes", None, "With --distributed: the number of processes.")
+flags.DEFINE_integer("process_id", None, "With --distributed: this process's index.")
 flags.mark_flags_as_required(["config", "workdir"])
+
+
+def initialize_distributed() -> None:
+  """`jax.distributed.initialize` from the launcher's flags (auto-detected where they are unset)."""
+  given = {
+    name: FLAGS[name].value
+    for name in ("coordinator_address", "num_processes", "process_id")
+    if FLAGS[name].value is not None
+  }
+  if given and not FLAGS.distributed:
+    raise app.UsageError(f"--{', --'.join(given)} only apply with --distributed.")
+  if FLAGS.distributed:
+    import jax
+
+    jax.distributed.initialize(**given)
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}.")
   mpnet_jax.apply_cpu_workarounds()
+  initialize_distributed()
   if not FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO.
   preflight.check_config(FLAGS.config)

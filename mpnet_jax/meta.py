@@ -105,6 +105,24 @@ def as_inner_split(out: Any) -> InnerSplit:
 
 _TASK_BATCHING = ("map", "vmap")
 
+# What the rematerialised inner step keeps from its forward pass (`jax.checkpoint`
+# policies): 'nothing' recomputes the whole step on the backward pass (least
+# memory); 'dots' keeps every matmul output; 'dots_no_batch' those without
+# batch dimensions (PNet's matmuls under vmap are batched by paths, so in
+# practice the rollout's matmuls are recomputed and the spline solves' kept).
+REMAT_POLICIES: dict[str, Callable[..., bool] | None] = {
+  "nothing": None,
+  "dots": jax.checkpoint_policies.dots_saveable,
+  "dots_no_batch": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+def checkpoint_policy(name: str) -> Callable[..., bool] | None:
+  """The `jax.checkpoint` policy of a `REMAT_POLICIES` name."""
+  if name not in REMAT_POLICIES:
+    raise ValueError(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {name!r}.")
+  return REMAT_POLICIES[name]
+
 
 def _check_num_steps(num_steps: int) -> None:
   if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)):
@@ -131,6 +149,7 @@ def _inner_loop(
   checkpoint: bool,
   step_loss: LossFn | None,
   loss_params: Params | None = None,
+  policy: str = "nothing",
 ) -> tuple[Params, jax.Array, jax.Array | None]:
   """The one inner loop: `num_steps` updates of `params` on `adapt_loss`.
 
@@ -147,6 +166,7 @@ def _inner_loop(
     checkpoint: if True, the scanned step is rematerialised on the backward pass.
     step_loss: optional `(params, task) -> []` evaluated after every update.
     loss_params: optional extra (not adapted) argument of `adapt_loss`.
+    policy: with `checkpoint`, what the step keeps (a `REMAT_POLICIES` name).
 
   Returns:
     `(adapted_params, losses [num_steps], step_losses [num_steps] or None)`;
@@ -165,7 +185,7 @@ def _inner_loop(
     return (p, opt_state), (loss, after)
 
   if checkpoint:
-    step = jax.checkpoint(step, prevent_cse=False)
+    step = jax.checkpoint(step, prevent_cse=False, policy=checkpoint_policy(policy))
   init = (params, inner_tx.init(params))
   (adapted, _), (losses, step_losses) = jax.lax.scan(step, init, None, length=num_steps)
   return adapted, losses, step_losses
@@ -256,6 +276,7 @@ def meta_value_and_grad(
   task_batching: Literal["map", "vmap"] = "map",
   task_batch_size: int | None = None,
   return_adapted: bool = False,
+  remat_policy: str = "nothing",
 ) -> tuple[jax.Array, Params] | tuple[jax.Array, Params, Params]:
   """Meta-loss and its gradient w.r.t. the initial parameters, over tasks.
 
@@ -304,6 +325,8 @@ def meta_value_and_grad(
       (`lax.map`'s `batch_size`); None is one task at a time.
     return_adapted: also return each task's adapted parameters (e.g. for
       Reptile's update of `theta` while `phi` follows the gradient).
+    remat_policy: what the checkpointed inner step saves for the backward
+      pass (`REMAT_POLICIES`: 'nothing', 'dots', 'dots_no_batch').
 
   Returns:
     `(meta_loss [], grads)` with `grads` shaped like `params`; with
@@ -319,6 +342,7 @@ def meta_value_and_grad(
   _check_num_steps(num_steps)
   if task_batching not in _TASK_BATCHING:
     raise ValueError(f"task_batching must be one of {_TASK_BATCHING}, got {task_batching!r}.")
+  checkpoint_policy(remat_policy)  # Validates the name.
   if task_batch_size is not None and task_batching != "map":
     raise ValueError("task_batch_size only applies to task_batching='map'.")
   if msl_weights is not None:
@@ -355,6 +379,7 @@ def meta_value_and_grad(
       checkpoint=checkpoint and not (order == 1 and loss_params is None and msl_weights is None),
       step_loss=None if msl_weights is None else meta_loss,
       loss_params=loss_params,
+      policy=remat_policy,
     )
     if msl_weights is None:
       return meta_loss(adapted, task), adapted

@@ -17,7 +17,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from mpnet_jax import adaptation, meta, problems, reporting, seeds, train
+from mpnet_jax import adaptation, meta, problems, reporting, seeds, sharding, train
 from mpnet_jax import workdir as workdir_lib
 from mpnet_jax.problems import MetaParams, MetaProblem, MetaState
 
@@ -31,6 +31,8 @@ def make_meta_step(
   msl_epochs: float | None = None,
   reptile_step_size: float = 1e-4,
   task_batch_size: int | None = None,
+  mesh: jax.sharding.Mesh | None = None,
+  remat_policy: str = "nothing",
 ):
   """The pure meta-step `meta_step(state, tasks) -> (state, metrics)`.
 
@@ -55,6 +57,11 @@ def make_meta_step(
     msl_epochs: MSL annealing epochs, or None for the final-step loss only.
     reptile_step_size: Reptile's outer step size.
     task_batch_size: tasks vmapped per `lax.map` step (None: one at a time).
+    remat_policy: what the rematerialised inner step keeps
+      (`meta.REMAT_POLICIES`).
+    mesh: optional device mesh (`sharding.make_mesh`); the meta-batch's tasks
+      are split over its devices and the means over tasks reduced across them
+      (`sharding.task_parallel`), which gives the one-device result.
 
   Returns:
     `meta_step(state: MetaState, tasks: PathTask [T, ...]) -> (MetaState,
@@ -63,44 +70,67 @@ def make_meta_step(
   """
   if method not in problems.META_METHODS:
     raise ValueError(f"method is {method!r}; expected one of {problems.META_METHODS}.")
-  grad_kw = dict(num_steps=inner_steps, order=problem.order, task_batch_size=task_batch_size)
+  grad_kw = dict(
+    num_steps=inner_steps,
+    order=problem.order,
+    task_batch_size=task_batch_size,
+    remat_policy=remat_policy,
+  )
 
-  def gradient_step(state: MetaState, tasks):
-    weights = None
-    if msl_epochs is not None:
-      weights = meta.msl_weights(inner_steps, state.epoch, msl_epochs)
-    loss, grads = meta.meta_value_and_grad(
+  parallel = lambda fn, **kw: fn if mesh is None else sharding.task_parallel(fn, mesh, **kw)
+  # (params, tasks, msl weights) -> (mean L_meta, mean grads), tasks split over `mesh`.
+  value_and_grad = parallel(
+    lambda params, tasks, weights: meta.meta_value_and_grad(
       problem.adapt_loss,
       problem.meta_loss,
-      state.params,
+      params,
       tasks,
       inner_tx=problem.split,
       msl_weights=weights,
       **grad_kw,
     )
+  )
+
+  def gradient_step(state: MetaState, tasks):
+    weights = None
+    if msl_epochs is not None:
+      weights = meta.msl_weights(inner_steps, state.epoch, msl_epochs)
+    loss, grads = value_and_grad(state.params, tasks, weights)
     params, opt_state = train.apply_gradients(outer_tx, grads, state.opt_state, state.params)
     return loss, grads, params, opt_state
 
+  def reptile_rest(rest, pnet, tasks):
+    # The learned collision term's L_meta gradient through the adaptation, and
+    # each task's adapted PNet (first order, PNet held fixed).
+    return meta.meta_value_and_grad(
+      problem.adapt_loss,
+      problem.meta_loss,
+      rest,
+      tasks,
+      inner_tx=lambda r: problem.split(r._replace(pnet=pnet)),
+      return_adapted=True,
+      **grad_kw,
+    )
+
+  def reptile_adapt(meta_params, tasks):
+    theta, tx, loss_params = problem.split(meta_params)
+    adapt = lambda t: meta.adapt(
+      problem.adapt_loss, theta, t, inner_tx=tx, num_steps=inner_steps, loss_params=loss_params
+    )[0]
+    adapted = jax.vmap(adapt)(tasks)
+    return jnp.mean(jax.vmap(problem.meta_loss)(adapted, tasks)), adapted
+
+  reptile_rest = parallel(reptile_rest, task_argnums=(2,), num_per_task_outputs=1)
+  reptile_adapt = parallel(reptile_adapt, num_per_task_outputs=1)
+
   def reptile_step(state: MetaState, tasks):
-    theta, tx, loss_params = problem.split(state.params)
+    theta = problem.split(state.params).theta
     rest = problems.outer_part(state.params, "reptile")
     if jax.tree_util.tree_leaves(rest):  # The learned collision term follows L_meta's gradient.
-      loss, grads, adapted = meta.meta_value_and_grad(
-        problem.adapt_loss,
-        problem.meta_loss,
-        rest,
-        tasks,
-        inner_tx=lambda r: problem.split(r._replace(pnet=state.params.pnet)),
-        return_adapted=True,
-        **grad_kw,
-      )
+      loss, grads, adapted = reptile_rest(rest, state.params.pnet, tasks)
       rest, opt_state = train.apply_gradients(outer_tx, grads, state.opt_state, rest)
     else:
-      adapt = lambda t: meta.adapt(
-        problem.adapt_loss, theta, t, inner_tx=tx, num_steps=inner_steps, loss_params=loss_params
-      )[0]
-      adapted = jax.vmap(adapt)(tasks)
-      loss = jnp.mean(jax.vmap(problem.meta_loss)(adapted, tasks))
+      loss, adapted = reptile_adapt(state.params, tasks)
       grads, opt_state = {}, state.opt_state
     pnet = meta.reptile_update(theta, adapted, reptile_step_size)
     return loss, grads, rest._replace(pnet=pnet), opt_state
@@ -122,7 +152,9 @@ def make_meta_step(
   return meta_step
 
 
-def meta_step_from_config(config: ml_collections.ConfigDict, problem: MetaProblem):
+def meta_step_from_config(
+  config: ml_collections.ConfigDict, problem: MetaProblem, mesh: jax.sharding.Mesh | None = None
+):
   """`make_meta_step` with the options and the outer optimiser of `config.meta`."""
   m = config.meta
   return make_meta_step(
@@ -133,6 +165,8 @@ def meta_step_from_config(config: ml_collections.ConfigDict, problem: MetaProble
     msl_epochs=m.msl_epochs if m.msl else None,
     reptile_step_size=m.reptile_step_size,
     task_batch_size=m.task_batch_size or None,
+    mesh=mesh,
+    remat_policy=m.get("remat_policy", "nothing"),
   )
 
 
@@ -239,8 +273,11 @@ def meta_train(
   def skips(before: MetaState, after: MetaState) -> dict[str, int]:
     return {"skipped": int(after.skipped), "skipped_epoch": int(after.skipped - before.skipped)}
 
+  mesh = sharding.config_mesh(config)
+  if mesh is not None:
+    sharding.check_divisible(m.tasks_per_step, mesh, "config.meta.tasks_per_step")
   state = train.fit(
-    meta_step_from_config(config, problem),
+    meta_step_from_config(config, problem, mesh),
     batches,
     val_row,
     stage=stage,
@@ -251,6 +288,7 @@ def meta_train(
     metadata={"config": config.to_dict(), "stage": stage},
     checkpoint_every=m.checkpoint_every,
     watchdog_seconds=config.get("watchdog_seconds", 0),
+    mesh=mesh,
     epoch_stats=skips,
     curve_keys=("train_loss", *(f"val_{g}_loss" for g in groups)),
     progress=progress,

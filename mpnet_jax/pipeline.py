@@ -28,7 +28,9 @@ _RESULT_NEUTRAL_FIELDS = (
   "plan.*",
   "pipeline.*",
   "data.num_workers",
+  "data.shard",
   "watchdog_seconds",
+  "num_devices",
   "*.checkpoint_every",
 )
 

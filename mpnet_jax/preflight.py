@@ -30,6 +30,7 @@ _RULES: tuple[tuple[str, str, float, bool], ...] = (
   ("seed", "int", 0, True),
   ("dim", "int", 1, True),
   ("watchdog_seconds", "num", 0, True),
+  ("num_devices", "int", 0, True),
   *(
     rule
     for section in ("enet", "pnet", "cnet")

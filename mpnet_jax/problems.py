@@ -656,6 +656,11 @@ def check_meta_config(config: ml_collections.ConfigDict) -> MetaVariant:
   for field in ("epochs", "val_steps", "task_batch_size"):
     if isinstance(m[field], bool) or not isinstance(m[field], int) or m[field] < 0:
       raise ValueError(f"config.meta.{field} must be an int >= 0, got {m[field]!r}.")
+  if m.get("remat_policy", "nothing") not in meta.REMAT_POLICIES:
+    raise ValueError(
+      f"config.meta.remat_policy must be one of {tuple(meta.REMAT_POLICIES)}, "
+      f"got {m.remat_policy!r}."
+    )
   if m.metasgd_order not in (1, 2):
     raise ValueError(f"config.meta.metasgd_order must be 1 or 2, got {m.metasgd_order!r}.")
   if m.msl and not m.msl_epochs > 0:

@@ -36,7 +36,7 @@ import optax
 from absl import logging
 from tqdm.auto import tqdm
 
-from mpnet_jax import losses, models, problems, reporting, seeds, watchdog
+from mpnet_jax import losses, models, problems, reporting, seeds, sharding, watchdog
 from mpnet_jax import workdir as workdir_lib
 from mpnet_jax.meta import Params
 from mpnet_jax.problems import TrainState
@@ -51,9 +51,11 @@ StepFn = Callable[[Any, Batch], tuple[Any, Mapping[str, jax.Array]]]
 # only evaluation, planning or the pipeline's stage list read (no training
 # stage reads them, so they do not change a stage's results).
 RESUMABLE_FIELDS = (
+  "num_devices",
   "*.epochs",
   "*.checkpoint_every",
   "data.num_workers",
+  "data.shard",
   "adapt.rhos",
   "adapt.steps",
   "eval.*",
@@ -242,6 +244,7 @@ def fit(
   progress: bool = True,
   allow_config_change: bool | None = None,
   watchdog_seconds: float | None = None,
+  mesh: jax.sharding.Mesh | None = None,
 ):
   """Trains `state` for `num_epochs` epochs, resuming from `DIR/checkpoints/<stage>`.
 
@@ -274,6 +277,10 @@ def fit(
     watchdog_seconds: stop the process (`mpnet_jax.watchdog`) when no step
       finishes for this long (a hang); None or 0: no watchdog. With `scan`,
       an epoch is one step.
+    mesh: optional device mesh (`sharding.make_mesh`): the state is
+      replicated on its devices and each batch split along its batch axis
+      (axis 1 of the stacked batches with `scan`, else axis 0), so the jitted
+      step runs data-parallel. Every log row records `num_devices`.
 
   Returns:
     The final state.
@@ -311,9 +318,17 @@ def fit(
     run = jax.jit(lambda s, b: jax.lax.scan(step_fn, s, b))
   else:
     run = jax.jit(step_fn)
+  num_devices = 1
+  if mesh is not None:
+    num_devices = mesh.size
+    state = sharding.replicate(state, mesh)
+    place = lambda b: sharding.shard_batch(b, mesh, axis=1 if scan else 0)
+    step = run
+    run = lambda s, b: step(s, place(b))
   with watchdog.watch(watchdog_seconds, stage) as dog:
     if eval_fn is not None and not workdir_lib.read_log(workdir, stage):
-      workdir_lib.append_log(workdir, stage, {"epoch": 0, "step": 0, **evaluate(state.params)})
+      row = {"epoch": 0, "step": 0, "num_devices": num_devices, **evaluate(state.params)}
+      workdir_lib.append_log(workdir, stage, row)
     dog.kick("epoch 0 validated")
     bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
     for epoch in bar:
@@ -343,6 +358,7 @@ def fit(
         )
       state = state._replace(epoch=state.epoch + 1)
       row = {"epoch": epoch + 1, "step": int(state.step), "train_loss": train_loss}
+      row["num_devices"] = num_devices
       if skipped:
         row["skipped_steps"] = skipped
       if epoch_stats is not None:
@@ -403,6 +419,7 @@ def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     metadata=_metadata(config, "enet"),
     checkpoint_every=config.enet.checkpoint_every,
     watchdog_seconds=config.get("watchdog_seconds", 0),
+    mesh=sharding.config_mesh(config),
   )
   codes = jax.jit(lambda p, x: enet.apply({"params": p}, x, method=enet.encode))(state.params, val)
   workdir_lib.save_encodings(workdir, ds.env_ids, np.asarray(codes, np.float32))
@@ -441,6 +458,7 @@ def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     metadata=_metadata(config, "pnet"),
     checkpoint_every=config.pnet.checkpoint_every,
     watchdog_seconds=config.get("watchdog_seconds", 0),
+    mesh=sharding.config_mesh(config),
   )
 
 
@@ -507,4 +525,5 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     metadata=_metadata(config, "cnet", val_group=group),
     checkpoint_every=c.checkpoint_every,
     watchdog_seconds=config.get("watchdog_seconds", 0),
+    mesh=sharding.config_mesh(config),
   )

@@ -214,6 +214,11 @@ def truncate_log(workdir: str, stage: str, last_epoch: int) -> None:
 
 
 def append_log(workdir: str, stage: str, row: Mapping[str, Any]) -> None:
+  """Appends one JSON row to `DIR/logs/<stage>.jsonl` (only process 0 of a multi-host run)."""
+  import jax
+
+  if jax.process_index() != 0:
+    return
   with open(log_path(workdir, stage), "a") as f:
     f.write(json.dumps(row) + "\n")
 

@@ -134,6 +134,30 @@ def test_same_output_for_any_worker_count(tiny, tmp_path):
     np.testing.assert_array_equal(value, _arrays(b)[key], err_msg=key)
 
 
+def test_shards_make_the_same_dataset(tiny, tmp_path):
+  # Two "machines" share one directory: 0/2 makes env positions 0, 2, 4 (ids
+  # 0, 2 seen and 4 unseen) and ENet chunk 0; 1/2 makes the rest.
+  directory = tmp_path / "sharded"
+  config = _config()
+  config.data.shard = "0/2"
+  first = data.generate_dataset(config, directory, progress=False)
+  assert first.num_generated == 3 and first.enet_chunks_generated == 1
+  made = sorted(os.listdir(directory / "envs"))
+  assert made == sorted(os.path.basename(datasets.env_file(directory, i)) for i in (0, 2, 4))
+  config.data.shard = "1/2"
+  assert data.generate_dataset(config, directory, progress=False).num_generated == 2
+  config.data.shard = ""
+  check = data.generate_dataset(config, directory, progress=False)
+  assert (check.num_generated, check.num_skipped) == (0, 5)
+  a, b = data.load_dataset(tiny[0]), data.load_dataset(directory)
+  for key, value in _arrays(a).items():
+    np.testing.assert_array_equal(value, _arrays(b)[key], err_msg=key)
+  for bad in ("2/2", "1", "a/b", "-1/3"):
+    config.data.shard = bad
+    with pytest.raises(ValueError, match="config.data.shard"):
+      data.generate_dataset(config, directory, progress=False)
+
+
 def test_unguarded_script_with_workers_fails_clearly(tmp_path):
   # A script without a __main__ guard: every spawn worker re-runs it and dies.
   # The parent must report that, not wait forever for the dead workers.

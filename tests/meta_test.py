@@ -564,11 +564,26 @@ def test_batching_checkpoint_and_jit_agree(order):
   if order == 2:  # The costlier variants once.
     variants["no_checkpoint"] = run(params, tasks, checkpoint=False)
     variants["batch_size_2"] = run(params, tasks, task_batch_size=2)
+    for policy in ("dots", "dots_no_batch"):
+      variants[policy] = run(params, tasks, remat_policy=policy)
   for name, value in variants.items():
     try:
       chex.assert_trees_all_close(value, base, rtol=1e-12, atol=1e-15)
     except AssertionError as e:
       raise AssertionError(f"variant {name} disagrees") from e
+
+
+def test_unknown_remat_policy_is_refused():
+  with pytest.raises(ValueError, match="remat_policy must be one of"):
+    meta.meta_value_and_grad(
+      _mlp_adapt,
+      _mlp_meta,
+      _mlp_init(),
+      _mlp_tasks(),
+      inner_tx=optax.sgd(0.1),
+      num_steps=1,
+      remat_policy="everything",
+    )
 
 
 def test_adapt_checkpoint_and_jit_agree():

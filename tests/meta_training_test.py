@@ -17,6 +17,8 @@ it once.
 
 import os
 import shutil
+import subprocess
+import sys
 
 import chex
 import jax
@@ -203,6 +205,40 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path):
   again = meta_training.meta_train(_config(epochs=3), wd, progress=False)
   chex.assert_trees_all_equal(again.params, full.params)
   assert len(workdir_lib.read_log(wd, "meta_fomaml")) == 4
+
+
+def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
+  # One meta-step on two (forced host) devices through the launcher, against
+  # the same run on one device in this process. In float32 the rollouts are
+  # sensitive enough that drift grows by ~1e-4 per step (sharding_test.py
+  # checks several steps in float64 to 1e-10), so one step is compared.
+  fields = dict(epochs=1, steps_per_epoch=1)
+  one = _linked_workdir(workdir, str(tmp_path / "one"))
+  two = _linked_workdir(workdir, str(tmp_path / "two"))
+  meta_training.meta_train(_config(**fields), one, progress=False)
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  overrides = [f"--config.meta.{k}={v}" for k, v in dict(META, **fields).items()]
+  argv = [
+    sys.executable,
+    "-m",
+    "experiments.main",
+    "--mode=meta_train",
+    "--config=experiments/configs/simple2d.py:tiny",
+    f"--workdir={two}",
+    "--config.data.num_workers=1",
+    *overrides,
+  ]
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  proc = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-4000:]
+  rows_one = workdir_lib.read_log(one, "meta_fomaml")
+  rows_two = workdir_lib.read_log(two, "meta_fomaml")
+  assert [r["num_devices"] for r in rows_one] == [1, 1]
+  assert [r["num_devices"] for r in rows_two] == [2, 2]
+  for r1, r2 in zip(rows_one, rows_two, strict=True):
+    keys = [k for k in r1 if "loss" in k]
+    assert len(keys) >= 4
+    np.testing.assert_allclose([r2[k] for k in keys], [r1[k] for k in keys], rtol=1e-4)
 
 
 # ---------------------------------------------------------------------------

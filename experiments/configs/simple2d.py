@@ -38,6 +38,11 @@ def get_data_config() -> ml_collections.ConfigDict:
   data.max_waypoints = 32
   # Generation processes; 0 means one per CPU core.
   data.num_workers = 0
+  # 'i/n': this machine makes environments k (in id order, seen then unseen) with
+  # k % n == i, and ENet chunks c with c % n == i ('' or '0/1': all). Every file
+  # is atomic and independent, so n machines sharing the directory (or whose
+  # directories are merged) make the whole dataset; a final unsharded run checks it.
+  data.shard = ""
   # Options of each expert (only the chosen one is used).
   data.visibility = ml_collections.ConfigDict({"margin": 1e-3})
   data.roadmap = ml_collections.ConfigDict(

@@ -43,6 +43,11 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   # thread's stack (`mpnet_jax.watchdog`); rerunning resumes it. 0: no watchdog.
   config.watchdog_seconds = 3600.0
 
+  # Devices the training stages split their batches over (`mpnet_jax.sharding`):
+  # 0 takes every device (every host's, after jax.distributed.initialize()).
+  # Batch sizes and meta.tasks_per_step must divide by it.
+  config.num_devices = 0
+
   config.enet = ml_collections.ConfigDict()
   config.enet.hidden = hidden
   config.enet.latent = latent
@@ -121,6 +126,9 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.meta.val_steps = 5  # Adaptation steps before validation L_meta (Figure 4.2).
   config.meta.remat = True  # jax.checkpoint the scanned rollout (see meta.py for the inner steps).
   config.meta.task_batch_size = 0  # Tasks vmapped per lax.map step; 0: one at a time.
+  # What the rematerialised inner step keeps for the backward pass (second order,
+  # MSL, learned terms): 'nothing', 'dots' or 'dots_no_batch' (meta.REMAT_POLICIES).
+  config.meta.remat_policy = "nothing"
   config.meta.checkpoint_every = 1
 
   # RNet: a learned residual of the collision term, randomly initialised.

@@ -98,6 +98,7 @@ def _generation_spec(config) -> dict[str, Any]:
     )
   # Neither the worker count nor the options of other experts change the output.
   data.pop("num_workers", None)
+  data.pop("shard", None)
   for name in experts.EXPERTS:
     if name != data["expert"]:
       data.pop(name, None)
@@ -234,6 +235,25 @@ def _env_task(args) -> int:
   return env_id
 
 
+def parse_shard(shard: str | None) -> tuple[int, int]:
+  """`(i, n)` of `config.data.shard` = 'i/n' (`''` or None: `(0, 1)`, everything).
+
+  Raises:
+    ValueError: unless `0 <= i < n`.
+  """
+  if not shard:
+    return 0, 1
+  try:
+    i, n = (int(x) for x in str(shard).split("/"))
+  except ValueError:
+    i, n = -1, 0
+  if not 0 <= i < n:
+    raise ValueError(
+      f"`config.data.shard` is {shard!r}; expected 'i/n' with 0 <= i < n, e.g. '0/4'."
+    )
+  return i, n
+
+
 class GenerateResult(NamedTuple):
   """What `generate_dataset` did."""
 
@@ -352,6 +372,12 @@ def generate_dataset(
     directory: Output folder.
     num_workers: Processes; by default `config.data.num_workers`, where 0
       means one per CPU core. 1 runs in this process.
+
+  With `config.data.shard = 'i/n'`, only the environments at positions k
+  (seen then unseen, in id order) with `k % n == i` and the ENet chunks
+  `c % n == i` are made here; n such runs (on n machines sharing the
+  directory, or whose `envs/` and `enet/` folders are merged) make the whole
+  dataset, and an unsharded run afterwards only checks it.
     progress: Whether to show a tqdm progress bar.
 
   Returns:
@@ -364,6 +390,7 @@ def generate_dataset(
   t0 = time.perf_counter()
   full = _to_dict(config)
   spec = _generation_spec(full)
+  shard, num_shards = parse_shard(full["data"].get("shard"))
   fingerprint = datasets._fingerprint(spec)
   data = spec["data"]
   directory = os.fspath(directory)
@@ -408,7 +435,9 @@ def generate_dataset(
 
   tasks = []
   skipped = 0
-  for env_id in seen + unseen:
+  for k, env_id in enumerate(seen + unseen):
+    if k % num_shards != shard:
+      continue
     if datasets._env_done(datasets.env_file(directory, env_id), fingerprint, env_id):
       skipped += 1
       continue
@@ -429,7 +458,7 @@ def generate_dataset(
   else:
     _run_pool(tasks, workers, bar)
   bar.close()
-  chunks = _generate_enet(spec, fingerprint, directory, unseen, progress)
+  chunks = _generate_enet(spec, fingerprint, directory, progress, shard, num_shards)
   return GenerateResult(directory, len(tasks), skipped, chunks, time.perf_counter() - t0)
 
 
@@ -460,9 +489,14 @@ def enet_env_ids(spec: Mapping[str, Any]) -> np.ndarray:
 
 
 def _generate_enet(
-  spec: Mapping[str, Any], fingerprint: str, directory: str, unseen: list[int], progress: bool
+  spec: Mapping[str, Any],
+  fingerprint: str,
+  directory: str,
+  progress: bool,
+  shard: int = 0,
+  num_shards: int = 1,
 ) -> int:
-  """Writes missing ENet cloud chunks; returns how many were written."""
+  """Writes missing ENet cloud chunks `c % num_shards == shard`; returns how many were written."""
   ids = enet_env_ids(spec)
   if not len(ids):
     return 0
@@ -481,7 +515,8 @@ def _generate_enet(
   from tqdm import auto as tqdm
 
   written = 0
-  for c in tqdm.tqdm(range(num_chunks), desc="enet clouds", unit="chunk", disable=not progress):
+  mine = range(shard, num_chunks, num_shards)
+  for c in tqdm.tqdm(mine, desc="enet clouds", unit="chunk", disable=not progress):
     path = os.path.join(out, f"clouds_{c:05d}.npy")
     chunk_ids = ids[c * datasets.ENET_CHUNK : (c + 1) * datasets.ENET_CHUNK]
     if os.path.exists(path):
