@@ -118,6 +118,9 @@ flags.DEFINE_enum("task_batching", "map", ["map", "vmap"], "How tasks are batche
 flags.DEFINE_integer("task_batch_size", None, "With --task_batching=map, tasks per map step.")
 flags.DEFINE_bool("remat_rollout", False, "jax.checkpoint each rollout step (RolloutSpec.remat).")
 flags.DEFINE_bool("checkpoint_inner", True, "jax.checkpoint each inner step (meta's default).")
+flags.DEFINE_enum(
+  "remat_policy", "nothing", list(meta.REMAT_POLICIES), "What the checkpointed inner step saves."
+)
 flags.DEFINE_integer("metasgd_order", 1, "Order (1 or 2) of Meta-SGD.")
 flags.DEFINE_integer("matmul_size", 2048, "Side of the square reference matmul.")
 flags.DEFINE_list("pnet_hidden", None, "PNet hidden widths; MPNet's (1280, ..., 32) if unset.")
@@ -256,6 +259,16 @@ def _cpu_seconds() -> float:
   return usage.ru_utime + usage.ru_stime
 
 
+def _device_peak_gb() -> float:
+  """Peak bytes in use on the first device (GPU, TPU), in GB; NaN where not reported (CPU)."""
+  try:
+    stats = jax.devices()[0].memory_stats() or {}
+  except (AttributeError, NotImplementedError, RuntimeError):
+    stats = {}
+  peak = stats.get("peak_bytes_in_use")
+  return math.nan if peak is None else peak / 1e9
+
+
 def _peak_rss_gb() -> float:
   # Linux reports ru_maxrss in KiB.
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
@@ -276,6 +289,7 @@ class Workload:
     task_batch_size: tasks per map step with 'map'.
     remat_rollout: `jax.checkpoint` each rollout step.
     checkpoint_inner: `jax.checkpoint` each inner step.
+    remat_policy: what the checkpointed inner step saves (`meta.REMAT_POLICIES`).
     metasgd_order: order of Meta-SGD (1 or 2).
     hidden: PNet's hidden widths (MPNet's by default; smaller for tests). Any
       sequence is stored as a tuple (JSON gives a list).
@@ -292,6 +306,7 @@ class Workload:
   task_batch_size: int | None = None
   remat_rollout: bool = False
   checkpoint_inner: bool = True
+  remat_policy: str = "nothing"
   metasgd_order: int = 1
   hidden: tuple[int, ...] = models.PNET_HIDDEN
   seed: int = 0
@@ -367,6 +382,7 @@ def build_meta_step(
       checkpoint=w.checkpoint_inner,
       task_batching=w.task_batching,
       task_batch_size=w.task_batch_size,
+      remat_policy=w.remat_policy,
     )
 
   return step, (params, tasks), problem.order
@@ -396,7 +412,8 @@ def measure_method(
     A record with `method`, `order`, `task_batching`, `task_batch_size`,
     `remat_rollout` and `checkpoint_inner` (from `workload`), `seconds`
     (median), `seconds_all`, `compile_seconds`, `peak_rss_gb` (this process's
-    peak so far), `compile_rss_gb` (the peak after compilation), `xla_temp_gb`
+    peak so far), `device_peak_gb` (the accelerator's peak; NaN on CPU),
+    `backend`, `device_kind`, `compile_rss_gb` (the peak after compilation), `xla_temp_gb`
     (XLA's temp buffers, NaN if unavailable), `gflop` (analytic), `gflops`
     (achieved), `cpu_seconds` (median process CPU time per meta-step; twice
     `seconds` when both cores of a 2-core machine are busy with it),
@@ -436,6 +453,7 @@ def measure_method(
     cpu.append(_cpu_seconds() - cpu_start)
     rates.append(rate())
   peak_rss_gb = _peak_rss_gb()
+  device_peak_gb = _device_peak_gb()
   seconds = statistics.median(times)
   gflop = (
     meta_step_flops(
@@ -455,10 +473,14 @@ def measure_method(
     "task_batch_size": w.task_batch_size,
     "remat_rollout": w.remat_rollout,
     "checkpoint_inner": w.checkpoint_inner,
+    "remat_policy": w.remat_policy,
     "seconds": seconds,
     "seconds_all": times,
     "compile_seconds": compile_seconds,
     "peak_rss_gb": peak_rss_gb,
+    "device_peak_gb": device_peak_gb,
+    "backend": jax.default_backend(),
+    "device_kind": jax.devices()[0].device_kind,
     "compile_rss_gb": compile_rss_gb,
     "xla_temp_gb": xla_temp_gb,
     "gflop": gflop,
@@ -611,7 +633,8 @@ def main(argv: Sequence[str]) -> None:
     f"{w.num_tasks} tasks x {w.num_paths} paths x {w.rollout_steps} steps x "
     f"{w.inner_steps} inner steps, {w.num_points} points, cloud {w.cloud_size}; "
     f"task_batching={w.task_batching}, remat_rollout={w.remat_rollout}, "
-    f"checkpoint_inner={w.checkpoint_inner}; PNet hidden {list(w.hidden)}; "
+    f"checkpoint_inner={w.checkpoint_inner}, remat_policy={w.remat_policy}; "
+    f"PNet hidden {list(w.hidden)}; "
     f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPUs"
   )
   print(format_table(records))

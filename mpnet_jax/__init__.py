@@ -8,8 +8,8 @@ train`). Programs that run the library's loops on XLA:CPU call
 
 Layers, each importing only those below it:
 
-  pure math    splines, rollout, losses, metrics, models, meta, adaptation,
-               planner, classical, seeds
+  pure math    splines, rollout, losses, nearest, metrics, models, meta,
+               adaptation, planner, classical, seeds, sharding
   data         data/ (environments, geometry, experts, MPNet files, datasets)
   problems     config -> models, optimisers, specs, task arrays, states
   workdir      folder layout, stage names, logs, checkpoints, encodings
@@ -26,13 +26,25 @@ from typing import Any
 # The pure API, re-exported lazily (PEP 562): `import mpnet_jax` itself imports
 # nothing, so it neither loads JAX (which sets TF_CPP_MIN_LOG_LEVEL and
 # TPU_SKIP_MDS_QUERY in `os.environ` on import) nor anything else until a name is used.
-_MODULES = ("data", "losses", "meta", "metrics", "models", "rollout", "splines")
+_MODULES = (
+  "data",
+  "losses",
+  "meta",
+  "metrics",
+  "models",
+  "nearest",
+  "rollout",
+  "sharding",
+  "splines",
+)
 _NAMES = {
   "apply_cpu_workarounds": "_xla_flags",
   **dict.fromkeys(
     (
       "collision_term",
       "enet_loss",
+      "grid_collision_term",
+      "grid_nearest_distance",
       "nearest_distance",
       "path_length",
       "pnet_mse",
@@ -58,6 +70,10 @@ _NAMES = {
   **dict.fromkeys(
     ("CNet", "ENet", "PNet", "PositionalEncoding", "RNet", "positional_encoding"), "models"
   ),
+  **dict.fromkeys(
+    ("CloudGrid", "build_grid", "build_grids", "grid_collision_term", "grid_nearest_distance"),
+    "nearest",
+  ),
   "Rollout": "rollout",
   "interpolate_spline": "splines",
   "resample_path": "splines",
@@ -80,6 +96,7 @@ __version__ = "0.1.0"
 
 __all__ = [
   "CNet",
+  "CloudGrid",
   "ENet",
   "InnerSplit",
   "PNet",
@@ -87,11 +104,15 @@ __all__ = [
   "RNet",
   "Rollout",
   "apply_cpu_workarounds",
+  "build_grid",
+  "build_grids",
   "collision_percentage",
   "collision_rate",
   "collision_term",
   "data",
   "enet_loss",
+  "grid_collision_term",
+  "grid_nearest_distance",
   "interpolate_spline",
   "losses",
   "meta",
@@ -100,6 +121,7 @@ __all__ = [
   "metrics",
   "models",
   "msl_weights",
+  "nearest",
   "nearest_distance",
   "path_in_collision",
   "path_length",
@@ -111,6 +133,7 @@ __all__ = [
   "resample_path",
   "rollout",
   "segments_in_collision",
+  "sharding",
   "splines",
   "supervised_l2",
   "unsupervised_loss",

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mpnet_jax import _checks, losses, meta, models, splines
+from mpnet_jax import _checks, losses, meta, models, nearest, splines
 from mpnet_jax import rollout as rollout_lib
 from mpnet_jax.meta import Params
 
@@ -46,6 +46,9 @@ class PathTask(NamedTuple):
     goals: `[P, D]` goal points.
     expert: `[P, N, D]` expert paths resampled to `N` equidistant points (used
       only by supervised meta-losses; `None` at test time).
+    grid: optional `nearest.CloudGrid` of `cloud` (`problems.cloud_grids`):
+      the hard-min collision term then searches each point's cell's few
+      candidates instead of all `M` points (same value and gradient).
   """
 
   encoding: jax.Array  # [E]
@@ -53,6 +56,7 @@ class PathTask(NamedTuple):
   starts: jax.Array  # [P, D]
   goals: jax.Array  # [P, D]
   expert: jax.Array | None = None  # [P, N, D]
+  grid: nearest.CloudGrid | None = None
 
 
 class RolloutSpec(NamedTuple):
@@ -166,15 +170,24 @@ def make_adapt_loss(
       rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order, spec.merge_fraction
     )
 
+    analytic = not (isinstance(rho, (int, float)) and rho == 0)
+    # With a grid, the hard-min term of all P x N points is one search (its
+    # out-of-bounds fallback a real `lax.cond`, not a per-path select).
+    on_grid = analytic and temperature is None and task.grid is not None
+
     def per_path(path, goal):
       value = losses.path_length(path)
-      if not (isinstance(rho, (int, float)) and rho == 0):
+      if analytic and not on_grid:
         value = value + rho * losses.collision_term(path, task.cloud, temperature=temperature)
       if collision_fn is not None:
         value = value + collision_fn(loss_params, task, path, goal)
       return value
 
-    return jnp.mean(jax.vmap(per_path)(resampled, task.goals))
+    total = jnp.mean(jax.vmap(per_path)(resampled, task.goals))
+    if on_grid:
+      terms = nearest.grid_collision_term(resampled, task.cloud, task.grid)  # [P]
+      total = total + rho * jnp.mean(terms)
+    return total
 
   return loss
 

@@ -238,7 +238,9 @@ def meta_train(
   ds = workdir_lib.load_dataset(config, workdir)
   problem = problems.make_meta_problem(config)
   state = init_meta_state(config, workdir)
-  train_problems = workdir_lib.split_problems(workdir, ds, "train", "seen", as_numpy=True)
+  train_problems = workdir_lib.split_problems(
+    workdir, ds, "train", "seen", as_numpy=True, grid=config.rollout.get("cloud_grid", False)
+  )
   spec = problems.rollout_spec(config)
   resample = jax.jit(
     lambda p, mask: adaptation.resample_experts(
@@ -246,7 +248,9 @@ def meta_train(
     )
   )
   # Seen and unseen validation environments in one call (one compilation).
-  val = workdir_lib.split_problems(workdir, ds, "val", "all", as_numpy=True)
+  val = workdir_lib.split_problems(
+    workdir, ds, "val", "all", as_numpy=True, grid=config.rollout.get("cloud_grid", False)
+  )
   val_task = val.task._replace(expert=resample(val.expert, val.expert_mask))
   unseen = np.isin(val.env_ids, ds.unseen_envs)
   groups = {"seen": ~unseen, "unseen": unseen}

@@ -31,6 +31,7 @@ _RESULT_NEUTRAL_FIELDS = (
   "data.shard",
   "watchdog_seconds",
   "num_devices",
+  "rollout.cloud_grid",
   "*.checkpoint_every",
 )
 

@@ -18,7 +18,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from mpnet_jax import adaptation, losses, meta, metrics, models, seeds
+from mpnet_jax import adaptation, losses, meta, metrics, models, nearest, seeds
 from mpnet_jax.meta import Params
 
 META_METHODS = ("maml", "fomaml", "reptile", "metasgd")
@@ -368,10 +368,34 @@ class SplitProblems(NamedTuple):
     return self.box_centers[e], self.box_sizes[e]
 
 
-def split_problems(split, encodings: np.ndarray, *, as_numpy: bool = False) -> SplitProblems:
+def cloud_grids(clouds: np.ndarray, bounds: np.ndarray) -> nearest.CloudGrid:
+  """The `[E, ...]` nearest-point grids of `[E, M, D]` clouds in a `[D, 2]` workspace.
+
+  The workspace is padded by `nearest.DEFAULT_MARGIN` of its extent on every
+  side (rollouts that overshoot it stay on the grid) and cut into
+  `nearest.DEFAULT_CELLS_PER_AXIS` cells per axis; every environment gets
+  the same candidate-list length K, so tasks batch together.
+  """
+  bounds = np.asarray(bounds, np.float64)
+  lower, upper = bounds[:, 0], bounds[:, 1]
+  pad = nearest.DEFAULT_MARGIN * (upper - lower)
+  return nearest.build_grids(
+    np.asarray(clouds),
+    lower=lower - pad,
+    upper=upper + pad,
+    cells_per_axis=nearest.DEFAULT_CELLS_PER_AXIS[bounds.shape[0]],
+  )
+
+
+def split_problems(
+  split, encodings: np.ndarray, *, as_numpy: bool = False, grid_bounds: np.ndarray | None = None
+) -> SplitProblems:
   """The `SplitProblems` of a dataset split and its environments' `[E, L]` encodings.
 
   With `as_numpy`, the task's arrays stay on the host (for host-side sampling).
+  With `grid_bounds` (the `[D, 2]` workspace), `task.grid` holds each cloud's
+  nearest-point grid (`cloud_grids`), which the hard-min collision term of
+  `L_adapt` then searches.
   """
   lengths = split.path_lengths
   w = split.paths.shape[2]
@@ -386,6 +410,7 @@ def split_problems(split, encodings: np.ndarray, *, as_numpy: bool = False) -> S
     cloud=jnp.asarray(split.clouds, jnp.float32),
     starts=jnp.asarray(starts, jnp.float32),
     goals=jnp.asarray(goals, jnp.float32),
+    grid=None if grid_bounds is None else cloud_grids(split.clouds, grid_bounds),
   )
   if as_numpy:
     task = jax.tree_util.tree_map(np.asarray, task)
@@ -444,6 +469,7 @@ def sample_meta_batch(
     starts=pick(task.starts),
     goals=pick(task.goals),
     expert=pick(problems.expert).astype(np.float32),
+    grid=None if task.grid is None else jax.tree_util.tree_map(lambda a: a[envs], task.grid),
   )
   return batch, pick(problems.expert_mask)
 

@@ -49,9 +49,11 @@ StepFn = Callable[[Any, Batch], tuple[Any, Mapping[str, jax.Array]]]
 # it (`fnmatch` patterns on dotted names): more epochs to continue training, the
 # checkpoint cadence and the worker count, and the sections and fields that
 # only evaluation, planning or the pipeline's stage list read (no training
-# stage reads them, so they do not change a stage's results).
+# stage reads them, so they do not change a stage's results), and how the work
+# is spread or searched (devices, dataset shards, the exact nearest-point grid).
 RESUMABLE_FIELDS = (
   "num_devices",
+  "rollout.cloud_grid",
   "*.epochs",
   "*.checkpoint_every",
   "data.num_workers",

@@ -161,11 +161,20 @@ def load_encodings(workdir: str, env_ids: np.ndarray) -> np.ndarray:
 
 
 def split_problems(
-  workdir: str, ds, name: str, group: str, *, as_numpy: bool = False
+  workdir: str, ds, name: str, group: str, *, as_numpy: bool = False, grid: bool = False
 ) -> problems.SplitProblems:
-  """The `SplitProblems` of split `name` over environment group `group`, with their encodings."""
+  """The `SplitProblems` of split `name` over environment group `group`, with their encodings.
+
+  With `grid`, each task carries its cloud's nearest-point grid over the
+  dataset's workspace (`problems.cloud_grids`).
+  """
   split = ds.split(name, group)
-  return problems.split_problems(split, load_encodings(workdir, split.env_ids), as_numpy=as_numpy)
+  return problems.split_problems(
+    split,
+    load_encodings(workdir, split.env_ids),
+    as_numpy=as_numpy,
+    grid_bounds=ds.bounds if grid else None,
+  )
 
 
 def test_splits(ds, workdir: str):

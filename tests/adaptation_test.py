@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from mpnet_jax import adaptation, losses, models, splines
+from mpnet_jax import adaptation, losses, models, problems, splines
 
 SPEC = adaptation.RolloutSpec(num_steps=6, goal_tolerance=0.5, num_points=24)
 
@@ -36,6 +36,25 @@ def test_adapt_loss_equals_mean_of_per_path_unsupervised_loss():
     for i in range(5)
   ]
   np.testing.assert_allclose(float(loss_fn(params, task)), np.mean(per_path), rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+  "bounds", [((-6, 6), (-6, 6)), ((-1, 1), (-1, 1))], ids=["inside", "fallback"]
+)
+def test_grid_collision_term_gives_the_brute_force_loss_and_gradient(x64, bounds):
+  # On the grid (every point inside), and with the rollouts leaving a small grid
+  # (the brute-force fallback), L_adapt and its gradient are brute force's. In
+  # float64: in float32, brute force's matmul-form selection sometimes picks a
+  # point ~1e-5 farther than the nearest (nearest_test.py), the grid does not.
+  apply_fn, params, task = _tiny()
+  f64 = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), t)
+  params, task = f64(params), f64(task)
+  grid = problems.cloud_grids(np.asarray(task.cloud)[None], np.asarray(bounds, float))
+  gridded = task._replace(grid=jax.tree_util.tree_map(lambda a: a[0], grid))
+  loss_fn = jax.jit(jax.value_and_grad(adaptation.make_adapt_loss(apply_fn, SPEC, rho=2.0)))
+  (value, grads), (ref_value, ref_grads) = loss_fn(params, gridded), loss_fn(params, task)
+  np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-12)
+  chex.assert_trees_all_close(grads, ref_grads, rtol=1e-10, atol=1e-12)
 
 
 def test_adapt_lowers_the_unsupervised_loss():

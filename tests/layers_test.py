@@ -28,6 +28,8 @@ PURE = (
   "adaptation",
   "classical",
   "planner",
+  "nearest",
+  "sharding",
 )
 RANKS = {
   **dict.fromkeys(PURE, 0),

@@ -77,6 +77,10 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   # previous kept one are merged before the spline fit (`splines.resample_path`): stalled
   # rollouts otherwise make the fit ill-conditioned (README). 0: fit every waypoint (the seed).
   config.rollout.merge_fraction = 0.25
+  # Meta-training's hard-min collision term searches a per-environment grid of
+  # nearest-point candidates (`mpnet_jax.nearest`): the same value and gradient
+  # as the brute-force search over the whole cloud, for a fraction of the time.
+  config.rollout.cloud_grid = True
 
   # Test-time adaptation; its inner loop (alpha, clipnorm, temperature) is also
   # meta-learning's (Meta-SGD starts its per-parameter rates at alpha).
