@@ -12,7 +12,7 @@ LAUNCH = JAX_PLATFORMS=cpu $(PY) -m experiments.main --config=$(CONFIG) --workdi
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,data]'
+	$(PY) -m pip install --quiet -e '.[test,data,bench]'
 	touch $(STAMP)
 
 # The whole study (--mode=all) on the tiny Simple2D config, on 2 CPU cores.

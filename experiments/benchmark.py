@@ -118,6 +118,7 @@ flags.DEFINE_enum("task_batching", "map", ["map", "vmap"], "How tasks are batche
 flags.DEFINE_integer("task_batch_size", None, "With --task_batching=map, tasks per map step.")
 flags.DEFINE_bool("remat_rollout", False, "jax.checkpoint each rollout step (RolloutSpec.remat).")
 flags.DEFINE_bool("checkpoint_inner", True, "jax.checkpoint each inner step (meta's default).")
+flags.DEFINE_bool("cloud_grid", True, "Grid search of nearest cloud points (rollout.cloud_grid).")
 flags.DEFINE_enum(
   "remat_policy", "nothing", list(meta.REMAT_POLICIES), "What the checkpointed inner step saves."
 )
@@ -127,6 +128,13 @@ flags.DEFINE_list("pnet_hidden", None, "PNet hidden widths; MPNet's (1280, ..., 
 flags.DEFINE_bool("isolate", True, "Run each method in a fresh subprocess (own peak RSS).")
 flags.DEFINE_integer("seed", 0, "Seed of the random data and parameters.")
 flags.DEFINE_string("json_out", None, "Optional path for the records as JSON.")
+flags.DEFINE_enum(
+  "against",
+  None,
+  ["torch"],
+  "Also time the same meta-step (FOMAML, MAML) in PyTorch (experiments/torch_reference.py, "
+  "the `bench` extra), each right after its JAX run, and print the ratios.",
+)
 
 
 def pnet_layer_shapes(
@@ -174,14 +182,21 @@ def meta_step_flops(
 
 
 def make_tasks(
-  seed: int, *, num_tasks: int, num_paths: int, num_points: int, cloud_size: int
+  seed: int,
+  *,
+  num_tasks: int,
+  num_paths: int,
+  num_points: int,
+  cloud_size: int,
+  cloud_grid: bool = False,
 ) -> adaptation.PathTask:
   """Random Simple2D-like tasks, batched over a leading task axis.
 
   Returns:
     A `PathTask` with `encoding [T, 28]`, `cloud [T, M, 2]`, `starts` and
     `goals [T, P, 2]` and `expert [T, P, N, 2]` (straight start-goal segments at
-    `N = num_points` equidistant points).
+    `N = num_points` equidistant points), and with `cloud_grid` each cloud's
+    nearest-point grid over the workspace (`problems.cloud_grids`, as training).
   """
   rng = np.random.default_rng(seed)
   centers = rng.uniform(-BOUND + BOX_SIZE, BOUND - BOX_SIZE, (num_tasks, NUM_BOXES, 1, DIM))
@@ -194,7 +209,12 @@ def make_tasks(
   expert = starts[:, :, None] + frac * (goals - starts)[:, :, None]
   encoding = rng.normal(size=(num_tasks, ENCODING_DIM))
   f32 = lambda x: jnp.asarray(x, jnp.float32)
-  return adaptation.PathTask(f32(encoding), f32(cloud), f32(starts), f32(goals), f32(expert))
+  grid = None
+  if cloud_grid:
+    grid = problems.cloud_grids(f32(cloud), np.array([[-BOUND, BOUND]] * DIM))
+  return adaptation.PathTask(
+    f32(encoding), f32(cloud), f32(starts), f32(goals), f32(expert), grid=grid
+  )
 
 
 def _timed_calls(fn, args, repeats: int, warmup: int) -> tuple[list[float], Any]:
@@ -290,6 +310,7 @@ class Workload:
     remat_rollout: `jax.checkpoint` each rollout step.
     checkpoint_inner: `jax.checkpoint` each inner step.
     remat_policy: what the checkpointed inner step saves (`meta.REMAT_POLICIES`).
+    cloud_grid: search nearest cloud points on a grid (`rollout.cloud_grid`).
     metasgd_order: order of Meta-SGD (1 or 2).
     hidden: PNet's hidden widths (MPNet's by default; smaller for tests). Any
       sequence is stored as a tuple (JSON gives a list).
@@ -307,6 +328,7 @@ class Workload:
   remat_rollout: bool = False
   checkpoint_inner: bool = True
   remat_policy: str = "nothing"
+  cloud_grid: bool = True
   metasgd_order: int = 1
   hidden: tuple[int, ...] = models.PNET_HIDDEN
   seed: int = 0
@@ -368,6 +390,7 @@ def build_meta_step(
     num_paths=w.num_paths,
     num_points=w.num_points,
     cloud_size=w.cloud_size,
+    cloud_grid=w.cloud_grid,
   )
 
   def step(params, tasks):
@@ -474,6 +497,7 @@ def measure_method(
     "remat_rollout": w.remat_rollout,
     "checkpoint_inner": w.checkpoint_inner,
     "remat_policy": w.remat_policy,
+    "cloud_grid": w.cloud_grid,
     "seconds": seconds,
     "seconds_all": times,
     "compile_seconds": compile_seconds,
@@ -587,6 +611,65 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
   return "\n".join(lines)
 
 
+def against_torch(
+  records: Sequence[dict[str, Any]],
+  workload: Workload,
+  *,
+  repeats: int = 3,
+  warmup: int = 1,
+) -> list[dict[str, Any]]:
+  """The PyTorch reference's record for each FOMAML / MAML record, with the ratios.
+
+  Each method runs in a fresh process (`torch_reference.measure_torch_isolated`)
+  on the same data and parameters. Every returned record carries
+  `jax_seconds`, `torch_seconds`, `speedup` (PyTorch's time over JAX's), and
+  both peak RSS.
+  """
+  from experiments import torch_reference
+
+  out = []
+  for r in records:
+    if r["method"] not in torch_reference.METHODS:
+      continue
+    t = torch_reference.measure_torch_isolated(
+      r["method"], workload, repeats=repeats, warmup=warmup
+    )
+    out.append(
+      {
+        "method": r["method"],
+        "jax_seconds": r["seconds"],
+        "torch_seconds": t["seconds"],
+        "speedup": t["seconds"] / r["seconds"],
+        "jax_peak_rss_gb": r["peak_rss_gb"],
+        "torch_peak_rss_gb": t["peak_rss_gb"],
+        "jax_ratio": r["ratio"],
+        "torch_ratio": t["gflops"] / r["matmul_gflops"],
+        "jax_meta_loss": r["meta_loss"],
+        "torch_meta_loss": t["meta_loss"],
+        "torch_version": t["torch_version"],
+        "torch_threads": t["num_threads"],
+        "load_avg_1min": t["load_avg_1min"],
+      }
+    )
+  return out
+
+
+def format_against(rows: Sequence[dict[str, Any]]) -> str:
+  """A Markdown table of `against_torch`'s rows."""
+  lines = [
+    "| method | JAX s | PyTorch s | speedup | JAX peak RSS GB | PyTorch peak RSS GB "
+    "| JAX / matmul rate | PyTorch / matmul rate | load |",
+    "|---|---|---|---|---|---|---|---|---|",
+  ]
+  for r in rows:
+    lines.append(
+      f"| {r['method']} | {r['jax_seconds']:.2f} | {r['torch_seconds']:.2f} | "
+      f"{r['speedup']:.2f}x | {r['jax_peak_rss_gb']:.2f} | {r['torch_peak_rss_gb']:.2f} | "
+      f"{r['jax_ratio']:.2f} | {r['torch_ratio']:.2f} | {r['load_avg_1min']:.1f} |"
+    )
+  return "\n".join(lines)
+
+
 def target_summary(records: Sequence[dict[str, Any]]) -> list[str]:
   """One line per target of the issue that `records` can decide."""
   lines = []
@@ -620,29 +703,36 @@ def main(argv: Sequence[str]) -> None:
   # The flags are named after the workload's fields, but for --pnet_hidden.
   names = [f.name for f in dataclasses.fields(Workload) if f.name != "hidden"]
   workload = Workload(hidden=hidden, **{name: getattr(FLAGS, name) for name in names})
-  records = run_benchmark(
-    FLAGS.methods,
-    workload,
-    repeats=FLAGS.repeats,
-    warmup=FLAGS.warmup,
-    matmul_size=FLAGS.matmul_size,
-    isolate=FLAGS.isolate,
-  )
+  # Method by method, each JAX run followed by its PyTorch run (with --against),
+  # so that a shared machine's load weighs on both sides of a ratio alike.
+  records, rows = [], []
+  for method in FLAGS.methods:
+    kw = dict(repeats=FLAGS.repeats, warmup=FLAGS.warmup)
+    records += run_benchmark(
+      [method], workload, matmul_size=FLAGS.matmul_size, isolate=FLAGS.isolate, **kw
+    )
+    if FLAGS.against == "torch":
+      rows += against_torch(records[-1:], workload, **kw)
   w = workload
   print(
     f"{w.num_tasks} tasks x {w.num_paths} paths x {w.rollout_steps} steps x "
     f"{w.inner_steps} inner steps, {w.num_points} points, cloud {w.cloud_size}; "
     f"task_batching={w.task_batching}, remat_rollout={w.remat_rollout}, "
-    f"checkpoint_inner={w.checkpoint_inner}, remat_policy={w.remat_policy}; "
+    f"checkpoint_inner={w.checkpoint_inner}, remat_policy={w.remat_policy}, "
+    f"cloud_grid={w.cloud_grid}; "
     f"PNet hidden {list(w.hidden)}; "
     f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPUs"
   )
   print(format_table(records))
   for line in target_summary(records):
     print(line)
+  out: Any = records
+  if FLAGS.against == "torch":
+    print(format_against(rows))
+    out = {"jax": records, "torch": rows}
   if FLAGS.json_out:
     with open(FLAGS.json_out, "w") as f:
-      json.dump(records, f, indent=2)
+      json.dump(out, f, indent=2)
 
 
 if __name__ == "__main__":
