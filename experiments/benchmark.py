@@ -625,6 +625,9 @@ def against_torch(
   `jax_seconds`, `torch_seconds`, `speedup` (PyTorch's time over JAX's), and
   both peak RSS.
   """
+  # torch_reference imports this module by name; run as `python -m`, this module is
+  # `__main__`, and a second copy would define the absl flags again.
+  sys.modules.setdefault("experiments.benchmark", sys.modules[__name__])
   from experiments import torch_reference
 
   out = []

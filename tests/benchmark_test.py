@@ -113,18 +113,26 @@ def test_workload_validates_and_round_trips_json():
   assert benchmark.Workload(**payload) == workload
 
 
-def test_main_isolated_subprocess(tmp_path):
+def test_main_isolated_subprocess_against_torch(tmp_path):
   # The real command line, in its own process (absl flags stay untouched here);
-  # the method itself runs in a further, isolated subprocess.
+  # the method itself runs in a further, isolated subprocess, then PyTorch's.
+  pytest.importorskip("torch")  # The `bench` extra, which `make test` installs.
   out = tmp_path / "records.json"
   argv = [sys.executable, "-m", "experiments.benchmark", "--methods=fomaml", "--pnet_hidden=16,8"]
   argv += [f"--{k}={v}" for k, v in {**TINY_WORKLOAD, **TINY_RUN}.items()]
-  argv += [f"--json_out={out}"]
+  argv += [f"--json_out={out}", "--against=torch"]
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   proc = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 0, proc.stderr[-2000:]
-  records = json.loads(out.read_text())
-  assert len(records) == 1
+  out = json.loads(out.read_text())
+  records, rows = out["jax"], out["torch"]
+  assert len(records) == 1 and len(rows) == 1
   _check_record(records[0], "fomaml")
   assert records[0]["pnet_matmul_gflops"] > 0
-  assert "fomaml" in proc.stdout
+  assert records[0]["cloud_grid"] and records[0]["backend"] == "cpu"
+  row = rows[0]
+  assert row["method"] == "fomaml" and row["torch_seconds"] > 0 and row["torch_peak_rss_gb"] > 0
+  assert row["speedup"] == pytest.approx(row["torch_seconds"] / row["jax_seconds"])
+  # The same meta-step on the same data (f32; a fresh PNet's rollouts are noisy).
+  assert row["torch_meta_loss"] == pytest.approx(row["jax_meta_loss"], rel=1e-3)
+  assert "| fomaml |" in proc.stdout
