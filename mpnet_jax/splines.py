@@ -13,6 +13,14 @@ normalised cumulative chord length as the spline parameter, and returns points
 equally spaced in arc length along the fitted curve. Padded waypoints are
 handled with a fixed-shape system in which masked rows and columns are replaced
 by identity rows, so `jit` and `vmap` see one shape.
+
+Its spline has a scalar parameter, so `resample_path` evaluates it with 1-D
+kernels (`_rbf_1d`) whose derivatives are written out: the kernel, its slope
+and its curvature share one `log`, and the tangent of the `[m, n]` kernel
+matrix product is a product with the `[m, n]` slope matrix, so first-order
+derivatives never form an `[m, n]` tangent. The values are those of the
+`d`-dimensional evaluator to rounding. The system is solved with
+`jnp.linalg.solve`, whose derivatives of every order reuse its LU factors.
 """
 
 from __future__ import annotations
@@ -31,6 +39,9 @@ _R2_EPS = 1e-20
 
 # `resample_path`'s merge distance, as a fraction of the output spacing L / N.
 DEFAULT_MERGE_FRACTION = 0.25
+
+# Dense parameters per chunk of `resample_path`'s undifferentiated arc-length pass.
+_CHUNK = 256
 
 
 def _phi(r2: jax.Array, order: int) -> jax.Array:
@@ -304,6 +315,139 @@ def spline_knots(
   return jnp.where(mask, t, 1.0), mask
 
 
+def _kernel_derivatives(r: jax.Array, order: int, count: int) -> tuple[jax.Array, ...]:
+  """The first `count` of `phi(r), phi'(r), phi''(r)`, for signed 1-D differences `r`.
+
+  `phi(r) = _phi(r^2)`, with the same floating-point operations for the value.
+  All three are 0 where `_phi` treats `r^2` as zero.
+  """
+  r2 = jnp.square(r)
+  positive = r2 > _R2_EPS
+  safe_r2 = jnp.where(positive, r2, 1.0)
+  if order == 1:
+    value = jnp.sqrt(safe_r2)
+    derivatives = (value, r / value, jnp.zeros_like(r))
+  elif order % 2 == 0:
+    # With k = order, h = k / 2 and L = log r^2: phi = 0.5 (r^2)^h L,
+    # phi' = r (r^2)^(h-1) (h L + 1) and phi'' = (r^2)^(h-1) ((k - 1)(h L + 1) + k).
+    half = order // 2
+    log = jnp.log(safe_r2)
+    lower = safe_r2 ** (half - 1)
+    derivatives = (
+      0.5 * safe_r2**half * log,
+      r * lower * (half * log + 1.0),
+      lower * ((order - 1) * (half * log + 1.0) + order),
+    )
+  else:
+    lower = safe_r2 ** (0.5 * order - 1.0)
+    derivatives = (safe_r2 ** (0.5 * order), order * r * lower, order * (order - 1) * lower)
+  return tuple(jnp.where(positive, x, 0.0) for x in derivatives[:count])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _kernel_1d(r: jax.Array, order: int) -> tuple[jax.Array, jax.Array]:
+  """`phi(r)` and `phi'(r)`; their derivatives share the `log` (`_kernel_derivatives`)."""
+  return _kernel_derivatives(r, order, 2)
+
+
+@_kernel_1d.defjvp
+def _kernel_1d_jvp(order, primals, tangents):
+  (r,), (dr,) = primals, tangents
+  value, slope, curvature = _kernel_derivatives(r, order, 3)
+  return (value, slope), (slope * dr, curvature * dr)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _rbf_1d(query: jax.Array, knots: jax.Array, weights: jax.Array, order: int) -> jax.Array:
+  """`[m, k]` radial part `sum_i phi(query_j - knots_i) weights_i` of a 1-D-parameter spline.
+
+  Args:
+    query: `[m]` parameters to evaluate at.
+    knots: `[n]` knot parameters.
+    weights: `[n, k]` kernel weights.
+    order: polyharmonic order.
+  """
+  value, _ = _kernel_1d(query[:, None] - knots[None, :], order)
+  return value @ weights
+
+
+def _rbf_1d_jvp(order, primals, tangents):
+  # The tangent as products of the `[m, n]` kernel and slope matrices with `[n, k]`
+  # or `[m, k]` arrays; autodiff of `value @ weights` would form (and, in reverse
+  # mode, transpose) the `[m, n]` tangent of the kernel matrix. Zero tangents
+  # (the fixed dense parameters) are skipped.
+  query, knots, weights = primals
+  d_query, d_knots, d_weights = tangents
+  value, slope = _kernel_1d(query[:, None] - knots[None, :], order)
+  out = value @ weights
+  d_out = jnp.zeros_like(out)
+  if not isinstance(d_weights, jax.custom_derivatives.SymbolicZero):
+    d_out = d_out + value @ d_weights
+  if not isinstance(d_query, jax.custom_derivatives.SymbolicZero):
+    d_out = d_out + d_query[:, None] * (slope @ weights)
+  if not isinstance(d_knots, jax.custom_derivatives.SymbolicZero):
+    d_out = d_out - slope @ (d_knots[:, None] * weights)
+  return out, d_out
+
+
+_rbf_1d.defjvp(_rbf_1d_jvp, symbolic_zeros=True)
+
+
+def _evaluate_1d(
+  query: jax.Array,  # [m]
+  knots: jax.Array,  # [n]
+  w: jax.Array,  # [n, k]
+  v: jax.Array,  # [2, k]
+  order: int,
+) -> jax.Array:
+  """Evaluates a spline fitted on 1-D knot parameters at `query`; returns `[m, k]`."""
+  return _rbf_1d(query, knots, w, order) + query[:, None] * v[0] + v[1]
+
+
+def _spline_chords(
+  knots: jax.Array,  # [n]
+  w: jax.Array,  # [n, k]
+  v: jax.Array,  # [2, k]
+  order: int,
+  num_dense: int,
+) -> jax.Array:
+  """`[num_dense - 1]` distances between the spline's points at consecutive uniform parameters."""
+  dense_t = jnp.linspace(0.0, 1.0, num_dense, dtype=knots.dtype)
+  return safe_norm(jnp.diff(_evaluate_1d(dense_t, knots, w, v, order), axis=0))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _dense_chords(
+  knots: jax.Array,  # [n]
+  w: jax.Array,  # [n, k]
+  v: jax.Array,  # [2, k]
+  order: int,
+  num_dense: int,
+) -> jax.Array:
+  """`_spline_chords`, evaluated in chunks of `_CHUNK` parameters when not differentiated.
+
+  A forward pass then never holds the whole `[num_dense, n]` kernel matrix: on
+  CPU, writing fresh large buffers costs more than the kernel's arithmetic. The
+  derivatives are those of `_spline_chords` (unchunked): reverse mode needs its
+  kernel and slope matrices anyway, and `lax.map` in a twice-reversed pass is
+  slower than the whole matrices.
+  """
+  chunk = min(num_dense, _CHUNK)
+  num_chunks = -(-num_dense // chunk)
+  dense_t = jnp.linspace(0.0, 1.0, num_dense, dtype=knots.dtype)
+  # Padding repeats t = 1; its points are dropped before the chords are taken.
+  padded = jnp.concatenate([dense_t, jnp.ones((num_chunks * chunk - num_dense,), knots.dtype)])
+  evaluate = lambda query: _evaluate_1d(query, knots, w, v, order)
+  dense = jax.lax.map(evaluate, padded.reshape(num_chunks, chunk))
+  dense = dense.reshape(num_chunks * chunk, w.shape[-1])[:num_dense]
+  return safe_norm(jnp.diff(dense, axis=0))
+
+
+@_dense_chords.defjvp
+def _dense_chords_jvp(order, num_dense, primals, tangents):
+  return jax.jvp(lambda *args: _spline_chords(*args, order, num_dense), primals, tangents)
+
+
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6))
 def _resample(
   points: jax.Array,  # [T, D]
@@ -320,16 +464,18 @@ def _resample(
   first = jnp.argmax(mask)
   goal_idx = t_len - 1 - jnp.argmax(mask[::-1])
   t, mask = spline_knots(points, mask, num_points, merge_fraction)
-  knots = t[None, :, None]
-  w, v = _solve(knots, points[None], order, regularization_weight, mask[None])
+  # `jnp.linalg.solve` factors the system once: its derivatives (of any order)
+  # solve with the same LU factors (`lax.custom_linear_solve`).
+  w, v = _solve(t[None, :, None], points[None], order, regularization_weight, mask[None])
+  w, v = w[0], v[0]
 
   num_dense = oversample * num_points
   dense_t = jnp.linspace(0.0, 1.0, num_dense, dtype=dtype)
-  dense = _evaluate(dense_t[None, :, None], knots, w, v, order)[0]
-  arc = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(safe_norm(jnp.diff(dense, axis=0)))])
+  chords = _dense_chords(t, w, v, order, num_dense)
+  arc = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(chords)])
   targets = jnp.linspace(0.0, 1.0, num_points, dtype=dtype) * arc[-1]
   query_t = jnp.interp(targets, arc, dense_t)
-  out = _evaluate(query_t[None, :, None], knots, w, v, order)[0]
+  out = _evaluate_1d(query_t, t, w, v, order)
   out = out.at[0].set(points[first]).at[-1].set(points[goal_idx])
   chex.assert_shape(out, (num_points, points.shape[1]))
   return out

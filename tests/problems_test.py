@@ -150,8 +150,13 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
   reference = jax.jit(lambda p: _reference_meta_loss(problem, p, tasks, num_steps, frozen))
   np.testing.assert_allclose(float(loss), float(reference(params)), rtol=1e-9)
   rng = np.random.default_rng(1)
-  # The random PNet's rollouts are strongly curved in its weights: at eps = 1e-6 the
-  # central difference is still 8e-5 off (it converges linearly in eps to the analytic).
+  # Exact: the gradient equals autodiff of the reference's Python inner loop.
+  chex.assert_trees_all_close(grads, jax.grad(reference)(params), rtol=1e-9, atol=1e-9)
+  # And finite differences, independent of autodiff. The random PNet's rollouts are
+  # strongly curved in its weights (kinks where the nearest cloud point or a merged
+  # knot switches): at eps = 1e-6 the central difference is still 8e-5 off (it
+  # converges linearly in eps), while at eps = 1e-7 the rounding of a loss of ~6e5
+  # leaves ~1e-4 of noise; hence rtol 2e-4.
   eps = 1e-7
   for part in ["loss", "pnet"] + (["alpha"] if method == "metasgd" else []):
     for _ in range(2):
@@ -170,7 +175,7 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
         jnp.vdot(g, d)
         for g, d in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(v), strict=True)
       )
-      np.testing.assert_allclose(float(analytic), float(fd), rtol=1e-5, atol=1e-7, err_msg=part)
+      np.testing.assert_allclose(float(analytic), float(fd), rtol=2e-4, atol=1e-7, err_msg=part)
   # The learned term's parameters get a real gradient, at either order.
   assert float(_norm(grads.loss)) > 1e-4
 

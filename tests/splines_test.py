@@ -5,10 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.extend.core import jaxprs_in_params
+from jax.test_util import check_grads
 from jax_checks import assert_transforms_agree
 from scipy.interpolate import RBFInterpolator
 
 from mpnet_jax import splines
+from mpnet_jax._numerics import safe_norm
 
 KERNELS = {1: "linear", 2: "thin_plate_spline", 3: "cubic"}
 
@@ -111,14 +114,14 @@ def test_resample_padding_matches_unpadded_with_the_unpadded_gradient(x64):
   # The real waypoints' gradient is the unpadded path's, which matches finite differences.
   unpadded = jax.grad(loss)(pts)
   np.testing.assert_allclose(grad[np.asarray(mask)], np.asarray(unpadded), atol=1e-8)
-  chex.assert_numerical_grads(loss, (pts,), order=1, atol=1e-5, rtol=1e-5, eps=1e-6)
+  check_grads(loss, (pts,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
 def test_resample_gradient_matches_finite_differences(x64):
   pts = jnp.array([[0.0, 0.0], [1.0, 0.3], [2.0, 1.5], [4.0, 4.0]])
   w = jnp.asarray(np.random.default_rng(0).normal(size=(12, 2)))
   f = lambda p: jnp.sum(w * splines.resample_path(p, 12))
-  chex.assert_numerical_grads(f, (pts,), order=1, atol=1e-4, rtol=1e-4, eps=1e-5)
+  check_grads(f, (pts,), order=1, modes=("rev",), atol=1e-4, rtol=1e-4, eps=1e-5)
 
 
 def test_resample_jit_and_vmap_agree():
@@ -231,7 +234,185 @@ def test_merged_resample_gradient_matches_finite_differences_and_skips_dropped(x
   pts = jnp.asarray(_stalled_rollout(np.random.default_rng(3), steps=6))
   w = jnp.asarray(np.random.default_rng(4).normal(size=(24, 2)))
   f = lambda p: jnp.sum(w * splines.resample_path(p, 24))
-  chex.assert_numerical_grads(f, (pts,), order=1, atol=1e-4, rtol=1e-4, eps=1e-6)
+  check_grads(f, (pts,), order=1, modes=("rev",), atol=1e-4, rtol=1e-4, eps=1e-6)
   kept = np.asarray(splines.spline_knots(pts, jnp.ones(len(pts), bool), 24, 0.25)[1])
   assert not kept.all()
   np.testing.assert_array_equal(np.asarray(jax.grad(f)(pts))[~kept], 0.0)
+
+
+# `chex.assert_numerical_grads` replaces `jax.lax.stop_gradient` by `ones_like` while it runs:
+# `merge_close_waypoints` then sees every waypoint at one spot, merges all interior waypoints,
+# and `jit` caches that trace. The gradient checks of `resample_path` use
+# `jax.test_util.check_grads` instead.
+
+
+def _seed_resample(points, mask, num_points, order=2, oversample=8):
+  """The seed's `resample_path`: `jnp.linalg.solve` and the d-dim evaluator (checked vs SciPy)."""
+  dtype = points.dtype
+  t, kept = splines.spline_knots(points, mask, num_points, splines.DEFAULT_MERGE_FRACTION)
+  knots = t[None, :, None]
+  lhs, values = splines._system(knots, points[None], order, 0.0, kept[None])
+  rhs = jnp.concatenate([values, jnp.zeros((1, 2, points.shape[1]), dtype)], axis=1)
+  wv = jnp.linalg.solve(lhs, rhs)
+  evaluate = lambda q: splines._evaluate(q[None, :, None], knots, wv[:, :-2], wv[:, -2:], order)[0]
+  dense_t = jnp.linspace(0.0, 1.0, oversample * num_points, dtype=dtype)
+  arc = jnp.cumsum(safe_norm(jnp.diff(evaluate(dense_t), axis=0)))
+  arc = jnp.concatenate([jnp.zeros((1,), dtype), arc])
+  query_t = jnp.interp(jnp.linspace(0.0, 1.0, num_points, dtype=dtype) * arc[-1], arc, dense_t)
+  first, goal = jnp.argmax(mask), mask.shape[0] - 1 - jnp.argmax(mask[::-1])
+  return evaluate(query_t).at[0].set(points[first]).at[-1].set(points[goal])
+
+
+def _rollout_like(rng, num_waypoints=24, dim=2, shrink=1.0):
+  """A noisy walk towards the goal (stalling if `shrink < 1`), padded after it arrives."""
+  start, goal = rng.uniform(-20, 20, dim), rng.uniform(-20, 20, dim)
+  pts, mask = np.zeros((num_waypoints, dim)), np.ones(num_waypoints, bool)
+  x, step, reached = start.copy(), 2.0, None
+  pts[0], pts[-1] = start, goal
+  for k in range(1, num_waypoints - 1):
+    dist = np.linalg.norm(goal - x)
+    if reached is None and dist < 2.0:
+      reached = k
+    x = x + step * min(1.0, dist) * ((goal - x) / dist + 0.5 * rng.normal(size=dim))
+    step *= shrink
+    pts[k] = x
+  if reached is not None:
+    mask[reached + 1 : -1] = False
+  return pts, mask
+
+
+def _smooth_path(rng, num_waypoints=24, dim=2):
+  """Waypoints at uneven parameters along a random smooth curve (a few Fourier modes)."""
+  s = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0, 1, num_waypoints - 2)]))
+  freqs = np.arange(1, 4)
+  coef = rng.normal(size=(len(freqs), 2, dim)) / freqs[:, None, None]
+  angle = 2 * np.pi * s[:, None] * freqs
+  return 10 * s[:, None] + 3 * (np.sin(angle) @ coef[:, 0] + np.cos(angle) @ coef[:, 1]), np.ones(
+    num_waypoints, bool
+  )
+
+
+def _test_paths(seed=0):
+  """`[4, 24, 2]` paths and masks: a smooth curve, a rollout, and two stalled (padded) rollouts."""
+  rng = np.random.default_rng(seed)
+  paths = [_smooth_path(rng), _rollout_like(rng), _rollout_like(rng, shrink=0.7)]
+  paths.append(_rollout_like(rng, shrink=0.5))
+  pts, masks = (np.stack(x) for x in zip(*paths, strict=True))
+  assert (~masks).any() and (np.diff(pts, axis=1) == 0).sum() == 0
+  return pts, masks
+
+
+def _path_lengths(pts, masks):
+  return np.sum(np.linalg.norm(np.diff(pts, axis=1), axis=-1) * masks[:, 1:], axis=1)
+
+
+def _jaxpr_primitives(jaxpr, counts=None):
+  counts = {} if counts is None else counts
+  for eqn in jaxpr.eqns:
+    counts[eqn.primitive.name] = counts.get(eqn.primitive.name, 0) + 1
+    for sub in jaxprs_in_params(eqn.params):
+      _jaxpr_primitives(sub, counts)
+  return counts
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_resample_matches_the_seed_implementation_to_rounding_in_f64(x64, order):
+  pts, masks = _test_paths()
+  pts, masks = jnp.asarray(pts), jnp.asarray(masks)
+  scale = float(_path_lengths(np.asarray(pts), np.asarray(masks)).max())
+  rng = np.random.default_rng(order)
+  c = jnp.asarray(rng.normal(size=(4, 40, 2)))
+  direction = jnp.asarray(rng.normal(size=pts.shape))
+
+  def derivatives(resample):
+    loss = lambda p: jnp.sum(c * jax.vmap(resample)(p, masks))
+    grad = jax.grad(loss)
+    out = [jax.vmap(resample)(pts, masks), grad(pts)]
+    if order == 2:  # The library's order: second order, forward over reverse and reverse
+      # over reverse (as MAML's meta-gradient). `_kernel_derivatives` covers the others' kernels.
+      out.append(jax.jvp(grad, (pts,), (direction,))[1])
+      out.append(jax.grad(lambda p: jnp.sum(grad(p) * direction))(pts))
+    return out
+
+  new = jax.jit(lambda: derivatives(lambda p, m: splines.resample_path(p, 40, m, order)))()
+  ref = jax.jit(lambda: derivatives(lambda p, m: _seed_resample(p, m, 40, order)))()
+  np.testing.assert_allclose(np.asarray(new[0]), np.asarray(ref[0]), rtol=0, atol=1e-10 * scale)
+  for got, want in zip(new[1:], ref[1:], strict=True):
+    got, want = np.asarray(got), np.asarray(want)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())
+  if order == 2:  # The reverse-over-reverse product is the Hessian-vector product, too.
+    np.testing.assert_allclose(new[3], new[2], rtol=0, atol=1e-8 * np.abs(new[2]).max())
+
+
+def test_resample_second_derivatives_match_finite_differences(x64):
+  pts, masks = _test_paths(1)
+  p, m = jnp.asarray(pts[3]), jnp.asarray(masks[3])
+  kept = np.asarray(splines.spline_knots(p, m, 32, splines.DEFAULT_MERGE_FRACTION)[1])
+  assert kept.sum() < m.sum()  # Merging is active.
+  rng = np.random.default_rng(5)
+  c, direction = jnp.asarray(rng.normal(size=(32, 2))), jnp.asarray(rng.normal(size=p.shape))
+  grad = jax.jit(jax.grad(lambda q, m: jnp.sum(c * splines.resample_path(q, 32, m))))
+  hvp = jax.jit(lambda q, m: jax.jvp(lambda x: grad(x, m), (q,), (direction,))[1])(p, m)
+  eps = 1e-6
+  fd = (grad(p + eps * direction, m) - grad(p - eps * direction, m)) / (2 * eps)
+  np.testing.assert_allclose(np.asarray(hvp), np.asarray(fd), rtol=0, atol=1e-6 * np.abs(fd).max())
+  assert np.abs(np.asarray(hvp)[~kept]).max() == 0.0
+
+
+def test_resample_factors_its_system_once_for_every_derivative():
+  pts = jnp.asarray(_test_paths()[0][0], jnp.float32)
+  f = lambda p: jnp.sum(jnp.sin(splines.resample_path(p, 16)))
+  grad = jax.grad(f)
+  for fn in (f, grad, jax.grad(lambda p: jnp.sum(grad(p) ** 2)), jax.hessian(f)):
+    counts = _jaxpr_primitives(jax.make_jaxpr(fn)(pts).jaxpr)
+    assert counts.get("lu") == 1, counts
+  # The derivatives solve with the forward pass's factors (`custom_linear_solve`).
+  assert _jaxpr_primitives(jax.make_jaxpr(jax.hessian(f))(pts).jaxpr)["custom_linear_solve"] > 1
+
+
+def test_resample_f32_accuracy_is_the_seeds():
+  pts, masks = _test_paths(2)
+  lengths = _path_lengths(pts, masks)
+  run = lambda fn, dtype: np.asarray(
+    jax.jit(jax.vmap(fn))(jnp.asarray(pts, dtype), jnp.asarray(masks)), np.float64
+  )
+  with jax.enable_x64(True):
+    exact = run(lambda p, m: _seed_resample(p, m, 64), jnp.float64)
+  new = run(lambda p, m: splines.resample_path(p, 64, m), jnp.float32)
+  seed = run(lambda p, m: _seed_resample(p, m, 64), jnp.float32)
+  error = lambda out: np.max(np.linalg.norm(out - exact, axis=-1), axis=1) / lengths
+  assert np.all(error(new) <= 2 * error(seed) + 1e-6), (error(new), error(seed))
+  assert np.max(np.linalg.norm(new - seed, axis=-1) / lengths[:, None]) < 2e-5
+  gaps = lambda out: np.linalg.norm(np.diff(out, axis=1), axis=-1)
+  spread = lambda out: np.max(np.abs(gaps(out) / gaps(out).mean(1, keepdims=True) - 1), axis=1)
+  np.testing.assert_allclose(spread(new), spread(seed), atol=1e-4)
+  np.testing.assert_allclose(spread(new), spread(exact), atol=2e-4)
+
+
+@pytest.mark.parametrize("num_dense", [100, 600])
+def test_chunked_forward_chords_equal_the_unchunked(x64, num_dense):
+  rng = np.random.default_rng(num_dense)
+  knots = jnp.asarray(np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0, 1, 10)])))
+  w, v = jnp.asarray(rng.normal(size=(12, 2))), jnp.asarray(rng.normal(size=(2, 2)))
+  chunked = splines._dense_chords(knots, w, v, 2, num_dense)
+  whole = splines._spline_chords(knots, w, v, 2, num_dense)
+  chex.assert_shape(chunked, (num_dense - 1,))
+  np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=0, atol=1e-14)
+  tangent = jax.jvp(lambda k: splines._dense_chords(k, w, v, 2, num_dense), (knots,), (knots,))
+  want = jax.jvp(lambda k: splines._spline_chords(k, w, v, 2, num_dense), (knots,), (knots,))
+  np.testing.assert_allclose(np.asarray(tangent[1]), np.asarray(want[1]), rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_kernel_derivatives_are_those_of_phi(x64, order):
+  r = jnp.array([-2.5, -0.3, -1e-4, 0.0, 1e-11, 1e-4, 0.7, 3.0])
+  phi = lambda x: splines._phi(x**2, order)
+  value, slope, curvature = splines._kernel_derivatives(r, order, 3)
+  np.testing.assert_allclose(np.asarray(value), np.asarray(phi(r)), rtol=1e-15)
+  np.testing.assert_allclose(np.asarray(slope), np.asarray(jax.vmap(jax.grad(phi))(r)), rtol=1e-12)
+  hess = jax.vmap(jax.grad(jax.grad(phi)))(r)
+  np.testing.assert_allclose(np.asarray(curvature), np.asarray(hess), rtol=1e-12, atol=1e-12)
+  # The custom derivatives of `_kernel_1d` and `_rbf_1d` agree with autodiff of `_phi`.
+  got = jax.jvp(lambda x: splines._kernel_1d(x, order), (r,), (jnp.ones_like(r),))[1]
+  np.testing.assert_allclose(np.asarray(got[0]), np.asarray(slope), rtol=1e-15)
+  np.testing.assert_allclose(np.asarray(got[1]), np.asarray(curvature), rtol=1e-15)
