@@ -45,14 +45,19 @@ from mpnet_jax import losses, nearest
 from mpnet_jax.data import environments
 
 FLAGS = flags.FLAGS
-flags.DEFINE_list("dims", ["2", "3"], "Dimensions to time: 2 (Simple2D), 3 (Complex3D).")
-flags.DEFINE_list("cells_2d", None, "Cells per axis of the 2D grids (default_grid's if unset).")
-flags.DEFINE_list("cells_3d", None, "Cells per axis of the 3D grids (default_grid's if unset).")
-flags.DEFINE_integer("num_paths", 100, "Paths P.")
-flags.DEFINE_integer("num_points", 256, "Points per path N.")
-flags.DEFINE_integer("env_id", 0, "Environment of each family.")
-flags.DEFINE_integer("repeats", 20, "Timed calls per measurement (the median is reported).")
-flags.DEFINE_integer("seed", 0, "Seed of the cloud and the paths.")
+
+
+def define_flags() -> None:
+  """The command line's flags (defined at run time: `experiments.benchmark` shares names)."""
+  flags.DEFINE_list("dims", ["2", "3"], "Dimensions to time: 2 (Simple2D), 3 (Complex3D).")
+  flags.DEFINE_list("cells_2d", None, "Cells per axis of the 2D grids (default_grid's if unset).")
+  flags.DEFINE_list("cells_3d", None, "Cells per axis of the 3D grids (default_grid's if unset).")
+  flags.DEFINE_integer("num_paths", 100, "Paths P.")
+  flags.DEFINE_integer("num_points", 256, "Points per path N.")
+  flags.DEFINE_integer("env_id", 0, "Environment of each family.")
+  flags.DEFINE_integer("repeats", 20, "Timed calls per measurement (the median is reported).")
+  flags.DEFINE_integer("seed", 0, "Seed of the cloud and the paths.")
+
 
 TARGET_SPEEDUP = 10.0
 
@@ -238,4 +243,5 @@ def _load() -> str:
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

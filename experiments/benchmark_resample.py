@@ -48,16 +48,20 @@ from mpnet_jax._numerics import safe_norm
 
 FLAGS = flags.FLAGS
 MODES = ("fwd", "grad", "hvp", "gg")
-flags.DEFINE_list("modes", list(MODES), f"Modes to time, a subset of {MODES}.")
-flags.DEFINE_integer("num_paths", 100, "Paths resampled per call (vmapped).")
-flags.DEFINE_integer("num_waypoints", 52, "Waypoints per path (start, rollout steps, goal).")
-flags.DEFINE_integer("num_points", 256, "Equidistant resampled points.")
-flags.DEFINE_integer("dim", 2, "Workspace dimension.")
-flags.DEFINE_integer("oversample", 8, "`resample_path`'s dense samples per output point.")
-flags.DEFINE_integer("repeats", 10, "Timed calls of each implementation per mode.")
-flags.DEFINE_bool("x64", False, "Time in float64 instead of float32.")
-flags.DEFINE_bool("single_core", False, "Pin this process to one CPU core (XLA sizes its pools).")
-flags.DEFINE_integer("seed", 0, "Seed of the random paths.")
+
+
+def define_flags() -> None:
+  """The command line's flags (defined at run time: `experiments.benchmark` shares names)."""
+  flags.DEFINE_list("modes", list(MODES), f"Modes to time, a subset of {MODES}.")
+  flags.DEFINE_integer("num_paths", 100, "Paths resampled per call (vmapped).")
+  flags.DEFINE_integer("num_waypoints", 52, "Waypoints per path (start, rollout steps, goal).")
+  flags.DEFINE_integer("num_points", 256, "Equidistant resampled points.")
+  flags.DEFINE_integer("dim", 2, "Workspace dimension.")
+  flags.DEFINE_integer("oversample", 8, "`resample_path`'s dense samples per output point.")
+  flags.DEFINE_integer("repeats", 10, "Timed calls of each implementation per mode.")
+  flags.DEFINE_bool("x64", False, "Time in float64 instead of float32.")
+  flags.DEFINE_bool("single_core", False, "Pin this process to one CPU core (XLA sizes its pools).")
+  flags.DEFINE_integer("seed", 0, "Seed of the random paths.")
 
 
 def rollout_like_paths(seed: int, *, num_paths: int, num_waypoints: int, dim: int = 2):
@@ -217,4 +221,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

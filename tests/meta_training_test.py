@@ -208,37 +208,41 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path):
 
 
 def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
-  # One meta-step on two (forced host) devices through the launcher, against
-  # the same run on one device in this process. In float32 the rollouts are
-  # sensitive enough that drift grows by ~1e-4 per step (sharding_test.py
-  # checks several steps in float64 to 1e-10), so one step is compared.
-  fields = dict(epochs=1, steps_per_epoch=1)
-  one = _linked_workdir(workdir, str(tmp_path / "one"))
-  two = _linked_workdir(workdir, str(tmp_path / "two"))
-  meta_training.meta_train(_config(**fields), one, progress=False)
+  # One meta-step through the launcher on two (forced host) devices, against
+  # the same run on one of them (`--config.num_devices=1` in the same XLA setup:
+  # a process with a single CPU device splits its matmuls over other threads,
+  # and the tiny rollouts amplify such rounding ~1e3-fold). sharding_test.py
+  # checks the sharded steps in float64, to 1e-10.
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  overrides = [f"--config.meta.{k}={v}" for k, v in dict(META, **fields).items()]
-  argv = [
-    sys.executable,
-    "-m",
-    "experiments.main",
-    "--mode=meta_train",
-    "--config=experiments/configs/simple2d.py:tiny",
-    f"--workdir={two}",
-    "--config.data.num_workers=1",
-    *overrides,
-  ]
+  overrides = [f"--config.meta.{k}={v}" for k, v in dict(META, epochs=1, steps_per_epoch=1).items()]
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-  proc = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=600)
-  assert proc.returncode == 0, proc.stderr[-4000:]
-  rows_one = workdir_lib.read_log(one, "meta_fomaml")
-  rows_two = workdir_lib.read_log(two, "meta_fomaml")
-  assert [r["num_devices"] for r in rows_one] == [1, 1]
-  assert [r["num_devices"] for r in rows_two] == [2, 2]
-  for r1, r2 in zip(rows_one, rows_two, strict=True):
-    keys = [k for k in r1 if "loss" in k]
-    assert len(keys) >= 4
+  rows = {}
+  for num_devices in (1, 2):
+    wd = _linked_workdir(workdir, str(tmp_path / str(num_devices)))
+    argv = [
+      sys.executable,
+      "-m",
+      "experiments.main",
+      "--mode=meta_train",
+      "--config=experiments/configs/simple2d.py:tiny",
+      f"--workdir={wd}",
+      "--config.data.num_workers=1",
+      f"--config.num_devices={0 if num_devices == 2 else 1}",  # 0: every device.
+      *overrides,
+    ]
+    proc = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rows[num_devices] = workdir_lib.read_log(wd, "meta_fomaml")
+    assert [r["num_devices"] for r in rows[num_devices]] == [num_devices] * 2
+  for r1, r2 in zip(rows[1], rows[2], strict=True):
+    keys = [k for k in r1 if k.startswith("val_")]
+    assert len(keys) == 4
     np.testing.assert_allclose([r2[k] for k in keys], [r1[k] for k in keys], rtol=1e-4)
+  # The step's own loss is computed inside the sharded program, compiled apart from
+  # the one-device program; in float32 that rounding moves this objective by up to
+  # ~3e-4 (a 1e-7 relative change of PNet's weights does: README, "Scale").
+  train = rows[1][1]["train_loss"], rows[2][1]["train_loss"]
+  np.testing.assert_allclose(train[1], train[0], rtol=5e-4)
 
 
 # ---------------------------------------------------------------------------

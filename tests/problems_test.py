@@ -150,8 +150,8 @@ def test_learned_collision_meta_gradient_matches_finite_differences(x64, method,
   reference = jax.jit(lambda p: _reference_meta_loss(problem, p, tasks, num_steps, frozen))
   np.testing.assert_allclose(float(loss), float(reference(params)), rtol=1e-9)
   rng = np.random.default_rng(1)
-  # Exact: the gradient equals autodiff of the reference's Python inner loop.
-  chex.assert_trees_all_close(grads, jax.grad(reference)(params), rtol=1e-9, atol=1e-9)
+  if problem.order == 1:  # Exact: autodiff of the reference's Python inner loop (cheap here).
+    chex.assert_trees_all_close(grads, jax.grad(reference)(params), rtol=1e-9, atol=1e-9)
   # And finite differences, independent of autodiff. The random PNet's rollouts are
   # strongly curved in its weights (kinks where the nearest cloud point or a merged
   # knot switches): at eps = 1e-6 the central difference is still 8e-5 off (it

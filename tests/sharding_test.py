@@ -66,7 +66,10 @@ _TWO_DEVICES = textwrap.dedent(
 
   assert len(jax.devices()) == 2, jax.devices()
   mesh = sharding.make_mesh()
-  f64 = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), t)
+  # Floating leaves to float64 (the grid's candidate indices stay integers).
+  f64 = lambda t: jax.tree_util.tree_map(
+    lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, t
+  )
   w = benchmark.Workload(num_tasks=4, num_paths=3, rollout_steps=4, inner_steps=2,
                          num_points=16, cloud_size=32, hidden=(16, 8))
   # MAML covers the gradient methods' path (task_parallel around meta_value_and_grad),
