@@ -101,7 +101,7 @@ BOX_SIZE = 5.0
 BOUND = 20.0  # Workspace [-20, 20]^2.
 # Targets of the performance issue, and the PyTorch reference's MAML meta-step.
 TARGET_FOMAML_RATIO = 0.75  # Achieved over matmul GFLOP/s.
-TARGET_MAML_PEAK_RSS_GB = 8.0
+TARGET_MAML_PEAK_RSS_GB = 4.5
 PYTORCH_MAML = {"seconds": 104.0, "peak_rss_gb": 10.1}
 
 FLAGS = flags.FLAGS
@@ -687,7 +687,7 @@ def target_summary(records: Sequence[dict[str, Any]]) -> list[str]:
     if r["method"] == "maml":
       met = r["peak_rss_gb"] <= TARGET_MAML_PEAK_RSS_GB
       lines.append(
-        f"MAML peak RSS <= {TARGET_MAML_PEAK_RSS_GB:.0f} GB: {r['peak_rss_gb']:.2f} GB -> "
+        f"MAML peak RSS <= {TARGET_MAML_PEAK_RSS_GB:g} GB: {r['peak_rss_gb']:.2f} GB -> "
         f"{'met' if met else 'NOT met'} (PyTorch reference: "
         f"{PYTORCH_MAML['peak_rss_gb']} GB, {PYTORCH_MAML['seconds']:.0f} s; here "
         f"{r['seconds']:.1f} s)."

@@ -10,8 +10,8 @@ from jax.test_util import check_grads
 from jax_checks import assert_transforms_agree
 from scipy.interpolate import RBFInterpolator
 
+from experiments import benchmark_resample
 from mpnet_jax import splines
-from mpnet_jax._numerics import safe_norm
 
 KERNELS = {1: "linear", 2: "thin_plate_spline", 3: "cubic"}
 
@@ -247,20 +247,10 @@ def test_merged_resample_gradient_matches_finite_differences_and_skips_dropped(x
 
 
 def _seed_resample(points, mask, num_points, order=2, oversample=8):
-  """The seed's `resample_path`: `jnp.linalg.solve` and the d-dim evaluator (checked vs SciPy)."""
-  dtype = points.dtype
-  t, kept = splines.spline_knots(points, mask, num_points, splines.DEFAULT_MERGE_FRACTION)
-  knots = t[None, :, None]
-  lhs, values = splines._system(knots, points[None], order, 0.0, kept[None])
-  rhs = jnp.concatenate([values, jnp.zeros((1, 2, points.shape[1]), dtype)], axis=1)
-  wv = jnp.linalg.solve(lhs, rhs)
-  evaluate = lambda q: splines._evaluate(q[None, :, None], knots, wv[:, :-2], wv[:, -2:], order)[0]
-  dense_t = jnp.linspace(0.0, 1.0, oversample * num_points, dtype=dtype)
-  arc = jnp.cumsum(safe_norm(jnp.diff(evaluate(dense_t), axis=0)))
-  arc = jnp.concatenate([jnp.zeros((1,), dtype), arc])
-  query_t = jnp.interp(jnp.linspace(0.0, 1.0, num_points, dtype=dtype) * arc[-1], arc, dense_t)
-  first, goal = jnp.argmax(mask), mask.shape[0] - 1 - jnp.argmax(mask[::-1])
-  return evaluate(query_t).at[0].set(points[first]).at[-1].set(points[goal])
+  """The seed's `resample_path` (`jnp.linalg.solve`, the d-dim evaluator checked vs SciPy)."""
+  return benchmark_resample.seed_resample_path(
+    points, mask, num_points, order=order, oversample=oversample
+  )
 
 
 def _rollout_like(rng, num_waypoints=24, dim=2, shrink=1.0):
