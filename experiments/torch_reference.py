@@ -464,19 +464,18 @@ def path_length(paths: torch.Tensor) -> torch.Tensor:
   return torch.sum(safe_norm(torch.diff(paths, dim=1)), dim=-1)
 
 
-def adapt_loss(
+def resampled_rollouts(
   params: Sequence[torch.Tensor],
   task: dict[str, torch.Tensor],
-  *,
-  rho: float,
-  goal_tolerance: float,
   num_points: int,
+  *,
+  goal_tolerance: float,
   merge_fraction: float,
   rollout_steps: int,
   spline_order: int = 2,
   oversample: int = 8,
 ) -> torch.Tensor:
-  """`L_adapt`: mean over the paths of resampled length plus `rho` times the collision term."""
+  """`[P, num_points, D]`: PNet's rollouts of the task, resampled equidistantly."""
   points, mask = rollout_batch(
     params,
     task["encoding"],
@@ -485,7 +484,7 @@ def adapt_loss(
     num_steps=rollout_steps,
     goal_tolerance=goal_tolerance,
   )
-  paths = resample_paths(
+  return resample_paths(
     points,
     mask,
     num_points,
@@ -493,6 +492,21 @@ def adapt_loss(
     oversample=oversample,
     merge_fraction=merge_fraction,
   )
+
+
+def adapt_loss(
+  params: Sequence[torch.Tensor],
+  task: dict[str, torch.Tensor],
+  *,
+  rho: float,
+  num_points: int,
+  **rollout_options: Any,
+) -> torch.Tensor:
+  """`L_adapt`: mean over the paths of resampled length plus `rho` times the collision term.
+
+  `rollout_options` are `resampled_rollouts`' keyword options.
+  """
+  paths = resampled_rollouts(params, task, num_points, **rollout_options)
   value = path_length(paths)
   if rho != 0:
     value = value + rho * collision_term(paths, task["cloud"])
@@ -500,33 +514,14 @@ def adapt_loss(
 
 
 def meta_loss(
-  params: Sequence[torch.Tensor],
-  task: dict[str, torch.Tensor],
-  *,
-  goal_tolerance: float,
-  merge_fraction: float,
-  rollout_steps: int,
-  spline_order: int = 2,
-  oversample: int = 8,
+  params: Sequence[torch.Tensor], task: dict[str, torch.Tensor], **rollout_options: Any
 ) -> torch.Tensor:
-  """`L_meta`: mean over the paths of the point-wise L2 to the expert, at its resolution."""
-  points, mask = rollout_batch(
-    params,
-    task["encoding"],
-    task["starts"],
-    task["goals"],
-    num_steps=rollout_steps,
-    goal_tolerance=goal_tolerance,
-  )
+  """`L_meta`: mean over the paths of the point-wise L2 to the expert, at its resolution.
+
+  `rollout_options` are `resampled_rollouts`' keyword options.
+  """
   expert = task["expert"]
-  paths = resample_paths(
-    points,
-    mask,
-    expert.shape[-2],
-    order=spline_order,
-    oversample=oversample,
-    merge_fraction=merge_fraction,
-  )
+  paths = resampled_rollouts(params, task, expert.shape[-2], **rollout_options)
   return torch.mean(torch.sum(safe_norm(paths - expert), dim=-1))
 
 
