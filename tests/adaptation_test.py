@@ -38,14 +38,12 @@ def test_adapt_loss_equals_mean_of_per_path_unsupervised_loss():
   np.testing.assert_allclose(float(loss_fn(params, task)), np.mean(per_path), rtol=1e-5)
 
 
-@pytest.mark.parametrize(
-  "bounds", [((-6, 6), (-6, 6)), ((-1, 1), (-1, 1))], ids=["inside", "fallback"]
-)
-def test_grid_collision_term_gives_the_brute_force_loss_and_gradient(x64, bounds):
-  # On the grid (every point inside), and with the rollouts leaving a small grid
-  # (the brute-force fallback), L_adapt and its gradient are brute force's. In
-  # float64: in float32, brute force's matmul-form selection sometimes picks a
-  # point ~1e-5 farther than the nearest (nearest_test.py), the grid does not.
+def test_grid_collision_term_gives_the_brute_force_loss_and_gradient(x64):
+  # With the grid (every point inside it; nearest_test.py covers the brute-force
+  # fallback), L_adapt and its gradient are brute force's. In float64: in
+  # float32, brute force's matmul-form selection sometimes picks a point ~1e-5
+  # farther than the nearest (nearest_test.py), the grid does not.
+  bounds = ((-6, 6), (-6, 6))
   apply_fn, params, task = _tiny()
   f64 = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), t)
   params, task = f64(params), f64(task)
