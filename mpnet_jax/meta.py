@@ -108,8 +108,9 @@ _TASK_BATCHING = ("map", "vmap")
 # What the rematerialised inner step keeps from its forward pass (`jax.checkpoint`
 # policies): 'nothing' recomputes the whole step on the backward pass (least
 # memory); 'dots' keeps every matmul output; 'dots_no_batch' those without
-# batch dimensions (PNet's matmuls under vmap are batched by paths, so in
-# practice the rollout's matmuls are recomputed and the spline solves' kept).
+# batch dimensions (which of the rollout's matmuls those are depends on how
+# vmap batched them). On the paper's MAML step, 'dots' took 88.5 s at 9.75 GB
+# against 'nothing''s 80.0 s at 3.35 GB (README, "Meta-step benchmark").
 REMAT_POLICIES: dict[str, Callable[..., bool] | None] = {
   "nothing": None,
   "dots": jax.checkpoint_policies.dots_saveable,
