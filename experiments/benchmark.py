@@ -4,7 +4,7 @@
     JAX_PLATFORMS=cpu python -m experiments.benchmark --methods=fomaml,maml \
         --task_batching=vmap --remat_rollout --json_out=/tmp/benchmark.json
 
-One meta-step is one call of the jitted `mpnet_jax.meta.meta_value_and_grad`
+One meta-step is one call of the jitted `mpnet_jax.core.meta.meta_value_and_grad`
 (`L_adapt` inner loss, `L_meta` outer loss), timed after compilation as the
 median of `--repeats` calls, each ended by `jax.block_until_ready`. Each method
 runs in a fresh subprocess (unless `--noisolate`), so its peak resident set
@@ -91,7 +91,8 @@ from absl import app, flags
 
 import mpnet_jax
 from experiments.configs import simple2d
-from mpnet_jax import adaptation, meta, models, problems
+from mpnet_jax.core import adaptation, meta, models
+from mpnet_jax.experiment import builders, tasks
 
 METHODS = ("fomaml", "maml", "metasgd")
 ENCODING_DIM = 28  # MPNet's 2D ENet code size.
@@ -211,7 +212,7 @@ def make_tasks(
   f32 = lambda x: jnp.asarray(x, jnp.float32)
   grid = None
   if cloud_grid:
-    grid = problems.cloud_grids(f32(cloud), np.array([[-BOUND, BOUND]] * DIM))
+    grid = tasks.cloud_grids(f32(cloud), np.array([[-BOUND, BOUND]] * DIM))
   return adaptation.PathTask(
     f32(encoding), f32(cloud), f32(starts), f32(goals), f32(expert), grid=grid
   )
@@ -380,10 +381,10 @@ def build_meta_step(
     raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
   w = workload
   config = benchmark_config(method, w)
-  problem = problems.make_meta_problem(config)
-  pnet = problems.build_pnet(config)
+  problem = builders.make_meta_problem(config)
+  pnet = builders.build_pnet(config)
   theta = pnet.init(jax.random.PRNGKey(w.seed), jnp.zeros((ENCODING_DIM + 2 * DIM,)))["params"]
-  params = problems.init_meta_params(config, theta)
+  params = builders.init_meta_params(config, theta)
   tasks = make_tasks(
     w.seed,
     num_tasks=w.num_tasks,

@@ -1,4 +1,4 @@
-"""Times the collision term by brute force and by the grid search of `mpnet_jax.nearest`.
+"""Times the collision term by brute force and by the grid search of `mpnet_jax.core.nearest`.
 
     JAX_PLATFORMS=cpu python -m experiments.benchmark_nearest
     JAX_PLATFORMS=cpu python -m experiments.benchmark_nearest --cells_2d=32,48,64 \
@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from mpnet_jax import losses, nearest
+from mpnet_jax.core import losses, nearest
 from mpnet_jax.data import environments
 
 FLAGS = flags.FLAGS

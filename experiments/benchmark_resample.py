@@ -43,8 +43,8 @@ import numpy as np
 from absl import app, flags
 
 import mpnet_jax
-from mpnet_jax import splines
-from mpnet_jax._numerics import safe_norm
+from mpnet_jax.core import splines
+from mpnet_jax.core._numerics import safe_norm
 
 FLAGS = flags.FLAGS
 MODES = ("fwd", "grad", "hvp", "gg")

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from mpnet_jax import seeds
 from mpnet_jax.data import environments, geometry
 from mpnet_jax.data import experts as experts_lib
+from mpnet_jax.runtime import seeds
 
 
 def compare_experts(

@@ -32,8 +32,9 @@ import optax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from mpnet_jax import adaptation, meta, problems, seeds
-from mpnet_jax import workdir as workdir_lib
+from mpnet_jax.core import adaptation, meta
+from mpnet_jax.experiment import builders, layout, tasks, variants
+from mpnet_jax.runtime import seeds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,10 +69,10 @@ SETTINGS = (
 
 def meta_batch(config: ml_collections.ConfigDict, workdir: str) -> adaptation.PathTask:
   """The meta-batch of meta-step 0 (`meta_training.meta_train`'s), experts resampled."""
-  ds = workdir_lib.load_dataset(config, workdir)
-  train = workdir_lib.split_problems(workdir, ds, "train", "seen", as_numpy=True)
-  m, spec = config.meta, problems.rollout_spec(config)
-  batch, mask = problems.sample_meta_batch(
+  ds = layout.load_dataset(config, workdir)
+  train = layout.split_problems(workdir, ds, "train", "seen", as_numpy=True)
+  m, spec = config.meta, builders.rollout_spec(config)
+  batch, mask = tasks.sample_meta_batch(
     train, seeds.epoch_rng(config.seed, 0), m.tasks_per_step, m.paths_per_task, m.paths_per_env
   )
   # The experts are resampled once, with the config's resampling: every setting is
@@ -98,11 +99,11 @@ def meta_gradients(
   `order=2`, in `dtype` (float64 needs `jax.enable_x64`).
   """
   cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)
-  variant = problems.MetaVariant.make("maml", t=temperature)
-  problem = problems.make_meta_problem(
+  variant = variants.MetaVariant.make("maml", t=temperature)
+  problem = builders.make_meta_problem(
     variant.configure(config), variant, rho=rho, temperature=temperature, remat=False
   )
-  params, tasks = problems.MetaParams(pnet=cast(pnet)), cast(tasks)
+  params, tasks = builders.MetaParams(pnet=cast(pnet)), cast(tasks)
 
   def grad(order: int):
     fn = lambda p: (
@@ -202,30 +203,31 @@ def run(
   """Runs the study on `workdir`'s PNet and writes `results/gradient_study.{json,md}`."""
   if prepare:
     _prepare(config, workdir)
-  problems.check_meta_config(config)
+  variants.check_meta_config(config)
   tasks = meta_batch(config, workdir)
-  pnet = workdir_lib.restore_pnet(config, workdir)
-  fresh = problems.pnet_template(config).params
+  pnet = layout.restore_pnet(config, workdir)
+  fresh = builders.pnet_template(config).params
   rows = study(config, pnet, fresh, tasks, settings)
   md = markdown(rows)
-  workdir_lib.write_json(
-    workdir_lib.results_path(workdir, "gradient_study.json"),
+  layout.write_json(
+    layout.results_path(workdir, "gradient_study.json"),
     {"config": config.to_dict(), "records": rows},
   )
-  workdir_lib.atomic_text(workdir_lib.results_path(workdir, "gradient_study.md"), md)
+  layout.atomic_text(layout.results_path(workdir, "gradient_study.md"), md)
   logging.info("gradient_study:\n%s", md)
   return rows
 
 
 def _prepare(config: ml_collections.ConfigDict, workdir: str) -> None:
   """Generates the dataset and pre-trains ENet and PNet where they are missing."""
-  from mpnet_jax import data, train
+  from mpnet_jax import data
+  from mpnet_jax.stages import train
 
-  if not workdir_lib.dataset_complete(workdir):
-    data.generate_dataset(config, workdir_lib.dataset_dir(workdir))
-  if not workdir_lib.finished(workdir, "enet", config.enet.epochs):
+  if not layout.dataset_complete(workdir):
+    data.generate_dataset(config, layout.dataset_dir(workdir))
+  if not layout.finished(workdir, "enet", config.enet.epochs):
     train.pretrain_enet(config, workdir)
-  if not workdir_lib.finished(workdir, "pnet", config.pnet.epochs):
+  if not layout.finished(workdir, "pnet", config.pnet.epochs):
     train.pretrain_pnet(config, workdir)
 
 

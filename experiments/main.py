@@ -7,16 +7,16 @@ Modes map to library functions taking `(config, workdir)`; all logic lives in
 `mpnet_jax` (and the `experiments.compare_experts` study). The launcher applies
 the XLA:CPU workaround before any JAX computation and prints the tables of the
 evaluation modes. Before the mode runs, it rejects out-of-range config values
-and a workdir it cannot write (`mpnet_jax.preflight`). A stage resumed with a
+and a workdir it cannot write (`mpnet_jax.experiment.preflight`). A stage resumed with a
 config that differs from its checkpoint's is refused unless
-`--allow_config_change` is given (see `mpnet_jax.train`).
+`--allow_config_change` is given (see `mpnet_jax.stages.train`).
 
 Multi-host training: start the same command on every host with
 `--distributed` (and, outside SLURM, Open MPI or a TPU pod, where JAX finds the
 cluster by itself, `--coordinator_address=HOST:PORT --num_processes=N
 --process_id=I`). `jax.distributed.initialize()` then runs before anything
 else, the training stages split their batches over every host's devices
-(`config.num_devices`, `mpnet_jax.sharding`) and only process 0 writes logs.
+(`config.num_devices`, `mpnet_jax.runtime.sharding`) and only process 0 writes logs.
 """
 
 import os
@@ -26,7 +26,9 @@ from ml_collections import config_flags
 
 import mpnet_jax
 from experiments import compare_experts
-from mpnet_jax import data, evaluation, meta_training, pipeline, planning, preflight, train
+from mpnet_jax import data
+from mpnet_jax.experiment import preflight
+from mpnet_jax.stages import benchmark_planners, evaluate, meta_train, pipeline, train
 
 MODES = {
   "generate": lambda config, workdir: data.generate_dataset(
@@ -36,11 +38,11 @@ MODES = {
   "pretrain_enet": train.pretrain_enet,
   "pretrain_pnet": train.pretrain_pnet,
   "pretrain_cnet": train.pretrain_cnet,
-  "adapt_eval": evaluation.adapt_eval,
-  "meta_train": meta_training.meta_train,
-  "evaluate": evaluation.evaluate,
-  "plan": planning.plan_query,
-  "benchmark_planners": planning.benchmark_planners,
+  "adapt_eval": evaluate.adapt_eval,
+  "meta_train": meta_train.meta_train,
+  "evaluate": evaluate.evaluate,
+  "plan": benchmark_planners.plan_query,
+  "benchmark_planners": benchmark_planners.benchmark_planners,
   "all": lambda config, workdir: pipeline.run_all(config, workdir, log=print),
 }
 # The Markdown tables each mode prints when it is done.

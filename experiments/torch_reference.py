@@ -162,12 +162,12 @@ def step_options(method: str, workload: benchmark.Workload) -> dict[str, Any]:
       learned collision term).
   """
   from experiments import benchmark
-  from mpnet_jax import problems
+  from mpnet_jax.experiment import variants
 
   if method not in METHODS:
     raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
   config = benchmark.benchmark_config(method, workload)
-  variant = problems.MetaVariant.of(config)
+  variant = variants.MetaVariant.of(config)
   if variant.collision != "analytic" or variant.msl or variant.option("t"):
     raise ValueError(
       f"The PyTorch reference implements only the analytic hard-min L_adapt, "

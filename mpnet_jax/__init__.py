@@ -2,22 +2,26 @@
 
 `import mpnet_jax` re-exports the pure API only (lazily) and has no side
 effects: it changes no environment variable and imports neither the loops nor
-Orbax, tqdm or matplotlib. Import the loops from their modules (`from mpnet_jax import
-train`). Programs that run the library's loops on XLA:CPU call
-`mpnet_jax.apply_cpu_workarounds()` first (see `mpnet_jax/_xla_flags.py`).
+Orbax, tqdm or matplotlib. Import the loops from their modules
+(`from mpnet_jax.stages import train`). Programs that run the library's loops
+on XLA:CPU call `mpnet_jax.apply_cpu_workarounds()` first (see
+`mpnet_jax/runtime/_xla_flags.py`).
 
-Layers, each importing only those below it:
+The subpackages are the layers; each imports only those above it:
 
-  pure math    splines, rollout, losses, nearest, metrics, models, meta,
-               adaptation, planner, classical, seeds, sharding
-  data         data/ (environments, geometry, experts, MPNet files, datasets)
-  problems     config -> models, optimisers, specs, task arrays, states
-  workdir      folder layout, stage names, logs, checkpoints, encodings
-               (checkpointing: Orbax behind one class)
-  loops        figures, reporting, train, meta_training, evaluation, planning
-  pipeline     every stage in order (`--mode=all`)
+  runtime     seeds, sharding, watchdog, checkpointing, XLA workarounds
+  robots      `Robot` and its free functions (`body_spheres`, `point_robot`)
+  worlds      `World`, its primitives and the one geometry module
+  core        splines, rollout, losses, metrics, nearest, models, meta, adaptation
+  planners    the neural planner, the host-side hybrid, OMPL's planners
+  data        worlds registry, experts, generation, on-disk formats
+  experiment  config -> objects, task arrays, variants, workdir layout, preflight
+  viz         figures, plots, tables
+  stages      train, meta_train, evaluate, benchmark_planners, pipeline
 
-`mpnet_jax.rollout` is the module; call `mpnet_jax.rollout.rollout(...)`.
+The pure modules keep their short names as lazy aliases:
+`from mpnet_jax import splines` is `mpnet_jax.core.splines`, and
+`mpnet_jax.planner` is the `mpnet_jax.planners` package.
 """
 
 import importlib
@@ -26,19 +30,24 @@ from typing import Any
 # The pure API, re-exported lazily (PEP 562): `import mpnet_jax` itself imports
 # nothing, so it neither loads JAX (which sets TF_CPP_MIN_LOG_LEVEL and
 # TPU_SKIP_MDS_QUERY in `os.environ` on import) nor anything else until a name is used.
-_MODULES = (
-  "data",
-  "losses",
-  "meta",
-  "metrics",
-  "models",
-  "nearest",
-  "rollout",
-  "sharding",
-  "splines",
-)
+_MODULES = {
+  "adaptation": "mpnet_jax.core.adaptation",
+  "data": "mpnet_jax.data",
+  "losses": "mpnet_jax.core.losses",
+  "meta": "mpnet_jax.core.meta",
+  "metrics": "mpnet_jax.core.metrics",
+  "models": "mpnet_jax.core.models",
+  "nearest": "mpnet_jax.core.nearest",
+  "planner": "mpnet_jax.planners",
+  "planners": "mpnet_jax.planners",
+  "robots": "mpnet_jax.robots",
+  "rollout": "mpnet_jax.core.rollout",
+  "sharding": "mpnet_jax.runtime.sharding",
+  "splines": "mpnet_jax.core.splines",
+  "worlds": "mpnet_jax.worlds",
+}
 _NAMES = {
-  "apply_cpu_workarounds": "_xla_flags",
+  "apply_cpu_workarounds": "runtime._xla_flags",
   **dict.fromkeys(
     (
       "collision_term",
@@ -82,9 +91,10 @@ _NAMES = {
 
 def __getattr__(name: str) -> Any:
   if name in _MODULES:
-    return importlib.import_module(f"mpnet_jax.{name}")
+    return importlib.import_module(_MODULES[name])
   if name in _NAMES:
-    return getattr(importlib.import_module(f"mpnet_jax.{_NAMES[name]}"), name)
+    module = _NAMES[name]
+    return getattr(importlib.import_module(_MODULES.get(module, f"mpnet_jax.{module}")), name)
   raise AttributeError(f"module 'mpnet_jax' has no attribute {name!r}")
 
 
@@ -122,6 +132,8 @@ __all__ = [
   "models",
   "msl_weights",
   "nearest",
+  "planner",
+  "planners",
   "nearest_distance",
   "path_in_collision",
   "path_length",
@@ -131,10 +143,12 @@ __all__ = [
   "positional_encoding",
   "reptile_update",
   "resample_path",
+  "robots",
   "rollout",
   "segments_in_collision",
   "sharding",
   "splines",
   "supervised_l2",
   "unsupervised_loss",
+  "worlds",
 ]

@@ -7,7 +7,7 @@ epochs, adaptation alpha = 1e-4, clipnorm 25, rho in {0.5, 1, 2}, A in
 {1, 5, 10}; meta-learning (section 4.3.1) beta = 1e-4, global-norm clipping 25,
 A = 5, with the inner loop of adaptation (`adapt.alpha`, `adapt.clipnorm`,
 `adapt.temperature`); CNet pre-trained on 5000 environments. MPNet's network
-widths come from `mpnet_jax.models`.
+widths come from `mpnet_jax.core.models`.
 
 `small(config)` and `tiny(config)` shrink models and epochs so the pipeline
 runs on 2 CPU cores in minutes (small) or seconds (tiny).
@@ -15,7 +15,7 @@ runs on 2 CPU cores in minutes (small) or seconds (tiny).
 
 import ml_collections
 
-from mpnet_jax import models
+from mpnet_jax.core import models
 
 # MPNet's ENet widths and code size per dimension (Qureshi et al., 2019).
 _ENET = {
@@ -40,10 +40,10 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
 
   # A stage with no finished step (or evaluated environment, or planned query) for this
   # many seconds is taken to hang and stops the process with exit code 75 and every
-  # thread's stack (`mpnet_jax.watchdog`); rerunning resumes it. 0: no watchdog.
+  # thread's stack (`mpnet_jax.runtime.watchdog`); rerunning resumes it. 0: no watchdog.
   config.watchdog_seconds = 3600.0
 
-  # Devices the training stages split their batches over (`mpnet_jax.sharding`):
+  # Devices the training stages split their batches over (`mpnet_jax.runtime.sharding`):
   # 0 takes every device (every host's, after jax.distributed.initialize()).
   # Batch sizes and meta.tasks_per_step must divide by it.
   config.num_devices = 0
@@ -78,7 +78,7 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   # rollouts otherwise make the fit ill-conditioned (README). 0: fit every waypoint (the seed).
   config.rollout.merge_fraction = 0.25
   # Meta-training's hard-min collision term searches a per-environment grid of
-  # nearest-point candidates (`mpnet_jax.nearest`): the same value and gradient
+  # nearest-point candidates (`mpnet_jax.core.nearest`): the same value and gradient
   # as the brute-force search over the whole cloud, for a fraction of the time.
   config.rollout.cloud_grid = True
 

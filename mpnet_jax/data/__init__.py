@@ -1,7 +1,7 @@
 """The data layer (NumPy): environments, expert planners, dataset generation and on-disk formats.
 
 Everything here is deterministic from a seed. The exact collision checks come
-from `mpnet_jax.metrics`; plotting lives in `mpnet_jax.data.plotting` (import
+from `mpnet_jax.core.metrics`; plotting lives in `mpnet_jax.viz.plotting` (import
 it explicitly, it pulls in matplotlib).
 """
 

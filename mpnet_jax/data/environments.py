@@ -144,7 +144,7 @@ class Environment:
     """NumPy point check against the boxes inflated by `clearance`.
 
     This is the cheap check used inside planners and samplers. Final validation
-    of expert paths uses `mpnet_jax.metrics` instead.
+    of expert paths uses `mpnet_jax.core.metrics` instead.
 
     Args:
       points: `[N, D]` points.

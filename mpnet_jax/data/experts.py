@@ -12,7 +12,7 @@ exactly as given, as its first and last rows) or None where no path was found:
   extra) with an iteration or time budget, then OMPL's path simplification.
 
 Every returned path has been checked exactly, segment by segment, against the
-closed boxes inflated by `clearance` with `mpnet_jax.metrics.segments_in_collision`;
+closed boxes inflated by `clearance` with `mpnet_jax.core.metrics.segments_in_collision`;
 a path that fails this check is returned as None.
 
 **Margins.** The exact check treats boxes as closed, so a path that grazes a

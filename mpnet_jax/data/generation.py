@@ -2,7 +2,7 @@
 
 **Determinism.** Everything about environment `i` (its cloud, its queries, its
 expert's randomness) is seeded from `SeedSequence([seed, i, stream])`
-(`mpnet_jax.seeds`), so the output does not depend on the number of workers or
+(`mpnet_jax.runtime.seeds`), so the output does not depend on the number of workers or
 on the order of work. With `expert='rrt_star'` and a `time_limit`, paths
 depend on timing and are not reproducible; the iteration budget is.
 """
@@ -24,8 +24,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from absl import logging
 
-from mpnet_jax import seeds
 from mpnet_jax.data import datasets, environments, experts, geometry
+from mpnet_jax.runtime import seeds
 
 _DATA_FIELDS = {
   "env_seed": int,
@@ -132,7 +132,7 @@ def generate_environment(
   clearance plus the expert's margin) in rounds; queries the expert cannot
   solve, or whose path has more than `max_waypoints` waypoints, are replaced
   by fresh samples. Every path is cast to float32 and checked exactly against
-  the boxes with `mpnet_jax.metrics.segments_in_collision` (inflated by
+  the boxes with `mpnet_jax.core.metrics.segments_in_collision` (inflated by
   `clearance`) before it is kept.
 
   Args:

@@ -1,7 +1,7 @@
 """Exact box geometry of the data layer: batched segment checks, path costs, query validation.
 
-The segment/box test is `mpnet_jax.metrics.segments_in_collision` (float32,
-jitted), padded to a few batch sizes; `mpnet_jax.classical` has the float64
+The segment/box test is `mpnet_jax.core.metrics.segments_in_collision` (float32,
+jitted), padded to a few batch sizes; `mpnet_jax.planners.classical` has the float64
 NumPy version that the planners' final checks use.
 """
 
@@ -23,7 +23,7 @@ _SEGMENT_BUCKETS = (256, 4096, 65536)
 def _jitted_segments_in_collision():
   import jax
 
-  from mpnet_jax import metrics
+  from mpnet_jax.core import metrics
 
   return jax.jit(metrics.segments_in_collision)
 
@@ -31,7 +31,7 @@ def _jitted_segments_in_collision():
 def segments_hit(
   starts: np.ndarray, ends: np.ndarray, box_centers: np.ndarray, box_sizes: np.ndarray
 ) -> np.ndarray:
-  """Batched exact segment/box test through `mpnet_jax.metrics`.
+  """Batched exact segment/box test through `mpnet_jax.core.metrics`.
 
   Pads and chunks the batch to a few fixed sizes, so that repeated calls reuse
   compiled code.

@@ -1,0 +1,33 @@
+"""The planners: MPNet's neural planner (pure, jittable), its host-side hybrid, and OMPL's planners.
+
+- `neural`: `plan`, `plan_queries`, `batched_planner` and the segment checkers
+  (`robot_checker`, `box_checker`, `cloud_checker`); pure and jittable.
+- `hybrid`: `plan_hybrid`, host side: `plan`, then OMPL on every segment left
+  unconnected, then the float64 re-check.
+- `classical`: OMPL's RRT-Connect, RRT*, Informed-RRT* and BIT* (host side).
+
+`mpnet_jax.planner` is this package: its names are those of `neural` and
+`hybrid`. OMPL itself is imported on first use only.
+"""
+
+from mpnet_jax.planners.hybrid import plan_hybrid
+from mpnet_jax.planners.neural import (
+  CHECKERS,
+  Plan,
+  batched_planner,
+  box_checker,
+  cloud_checker,
+  plan,
+  plan_queries,
+)
+
+__all__ = (
+  "CHECKERS",
+  "Plan",
+  "batched_planner",
+  "box_checker",
+  "cloud_checker",
+  "plan",
+  "plan_hybrid",
+  "plan_queries",
+)

@@ -1,0 +1,396 @@
+"""Evaluation: adapt, roll out, resample and measure each model on the test paths.
+
+`adapt_eval(config, workdir)` is the seed's section 4.2 protocol: for every
+test environment (seen and unseen separately), PNet is refined on the test
+start/goal pairs with A steps of the unsupervised loss, rolled out, and
+measured against the expert paths. `evaluate(config, workdir)` adds the expert
+paths and every meta-learned model of the workdir. Every model adapts through
+`problems.adapt` (Adapted PNet is the analytic-collision meta problem). The
+per-environment work is one jitted function; the Python loop is over
+environments only. Tables and figures are written by `reporting`.
+
+Outputs (`DIR/results/`): `adapt_eval.json` (a list of records `{method, rho,
+adapt_steps, split, path_length, l2, collision_rate_gamma0,
+exact_collision_rate, reached_rate, ...}`), `adapt_eval.csv` and
+`adapt_eval.md` (tables laid out like the seed's tables 4.1-4.4), and
+`results.{json,csv,md}` with the figures under `DIR/figures/`.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from absl import logging
+from tqdm.auto import tqdm
+
+from mpnet_jax.core import adaptation, metrics, splines
+from mpnet_jax.experiment import builders, layout, variants
+from mpnet_jax.experiment.builders import MetaParams, MetaProblem
+from mpnet_jax.experiment.tasks import SplitProblems
+from mpnet_jax.runtime import watchdog
+from mpnet_jax.viz import reporting
+
+
+class EvalModel(NamedTuple):
+  """A meta-learned model to evaluate.
+
+  Attributes:
+    variant: its `MetaVariant`.
+    params: its restored `MetaParams`.
+    run: its jitted evaluator (`make_env_evaluator`).
+  """
+
+  variant: variants.MetaVariant
+  params: MetaParams
+  run: Callable[..., Any]
+
+
+def make_env_evaluator(
+  config: ml_collections.ConfigDict, problem_fn: Callable[[jax.Array], MetaProblem]
+):
+  """A jitted `(meta_params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps)`.
+
+  Adapts with `problems.adapt` on `problem_fn(rho)` (Adapted PNet:
+  `lambda rho: problems.pnet_problem(config, rho)`; a meta-learned model
+  ignores `rho`), rolls out and measures one environment. Returns
+  `(PathMetrics, loss_before, loss_after, resampled)`, with `resampled [P,
+  num_points_l2, D]` the predicted paths.
+  """
+  apply_fn = builders.pnet_apply_fn(config)
+  spec = builders.rollout_spec(config)
+
+  @functools.partial(jax.jit, static_argnames=("steps",))
+  def run(meta_params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps):
+    pnet_params, before, after = builders.adapt_to_task(
+      problem_fn(rho), meta_params, task, steps=steps
+    )
+    out = adaptation.rollout_batch(apply_fn, pnet_params, task, spec)
+    measured = metrics.evaluate_paths(
+      out.points,
+      out.mask,
+      out.reached,
+      expert,
+      expert_mask,
+      task.cloud,
+      eps,
+      centers,
+      sizes,
+      num_points_l2=config.eval.num_points_l2,
+      num_points_collision=config.eval.num_points_collision,
+      order=spec.order,
+      merge_fraction=spec.merge_fraction,
+    )
+    resampled = adaptation.resample_rollouts(
+      out, config.eval.num_points_l2, spec.order, spec.merge_fraction
+    )
+    return measured, before, after, resampled
+
+  return run
+
+
+def pnet_evaluator(config: ml_collections.ConfigDict):
+  """The evaluator of PNet and Adapted PNet (`rho` is traced: one compilation per A)."""
+  return make_env_evaluator(config, lambda rho: builders.pnet_problem(config, rho))
+
+
+def summarize(
+  per_path: Sequence[metrics.PathMetrics],
+  path_masks: Sequence[np.ndarray],
+  gammas: Iterable[float],
+) -> dict[str, Any]:
+  """Means over the real paths of several environments, and rates at each gamma."""
+  keep = np.concatenate([np.asarray(m, bool) for m in path_masks])
+  cat = lambda field: np.concatenate([np.asarray(getattr(m, field)) for m in per_path])[keep]
+  frac = cat("collision_fraction")
+  finite = cat("finite").astype(bool)
+  # Non-finite paths count as colliding and not reached (see `PathMetrics`);
+  # lengths and L2 are averaged over the finite ones, and the others counted.
+  finite_mean = lambda x: float(np.mean(x[finite])) if finite.any() else float("nan")
+  row = {
+    "path_length": finite_mean(cat("path_length")),
+    "path_length_resampled": finite_mean(cat("resampled_length")),
+    "l2": finite_mean(cat("l2")),
+    "collision_rate_gamma0": float(np.mean(frac > 0.0)),
+    "exact_collision_rate": float(np.mean(cat("exact_collision"))),
+    "reached_rate": float(np.mean(cat("reached"))),
+    "collision_percentage": float(np.mean(frac)),
+    "num_paths": int(keep.sum()),
+    "non_finite_paths": int((~finite).sum()),
+  }
+  row["collision_rate_by_gamma"] = {f"{g:g}": float(np.mean(frac > g)) for g in gammas}
+  return row
+
+
+def collision_epsilon(config: ml_collections.ConfigDict, splits: Sequence[SplitProblems]):
+  """The splits with the collision radius of `config.eval.epsilon`.
+
+  'env': each cloud's own `metrics.point_cloud_epsilon` (as the splits hold
+  it); 'dataset': one value, the mean of those over every environment of the
+  splits (the seed quotes one epsilon per dataset); a number > 0: that value.
+
+  Raises:
+    ValueError: for any other value.
+  """
+  choice = config.eval.get("epsilon", "env")
+  if choice == "env":
+    return list(splits)
+  if choice == "dataset":
+    per_env = {}
+    for s in splits:
+      per_env.update(
+        zip(np.asarray(s.env_ids).tolist(), np.asarray(s.epsilon).tolist(), strict=True)
+      )
+    value = float(np.mean(list(per_env.values())))
+  elif isinstance(choice, (int, float)) and not isinstance(choice, bool) and choice > 0:
+    value = float(choice)
+  else:
+    raise ValueError(
+      f"config.eval.epsilon is {choice!r}; expected 'env', 'dataset' or a number > 0."
+    )
+  return [s._replace(epsilon=np.full_like(s.epsilon, value)) for s in splits]
+
+
+def _test_splits(config, ds, workdir: str):
+  """`workdir.test_splits` with `config.eval.epsilon` applied."""
+  groups = list(layout.test_splits(ds, workdir))
+  splits = collision_epsilon(config, [p for _, _, p in groups])
+  return [(g, s, p) for (g, s, _), p in zip(groups, splits, strict=True)]
+
+
+def evaluate_method(
+  run,
+  params: MetaParams,
+  split: SplitProblems,
+  *,
+  rho: float,
+  steps: int,
+  desc: str,
+  progress: bool = True,
+) -> tuple[list[metrics.PathMetrics], np.ndarray, np.ndarray, np.ndarray]:
+  """Runs the jitted evaluator on every environment of a split.
+
+  Returns:
+    `(per-environment PathMetrics, L_adapt before [E], after [E], resampled
+    predicted paths of the first environment [P, N, D])`.
+  """
+  per_path, before, after, first_paths = [], [], [], None
+  for e in tqdm(range(split.num_envs), desc=desc, disable=not progress, leave=False, unit="env"):
+    m, b, a, paths = run(
+      params,
+      split.env_task(e),
+      jnp.float32(rho),
+      split.expert[e],
+      split.expert_mask[e],
+      split.epsilon[e],
+      *split.env_boxes(e),
+      steps=steps,
+    )
+    per_path.append(jax.device_get(m))
+    watchdog.kick(f"{desc}: environment {e + 1} of {split.num_envs}")
+    before.append(float(b))
+    after.append(float(a))
+    if first_paths is None:
+      first_paths = np.asarray(paths)
+  return per_path, np.array(before), np.array(after), first_paths
+
+
+def method_record(label, rho, steps, group, per_path, split: SplitProblems, config, before, after):
+  """The record of one model at one rho and A on one split."""
+  return {
+    "method": label,
+    "rho": float(rho),
+    "adapt_steps": int(steps),
+    "split": group,
+    **summarize(per_path, list(split.path_mask), config.eval.gammas),
+    "adapt_loss_before": float(np.mean(before)),
+    "adapt_loss_after": float(np.mean(after)),
+    "adapt_improved_env_fraction": float(np.mean(after < before)) if steps else 0.0,
+  }
+
+
+def pnet_records(run, params, split: SplitProblems, config, *, group: str, progress: bool = True):
+  """PNet (A = 0) and Adapted PNet records for every rho x A of `config.adapt`.
+
+  Returns:
+    `(records, first)` where `first[(rho, A)]` holds the resampled predicted
+    paths of the split's first environment.
+  """
+  rows, first = [], {}
+  meta_params = MetaParams(pnet=params)
+  for rho in config.adapt.rhos:
+    for steps in (0, *config.adapt.steps):
+      per_path, before, after, first[float(rho), steps] = evaluate_method(
+        run,
+        meta_params,
+        split,
+        rho=rho,
+        steps=steps,
+        desc=f"{group} rho={rho:g} A={steps}",
+        progress=progress,
+      )
+      name = "PNet" if steps == 0 else "Adapted PNet"
+      rows.append(method_record(name, rho, steps, group, per_path, split, config, before, after))
+  return rows, first
+
+
+def adapt_eval(
+  config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
+) -> list[dict[str, Any]]:
+  """Evaluates PNet and Adapted PNet on the test paths; writes `results/adapt_eval.*`.
+
+  For every rho in `config.adapt.rhos` and A in `{0} + config.adapt.steps`
+  (A = 0 is plain PNet) and each of the seen and unseen test splits, adapts
+  on each environment's test start/goal pairs, rolls out, and records the
+  mean metrics. Also records the mean `L_adapt` before and after adaptation
+  and the fraction of environments where adaptation lowered it.
+
+  A stage that makes no progress for `config.watchdog_seconds` stops the
+  process (`mpnet_jax.runtime.watchdog`).
+
+  Returns:
+    The list of records written to `adapt_eval.json`.
+  """
+  with watchdog.watch(config.get("watchdog_seconds", 0), "adapt_eval"):
+    return _adapt_eval(config, workdir, progress=progress)
+
+
+def _adapt_eval(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
+  ds = layout.load_dataset(config, workdir)
+  params, run = layout.restore_pnet(config, workdir), pnet_evaluator(config)
+  records = []
+  for group, _, split in _test_splits(config, ds, workdir):
+    records += pnet_records(run, params, split, config, group=group, progress=progress)[0]
+  md = reporting.write_results(workdir, "adapt_eval", records, extra={"config": config.to_dict()})
+  logging.info("adapt_eval:\n%s", md)
+  return records
+
+
+def expert_record(split: SplitProblems, config, *, group: str, label: str) -> dict[str, Any]:
+  """The reference row: the expert paths themselves, measured like a prediction."""
+  measure = jax.jit(
+    functools.partial(
+      metrics.evaluate_paths,
+      num_points_l2=config.eval.num_points_l2,
+      num_points_collision=config.eval.num_points_collision,
+      order=config.rollout.order,
+      merge_fraction=config.rollout.merge_fraction,
+    )
+  )
+  per_path = []
+  for e in range(split.expert.shape[0]):
+    expert, mask = split.expert[e], split.expert_mask[e]
+    m = measure(
+      expert,
+      mask,
+      np.ones(expert.shape[0], bool),
+      expert,
+      mask,
+      split.task.cloud[e],
+      split.epsilon[e],
+      *split.env_boxes(e),
+    )
+    per_path.append(jax.device_get(m))
+  row = summarize(per_path, list(split.path_mask), config.eval.gammas)
+  return {"method": label, "rho": None, "adapt_steps": 0, "split": group, **row}
+
+
+def resampled_experts(split: SplitProblems, config) -> np.ndarray:
+  """`[P, num_points_l2, D]` resampled expert paths of the split's first environment."""
+  r = config.rollout
+  fn = jax.vmap(
+    lambda p, m: splines.resample_path(
+      p, config.eval.num_points_l2, m, r.order, merge_fraction=r.merge_fraction
+    )
+  )
+  return np.asarray(fn(split.expert[0], split.expert_mask[0]))
+
+
+def load_meta_models(config: ml_collections.ConfigDict, workdir: str) -> list[EvalModel]:
+  """Every meta-learned model of `workdir`, restored, with its evaluator."""
+  out = []
+  for variant in layout.meta_variants(workdir):
+    problem = builders.make_meta_problem(variant.configure(config), variant, remat=False)
+    run = make_env_evaluator(config, lambda rho, problem=problem: problem)
+    out.append(EvalModel(variant, layout.restore_meta_params(config, workdir, variant), run))
+  return out
+
+
+def evaluate(
+  config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True
+) -> dict[str, Any]:
+  """Evaluates every available model of `workdir` on the seen and unseen test paths.
+
+  Rows: the expert paths (reference), PNet, Adapted PNet (each rho in
+  `config.adapt.rhos`, each A in `config.adapt.steps`) and every meta-learned
+  model found under `checkpoints/meta_*` (adapted with its own `L_adapt`,
+  `config.meta.inner_steps` steps, in the column of the rho it was trained at;
+  RNet and CNet models in `rho = config.meta.rho`'s).
+  Writes `results/results.{json,csv,md}` (`results.json` holds the config and
+  every record) and the figures under `figures/` (PNG and PDF).
+
+  A stage that makes no progress for `config.watchdog_seconds` stops the
+  process (`mpnet_jax.runtime.watchdog`).
+
+  Returns:
+    `{"config": ..., "records": [...], "figures": [paths]}`.
+  """
+  with watchdog.watch(config.get("watchdog_seconds", 0), "evaluate"):
+    return _evaluate(config, workdir, progress=progress)
+
+
+def _evaluate(config, workdir: str, *, progress: bool) -> dict[str, Any]:
+  ds = layout.load_dataset(config, workdir)
+  pnet_params, pnet_run = layout.restore_pnet(config, workdir), pnet_evaluator(config)
+  models = load_meta_models(config, workdir)
+  rhos = [float(r) for r in config.adapt.rhos]
+  meta_rho, meta_steps = float(config.meta.rho), int(config.meta.inner_steps)
+  # A model trained at its own rho is adapted there and shown in that rho's column;
+  # RNet and CNet models (no analytic weight) in `config.meta.rho`'s.
+  model_rho = lambda m: meta_rho if m.variant.rho is None else float(m.variant.rho)
+  max_steps = max(config.adapt.steps)
+  expert_label = f"Expert ({ds.config.get('data', {}).get('expert', 'dataset')})"
+  records, examples = [], {}
+  for group, split, problems_ in _test_splits(config, ds, workdir):
+    expert = expert_record(problems_, config, group=group, label=expert_label)
+    rows = [dict(expert, rho=rho) for rho in rhos]
+    paths = {"expert": resampled_experts(problems_, config)}
+    pnet, firsts = pnet_records(
+      pnet_run, pnet_params, problems_, config, group=group, progress=progress
+    )
+    rows += pnet
+    for steps in (0, max_steps):
+      if (meta_rho, steps) in firsts:
+        name = "PNet" if steps == 0 else "Adapted PNet"
+        paths[reporting.method_label(name, steps)] = firsts[meta_rho, steps]
+    for model in models:
+      label, rho = model.variant.label, model_rho(model)
+      per_path, before, after, first = evaluate_method(
+        model.run,
+        model.params,
+        problems_,
+        rho=rho,
+        steps=meta_steps,
+        desc=f"{group} {label}",
+        progress=progress,
+      )
+      rows.append(
+        method_record(label, rho, meta_steps, group, per_path, problems_, config, before, after)
+      )
+      if rho == meta_rho:
+        paths[reporting.method_label(label, meta_steps)] = first
+    records += rows
+    examples[group] = (split, problems_, paths)
+  result = {"config": config.to_dict(), "records": records}
+  md = reporting.write_results(workdir, "results", records, payload=result, summary_rho=meta_rho)
+  trained = [(m.variant, m.params) for m in models]
+  result["figures"] = reporting.write_evaluation_figures(
+    config, workdir, records, examples, trained, ds.bounds
+  )
+  logging.info("evaluate:\n%s", md)
+  return result

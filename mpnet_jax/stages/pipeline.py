@@ -1,0 +1,138 @@
+"""`--mode=all`: the whole study in order, skipping stages whose outputs already exist.
+
+generate -> pretrain ENet -> pretrain PNet -> pretrain CNet (when a CNet
+variant is asked for) -> adapt_eval -> meta_train of every variant in
+`config.pipeline.meta_variants` -> evaluate (tables and figures) ->
+benchmark_planners (MPNet's planner against OMPL's).
+
+A stage counts as done when its final checkpoint is there; `evaluate` and
+`benchmark_planners` when their results are newer than every checkpoint and
+were computed with this config (`results.json` and `planners_meta.json` hold
+it). An interrupted stage resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+
+import ml_collections
+from absl import logging
+
+from mpnet_jax.experiment import layout, variants
+from mpnet_jax.stages import benchmark_planners, evaluate, meta_train, train
+
+# Config fields that change neither `evaluate`'s nor the planner benchmark's results.
+_RESULT_NEUTRAL_FIELDS = (
+  "plan.*",
+  "pipeline.*",
+  "data.num_workers",
+  "data.shard",
+  "watchdog_seconds",
+  "num_devices",
+  "rollout.cloud_grid",
+  "*.checkpoint_every",
+)
+
+
+def _same_config(meta_path, config, log, stage="adapt_eval") -> bool:
+  """Whether the JSON file `meta_path` holds `config` (its `"config"`; none: False)."""
+  changes = layout.results_config_changes(meta_path, config, ignore=_RESULT_NEUTRAL_FIELDS)
+  if changes is None:
+    log(f"[all] {stage}: {meta_path} holds no config; rerun")
+    return False
+  if changes:
+    log(f"[all] {stage}: the config changed since {meta_path} ({'; '.join(changes)}); rerun")
+    return False
+  return True
+
+
+def _up_to_date(path, meta_path, config, workdir, log, stage) -> bool:
+  """Whether `path` is newer than every checkpoint and its saved config is `config`'s.
+
+  The config is read from the JSON file `meta_path` (its `"config"`); a file
+  without one counts as stale.
+  """
+  if not layout.newer_than_checkpoints(path, workdir):
+    return False
+  if not _same_config(meta_path, config, log, stage):
+    return False
+  log(f"[all] {stage}: {path} is newer than every checkpoint and has this config, skipped")
+  return True
+
+
+def run_all(
+  config: ml_collections.ConfigDict,
+  workdir: str,
+  *,
+  log: Callable[[str], None] = logging.info,
+):
+  """Runs every stage of the study in `workdir`; returns `evaluate`'s result."""
+  from mpnet_jax import data
+
+  variants = [variants.MetaVariant.parse(v) for v in config.pipeline.meta_variants]
+  done = lambda stage, epochs: layout.finished(workdir, stage, epochs)
+  stages: list[tuple[str, Callable[[], bool], Callable[[], object]]] = [
+    (
+      "generate",
+      lambda: layout.dataset_complete(workdir),
+      lambda: data.generate_dataset(config, layout.dataset_dir(workdir)),
+    ),
+    (
+      "pretrain_enet",
+      lambda: done("enet", config.enet.epochs) and os.path.exists(layout.encodings_path(workdir)),
+      lambda: train.pretrain_enet(config, workdir),
+    ),
+    (
+      "pretrain_pnet",
+      lambda: done("pnet", config.pnet.epochs),
+      lambda: train.pretrain_pnet(config, workdir),
+    ),
+  ]
+  if any(v.collision == "cnet" for v in variants):
+    stages.append(
+      (
+        "pretrain_cnet",
+        lambda: done("cnet", config.cnet.epochs),
+        lambda: train.pretrain_cnet(config, workdir),
+      )
+    )
+  stages.append(
+    (
+      "adapt_eval",
+      lambda: (
+        os.path.exists(layout.results_path(workdir, "adapt_eval.json"))
+        and _same_config(layout.results_path(workdir, "adapt_eval_meta.json"), config, log)
+      ),
+      lambda: evaluate.adapt_eval(config, workdir),
+    )
+  )
+  for variant in variants:
+    cfg = variant.configure(config)
+    stages.append(
+      (
+        f"meta_train ({variant.stage_name})",
+        lambda cfg=cfg, stage=variant.stage_name: done(stage, cfg.meta.epochs),
+        lambda cfg=cfg: meta_train.meta_train(cfg, workdir),
+      )
+    )
+  for name, finished, run in stages:
+    if finished():
+      log(f"[all] {name}: outputs exist, skipped")
+      continue
+    log(f"[all] {name} ...")
+    run()
+  results = layout.results_path(workdir, "results.json")
+  if _up_to_date(results, results, config, workdir, log, "evaluate"):
+    with open(results) as f:
+      result = json.load(f)
+  else:
+    log("[all] evaluate ...")
+    result = evaluate.evaluate(config, workdir)
+  planners = layout.results_path(workdir, "planners.json")
+  planners_meta = layout.results_path(workdir, "planners_meta.json")
+  if not _up_to_date(planners, planners_meta, config, workdir, log, "benchmark_planners"):
+    log("[all] benchmark_planners ...")
+    benchmark_planners.benchmark_planners(config, workdir)
+  return result

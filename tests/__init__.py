@@ -1,0 +1,1 @@
+"""The test suite; its folders mirror the subpackages of `mpnet_jax` (and `experiments/`)."""

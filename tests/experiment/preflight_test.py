@@ -1,0 +1,122 @@
+"""Tests for mpnet_jax.experiment.preflight: config ranges and a writable workdir, also via the launcher."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from experiments.configs import complex3d, simple2d
+from mpnet_jax.experiment import preflight
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+@pytest.mark.parametrize("module", [simple2d, complex3d])
+@pytest.mark.parametrize("variant", ["tiny", "small", "paper"])
+def test_shipped_configs_pass(module, variant):
+  preflight.check_config(module.get_config(variant))
+
+
+@pytest.mark.parametrize(
+  "field, value, message",
+  [
+    ("pnet.epochs", -1, "config.pnet.epochs must be an int >= 0, got -1"),
+    ("enet.epochs", -5, "config.enet.epochs must be an int >= 0, got -5"),
+    ("pnet.learning_rate", -1e-3, "config.pnet.learning_rate must be a finite number > 0"),
+    ("cnet.learning_rate", 0.0, "config.cnet.learning_rate must be a finite number > 0, got 0.0"),
+    ("adapt.alpha", float("nan"), "config.adapt.alpha must be a finite number > 0, got nan"),
+    ("meta.rho", -1.0, "config.meta.rho must be a finite number >= 0, got -1.0"),
+    ("adapt.rhos", (1.0, -0.5), "config.adapt.rhos must hold finite numbers >= 0"),
+    ("pnet.batch_size", 0, "config.pnet.batch_size must be an int >= 1, got 0"),
+    ("enet.batch_size", True, "config.enet.batch_size must be an int >= 1, got True"),
+    ("data.num_train_paths", 0, "config.data.num_train_paths must be an int >= 1, got 0"),
+    ("data.num_seen_envs", 0, "config.data.num_seen_envs must be an int >= 1, got 0"),
+    ("rollout.num_points", 1, "config.rollout.num_points must be an int >= 2, got 1"),
+    ("rollout.merge_fraction", 1.5, "config.rollout.merge_fraction must be a finite number in"),
+    ("pnet.dropout_rate", 1.0, "config.pnet.dropout_rate must be a number in [0, 1), got 1.0"),
+    ("planner.classical_time", -1.0, "config.planner.classical_time must be a finite number > 0"),
+  ],
+)
+def test_out_of_range_values_are_named(field, value, message):
+  config = simple2d.get_config("tiny")
+  section, name = field.split(".")
+  with config.unlocked():
+    config[section][name] = value
+  with pytest.raises(ValueError, match="1 config value") as err:
+    preflight.check_config(config)
+  assert message in str(err.value)
+
+
+def test_every_bad_field_is_listed_and_meta_is_checked_by_problems():
+  config = simple2d.get_config("tiny")
+  config.pnet.epochs, config.enet.learning_rate, config.meta.rho = -3, -1.0, -2.0
+  with pytest.raises(ValueError, match="3 config value") as err:
+    preflight.check_config(config)
+  for field in ("pnet.epochs", "enet.learning_rate", "meta.rho"):
+    assert f"\n  config.{field} must be" in str(err.value)
+  config = simple2d.get_config("tiny")
+  config.meta.steps_per_epoch = 0  # problems.check_meta_config's field.
+  with pytest.raises(ValueError, match=r"config.meta.steps_per_epoch must be an int >= 1, got 0"):
+    preflight.check_config(config)
+  # A partial config is checked where it has fields.
+  preflight.check_config({"pnet": {"epochs": 1}})
+  with pytest.raises(ValueError, match="config.pnet.epochs"):
+    preflight.check_config({"pnet": {"epochs": -1}})
+
+
+def test_workdir_is_created_and_a_non_creatable_one_is_refused(tmp_path):
+  wd = tmp_path / "new" / "wd"
+  preflight.check_workdir(str(wd))
+  assert wd.is_dir() and not os.listdir(wd)  # The probe file is gone.
+  (tmp_path / "file").write_text("x")
+  with pytest.raises(ValueError, match=r"--workdir '.*file' is a file"):
+    preflight.check_workdir(str(tmp_path / "file"))
+  with pytest.raises(ValueError, match=r"--workdir '.*file/wd' cannot be created"):
+    preflight.check_workdir(str(tmp_path / "file" / "wd"))
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes through chmod")
+def test_read_only_workdir_or_subfolder_is_refused(tmp_path):
+  wd = tmp_path / "wd"
+  (wd / "checkpoints").mkdir(parents=True)
+  os.chmod(wd / "checkpoints", 0o500)
+  try:
+    with pytest.raises(ValueError, match=r"cannot write into '.*checkpoints'"):
+      preflight.check_workdir(str(wd))
+    os.chmod(wd, 0o500)
+    with pytest.raises(ValueError, match=r"--workdir '.*wd' is not writable"):
+      preflight.check_workdir(str(wd))
+  finally:
+    os.chmod(wd, 0o700)
+    os.chmod(wd / "checkpoints", 0o700)
+
+
+def test_unwritable_folder_message(tmp_path, monkeypatch):
+  # What a read-only folder does to the probe (also where chmod cannot block root).
+  def refuse(**kwargs):
+    raise PermissionError(13, "Permission denied")
+
+  monkeypatch.setattr(preflight.tempfile, "mkstemp", refuse)
+  with pytest.raises(ValueError, match=r"is not writable: cannot write into .*Permission denied"):
+    preflight.check_workdir(str(tmp_path))
+
+
+def _launch(*args):
+  cmd = [sys.executable, "-m", "experiments.main", "--config=experiments/configs/simple2d.py:tiny"]
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  return subprocess.run(
+    [*cmd, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+  )
+
+
+def test_launcher_refuses_before_any_work(tmp_path):
+  wd = tmp_path / "wd"
+  proc = _launch(f"--workdir={wd}", "--mode=generate", "--config.pnet.epochs=-1")
+  assert proc.returncode == 1
+  assert "config.pnet.epochs must be an int >= 0, got -1" in proc.stderr
+  assert not wd.exists()  # Nothing was generated, not even the folder.
+  (tmp_path / "file").write_text("x")
+  proc = _launch(f"--workdir={tmp_path / 'file' / 'wd'}", "--mode=generate")
+  assert proc.returncode == 1
+  assert "file/wd' cannot be created" in proc.stderr

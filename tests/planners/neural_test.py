@@ -1,0 +1,528 @@
+"""Tests for mpnet_jax.planners.neural with policies whose behaviour is known.
+
+Every reported success is re-checked independently: by the float64 slab test
+of `mpnet_jax.planners.classical` and by dense sampling of each segment against the
+boxes in NumPy.
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnet_jax import planners
+from mpnet_jax.planners import classical
+
+BOUNDS_2D = np.array([[-20.0, 20.0], [-20.0, 20.0]])
+BOX_C = np.array([[0.0, 0.0]])
+BOX_S = np.array([[4.0, 4.0]])  # [-2, 2]^2
+
+
+def greedy_nd(step: float, dim: int, noise: float = 0.0):
+  """Greedy in `dim` dimensions; with a key, adds Gaussian noise (dropout-like randomness)."""
+
+  def apply_fn(params, x, key=None):
+    del params
+    cur, tgt = x[-2 * dim : -dim], x[-dim:]
+    delta = tgt - cur
+    dist = jnp.linalg.norm(delta)
+    nxt = cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
+    if key is not None and noise:
+      nxt = nxt + noise * jax.random.normal(key, nxt.shape)
+    return nxt
+
+  return apply_fn
+
+
+def greedy(step: float):
+  """Steps `step` straight toward the target in 2D (deterministic)."""
+  return greedy_nd(step, 2)
+
+
+def detour(step: float):
+  """Around the box [-2, 2]^2: while below y = 3 and blocked, head for (+-3, 3)."""
+  blocked = planners.box_checker(BOX_C, BOX_S)
+
+  def apply_fn(params, x, key=None):
+    del params, key
+    cur, tgt = x[-4:-2], x[-2:]
+    via = jnp.array([jnp.sign(cur[0]) * 3.0, 3.0])
+    aim = jnp.where(blocked(cur, tgt) & (cur[1] < 3.0 - 1e-6), via, tgt)
+    delta = aim - cur
+    dist = jnp.linalg.norm(delta)
+    return cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
+
+  return apply_fn
+
+
+def dense_hits(path: np.ndarray, centers: np.ndarray, sizes: np.ndarray, n: int = 2000) -> bool:
+  """Brute force: n samples per segment, inside any closed box."""
+  t = np.linspace(0.0, 1.0, n)[:, None]
+  for a, b in zip(path[:-1], path[1:], strict=True):
+    pts = a + t * (b - a)
+    inside = np.all(np.abs(pts[:, None] - centers[None]) <= sizes[None] / 2, axis=-1)
+    if inside.any():
+      return True
+  return False
+
+
+def real(p: planners.Plan) -> np.ndarray:
+  p = jax.device_get(p)
+  return np.asarray(p.points)[np.asarray(p.mask)]
+
+
+def assert_valid_success(p, start, goal, centers, sizes):
+  path = np.asarray(real(p), np.float64)
+  np.testing.assert_array_equal(path[0], np.asarray(start, path.dtype))
+  np.testing.assert_array_equal(path[-1], np.asarray(goal, path.dtype))
+  assert not classical.segments_hit(path[:-1], path[1:], centers, sizes).any()
+  assert not dense_hits(path, np.asarray(centers), np.asarray(sizes))
+
+
+def plan_2d(fn, start, goal, **kwargs):
+  """`planner.plan` in the one-box world, deterministic unless `rng` is given."""
+  kwargs.setdefault("rng", None)
+  return planners.plan(
+    fn,
+    None,
+    jnp.zeros(3),
+    jnp.asarray(start, jnp.float32),
+    jnp.asarray(goal, jnp.float32),
+    segment_collides=planners.box_checker(BOX_C, BOX_S),
+    **kwargs,
+  )
+
+
+def test_greedy_policy_in_free_space_gives_two_waypoints():
+  p = plan_2d(greedy(1.0), [-5.0, 3.0], [5.0, 3.0])
+  chex.assert_shape(p.points, (82, 2))
+  chex.assert_shape(p.mask, (82,))
+  assert bool(p.success)
+  np.testing.assert_array_equal(real(p), [[-5.0, 3.0], [5.0, 3.0]])
+  assert int(p.num_calls) == 0  # The ends see each other before any call.
+  assert int(p.num_replans) == 0
+
+
+def test_lsc_contracts_a_far_marched_line_to_two_points():
+  # Without an obstacle in between but with a short reach, the march must take
+  # steps; LSC then keeps only the states the reach allows.
+  p = plan_2d(greedy(1.0), [-5.0, 5.0], [5.0, 5.0], goal_tolerance=4.5)
+  path = real(p)
+  assert bool(p.success)
+  # Greedy from both ends: A at -4, -3, -2 and B at 4, 3, 2 (6 calls); they
+  # connect when at most 4.5 apart; LSC then jumps as far as 4.5 allows:
+  # -5 -> -2 -> 2 -> 5.
+  steps = np.linalg.norm(np.diff(path, axis=0), axis=-1)
+  assert np.all(steps <= 4.5 + 1e-5)
+  np.testing.assert_allclose(path[:, 0], [-5.0, -2.0, 2.0, 5.0], atol=1e-6)
+  assert int(p.num_calls) == 6
+
+
+def test_march_then_lsc_of_a_greedy_policy_in_free_space_is_two_points():
+  # The march is forced to take steps (a reach of 1.5); LSC with MPNet's
+  # unlimited steering then contracts the marched line to its two ends.
+  fn = greedy(1.0)
+  policy = lambda cur, tgt, key: fn(None, jnp.concatenate([jnp.zeros(3), cur, tgt]))
+  chk = planners.box_checker(BOX_C, BOX_S)
+  a, b = jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])
+  march = planners._march(policy, planners._free_fn(chk, 1.5), a, b, jax.random.PRNGKey(0), 80)
+  # The gap of 10 shrinks by 1 a call: free (at most 1.5) after 9 calls, 11 states.
+  assert bool(march.connected) and int(march.calls) == 9 and int(march.count) == 11
+  pts, n = planners._contract(march.points, march.count, planners._free_fn(chk, np.inf), b)
+  assert int(n) == 2
+  np.testing.assert_array_equal(np.asarray(pts[:2]), [[-5.0, 5.0], [5.0, 5.0]])
+
+
+def test_detour_policy_is_connected_by_the_bidirectional_march():
+  start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
+  p = plan_2d(detour(1.0), start, goal)
+  assert bool(p.success)
+  assert int(p.num_replans) == 0
+  assert_valid_success(p, start, goal, BOX_C, BOX_S)
+  path = real(p)
+  assert np.max(path[:, 1]) >= 2.0  # It went over the box.
+  assert 3 <= len(path) <= 5
+  assert bool(np.all(np.asarray(p.free)[: len(path) - 1]))
+
+
+def test_blocked_policy_fails_without_hybrid_and_succeeds_with_it():
+  start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
+  kwargs = dict(segment_collides=planners.box_checker(BOX_C, BOX_S), rng=None, num_replans=3)
+  p = planners.plan(greedy(1.0), None, jnp.zeros(3), start, goal, **kwargs)
+  assert not bool(p.success)
+  assert int(p.num_replans) == 3
+  assert int(p.num_calls) == 80 + 3 * 50
+  path = real(p)
+  # The segment left in collision is flagged.
+  assert not np.asarray(p.free)[: len(path) - 1].all()
+  pytest.importorskip("ompl")
+  h = planners.plan_hybrid(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    start,
+    goal,
+    box_centers=BOX_C,
+    box_sizes=BOX_S,
+    bounds=BOUNDS_2D,
+    rng=None,
+    num_replans=3,
+  )
+  assert bool(h.success)
+  assert int(h.num_fallbacks) >= 1
+  assert_valid_success(h, start, goal, BOX_C, BOX_S)
+
+
+def test_nan_policy_never_succeeds():
+  nan_fn = lambda params, x, key=None: jnp.full((2,), jnp.nan)
+  p = plan_2d(nan_fn, [-5.0, 0.0], [5.0, 0.0], num_replans=2)
+  assert not bool(p.success)
+  assert np.all(np.isfinite(real(p)))  # No NaN state is ever kept.
+
+
+def test_start_inside_obstacle_returns_failure():
+  p = plan_2d(greedy(1.0), [0.5, 0.5], [5.0, 5.0], rng=jax.random.PRNGKey(0))
+  assert not bool(p.success)
+  assert int(p.num_replans) == 0  # No replanning when an end is in collision.
+
+
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
+    (dict(start=jnp.array([jnp.nan, 0.0])), "start"),
+    (dict(goal=jnp.zeros(3)), "same"),
+    (dict(encoding=jnp.zeros((2, 3))), "encoding"),
+    (dict(max_steps=0), "max_steps"),
+    (dict(max_waypoints=10), "max_waypoints"),
+    (dict(goal_tolerance=0.0), "goal_tolerance"),
+  ],
+)
+def test_bad_input_raises_value_error(kwargs, match):
+  args = dict(encoding=jnp.zeros(3), start=jnp.array([-5.0, 0.0]), goal=jnp.array([5.0, 0.0]))
+  opts = {k: v for k, v in kwargs.items() if k not in args}
+  args.update({k: v for k, v in kwargs.items() if k in args})
+  with pytest.raises(ValueError, match=match):
+    planners.plan(
+      greedy(1.0),
+      None,
+      args["encoding"],
+      args["start"],
+      args["goal"],
+      segment_collides=planners.box_checker(BOX_C, BOX_S),
+      rng=None,
+      **opts,
+    )
+
+
+def _random_world(rng, dim, num_boxes):
+  centers = rng.uniform(-10, 10, (num_boxes, dim))
+  sizes = rng.uniform(2, 6, (num_boxes, dim))
+  return centers, sizes
+
+
+def _free_queries(rng, centers, sizes, n, dim):
+  out = []
+  while len(out) < n:
+    q = rng.uniform(-15, 15, (2, dim))
+    if not classical.points_hit(q, centers, sizes).any():
+      out.append(q)
+  q = np.stack(out)
+  return q[:, 0], q[:, 1]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_vmap_equals_per_query_plans_and_every_success_is_exact(dim):
+  rng = np.random.default_rng(dim)
+  centers, sizes = _random_world(rng, dim, 6 if dim == 2 else 8)
+  starts, goals = _free_queries(rng, centers, sizes, 12, dim)
+  fn = greedy_nd(1.5, dim, noise=0.7)
+  opts = dict(max_steps=30, num_replans=4, replan_steps=20)
+  key = jax.random.PRNGKey(3)
+  batched = planners.plan_queries(
+    fn,
+    None,
+    np.zeros((12, 4)),
+    starts,
+    goals,
+    box_centers=centers,
+    box_sizes=sizes,
+    rng=key,
+    **opts,
+  )
+  keys = jax.random.split(key, 12)
+  chk = planners.box_checker(centers.astype(np.float32), sizes.astype(np.float32))
+  one = jax.jit(
+    lambda s, g, k: planners.plan(fn, None, jnp.zeros(4), s, g, segment_collides=chk, rng=k, **opts)
+  )
+  successes = 0
+  for q in range(12):
+    p = one(jnp.asarray(starts[q], jnp.float32), jnp.asarray(goals[q], jnp.float32), keys[q])
+    for field in ("points", "mask", "success", "free", "num_replans", "num_calls"):
+      np.testing.assert_allclose(
+        np.asarray(getattr(batched, field)[q]), np.asarray(getattr(p, field)), atol=1e-5
+      )
+    if bool(p.success):
+      successes += 1
+      assert_valid_success(
+        p, starts[q].astype(np.float32), goals[q].astype(np.float32), centers, sizes
+      )
+  assert successes >= 6  # The noisy greedy policy with replanning solves most of these.
+  pytest.importorskip("ompl")
+  bounds = np.tile([-20.0, 20.0], (dim, 1))
+  for q in range(12):
+    row = jax.tree_util.tree_map(lambda x, q=q: np.asarray(x)[q], batched)
+    h = planners.plan_hybrid(
+      fn,
+      None,
+      None,
+      starts[q],
+      goals[q],
+      box_centers=centers,
+      box_sizes=sizes,
+      bounds=bounds,
+      rng=None,
+      neural=row,
+    )
+    assert bool(h.success), q  # Free start and goal: hybrid planning always succeeds.
+    assert_valid_success(h, starts[q], goals[q], centers, sizes)
+    if bool(row.success):  # Nothing to repair: the neural path is kept as it is.
+      assert int(h.num_fallbacks) == 0
+      np.testing.assert_allclose(real(h), real(row), atol=1e-5)
+    else:
+      assert int(h.num_fallbacks) >= 1
+
+
+def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
+  # Deterministic noise-free greedy is blocked by the box; with keys the noise
+  # gives each replanning round new states, and some round finds a way around.
+  start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
+  fn = greedy_nd(1.0, 2, noise=1.5)
+  p = plan_2d(fn, start, goal, rng=jax.random.PRNGKey(0), num_replans=10)
+  assert bool(p.success)
+  assert_valid_success(p, start, goal, BOX_C, BOX_S)
+
+
+def test_splice_overflow_keeps_the_path_valid():
+  # A tiny buffer: replanning marches cannot all fit; the path must stay a
+  # valid start-to-goal sequence with the overflowing segments unconnected.
+  fn = greedy_nd(0.5, 2, noise=1.0)
+  p = plan_2d(
+    fn,
+    [-5.0, 0.0],
+    [5.0, 0.0],
+    rng=jax.random.PRNGKey(1),
+    max_steps=6,
+    max_waypoints=8,
+    replan_steps=20,
+    num_replans=3,
+  )
+  path = real(p)
+  np.testing.assert_array_equal(path[0], [-5.0, 0.0])
+  np.testing.assert_array_equal(path[-1], [5.0, 0.0])
+  assert len(path) <= 8
+  flags = np.asarray(p.free)[: len(path) - 1]
+  hits = classical.segments_hit(path[:-1], path[1:], BOX_C, BOX_S)
+  np.testing.assert_array_equal(flags, ~hits)
+  assert bool(p.success) == (not hits.any())
+
+
+def test_cloud_checker_matches_brute_force_sampling():
+  rng = np.random.default_rng(0)
+  cloud = rng.uniform(-3, 3, (200, 2)).astype(np.float32)
+  radius = 0.3
+  chk = jax.jit(planners.cloud_checker(cloud, radius))
+  for _ in range(200):
+    a, b = rng.uniform(-5, 5, (2, 2)).astype(np.float32)
+    t = np.linspace(0, 1, 20001)[:, None]
+    pts = a + t * (b - a)
+    dist = np.sqrt(((pts[:, None] - cloud[None]) ** 2).sum(-1)).min()
+    if abs(dist - radius) < 1e-3:
+      continue  # Too close to call with sampling.
+    assert bool(chk(a, b)) == (dist <= radius)
+  # A zero-length segment is a point test.
+  assert bool(chk(cloud[0], cloud[0]))
+
+
+def test_box_checker_matches_classical_float64_slab():
+  rng = np.random.default_rng(1)
+  centers, sizes = _random_world(rng, 3, 5)
+  chk = jax.jit(planners.box_checker(centers, sizes))
+  a = rng.uniform(-15, 15, (300, 3))
+  b = rng.uniform(-15, 15, (300, 3))
+  got = np.array([bool(chk(x, y)) for x, y in zip(a, b, strict=True)])
+  np.testing.assert_array_equal(got, classical.segments_hit(a, b, centers, sizes))
+  assert 0 < got.sum() < 300
+
+
+def test_contract_matches_the_pure_planners_lsc():
+  # A path that zig-zags below a box: LSC in float64 and the planner agree.
+  path = np.array([[-5.0, 0.0], [-4.0, -3.0], [-1.0, -3.0], [1.0, -3.0], [4.0, -3.0], [5.0, 0.0]])
+  out = classical.contract(path, BOX_C, BOX_S)
+  # From (-5, 0) the line to (1, -3) crosses x = -2 at y = -1.5 (inside the
+  # box), the one to (-1, -3) at y = -2.25 (below it); from (-1, -3) the line to
+  # the goal crosses x = 2 at y = -1.5, the one to (4, -3) stays at y = -3.
+  np.testing.assert_array_equal(out, [[-5.0, 0.0], [-1.0, -3.0], [4.0, -3.0], [5.0, 0.0]])
+  w = 8
+  pts = jnp.asarray(np.concatenate([path, np.repeat(path[-1:], w - len(path), 0)]), jnp.float32)
+  free = planners._free_fn(planners.box_checker(BOX_C, BOX_S), np.inf)
+  got, m = planners._contract(pts, jnp.int32(len(path)), free, pts[-1])
+  np.testing.assert_allclose(np.asarray(got[: int(m)]), out)
+
+
+def test_env_grouped_batching_equals_per_query_parameters():
+  # A policy whose step size is its parameter; two environments of three queries.
+  def fn(step, x, key=None):
+    cur, tgt = x[-4:-2], x[-2:]
+    delta = tgt - cur
+    nxt = cur + delta / jnp.maximum(jnp.linalg.norm(delta), 1e-9) * step
+    return nxt if key is None else nxt + 0.3 * jax.random.normal(key, (2,))
+
+  rng = np.random.default_rng(5)
+  starts, goals = _free_queries(rng, BOX_C, BOX_S, 6, 2)
+  steps = jnp.array([0.7, 1.3])
+  env_pos = np.array([0, 0, 0, 1, 1, 1])
+  keys = jax.random.split(jax.random.PRNGKey(2), 6)
+  geometry = tuple(jnp.asarray(np.broadcast_to(b, (6, 1, 2)), jnp.float32) for b in (BOX_C, BOX_S))
+  enc = jnp.zeros((6, 3))
+  s32, g32 = jnp.asarray(starts, jnp.float32), jnp.asarray(goals, jnp.float32)
+  opts = dict(max_steps=20, num_replans=3, replan_steps=10)
+  per_query = planners.batched_planner(fn, params_axis=0, **opts)(
+    steps[env_pos], enc, s32, g32, geometry, keys
+  )
+  blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(2, 3, *x.shape[1:]), tree)
+  grouped = planners.batched_planner(fn, params_axis="env", **opts)(
+    steps, *blocks((enc, s32, g32)), blocks(geometry), blocks(keys)
+  )
+  for field in ("points", "mask", "success", "num_calls", "num_replans"):
+    got = np.asarray(getattr(grouped, field))
+    np.testing.assert_allclose(got.reshape(6, *got.shape[2:]), getattr(per_query, field), atol=1e-5)
+  with pytest.raises(ValueError, match="params_axis"):
+    planners.batched_planner(fn, params_axis=1)
+
+
+def test_jit_equals_eager():
+  kwargs = dict(segment_collides=planners.box_checker(BOX_C, BOX_S), num_replans=3)
+  fn = greedy_nd(1.0, 2, noise=0.8)
+  args = (jnp.zeros(3), jnp.array([-5.0, 0.5]), jnp.array([5.0, -0.5]))
+  key = jax.random.PRNGKey(4)
+  eager = planners.plan(fn, None, *args, rng=key, **kwargs)
+  jitted = jax.jit(lambda e, s, g, k: planners.plan(fn, None, e, s, g, rng=k, **kwargs))(*args, key)
+  for a, b in zip(eager, jitted, strict=True):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_goal_inside_obstacle_or_outside_bounds_fails_without_replanning():
+  p = plan_2d(greedy(1.0), [-5.0, 5.0], [0.0, 0.0], rng=jax.random.PRNGKey(0))
+  assert not bool(p.success) and int(p.num_replans) == 0
+  chk = planners.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0], [-6.0, 6.0]])
+  p = planners.plan(
+    greedy(1.0),
+    None,
+    jnp.zeros(3),
+    jnp.array([-5.0, 5.0]),
+    jnp.array([7.0, 5.0]),
+    segment_collides=chk,
+    rng=None,
+  )
+  assert not bool(p.success)
+
+
+def test_plan_bounds_drop_states_outside_the_workspace():
+  # A detour policy that swings wide (via y = 3) in a workspace capped at y = 2.2:
+  # every state above the cap is dropped, so it must fail; with room it succeeds.
+  for top, ok in ((2.2, False), (6.0, True)):
+    bounds = np.array([[-6.0, 6.0], [-6.0, top]])
+    p = plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=bounds, num_replans=2)
+    assert bool(p.success) == ok
+    assert np.all(real(p)[:, 1] <= top)
+  with pytest.raises(ValueError, match="bounds"):
+    plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=np.zeros((3, 2)))
+
+
+def test_box_checker_bounds_and_bad_sizes():
+  chk = planners.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0], [-6.0, 6.0]])
+  assert not bool(chk(jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])))
+  assert bool(chk(jnp.array([-5.0, 5.0]), jnp.array([6.5, 5.0])))
+  with pytest.raises(ValueError, match="box_sizes"):
+    planners.box_checker(BOX_C, -BOX_S)
+  with pytest.raises(ValueError, match="bounds"):
+    planners.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0]])
+
+
+def test_wrong_policy_output_shape_is_a_clear_error():
+  bad = lambda params, x, key=None: jnp.zeros(3)
+  with pytest.raises(ValueError, match="apply_fn` returned shape"):
+    plan_2d(bad, [-5.0, 0.0], [5.0, 0.0])
+
+
+def test_cloud_checker_inside_batched_planning():
+  # A dense cloud filling the box: the cloud-checked plans go around it too.
+  g = np.linspace(-2.0, 2.0, 21)
+  cloud = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+  starts = np.array([[-5.0, 0.0], [-5.0, 5.0]])
+  goals = np.array([[5.0, 0.0], [5.0, 5.0]])
+  out = planners.plan_queries(
+    detour(1.0), None, np.zeros((2, 3)), starts, goals, cloud=cloud, radius=0.15, rng=None
+  )
+  assert np.asarray(out.success).all()
+  for q in range(2):
+    row = jax.tree_util.tree_map(lambda x, q=q: np.asarray(x)[q], out)
+    assert_valid_success(row, starts[q], goals[q], BOX_C, BOX_S)
+  with pytest.raises(ValueError, match="either"):
+    planners.plan_queries(detour(1.0), None, np.zeros((2, 3)), starts, goals, rng=None)
+
+
+def test_a_connecting_replan_march_is_contracted_to_fit_a_small_buffer():
+  # Two calls cannot get around the box, so the first plan is [start, goal];
+  # the replanning march connects with 8 states, more than the 4 free slots,
+  # but contracted it needs only 2 of them.
+  p = plan_2d(
+    detour(1.0),
+    [-5.0, 0.0],
+    [5.0, 0.0],
+    max_steps=2,
+    max_waypoints=6,
+    replan_steps=20,
+    num_replans=1,
+  )
+  assert bool(p.success) and int(p.num_replans) == 1
+  assert_valid_success(p, [-5.0, 0.0], [5.0, 0.0], BOX_C, BOX_S)
+
+
+def test_plan_hybrid_start_in_obstacle_fails_and_enclosed_state_falls_back_to_whole_query():
+  pytest.importorskip("ompl")
+  kwargs = dict(box_centers=BOX_C, box_sizes=BOX_S, bounds=BOUNDS_2D, rng=None, num_replans=1)
+  h = planners.plan_hybrid(greedy(1.0), None, jnp.zeros(3), [0.5, 0.5], [5.0, 5.0], **kwargs)
+  assert not bool(h.success)
+  # A free state enclosed by four walls: no classical plan reaches it, so the
+  # whole query is planned classically.
+  walls_c = np.array([[0.0, 3.0], [0.0, -3.0], [3.0, 0.0], [-3.0, 0.0]])
+  walls_s = np.array([[8.0, 2.0], [8.0, 2.0], [2.0, 8.0], [2.0, 8.0]])
+  start, goal = np.array([-10.0, -10.0]), np.array([10.0, 10.0])
+  w = 82
+  points = np.concatenate([start[None], [[0.0, 0.0]], np.repeat(goal[None], w - 2, 0)])
+  neural = planners.Plan(
+    points=points,
+    mask=np.arange(w) < 3,
+    success=np.asarray(False),
+    free=np.zeros(w, bool),
+    num_replans=np.asarray(0),
+    num_calls=np.asarray(0),
+  )
+  h = planners.plan_hybrid(
+    None,
+    None,
+    None,
+    start,
+    goal,
+    box_centers=walls_c,
+    box_sizes=walls_s,
+    bounds=BOUNDS_2D,
+    rng=None,
+    neural=neural,
+    fallback_time=0.2,
+  )
+  assert bool(h.success) and int(h.num_fallbacks) == 3  # Two segments, then the whole query.
+  assert_valid_success(h, start, goal, walls_c, walls_s)
+  np.testing.assert_array_equal(neural.points[1], [0.0, 0.0])  # The caller's plan is unchanged.

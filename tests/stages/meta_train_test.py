@@ -1,0 +1,310 @@
+"""End-to-end tests of meta-training (`meta_training.meta_train`, `train.pretrain_cnet`).
+
+(Finite-difference checks of the meta-gradient with RNet / CNet and the
+smaller pieces are in `problems_test.py`.)
+
+* End-to-end runs on the tiny config, further shrunk: every method and every
+  collision variant lowers the validation `L_meta` of the starting PNet.
+* Resume after a run that was stopped (and left a stale log line).
+* The non-finite guard: a NaN batch is skipped and counted, in the pure step
+  and in the training loop.
+
+A module fixture builds one tiny workdir (dataset, ENet, PNet). JAX's
+persistent compilation cache (in a temporary folder) is on for this module, so
+runs that compile the same computation (resume, the guard's loop run) compile
+it once.
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.experimental.compilation_cache import compilation_cache
+
+from experiments.configs import simple2d
+from mpnet_jax import data
+from mpnet_jax.core import adaptation, meta
+from mpnet_jax.experiment import builders, layout, tasks, variants
+from mpnet_jax.runtime import seeds
+from mpnet_jax.stages import meta_train, train
+
+# Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
+META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
+
+
+def _config(**meta_fields):
+  cfg = simple2d.get_config("tiny")
+  cfg.data.num_workers = 1
+  cfg.meta.update(dict(META, **meta_fields))
+  return cfg
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  cache = str(tmp_path_factory.mktemp("jax_cache"))
+  previous = {
+    k: getattr(jax.config, k)
+    for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+  }
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  wd = str(tmp_path_factory.mktemp("meta"))
+  cfg = _config()
+  data.generate_dataset(cfg, os.path.join(wd, "dataset"), progress=False)
+  train.pretrain_enet(cfg, wd)
+  train.pretrain_pnet(cfg, wd)
+  yield wd
+  for k, v in previous.items():
+    jax.config.update(k, v)
+  compilation_cache.reset_cache()  # Later tests do not write into the temporary folder.
+
+
+def _linked_workdir(src: str, dst: str, *, copy_dataset: bool = False) -> str:
+  """A workdir sharing `src`'s dataset and pre-trained checkpoints."""
+  os.makedirs(os.path.join(dst, "checkpoints"))
+  if copy_dataset:
+    shutil.copytree(os.path.join(src, "dataset"), os.path.join(dst, "dataset"))
+  else:
+    os.symlink(os.path.join(src, "dataset"), os.path.join(dst, "dataset"))
+  for stage in ("enet", "pnet", "cnet"):
+    path = os.path.join(src, "checkpoints", stage)
+    if os.path.exists(path):
+      os.symlink(path, os.path.join(dst, "checkpoints", stage))
+  return dst
+
+
+@pytest.fixture(scope="module")
+def run(workdir):
+  """`run(key, **meta_fields)`: meta-trains once per key in the shared workdir."""
+  runs = {}
+
+  def run_once(key, **meta_fields):
+    if key not in runs:
+      cfg = _config(**meta_fields)
+      state = meta_train.meta_train(cfg, workdir, progress=False)
+      stage = variants.MetaVariant.of(cfg).stage_name
+      runs[key] = (cfg, state, layout.read_log(workdir, stage))
+    return runs[key]
+
+  return run_once
+
+
+# ---------------------------------------------------------------------------
+# CNet pre-training.
+# ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cnet_workdir(workdir):
+  cfg = _config()
+  cfg.cnet.epochs = 20
+  train.pretrain_cnet(cfg, workdir)
+  return workdir
+
+
+def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
+  cfg = _config()
+  log = layout.read_log(cnet_workdir, "cnet")
+  assert [r["epoch"] for r in log] == list(range(21))
+  ds = layout.load_dataset(cfg, cnet_workdir)
+  kw = dict(lines_per_env=cfg.cnet.lines_per_env, points_per_line=cfg.cnet.points_per_line)
+  # A constant predictor's MSE is the variance of the targets.
+  ids = tasks.cnet_env_ids(cfg, ds)
+  envs = [data.make_environment(cfg.env, int(i)) for i in ids]
+  clouds = np.stack([data.generation.environment_cloud(ds.config, int(i)) for i in ids])
+  *_, train_targets = tasks.cnet_samples(envs, clouds, seed=cfg.seed, **kw)
+  assert log[-1]["train_loss"] < 0.6 * float(np.var(train_targets))
+  # Validation is on the unseen environments, which CNet never saw.
+  rows = np.flatnonzero(np.isin(ds.env_ids, ds.unseen_envs))
+  envs = [data.make_environment(cfg.env, int(ds.env_ids[r])) for r in rows]
+  seed = seeds.sample_seed(cfg.seed, "cnet_val")
+  assert seed == cfg.seed + 1  # The value used before the seed streams had names.
+  *_, val_targets = tasks.cnet_samples(envs, ds.clouds[rows], seed=seed, **kw)
+  assert log[-1]["val_loss"] < 0.1 * log[0]["val_loss"]
+  assert log[-1]["val_loss"] < float(np.var(val_targets))
+  assert os.path.exists(os.path.join(cnet_workdir, "plots", "cnet_curve.png"))
+
+
+# ---------------------------------------------------------------------------
+# End-to-end meta-training.
+# ---------------------------------------------------------------------------
+
+CASES = {
+  "fomaml": dict(method="fomaml"),
+  "maml_msl": dict(method="maml", msl=True),
+  # Reptile at step 1 (our option; the seed's step is beta = 1e-4, a 1e4 times smaller move).
+  "reptile_rnet": dict(method="reptile", collision="rnet", reptile_step_size=1.0),
+  "metasgd_cnet": dict(method="metasgd", collision="cnet"),
+}
+
+
+def _fields(params: builders.MetaParams) -> set[str]:
+  return {k for k, v in params._asdict().items() if v is not None}
+
+
+@pytest.mark.parametrize("key", sorted(CASES))
+def test_meta_train_lowers_validation_loss(workdir, run, request, key):
+  if CASES[key].get("collision") == "cnet":
+    request.getfixturevalue("cnet_workdir")
+  cfg, state, log = run(key, **CASES[key])
+  stage = variants.MetaVariant.of(cfg).stage_name
+  assert [r["epoch"] for r in log] == [0, 1, 2, 3]
+  assert [r["step"] for r in log] == [0, 12, 24, 36]
+  assert log[-1]["skipped"] == 0 and int(state.skipped) == 0
+  for r in log:
+    assert np.isfinite(r["val_seen_loss"]) and np.isfinite(r["val_unseen_loss"])
+  # The starting PNet (adapted with the same protocol) is beaten on the
+  # training environments' validation paths.
+  assert log[-1]["val_seen_loss"] < 0.95 * log[0]["val_seen_loss"], [
+    r["val_seen_loss"] for r in log
+  ]
+  # Checkpoint, restore and test-time adaptation.
+  restored = layout.restore_meta_params(cfg, workdir)
+  chex.assert_trees_all_equal(restored, state.params)
+  start = meta_train.init_meta_state(cfg, workdir).params
+  # `loss` holds the learned collision term (RNet's or CNet's).
+  extras = {"metasgd_cnet": {"pnet", "alpha", "loss"}, "reptile_rnet": {"pnet", "loss"}}
+  assert set(_fields(restored)) == extras.get(key, {"pnet"})
+  for name in _fields(restored):  # Every meta-parameter was learned.
+    diff = jax.tree_util.tree_map(
+      lambda a, b: float(jnp.max(jnp.abs(a - b))), getattr(restored, name), getattr(start, name)
+    )
+    assert max(jax.tree_util.tree_leaves(diff)) > 0, name
+  if cfg.meta.collision == "rnet":  # Zero-initialised output layer, now non-zero.
+    assert float(jnp.max(jnp.abs(restored.loss["output"]["kernel"]))) > 0
+  problem = builders.make_meta_problem(cfg)
+  ds = layout.load_dataset(cfg, workdir)
+  split = layout.split_problems(workdir, ds, "val", "unseen", as_numpy=True)
+  task = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), split.task)
+  adapted, before, after = jax.jit(lambda p: builders.adapt_to_task(problem, p, task, steps=2))(
+    restored
+  )
+  chex.assert_trees_all_equal_shapes(adapted, restored.pnet)
+  assert np.all(np.isfinite(np.asarray([before, after])))
+  for plot in (f"{stage}_curve.png", "meta_val_curves.png"):
+    assert os.path.exists(os.path.join(workdir, "plots", plot))
+
+
+def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path):
+  _, full, _ = run("fomaml", **CASES["fomaml"])
+  wd = _linked_workdir(workdir, str(tmp_path / "resume"))
+  first = meta_train.meta_train(_config(epochs=2), wd, progress=False)
+  assert int(first.epoch) == 2 and int(first.step) == 24
+  # A run killed after logging epoch 3 but before its checkpoint left this line.
+  with open(os.path.join(wd, "logs", "meta_fomaml.jsonl"), "a") as f:
+    f.write('{"epoch": 3, "step": 36, "val_seen_loss": -1.0}\n')
+  resumed = meta_train.meta_train(_config(epochs=3), wd, progress=False)
+  log = layout.read_log(wd, "meta_fomaml")
+  assert [r["epoch"] for r in log] == [0, 1, 2, 3]
+  assert all(r["val_seen_loss"] > 0 for r in log)
+  # Batches depend only on (seed, step): resumed == uninterrupted.
+  assert int(resumed.step) == int(full.step) == 36
+  chex.assert_trees_all_equal(resumed.params, full.params)
+  # Nothing left to do at the same number of epochs.
+  again = meta_train.meta_train(_config(epochs=3), wd, progress=False)
+  chex.assert_trees_all_equal(again.params, full.params)
+  assert len(layout.read_log(wd, "meta_fomaml")) == 4
+
+
+def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
+  # One meta-step through the launcher on two (forced host) devices, against
+  # the same run on one of them (`--config.num_devices=1` in the same XLA setup:
+  # a process with a single CPU device splits its matmuls over other threads,
+  # and the tiny rollouts amplify such rounding ~1e3-fold). sharding_test.py
+  # checks the sharded steps in float64, to 1e-10.
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  overrides = [f"--config.meta.{k}={v}" for k, v in dict(META, epochs=1, steps_per_epoch=1).items()]
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  rows = {}
+  for num_devices in (1, 2):
+    wd = _linked_workdir(workdir, str(tmp_path / str(num_devices)))
+    argv = [
+      sys.executable,
+      "-m",
+      "experiments.main",
+      "--mode=meta_train",
+      "--config=experiments/configs/simple2d.py:tiny",
+      f"--workdir={wd}",
+      "--config.data.num_workers=1",
+      f"--config.num_devices={0 if num_devices == 2 else 1}",  # 0: every device.
+      *overrides,
+    ]
+    proc = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rows[num_devices] = layout.read_log(wd, "meta_fomaml")
+    assert [r["num_devices"] for r in rows[num_devices]] == [num_devices] * 2
+  for r1, r2 in zip(rows[1], rows[2], strict=True):
+    keys = [k for k in r1 if k.startswith("val_")]
+    assert len(keys) == 4
+    np.testing.assert_allclose([r2[k] for k in keys], [r1[k] for k in keys], rtol=1e-4)
+  # The step's own loss is computed inside the sharded program, compiled apart from
+  # the one-device program; in float32 that rounding moves this objective by up to
+  # ~3e-4 (a 1e-7 relative change of PNet's weights does: README, "Scale").
+  train = rows[1][1]["train_loss"], rows[2][1]["train_loss"]
+  np.testing.assert_allclose(train[1], train[0], rtol=5e-4)
+
+
+# ---------------------------------------------------------------------------
+# Non-finite guard.
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key", ["fomaml", "reptile_rnet"])
+def test_meta_step_skips_a_non_finite_batch(workdir, key):
+  cfg = _config(**CASES[key])  # The end-to-end runs' step: compiled once.
+  m = cfg.meta
+  step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
+  ds = layout.load_dataset(cfg, workdir)
+  split = layout.split_problems(workdir, ds, "train", "seen", as_numpy=True)
+  batch, mask = tasks.sample_meta_batch(
+    split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
+  )
+  batch_tasks = jax.tree_util.tree_map(jnp.asarray, batch)
+  batch_tasks = batch_tasks._replace(
+    expert=adaptation.resample_experts(batch_tasks.expert, mask, cfg.rollout.num_points)
+  )
+  state = jax.device_put(meta_train.init_meta_state(cfg, workdir), jax.local_devices()[0])
+  # A corrupted start point: NaN rollouts, adapted parameters and gradients.
+  bad = batch_tasks._replace(starts=batch_tasks.starts.at[1, 3, 0].set(jnp.nan))
+  after_bad, metrics = step(state, bad)
+  assert not bool(metrics["finite"])
+  assert int(after_bad.skipped) == 1 and int(after_bad.step) == 1
+  chex.assert_trees_all_equal(after_bad.params, state.params)
+  chex.assert_trees_all_equal(after_bad.opt_state, state.opt_state)
+  after_good, metrics = step(after_bad, batch_tasks)
+  assert bool(metrics["finite"]) and int(after_good.skipped) == 1 and int(after_good.step) == 2
+  moved = jax.tree_util.tree_map(
+    lambda a, b: float(jnp.max(jnp.abs(a - b))), after_good.params, state.params
+  )
+  assert max(jax.tree_util.tree_leaves(moved)) > 0
+
+
+def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path, monkeypatch):
+  wd = _linked_workdir(workdir, str(tmp_path / "nan"))
+  # Poison every third meta-batch (a NaN expert waypoint; the dataset itself is
+  # validated on load): each of those steps has a NaN meta-gradient.
+  sample, calls = tasks.sample_meta_batch, []
+
+  def poisoned(*args, **kwargs):
+    batch, mask = sample(*args, **kwargs)
+    calls.append(len(calls))
+    if len(calls) % 3 == 1:
+      expert = np.array(batch.expert)
+      expert[0, 0, 1] = np.nan
+      batch = batch._replace(expert=expert)
+    return batch, mask
+
+  monkeypatch.setattr(tasks, "sample_meta_batch", poisoned)
+  state = meta_train.meta_train(_config(epochs=1), wd, progress=False)
+  log = layout.read_log(wd, "meta_fomaml")
+  assert len(calls) == 12
+  assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped) == 4
+  assert np.isfinite(log[-1]["train_loss"]) and np.isfinite(log[-1]["val_seen_loss"])
+  assert bool(meta.is_finite_tree(state.params))
+  assert log[-1]["val_seen_loss"] != log[0]["val_seen_loss"]  # The finite steps were taken.

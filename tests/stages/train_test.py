@@ -1,0 +1,305 @@
+"""Tests for mpnet_jax.stages.train: the generic `fit` loop, resume, and the stages' input errors.
+
+End-to-end meta-training runs (which also go through `fit`) are in
+`meta_training_test.py`; the config-to-objects pieces are in `problems_test.py`.
+"""
+
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from mpnet_jax.core import models
+from mpnet_jax.experiment import builders, layout
+from mpnet_jax.stages import train
+
+
+def _regression_setup(seed=0):
+  pnet = models.PNet(out_dim=2, hidden=(16,), num_dropout_layers=1, dropout_rate=0.1)
+  tx = optax.adam(5e-2)
+  params = pnet.init(jax.random.PRNGKey(seed), jnp.zeros((1, 5)))["params"]
+  state = builders.TrainState(
+    params,
+    tx.init(params),
+    jnp.zeros((), jnp.int32),
+    jnp.zeros((), jnp.int32),
+    jax.random.PRNGKey(1),
+  )
+  rng = np.random.default_rng(seed)
+  x = rng.normal(size=(64, 5)).astype(np.float32)
+  y = (x[:, :2] * 2.0 - x[:, 2:4]).astype(np.float32)
+  step, eval_loss = train.make_pnet_step(pnet, tx)
+  val = (jnp.asarray(x[:16]), jnp.asarray(y[:16]))
+  return state, step, (x, y), jax.jit(lambda p: eval_loss(p, val))
+
+
+def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
+  state, step, data, eval_fn = _regression_setup()
+  batches = train.shuffled_batches(data, 16, 3)
+  kw = dict(stage="toy", progress=False)
+  full = train.fit(
+    step, batches, eval_fn, workdir=str(tmp_path / "a"), state=state, num_epochs=6, **kw
+  )
+  # Interrupted: 3 epochs, then a new process-like call continues to 6.
+  train.fit(step, batches, eval_fn, workdir=str(tmp_path / "b"), state=state, num_epochs=3, **kw)
+  resumed = train.fit(
+    step, batches, eval_fn, workdir=str(tmp_path / "b"), state=state, num_epochs=6, **kw
+  )
+  assert int(resumed.step) == int(full.step) == 6 * 4
+  for a, b in zip(
+    jax.tree_util.tree_leaves(full.params), jax.tree_util.tree_leaves(resumed.params), strict=True
+  ):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  log = layout.read_log(str(tmp_path / "b"), "toy")
+  assert [r["epoch"] for r in log] == list(range(7))
+  assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"]
+  assert os.path.exists(tmp_path / "b" / "plots" / "toy_curve.png")
+
+
+def test_fit_skips_and_counts_non_finite_steps_and_stops_when_all_are(tmp_path):
+  state, step, (x, y), eval_fn = _regression_setup()
+  bad_x = x.copy()
+  bad_x[:16] = np.nan  # The first of the four batches of 16 is poisoned.
+  batches = lambda epoch: jax.tree_util.tree_map(
+    lambda a: jnp.asarray(a).reshape(4, 16, *a.shape[1:]), (bad_x, y)
+  )
+  out = train.fit(
+    step,
+    batches,
+    eval_fn,
+    stage="nan",
+    workdir=str(tmp_path / "a"),
+    state=state,
+    num_epochs=2,
+    progress=False,
+  )
+  log = layout.read_log(str(tmp_path / "a"), "nan")
+  assert [r.get("skipped_steps") for r in log[1:]] == [1, 1]
+  assert np.isfinite(log[-1]["train_loss"]) and log[-1]["val_loss"] < log[0]["val_loss"]
+  assert all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree_util.tree_leaves(out.params))
+  # Every step non-finite: a clear error, and nothing saved for the epoch.
+  all_bad = lambda epoch: jax.tree_util.tree_map(
+    lambda a: jnp.full((4, 16, *a.shape[1:]), jnp.nan), (x, y)
+  )
+  with pytest.raises(FloatingPointError, match="every one of the 4 steps of epoch 1"):
+    train.fit(
+      step,
+      all_bad,
+      eval_fn,
+      stage="nan",
+      workdir=str(tmp_path / "b"),
+      state=state,
+      num_epochs=2,
+      progress=False,
+    )
+  assert layout.latest_step(str(tmp_path / "b"), "nan") is None
+
+
+def test_fit_ignores_half_written_checkpoint_and_stale_log(tmp_path):
+  state, step, data, eval_fn = _regression_setup()
+  batches = train.shuffled_batches(data, 16, 3)
+  kw = dict(stage="toy", progress=False, workdir=str(tmp_path))
+  train.fit(step, batches, eval_fn, state=state, num_epochs=2, **kw)
+  ckpt_dir = tmp_path / "checkpoints" / "toy"
+  # A run killed while writing epoch 3: a temporary folder and a logged line.
+  (ckpt_dir / "3.orbax-checkpoint-tmp").mkdir()
+  (ckpt_dir / "3.orbax-checkpoint-tmp" / "junk").write_text("partial")
+  with open(tmp_path / "logs" / "toy.jsonl", "a") as f:
+    f.write(json.dumps({"epoch": 3, "train_loss": 123.0}) + "\n")
+  out = train.fit(step, batches, eval_fn, state=state, num_epochs=3, **kw)
+  assert int(out.epoch) == 3
+  epochs = [r["epoch"] for r in layout.read_log(str(tmp_path), "toy")]
+  assert epochs == [0, 1, 2, 3]
+  assert all(r.get("train_loss") != 123.0 for r in layout.read_log(str(tmp_path), "toy"))
+
+
+def test_restore_into_other_shape_names_the_leaf(tmp_path):
+  state, step, data, eval_fn = _regression_setup()
+  train.fit(
+    step,
+    train.shuffled_batches(data, 16, 0),
+    None,
+    stage="pnet",
+    workdir=str(tmp_path),
+    state=state,
+    num_epochs=1,
+    progress=False,
+  )
+  other = models.PNet(out_dim=2, hidden=(9,), num_dropout_layers=1)
+  params = other.init(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
+  tx = optax.adam(1e-2)
+  target = builders.TrainState(
+    params,
+    tx.init(params),
+    jnp.zeros((), jnp.int32),
+    jnp.zeros((), jnp.int32),
+    jax.random.PRNGKey(1),
+  )
+  with pytest.raises(ValueError, match="dense_0"):
+    layout.restore_params(str(tmp_path), "pnet", target)
+  with pytest.raises(FileNotFoundError, match="pretrain_enet"):
+    layout.restore_params(str(tmp_path), "enet", target)
+
+
+def test_stage_errors_name_missing_inputs(tmp_path):
+  from experiments.configs import simple2d
+
+  cfg = simple2d.get_config("tiny")
+  with pytest.raises(FileNotFoundError, match="generate"):
+    train.pretrain_pnet(cfg, str(tmp_path))
+  with pytest.raises(FileNotFoundError, match="pretrain_enet"):
+    layout.load_encodings(str(tmp_path), np.array([0]))
+
+
+def _damage_step(folder, how):
+  """Damages a finalised Orbax step folder: a data file deleted or truncated, or no files."""
+  data_files = sorted((folder / "state" / "d").iterdir())
+  assert data_files
+  if how == "file_deleted":
+    data_files[0].unlink()
+  elif how == "file_truncated":
+    with open(data_files[0], "r+b") as f:
+      f.truncate(data_files[0].stat().st_size // 2)
+  else:
+    shutil.rmtree(folder)
+    folder.mkdir()
+
+
+def _assert_equal_trees(a, b):
+  leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+  assert len(leaves_a) == len(leaves_b)
+  for x, y in zip(leaves_a, leaves_b, strict=True):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.fixture(scope="module")
+def toy_runs(tmp_path_factory):
+  """An undisturbed 5-epoch toy run, and a 3-epoch one (steps 2 and 3 kept) to damage."""
+  state, step, data, eval_fn = _regression_setup()
+  batches = train.shuffled_batches(data, 16, 3)
+  kw = dict(stage="toy", progress=False)
+  root = tmp_path_factory.mktemp("toy_runs")
+  full = train.fit(
+    step, batches, eval_fn, workdir=str(root / "full"), state=state, num_epochs=5, **kw
+  )
+  train.fit(step, batches, eval_fn, workdir=str(root / "three"), state=state, num_epochs=3, **kw)
+  epoch2 = layout.checkpointer(str(root / "three"), "toy").restore(state, 2)
+  return (state, step, batches, eval_fn), full, epoch2, root / "three"
+
+
+# A failed TensorStore read leaves a callback that fires after Orbax's event loop closed.
+_ORBAX_LOOP_NOISE = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+
+
+@_ORBAX_LOOP_NOISE
+@pytest.mark.parametrize("how", ["file_deleted", "file_truncated", "empty_folder"])
+def test_a_damaged_latest_step_falls_back_to_the_older_one(toy_runs, tmp_path, how):
+  (state, step, batches, eval_fn), full, epoch2, three = toy_runs
+  wd = tmp_path / "wd"
+  shutil.copytree(three, wd)
+  ckpt_dir = wd / "checkpoints" / "toy"
+  assert sorted(p.name for p in ckpt_dir.iterdir()) == ["2", "3"]
+  _damage_step(ckpt_dir / "3", how)
+  # Also left by a run killed later: a half-written step 4 and a torn log line.
+  (ckpt_dir / "4.orbax-checkpoint-tmp").mkdir()
+  with open(wd / "logs" / "toy.jsonl", "a") as f:
+    f.write('{"epoch": 4, "step": 16, "train_lo')
+  # The damaged step does not count as finished, and consumers fall back to step 2.
+  assert layout.latest_step(str(wd), "toy") == 2
+  assert not layout.finished(str(wd), "toy", 3)
+  _assert_equal_trees(layout.restore(str(wd), "toy", state), epoch2)
+  assert (ckpt_dir / "3").is_dir()  # Reading leaves the folder as it is.
+  # Resuming restores step 2 and sets step 3 aside.
+  ckpt, resumed, start_epoch = layout.resume(str(wd), "toy", state)
+  ckpt.close()
+  assert start_epoch == 2 and int(resumed.step) == 2 * 4
+  _assert_equal_trees(resumed, epoch2)
+  assert sorted(p.name for p in ckpt_dir.iterdir()) == ["2", "3.damaged", "4.orbax-checkpoint-tmp"]
+  # Training goes on from step 2 to the undisturbed run's final state and metrics.
+  out = train.fit(
+    step, batches, eval_fn, stage="toy", workdir=str(wd), state=state, num_epochs=5, progress=False
+  )
+  _assert_equal_trees(out, full)
+  log = layout.read_log(str(wd), "toy")
+  assert [r["epoch"] for r in log] == list(range(6))
+  reference = layout.read_log(str(three.parent / "full"), "toy")
+  strip = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+  assert strip(log) == strip(reference)
+  assert layout.latest_step(str(wd), "toy") == 5
+
+
+@_ORBAX_LOOP_NOISE
+def test_no_intact_step_is_a_clear_error_naming_the_folder(toy_runs, tmp_path):
+  from mpnet_jax.runtime import checkpointing
+
+  (state, *_), _, _, three = toy_runs
+  wd = tmp_path / "wd"
+  shutil.copytree(three, wd)
+  ckpt_dir = wd / "checkpoints" / "toy"
+  _damage_step(ckpt_dir / "3", "empty_folder")
+  _damage_step(ckpt_dir / "2", "file_truncated")
+  match = rf"(?s)No intact checkpoint of stage 'toy' in '{ckpt_dir}'.*\[2, 3\].*Delete"
+  for call in (
+    lambda: layout.resume(str(wd), "toy", state),
+    lambda: layout.restore(str(wd), "toy", state),
+    lambda: layout.latest_step(str(wd), "toy"),
+  ):
+    with pytest.raises(checkpointing.DamagedCheckpointError, match=match):
+      call()
+  assert sorted(p.name for p in ckpt_dir.iterdir()) == ["2", "3"]  # Nothing set aside.
+
+
+def test_resume_refuses_a_changed_config_unless_allowed(tmp_path):
+  state, step, data, eval_fn = _regression_setup()
+  batches = train.shuffled_batches(data, 16, 3)
+  config = {"seed": 0, "pnet": {"learning_rate": 0.05, "epochs": 2, "hidden": (16,)}}
+  config["eval"] = {"num_points_l2": 48}
+  run = lambda cfg, epochs, **kw: train.fit(
+    step,
+    batches,
+    eval_fn,
+    stage="toy",
+    workdir=str(tmp_path),
+    state=state,
+    num_epochs=epochs,
+    metadata={"config": cfg, "stage": "toy"},
+    progress=False,
+    **kw,
+  )
+  run(config, 2)
+  changed = {
+    "seed": 1,
+    "pnet": {"learning_rate": 0.01, "epochs": 4, "hidden": [16]},  # A list equals a tuple.
+    "eval": {"num_points_l2": 96},
+    "extra": True,
+  }
+  with pytest.raises(ValueError) as err:
+    run(changed, 4)
+  message = str(err.value)
+  assert "Stage 'toy' resumes from epoch 2" in message and "3 field(s) differ" in message
+  for line in ("extra: '<absent>' -> True", "pnet.learning_rate: 0.05 -> 0.01", "seed: 0 -> 1"):
+    assert f"\n  {line}" in message, line
+  assert "epochs" not in message and "hidden" not in message and "eval" not in message
+  assert "--allow_config_change" in message
+  assert layout.latest_step(str(tmp_path), "toy") == 2  # Nothing was trained.
+  # Allowed explicitly, or by the launcher's context: training goes on with the new config.
+  out = run(changed, 3, allow_config_change=True)
+  assert int(out.epoch) == 3
+  saved = layout.checkpointer(str(tmp_path), "toy").restore_metadata(3)
+  assert saved["config"]["seed"] == 1 and saved["start_epoch"] == 2
+  changed["seed"] = 2
+  with pytest.raises(ValueError, match="seed: 1 -> 2"):
+    run(changed, 4)
+  with train.config_changes_allowed():
+    assert int(run(changed, 4).epoch) == 4
+  # A finished stage trains nothing, so its config is not compared.
+  assert int(run(config, 4).epoch) == 4
+  # Fields that never change a stage's results may differ without the flag.
+  changed["eval"]["num_points_l2"] = 7
+  changed["pnet"]["checkpoint_every"] = 3
+  assert int(run(changed, 5).epoch) == 5
