@@ -33,7 +33,6 @@ how much farther than the float64 nearest point each method's pick was there.
 from __future__ import annotations
 
 import statistics
-import time
 from collections.abc import Sequence
 
 import jax
@@ -41,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
+from experiments import timers
 from mpnet_jax.core import losses, nearest
 from mpnet_jax.data import environments
 
@@ -77,12 +77,7 @@ def make_problem(dim: int, *, env_id: int, num_paths: int, num_points: int, seed
 
 def median_seconds(fn, args, repeats: int) -> float:
   """Median wall time of `repeats` calls of `fn(*args)` after one warm-up call."""
-  jax.block_until_ready(fn(*args))
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - start)
+  times, _ = timers.timed_calls(fn, args, repeats, 1, block=jax.block_until_ready)
   return statistics.median(times)
 
 
@@ -138,11 +133,11 @@ def run(
   )
   rows = []
   for n in cells:
-    start = time.perf_counter()
-    grid = nearest.default_grid(
-      cloud, lower=env.bounds[:, 0], upper=env.bounds[:, 1], cells_per_axis=n
-    )
-    build = time.perf_counter() - start
+    with timers.Stopwatch() as building:
+      grid = nearest.default_grid(
+        cloud, lower=env.bounds[:, 0], upper=env.bounds[:, 1], cells_per_axis=n
+      )
+    build = building.wall
     args = (points_j, cloud_j, grid)
     t_grid = median_seconds(grid_fwd, args, repeats)
     t_grid_bwd = median_seconds(grid_bwd, args, repeats)

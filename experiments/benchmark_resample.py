@@ -31,9 +31,7 @@ work on a shared machine shows as wall time above CPU time.
 from __future__ import annotations
 
 import os
-import resource
 import statistics
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -43,6 +41,7 @@ import numpy as np
 from absl import app, flags
 
 import mpnet_jax
+from experiments import timers
 from mpnet_jax.core import splines
 from mpnet_jax.core._numerics import safe_norm
 
@@ -131,11 +130,6 @@ def build_modes(resample: Callable[..., Any], modes, cotangent, direction) -> di
   return {mode: jax.jit(fns[mode]) for mode in modes}
 
 
-def _cpu_seconds() -> float:
-  usage = resource.getrusage(resource.RUSAGE_SELF)
-  return usage.ru_utime + usage.ru_stime
-
-
 def _load() -> str:
   return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
@@ -148,10 +142,10 @@ def time_alternating(fns: dict[str, Any], args, repeats: int) -> dict[str, dict[
   cpus = {name: [] for name in fns}
   for _ in range(repeats):
     for name, fn in fns.items():
-      wall, cpu = time.perf_counter(), _cpu_seconds()
-      jax.block_until_ready(fn(*args))
-      walls[name].append(time.perf_counter() - wall)
-      cpus[name].append(_cpu_seconds() - cpu)
+      with timers.Stopwatch() as watch:
+        jax.block_until_ready(fn(*args))
+      walls[name].append(watch.wall)
+      cpus[name].append(watch.cpu)
   return {
     name: {
       "wall_ms": 1e3 * statistics.median(walls[name]),

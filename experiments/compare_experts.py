@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from mpnet_jax.data import environments, geometry
+from mpnet_jax.data import environments, generation, geometry
 from mpnet_jax.data import experts as experts_lib
 from mpnet_jax.runtime import seeds
 
@@ -111,7 +111,7 @@ def compare_on_environments(
   clearance = float(data.get("clearance", 0.0))
   per_env = {}
   for env_id in env_ids:
-    env = environments.make_environment(family, int(env_id), data.get("env_seed", 0))
+    env = generation.spec_environment(config, int(env_id))
     rng = np.random.default_rng(seeds.env_sequence(config["seed"], env_id, "compare_experts"))
     starts = env.sample_free(rng, num_queries, clearance + 2 * margin)
     goals = env.sample_free(rng, num_queries, clearance + 2 * margin)

@@ -3,7 +3,7 @@
     JAX_PLATFORMS=cpu python -m experiments.torch_reference --methods=fomaml,maml \
         --repeats=1 --warmup=1 [--num_threads=1] [--json_out=/tmp/torch.json]
 
-`torch_meta_step` computes what `benchmark.build_meta_step` computes (the
+`torch_meta_step` computes what `jax_step.build_meta_step` computes (the
 library's `meta.meta_value_and_grad` with `problems.make_meta_problem`'s losses
 and inner loop), written the way learn2learn's MAML is: the parameters are a
 functional list of tensors, each inner step is `torch.autograd.grad` of
@@ -41,11 +41,16 @@ design: PReLU is `F.prelu`, whose gradient at an exact zero pre-activation
 takes the negative slope where flax's `where(x >= 0, ...)` takes 1 (the values
 agree; a zero pre-activation does not occur with continuous data).
 
-`measure_torch` times the step like `benchmark.measure_method`, and
-`measure_torch_isolated` runs it in a fresh Python process for its own peak
-RSS. That process does not import JAX: the parameters and tasks (the same as
-the JAX benchmark's, from `benchmark.build_meta_step`) are built in the parent
-and passed in an `.npz` file.
+`measure_torch` times the step like `jax_step.measure_method` (with the same
+`experiments.timers`), and `measure_torch_isolated` runs it in a fresh Python
+process for its own peak RSS. That process does not import JAX: the
+parameters and tasks (the same as the JAX benchmark's, from
+`jax_step.build_meta_step`) are built in the parent and passed in an `.npz`
+file. This module's top-level imports are numpy, torch and `experiments.timers`
+only; the helpers that need the JAX side (`step_options`, `jax_inputs`,
+`measure_torch`, `measure_torch_isolated`, `main`) import `experiments.workload`
+and `experiments.jax_step` inside their functions, and the child calls none of
+them.
 
 Threads: torch's OpenMP threads spin at their barriers, so on a machine whose
 cores other processes are using, `num_threads = os.cpu_count()` (the default)
@@ -59,12 +64,10 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -72,8 +75,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from experiments import timers
+
 if TYPE_CHECKING:
-  from experiments import benchmark
+  from experiments import workload as workload_lib
 
 METHODS = ("fomaml", "maml")
 TASK_FIELDS = ("encoding", "cloud", "starts", "goals", "expert")
@@ -112,7 +117,7 @@ def params_from_jax(theta: Any, dtype: torch.dtype | None = None) -> list[torch.
   """PNet's flax parameters as the tensor list of `torch_meta_step`.
 
   Args:
-    theta: `problems.MetaParams` (its `pnet`, as `benchmark.build_meta_step`
+    theta: `problems.MetaParams` (its `pnet`, as `jax_step.build_meta_step`
       returns) or PNet's flax parameter dict.
     dtype: torch dtype; None keeps the arrays' own.
 
@@ -137,7 +142,7 @@ def params_to_flax(tensors: Sequence[torch.Tensor]) -> dict[str, dict[str, np.nd
 
 
 def tasks_from_jax(tasks: Any, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
-  """A batched `adaptation.PathTask` (`benchmark.make_tasks`) as a dict of tensors.
+  """A batched `adaptation.PathTask` (`workload.make_tasks`) as a dict of tensors.
 
   Args:
     tasks: a `PathTask` with a leading task axis (its `expert` set).
@@ -150,10 +155,10 @@ def tasks_from_jax(tasks: Any, dtype: torch.dtype | None = None) -> dict[str, to
   return {f: torch.tensor(np.asarray(getattr(tasks, f)), dtype=dtype) for f in TASK_FIELDS}
 
 
-def step_options(method: str, workload: benchmark.Workload) -> dict[str, Any]:
+def step_options(method: str, workload: workload_lib.Workload) -> dict[str, Any]:
   """The keyword options of `torch_meta_step` for the JAX benchmark's `method` and `workload`.
 
-  They are read from `benchmark.benchmark_config` (the paper's Simple2D config),
+  They are read from `workload.benchmark_config` (the paper's Simple2D config),
   as `problems.make_meta_problem` reads them.
 
   Raises:
@@ -161,12 +166,12 @@ def step_options(method: str, workload: benchmark.Workload) -> dict[str, Any]:
       meta problem this reference does not implement (MSL, a soft-min or a
       learned collision term).
   """
-  from experiments import benchmark
+  from experiments import workload as workload_lib
   from mpnet_jax.experiment import variants
 
   if method not in METHODS:
     raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
-  config = benchmark.benchmark_config(method, workload)
+  config = workload_lib.benchmark_config(method, workload)
   variant = variants.MetaVariant.of(config)
   if variant.collision != "analytic" or variant.msl or variant.option("t"):
     raise ValueError(
@@ -189,7 +194,7 @@ def step_options(method: str, workload: benchmark.Workload) -> dict[str, Any]:
 
 
 def jax_inputs(
-  method: str, workload: benchmark.Workload, dtype: Any = np.float32
+  method: str, workload: workload_lib.Workload, dtype: Any = np.float32
 ) -> tuple[list[np.ndarray], dict[str, np.ndarray], dict[str, Any]]:
   """The JAX benchmark's parameters, tasks and options for `method`, as numpy.
 
@@ -201,10 +206,10 @@ def jax_inputs(
   Returns:
     `(params in param_names order, tasks by TASK_FIELDS, step_options)`.
   """
-  from experiments import benchmark
+  from experiments import jax_step
 
   options = step_options(method, workload)
-  _, (params, tasks), order = benchmark.build_meta_step(method, workload)
+  _, (params, tasks), order = jax_step.build_meta_step(method, workload)
   assert order == options["order"], (order, options)
   theta = params.pnet
   # Copies: numpy views of JAX arrays are read-only, which torch.from_numpy warns about.
@@ -610,16 +615,6 @@ def torch_meta_step(
 # Measurement.
 
 
-def _cpu_seconds() -> float:
-  usage = resource.getrusage(resource.RUSAGE_SELF)
-  return usage.ru_utime + usage.ru_stime
-
-
-def _peak_rss_gb() -> float:
-  # Linux reports ru_maxrss in KiB.
-  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
-
-
 def _measure_arrays(
   method: str,
   params: Sequence[np.ndarray],
@@ -637,24 +632,24 @@ def _measure_arrays(
   torch.set_num_threads(num_threads)
   t_params = [torch.from_numpy(np.asarray(p)) for p in params]
   t_tasks = {f: torch.from_numpy(np.asarray(x)) for f, x in tasks.items()}
-  input_rss_gb = _peak_rss_gb()
+  input_rss_gb = timers.peak_rss_gb()
   loss, grads = None, None
   for _ in range(warmup):
     loss, grads = torch_meta_step(t_params, t_tasks, **options)
   times, cpu, loads = [], [], []
   for _ in range(repeats):
     loads.append(os.getloadavg()[0])
-    start, cpu_start = time.perf_counter(), _cpu_seconds()
-    loss, grads = torch_meta_step(t_params, t_tasks, **options)
-    times.append(time.perf_counter() - start)
-    cpu.append(_cpu_seconds() - cpu_start)
+    with timers.Stopwatch() as watch:
+      loss, grads = torch_meta_step(t_params, t_tasks, **options)
+    times.append(watch.wall)
+    cpu.append(watch.cpu)
   grad_norm = float(torch.sqrt(sum(torch.sum(torch.square(g)) for g in grads)))
   return {
     "method": method,
     "order": options["order"],
     "seconds": statistics.median(times),
     "seconds_all": times,
-    "peak_rss_gb": _peak_rss_gb(),
+    "peak_rss_gb": timers.peak_rss_gb(),
     "input_rss_gb": input_rss_gb,
     "cpu_seconds": statistics.median(cpu),
     "meta_loss": float(loss),
@@ -666,19 +661,19 @@ def _measure_arrays(
   }
 
 
-def _with_flops(record: dict[str, Any], workload: benchmark.Workload) -> dict[str, Any]:
+def _with_flops(record: dict[str, Any], workload: workload_lib.Workload) -> dict[str, Any]:
   """Adds the benchmark's analytic `gflop` and the achieved `gflops` to a record."""
-  from experiments import benchmark
+  from experiments import workload as workload_lib
 
   w = workload
   gflop = (
-    benchmark.meta_step_flops(
+    workload_lib.meta_step_flops(
       order=record["order"],
       num_tasks=w.num_tasks,
       num_paths=w.num_paths,
       rollout_steps=w.rollout_steps,
       inner_steps=w.inner_steps,
-      forward_flops=benchmark.pnet_forward_flops(benchmark.pnet_layer_shapes(w.hidden)),
+      forward_flops=workload_lib.pnet_forward_flops(workload_lib.pnet_layer_shapes(w.hidden)),
     )
     / 1e9
   )
@@ -687,7 +682,7 @@ def _with_flops(record: dict[str, Any], workload: benchmark.Workload) -> dict[st
 
 def measure_torch(
   method: str,
-  workload: benchmark.Workload,
+  workload: workload_lib.Workload,
   *,
   repeats: int = 3,
   warmup: int = 1,
@@ -697,7 +692,7 @@ def measure_torch(
 
   Args:
     method: 'fomaml' or 'maml'.
-    workload: `benchmark.Workload` (sizes, PNet widths and seed; the JAX-only
+    workload: `workload.Workload` (sizes, PNet widths and seed; the JAX-only
       batching, remat and `cloud_grid` fields are ignored).
     repeats: timed meta-steps (the median is reported).
     warmup: untimed meta-steps first.
@@ -729,9 +724,15 @@ def _child_main(kwargs_json: str, inputs_path: str, out_path: str) -> None:
     json.dump(record, f)
 
 
+# The isolated run's program (`python -c`): it imports this module, and so no JAX.
+_CHILD_CODE = (
+  "import sys; from experiments import torch_reference as t; t._child_main(*sys.argv[1:])"
+)
+
+
 def measure_torch_isolated(
   method: str,
-  workload: benchmark.Workload,
+  workload: workload_lib.Workload,
   *,
   repeats: int = 3,
   warmup: int = 1,
@@ -740,14 +741,13 @@ def measure_torch_isolated(
   """`measure_torch` in a fresh Python process, so that `peak_rss_gb` is the step's own.
 
   The inputs are built here (with JAX) and saved for the child, which imports
-  only numpy and torch: its peak RSS holds no JAX runtime. The arguments and
+  only numpy, torch and `experiments.timers`: its peak RSS holds no JAX runtime. The arguments and
   the record are `measure_torch`'s.
   """
   params, tasks, options = jax_inputs(method, workload)
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ)
   env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-  code = "import sys; from experiments import torch_reference as t; t._child_main(*sys.argv[1:])"
   with tempfile.TemporaryDirectory() as tmp:
     inputs_path = os.path.join(tmp, "inputs.npz")
     out_path = os.path.join(tmp, "record.json")
@@ -765,7 +765,7 @@ def measure_torch_isolated(
       }
     )
     proc = subprocess.run(
-      [sys.executable, "-c", code, payload, inputs_path, out_path], env=env, cwd=root
+      [sys.executable, "-c", _CHILD_CODE, payload, inputs_path, out_path], env=env, cwd=root
     )
     if proc.returncode != 0:
       raise RuntimeError(
@@ -781,7 +781,7 @@ def main(argv: Sequence[str] | None = None) -> None:
   import argparse
   import dataclasses
 
-  from experiments import benchmark
+  from experiments import workload as workload_lib
 
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--methods", default="fomaml,maml", help="Comma-separated subset of METHODS.")
@@ -791,7 +791,7 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument("--pnet_hidden", default=None, help="Comma-separated PNet hidden widths.")
   parser.add_argument("--json_out", default=None)
   sizes = ("num_tasks", "num_paths", "rollout_steps", "inner_steps", "num_points", "cloud_size")
-  defaults = benchmark.Workload()
+  defaults = workload_lib.Workload()
   for name in (*sizes, "seed"):
     parser.add_argument(f"--{name}", type=int, default=getattr(defaults, name))
   args = parser.parse_args(argv)

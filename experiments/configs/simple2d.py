@@ -20,8 +20,14 @@ from experiments.configs import training
 def get_data_config() -> ml_collections.ConfigDict:
   """The `data` sub-config with MPNet's (paper) values."""
   data = ml_collections.ConfigDict()
-  # Seed of Complex3D's candidate centres (unused in 2D, kept for one schema).
+  # Seed of the worlds' layouts: the 20 candidate centres and the permutation of
+  # their combinations, in 2D (unless `mpnet_layouts` is set) and in 3D.
   data.env_seed = 0
+  # Simple2D only. '': layouts from the project's generator (seeded by `env_seed`).
+  # A folder holding MPNet's obs.dat and obs_perm2.dat (from MPNet's repository,
+  # github.com/ahq1993/MPNet): exactly MPNet's environments. Part of the dataset's
+  # fingerprint, with a digest of the files.
+  data.mpnet_layouts = ""
   data.num_seen_envs = 100
   data.num_unseen_envs = 10
   data.num_train_paths = 4000

@@ -27,9 +27,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mpnet_jax import robots
 from mpnet_jax.core import _checks, losses, meta, models, nearest, splines
 from mpnet_jax.core import rollout as rollout_lib
 from mpnet_jax.core.meta import Params
+from mpnet_jax.robots import Robot
 
 ApplyFn = Callable[[Params, jax.Array], jax.Array]
 # (loss_params, task, resampled path [N, D], goal [D]) -> [] extra per-path term.
@@ -41,9 +43,10 @@ class PathTask(NamedTuple):
 
   Attributes:
     encoding: `[E]` ENet encoding of the obstacle cloud.
-    cloud: `[M, D]` obstacle point cloud.
-    starts: `[P, D]` start points.
-    goals: `[P, D]` goal points.
+    cloud: `[M, W]` obstacle point cloud in the workspace.
+    starts: `[P, n]` start configurations (points of the workspace for a
+      point robot, n = W).
+    goals: `[P, n]` goal configurations.
     expert: `[P, N, D]` expert paths resampled to `N` equidistant points (used
       only by supervised meta-losses; `None` at test time).
     grid: optional `nearest.CloudGrid` of `cloud` (`problems.cloud_grids`):
@@ -135,6 +138,7 @@ def make_adapt_loss(
   rho: float,
   temperature: float | None = None,
   collision_fn: CollisionFn | None = None,
+  robot: Robot | None = None,
 ) -> Callable[..., jax.Array]:
   """Builds `L_adapt(params, task[, loss_params])`, the mean unsupervised loss over the paths.
 
@@ -152,6 +156,9 @@ def make_adapt_loss(
     collision_fn: optional extra per-path term
       `(loss_params, task, resampled [N, D], goal [D]) -> []`, e.g.
       `point_net_collision_fn(models.RNet(...))`.
+    robot: the robot whose configurations PNet predicts; the analytic term is
+      then summed over its body's spheres (`losses.body_collision_term`). None
+      or a point robot: the path's points themselves (the seed's term).
 
   Returns:
     A function `(params, task, loss_params=None) -> []`.
@@ -162,6 +169,8 @@ def make_adapt_loss(
   _checks.check_nonnegative("rho", rho)
   if temperature is not None:
     _checks.check_nonnegative("temperature", temperature, strict=True)
+  # A point robot's body is its configuration: the seed's term, computed as it always was.
+  body = None if robot is None or robot.is_point else robot
 
   def loss(params: Params, task: PathTask, loss_params: Params | None = None) -> jax.Array:
     if collision_fn is not None and loss_params is None:
@@ -178,13 +187,21 @@ def make_adapt_loss(
     def per_path(path, goal):
       value = losses.path_length(path)
       if analytic and not on_grid:
-        value = value + rho * losses.collision_term(path, task.cloud, temperature=temperature)
+        if body is None:
+          term = losses.collision_term(path, task.cloud, temperature=temperature)
+        else:
+          term = losses.body_collision_term(body, path, task.cloud, temperature=temperature)
+        value = value + rho * term
       if collision_fn is not None:
         value = value + collision_fn(loss_params, task, path, goal)
       return value
 
     total = jnp.mean(jax.vmap(per_path)(resampled, task.goals))
-    if on_grid:
+    if on_grid and body is not None:
+      centres, radii = robots.body_spheres(body, resampled)  # [P, N, B, W]
+      terms = nearest.grid_body_collision_term(centres, radii, task.cloud, task.grid)
+      total = total + rho * jnp.mean(terms)
+    elif on_grid:
       terms = nearest.grid_collision_term(resampled, task.cloud, task.grid)  # [P]
       total = total + rho * jnp.mean(terms)
     return total
@@ -297,6 +314,7 @@ def adapt_pnet(
   temperature: float | None = None,
   collision_fn: CollisionFn | None = None,
   loss_params: Params | None = None,
+  robot: Robot | None = None,
 ) -> AdaptResult:
   """Refines PNet on one environment with `steps` steps of `L_adapt`.
 
@@ -316,6 +334,8 @@ def adapt_pnet(
     temperature: optional soft-min temperature.
     collision_fn: optional learned per-path term (see `make_adapt_loss`).
     loss_params: its parameters (held fixed).
+    robot: the robot of the configurations (see `make_adapt_loss`); None: a
+      point of the cloud's workspace.
 
   Returns:
     `AdaptResult(params, losses [steps + 1])`.
@@ -326,10 +346,13 @@ def adapt_pnet(
       f"`starts` has shape {jnp.shape(starts)} but `goals` has {jnp.shape(goals)}; "
       "expected both [P, D]."
     )
-  _checks.check_last_dim("starts", starts, jnp.shape(env.cloud)[-1], other="`env.cloud`")
+  if robot is None:
+    _checks.check_last_dim("starts", starts, jnp.shape(env.cloud)[-1], other="`env.cloud`")
+  elif jnp.shape(starts)[-1] != robot.dof:
+    raise ValueError(f"`starts` has shape {jnp.shape(starts)}; expected [P, {robot.dof}].")
   task = env._replace(starts=jnp.asarray(starts), goals=jnp.asarray(goals), expert=None)
   loss_fn = make_adapt_loss(
-    apply_fn, spec, rho=rho, temperature=temperature, collision_fn=collision_fn
+    apply_fn, spec, rho=rho, temperature=temperature, collision_fn=collision_fn, robot=robot
   )
   adapted, step_losses = meta.inner_adapt(
     loss_fn, params, task, inner_tx=inner_tx, num_steps=steps, loss_params=loss_params

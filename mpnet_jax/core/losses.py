@@ -13,8 +13,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mpnet_jax import robots
 from mpnet_jax.core import _checks, splines
 from mpnet_jax.core._numerics import previous_real_index, safe_norm
+from mpnet_jax.robots import Robot
 
 
 def path_length(
@@ -119,6 +121,37 @@ def collision_term(
   """
   d = nearest_distance(points, cloud, cloud_mask, temperature=temperature)
   return jnp.sum(jax.nn.sigmoid(-d))
+
+
+def body_collision_term(
+  robot: Robot,
+  configurations: jax.typing.ArrayLike,
+  cloud: jax.typing.ArrayLike,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+  *,
+  temperature: float | None = None,
+) -> jax.Array:
+  """`sum_n sum_b sigmoid(-(d(c_b(q_n), cloud) - r_b))`: the collision term of a robot's body.
+
+  Summed over the states of a path and the B spheres of the body (centres
+  `c_b(q)` from `robot.fk`, radii `r_b`). For a point robot (one sphere of
+  radius 0 at `q`) it is `collision_term(configurations, cloud)`.
+
+  Args:
+    robot: a `mpnet_jax.robots.Robot`.
+    configurations: `[N, n]` path states in joint space.
+    cloud: `[M, W]` obstacle cloud in the workspace.
+    cloud_mask: optional `[M]` bool for padded clouds.
+    temperature: optional soft-min temperature (see `nearest_distance`).
+
+  Returns:
+    `[]` collision term.
+  """
+  _checks.check_rank("configurations", configurations, 2)
+  centres, radii = robots.body_spheres(robot, jnp.asarray(configurations))  # [N, B, W]
+  n, b, w = centres.shape
+  d = nearest_distance(centres.reshape(n * b, w), cloud, cloud_mask, temperature=temperature)
+  return jnp.sum(jax.nn.sigmoid(-(d.reshape(n, b) - radii)))
 
 
 def unsupervised_loss(

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from mpnet_jax.core import _checks, losses, splines
 from mpnet_jax.core._numerics import previous_real_index
+from mpnet_jax.worlds import geometry
 
 
 def _sq_distances(x: jax.Array, y: jax.Array) -> jax.Array:
@@ -131,11 +132,8 @@ def points_in_boxes(
   """
   _validate_boxes(points, box_centers, box_sizes)
   points = jnp.asarray(points)
-  inside = (
-    jnp.abs(points[:, None, :] - jnp.asarray(box_centers)[None])
-    <= 0.5 * jnp.asarray(box_sizes)[None]
-  )
-  return jnp.any(jnp.all(inside, axis=-1), axis=-1)
+  half = 0.5 * jnp.asarray(box_sizes)
+  return jnp.any(geometry.box_overlap(jnp, points, 0.0, jnp.asarray(box_centers), half), axis=-1)
 
 
 def segments_in_collision(
@@ -179,24 +177,11 @@ def slab_hits(
 
   Shapes as in `segments_in_collision`; the caller guarantees them.
   """
-  a = jnp.asarray(seg_starts)[:, None, :]  # [S, 1, D]
-  direction = jnp.asarray(seg_ends)[:, None, :] - a
-  centers = jnp.asarray(box_centers, a.dtype)
-  half = 0.5 * jnp.asarray(box_sizes, a.dtype)
-  lo = (centers - half)[None]  # [1, K, D]
-  hi = (centers + half)[None]
-  moving = direction != 0
-  safe_dir = jnp.where(moving, direction, 1.0)
-  t1 = (lo - a) / safe_dir
-  t2 = (hi - a) / safe_dir
-  inside_slab = (a >= lo) & (a <= hi)
-  # Axes without motion never restrict t when inside their slab, and exclude
-  # every t otherwise.
-  t_near = jnp.where(moving, jnp.minimum(t1, t2), jnp.where(inside_slab, -jnp.inf, jnp.inf))
-  t_far = jnp.where(moving, jnp.maximum(t1, t2), jnp.where(inside_slab, jnp.inf, -jnp.inf))
-  enter = jnp.maximum(jnp.max(t_near, axis=-1), 0.0)
-  leave = jnp.minimum(jnp.min(t_far, axis=-1), 1.0)
-  return jnp.any(enter <= leave, axis=-1)
+  a = jnp.asarray(seg_starts)
+  lo, hi = geometry.box_corners(
+    jnp, jnp.asarray(box_centers, a.dtype), jnp.asarray(box_sizes, a.dtype)
+  )
+  return jnp.any(geometry.slab_hits(jnp, a, jnp.asarray(seg_ends), lo, hi), axis=-1)
 
 
 def path_in_collision(

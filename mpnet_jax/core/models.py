@@ -25,6 +25,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mpnet_jax.core import _checks
 
@@ -300,8 +301,20 @@ def pnet_default(out_dim: int, **kwargs: Any) -> PNet:
   return PNet(out_dim=out_dim, **kwargs)
 
 
+def limits_scale(lower: Any, upper: Any) -> tuple[float, ...]:
+  """The per-coordinate `scale` that maps the limits `[lower, upper]` into `[-1, 1]`.
+
+  `1 / max(|lower|, |upper|)` per coordinate: the workspace `[-20, 20]` gives
+  `1 / 20`, the seed's scale.
+  """
+  reach = np.maximum(np.abs(np.asarray(lower, np.float64)), np.abs(np.asarray(upper, np.float64)))
+  if reach.ndim != 1 or not np.all(np.isfinite(reach)) or np.any(reach == 0):
+    raise ValueError(f"limits must be finite and not both 0; got {lower!r}, {upper!r}.")
+  return tuple(float(1.0 / r) for r in reach)
+
+
 def positional_encoding(
-  x: jax.typing.ArrayLike, num_frequencies: int = 5, scale: float = 1.0 / 20.0
+  x: jax.typing.ArrayLike, num_frequencies: int = 5, scale: float | Sequence[float] = 1.0 / 20.0
 ) -> jax.Array:
   """NeRF-style sine/cosine features of coordinates.
 
@@ -315,7 +328,9 @@ def positional_encoding(
   Args:
     x: `[..., D]` coordinates.
     num_frequencies: `L`, the number of frequencies.
-    scale: factor applied to `x` before encoding.
+    scale: factor applied to `x` before encoding: one for every coordinate,
+      or one per coordinate (`[D]`, e.g. `limits_scale(robot.lower,
+      robot.upper)`).
 
   Returns:
     `[..., D * 2L]` features (`D * 10` by default).
@@ -329,7 +344,7 @@ def positional_encoding(
     raise ValueError(f"num_frequencies must be an integer >= 1, got {num_frequencies!r}.")
   _checks.check_finite("x", x)
   freqs = jnp.pi * 2.0 ** jnp.arange(num_frequencies, dtype=x.dtype)  # [L]
-  angles = (scale * x)[..., None] * freqs  # [..., D, L]
+  angles = (jnp.asarray(scale, x.dtype) * x)[..., None] * freqs  # [..., D, L]
   feats = jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1)  # [..., D, L, 2]
   return feats.reshape(x.shape[:-1] + (x.shape[-1] * 2 * num_frequencies,))
 
@@ -343,7 +358,7 @@ class PositionalEncoding(nn.Module):
   """
 
   num_frequencies: int = 5
-  scale: float = 1.0 / 20.0
+  scale: float | tuple[float, ...] = 1.0 / 20.0
 
   def __call__(self, x: jax.typing.ArrayLike) -> jax.Array:
     """Encodes `[..., D]` coordinates into `[..., D * 2L]` features."""
@@ -355,7 +370,7 @@ class _PointNet(nn.Module):
 
   hidden: Sequence[int] = (256,) * 5
   num_frequencies: int = 5
-  scale: float = 1.0 / 20.0
+  scale: float | tuple[float, ...] = 1.0 / 20.0
   zero_output: bool = False
 
   def _features(

@@ -666,3 +666,32 @@ def grid_collision_term(
     raise ValueError(f"`points` must have shape [..., N, D], got {np.shape(points)}.")
   d = grid_nearest_distance(points, cloud, grid, cloud_mask)
   return jnp.sum(jax.nn.sigmoid(-d), axis=-1)
+
+
+def grid_body_collision_term(
+  centres: jax.typing.ArrayLike,
+  radii: jax.typing.ArrayLike,
+  cloud: jax.typing.ArrayLike,
+  grid: CloudGrid,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+) -> jax.Array:
+  """`sum_n sum_b sigmoid(-(d(c_nb, cloud) - r_b))` by `grid_nearest_distance`.
+
+  Equal to `losses.body_collision_term` (hard minimum) for one path's sphere
+  centres; a batch of paths gives one term per path.
+
+  Args:
+    centres: `[..., N, B, W]` body sphere centres along each path.
+    radii: `[B]` sphere radii.
+    cloud: `[M, W]` obstacle cloud.
+    grid: its `CloudGrid`.
+    cloud_mask: optional `[M]` bool (see `grid_nearest_distance`).
+
+  Returns:
+    `[...]` collision terms.
+  """
+  if np.ndim(centres) < 3:
+    raise ValueError(f"`centres` must have shape [..., N, B, W], got {np.shape(centres)}.")
+  d = grid_nearest_distance(centres, cloud, grid, cloud_mask)
+  d = d - jnp.asarray(radii, d.dtype)
+  return jnp.sum(jax.nn.sigmoid(-d), axis=(-1, -2))

@@ -98,14 +98,16 @@ class Dataset:
     config: The generation config (a JSON-able dict, with `seed`, `env`,
       `dim` and `data`), or a description of the MPNet source folder.
     seed: The generation seed (None for MPNet-format data).
-    bounds: `[D, 2]` workspace bounds.
+    bounds: `[W, 2]` workspace bounds.
     env_ids: `[E]` environment id of each row: seen ones first, then unseen.
     seen_envs: `[E_seen]` ids of the seen environments.
     unseen_envs: `[E_unseen]` ids of the unseen environments.
-    clouds: `[E, M, D]` float32 obstacle clouds.
-    box_centers: `[E, K, D]` box centres, or None for MPNet-format data.
-    box_sizes: `[E, K, D]` box sizes, or None for MPNet-format data.
-    paths: `[E, P, W, D]` float32 paths padded by repeating the goal.
+    clouds: `[E, M, W]` float32 obstacle clouds in the workspace.
+    box_centers: `[E, K, W]` box centres, or None for MPNet-format data.
+    box_sizes: `[E, K, W]` box sizes, or None for MPNet-format data.
+    paths: `[E, P, T, n]` float32 paths of configurations (n = DOF; a point
+      robot's configuration is a workspace point, n = W), padded by repeating
+      the goal.
     path_lengths: `[E, P]` int32 waypoint counts (0 for padding).
     split_counts: `[E, 3]` int32 (train, val, test) path counts per row, laid
       out in this order along P (see the module docstring).
@@ -129,9 +131,19 @@ class Dataset:
   enet_env_ids: np.ndarray | None = None
 
   @property
-  def dim(self) -> int:
-    """Workspace dimension D."""
+  def dof(self) -> int:
+    """Configuration dimension n of the paths."""
     return self.paths.shape[-1]
+
+  @property
+  def workspace_dim(self) -> int:
+    """Workspace dimension W of the clouds and boxes."""
+    return self.clouds.shape[-1]
+
+  @property
+  def dim(self) -> int:
+    """The paths' dimension, `dof` (kept for the point worlds, where it is also W)."""
+    return self.dof
 
   @property
   def max_waypoints(self) -> int:

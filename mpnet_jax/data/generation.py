@@ -58,12 +58,13 @@ def _generation_spec(config) -> dict[str, Any]:
     if field not in config:
       raise ValueError(f"`config.{field}` is missing; expected the fields seed, env, dim, data.")
   env, dim, data = config["env"], config["dim"], dict(config["data"])
-  if env not in environments.ENV_NAMES:
-    raise ValueError(f"`config.env` is {env!r}; expected one of {environments.ENV_NAMES}.")
-  if dim != environments.env_dim(env):
+  if env not in environments.world_names():
     raise ValueError(
-      f"`config.dim` is {dim}, but environment {env!r} has dim {environments.env_dim(env)}."
+      f"`config.env` is {env!r}; expected a registered world, one of {environments.world_names()}."
     )
+  family = environments.world_family(env)
+  if dim != family.dim:
+    raise ValueError(f"`config.dim` is {dim}, but world {env!r} has dim {family.dim}.")
   for field, kind in _DATA_FIELDS.items():
     if field not in data:
       raise ValueError(f"`config.data.{field}` is missing.")
@@ -84,7 +85,8 @@ def _generation_spec(config) -> dict[str, Any]:
     )
   if data["expert"] == "visibility" and dim != 2:
     raise ValueError(f"`config.data.expert` 'visibility' is 2D only, but `config.dim` is {dim}.")
-  total = environments.num_environments(env)
+  data.update(_layouts_spec(env, data.get("mpnet_layouts")))
+  total = family.num_envs
   used = data["num_seen_envs"] + data["num_unseen_envs"]
   if used > total:
     raise ValueError(
@@ -105,6 +107,56 @@ def _generation_spec(config) -> dict[str, Any]:
   return {"seed": int(config["seed"]), "env": env, "dim": int(dim), "data": data}
 
 
+def _layouts_spec(env: str, layouts: Any) -> dict[str, str]:
+  """The spec's `mpnet_layouts` (an absolute folder, or '' for off) and its files' digest.
+
+  The digest of what the files hold is part of the spec, so a dataset made
+  from other layout files (or from none) has another fingerprint.
+  """
+  if layouts is None or layouts == "":
+    return {"mpnet_layouts": "", "mpnet_layouts_sha256": ""}
+  if not isinstance(layouts, (str, os.PathLike)):
+    raise ValueError(
+      f"`config.data.mpnet_layouts` must be a folder path or '' (off), got {layouts!r}."
+    )
+  options = environments.world_family(env).options
+  if options is not None and "layouts" not in options:
+    raise ValueError(
+      f"`config.data.mpnet_layouts` is {os.fspath(layouts)!r}, but world {env!r} takes no "
+      f"layouts (its options are {options}); set it to '' for this world."
+    )
+  try:
+    tables = environments.mpnet_layouts(layouts)
+  except ValueError as e:
+    raise ValueError(f"`config.data.mpnet_layouts`: {e}") from e
+  folder = os.path.abspath(os.path.expanduser(os.fspath(layouts)))
+  return {"mpnet_layouts": folder, "mpnet_layouts_sha256": tables.sha256}
+
+
+def spec_environment(spec: Mapping[str, Any], env_id: int) -> environments.Environment:
+  """Environment `env_id` of a generation spec (a dataset's `config`) or a full config.
+
+  It is `get_world(spec['env'], env_id, seed=data.env_seed)`, plus
+  `layouts=data.mpnet_layouts` when that is set.
+
+  Raises:
+    ValueError: for an unknown world or id, unreadable layout files, or layout
+      files whose content changed since the spec recorded their digest.
+  """
+  data = spec["data"]
+  options = {}
+  layouts = data.get("mpnet_layouts") or ""
+  if layouts:
+    options["layouts"] = layouts
+    recorded = data.get("mpnet_layouts_sha256") or ""
+    if recorded and environments.mpnet_layouts(layouts).sha256 != recorded:
+      raise ValueError(
+        f"The MPNet layout files in {layouts!r} changed since this dataset was generated "
+        f"(sha256 {recorded}); restore them or regenerate the dataset."
+      )
+  return environments.get_world(spec["env"], int(env_id), seed=data["env_seed"], **options)
+
+
 def _expert_options(data: Mapping[str, Any]) -> dict[str, Any]:
   options = data.get(data["expert"], {}) or {}
   return dict(options)
@@ -119,7 +171,7 @@ def _group_counts(data: Mapping[str, Any]) -> dict[str, tuple[int, int, int]]:
 
 def environment_cloud(spec: Mapping[str, Any], env_id: int) -> np.ndarray:
   """The `[M, D]` cloud of environment `env_id` under a generation spec."""
-  env = environments.make_environment(spec["env"], env_id, spec["data"]["env_seed"])
+  env = spec_environment(spec, env_id)
   return env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
 
 
@@ -147,7 +199,7 @@ def generate_environment(
     RuntimeError: if the expert keeps failing (e.g. a fully blocked workspace).
   """
   data = spec["data"]
-  env = environments.make_environment(spec["env"], env_id, data["env_seed"])
+  env = spec_environment(spec, env_id)
   cloud = env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
   clearance = float(data["clearance"])
   expert_seed = int(seeds.env_sequence(spec["seed"], env_id, "expert").generate_state(1)[0])
@@ -366,9 +418,14 @@ def generate_dataset(
 
   Args:
     config: The full experiment config (ConfigDict or mapping) with fields
-      `seed`, `env` ('simple2d' or 'complex3d'), `dim` and `data` (see
+      `seed`, `env` (a registered world, `environments.world_names()`:
+      'simple2d' or 'complex3d'), `dim` and `data` (see
       `experiments/configs/simple2d.py` for the `data` fields). The expert's
       options are read from `data.<expert>` (e.g. `data.roadmap.num_nodes`).
+      Environments come from `spec_environment`: `data.env_seed` seeds the
+      worlds' generators, and a non-empty `data.mpnet_layouts` folder gives
+      Simple2D exactly MPNet's layouts (its files' digest is part of the
+      fingerprint).
     directory: Output folder.
     num_workers: Processes; by default `config.data.num_workers`, where 0
       means one per CPU core. 1 runs in this process.
@@ -413,7 +470,7 @@ def generate_dataset(
   seen = list(range(num_seen))
   unseen = list(range(num_seen, num_seen + num_unseen))
   counts = _group_counts(data)
-  bounds = environments.make_environment(spec["env"], 0, data["env_seed"]).bounds
+  bounds = spec_environment(spec, 0).bounds
   meta = {
     "format": datasets.FORMAT,
     "version": datasets.VERSION,

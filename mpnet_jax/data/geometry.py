@@ -1,8 +1,9 @@
-"""Exact box geometry of the data layer: batched segment checks, path costs, query validation.
+"""Box geometry of the data layer: batched segment checks and query validation.
 
-The segment/box test is `mpnet_jax.core.metrics.segments_in_collision` (float32,
-jitted), padded to a few batch sizes; `mpnet_jax.planners.classical` has the float64
-NumPy version that the planners' final checks use.
+The segment/box test is `mpnet_jax.core.metrics.segments_in_collision` (the
+slab test of `mpnet_jax.worlds.geometry` in float32, jitted), padded to a few
+batch sizes; `mpnet_jax.planners.classical` has the float64 NumPy form that
+the planners' final checks use, and `path_cost` (re-exported here).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from mpnet_jax.data import environments
+from mpnet_jax.planners.classical import path_cost  # noqa: F401 (re-exported)
 
 # Segment checks are padded to these batch sizes so that jit compiles a few
 # shapes only.
@@ -92,12 +94,6 @@ def paths_collide(
     owner.append(np.full(len(a), q))
   hits = segments_hit(np.concatenate(starts), np.concatenate(ends), box_centers, box_sizes)
   return np.bincount(np.concatenate(owner), weights=hits, minlength=len(paths)) > 0
-
-
-def path_cost(path: np.ndarray) -> float:
-  """Euclidean length of a `[W, D]` polyline."""
-  path = np.asarray(path, np.float64)
-  return float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
 
 
 def check_queries(

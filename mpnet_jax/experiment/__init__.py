@@ -1,4 +1,4 @@
-"""The experiment layer: config to objects, task arrays, meta variants, the workdir layout, preflight.
+"""The experiment layer: config to objects, task arrays, variants, the workdir layout, preflight.
 
 The one place that knows folders, stage names, logs and Orbax steps
 (`layout`). Import the modules themselves (`from mpnet_jax.experiment import layout`).

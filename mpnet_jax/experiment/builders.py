@@ -17,8 +17,10 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
+from mpnet_jax import robots
 from mpnet_jax.core import adaptation, meta, models
 from mpnet_jax.core.meta import Params
+from mpnet_jax.data import environments
 from mpnet_jax.experiment.variants import MetaVariant, check_meta_config
 from mpnet_jax.runtime import seeds
 
@@ -147,12 +149,31 @@ def build_pnet(config: ml_collections.ConfigDict) -> models.PNet:
   )
 
 
+def world_robot(config: ml_collections.ConfigDict) -> robots.Robot:
+  """The robot of the configured world (`config.env`): a point robot for Simple2D and Complex3D."""
+  return environments.world_robot(config.env)
+
+
+def _encoding_scale(config: ml_collections.ConfigDict) -> tuple[float, ...]:
+  """RNet's and CNet's positional-encoding scale: the robot's limits mapped to [-1, 1]."""
+  robot = world_robot(config)
+  return models.limits_scale(robot.lower, robot.upper)
+
+
 def build_rnet(config: ml_collections.ConfigDict) -> models.RNet:
-  return models.RNet(hidden=tuple(config.rnet.hidden), num_frequencies=config.rnet.num_frequencies)
+  return models.RNet(
+    hidden=tuple(config.rnet.hidden),
+    num_frequencies=config.rnet.num_frequencies,
+    scale=_encoding_scale(config),
+  )
 
 
 def build_cnet(config: ml_collections.ConfigDict) -> models.CNet:
-  return models.CNet(hidden=tuple(config.cnet.hidden), num_frequencies=config.cnet.num_frequencies)
+  return models.CNet(
+    hidden=tuple(config.cnet.hidden),
+    num_frequencies=config.cnet.num_frequencies,
+    scale=_encoding_scale(config),
+  )
 
 
 def point_net_inputs(config: ml_collections.ConfigDict) -> tuple[jax.Array, ...]:

@@ -4,7 +4,9 @@
 learning rates, negative rho, counts of 0, ...) with one ValueError naming
 every bad field, the value seen and the range expected; `config.meta` is
 checked by `problems.check_meta_config`. Fields a config does not have are
-skipped, so partial configs (tests, notebooks) pass. `check_workdir(workdir)`
+skipped, so partial configs (tests, notebooks) pass. A non-empty
+`data.mpnet_layouts` must be a folder holding valid MPNet layout files, for a
+world that takes them. `check_workdir(workdir)`
 creates the workdir and checks that it and its existing sub-folders can be
 written, so a read-only or wrong `--workdir` fails at once instead of after
 minutes of compute. `experiments/main.py` calls both before its mode.
@@ -144,12 +146,45 @@ def _problem(field: str, kind: str, lo: float, inclusive: bool, value: Any) -> s
   return f"config.{field} must be {what} {bound}, got {value!r}"
 
 
+def _layouts_problem(config: Any) -> str | None:
+  """A line describing why `config.data.mpnet_layouts` cannot be used, or None."""
+  value = _get(config, "data.mpnet_layouts")
+  if value is _MISSING or value is None or value == "":
+    return None
+  field = "config.data.mpnet_layouts"
+  if not isinstance(value, (str, os.PathLike)):
+    return f"{field} must be a folder path or '' (the project's layouts), got {value!r}"
+  folder = os.path.abspath(os.path.expanduser(os.fspath(value)))
+  if not os.path.isdir(folder):
+    return (
+      f"{field} is {os.fspath(value)!r}, which is not an existing folder; expected a folder "
+      "holding MPNet's obs.dat and obs_perm2.dat, or '' for the project's layouts"
+    )
+  from mpnet_jax.data import environments  # Only a set field needs the data layer.
+
+  env = _get(config, "env")
+  if env is not _MISSING:
+    try:
+      options = environments.world_family(env).options
+    except ValueError:
+      options = None  # An unknown world is the data layer's error to report.
+    if options is not None and "layouts" not in options:
+      return f"{field} is set, but world {env!r} takes no layouts; set it to '' for this world"
+  try:
+    environments.read_mpnet_layouts(folder)
+  except ValueError as e:
+    return f"{field}: {e}"
+  return None
+
+
 def check_config(config: ml_collections.ConfigDict) -> None:
   """Rejects out-of-range config values before any work starts.
 
   Checks every field of `_RULES` that `config` has (epochs >= 0, learning
-  rates > 0, batch sizes and path counts >= 1, rho >= 0, ...), then
-  `config.meta` with `problems.check_meta_config` when the config has one.
+  rates > 0, batch sizes and path counts >= 1, rho >= 0, ...) and a set
+  `data.mpnet_layouts` (an existing folder with valid MPNet layout files, for
+  a world that takes them), then `config.meta` with
+  `problems.check_meta_config` when the config has one.
 
   Raises:
     ValueError: listing each bad field (`config.<field> must be ..., got
@@ -163,6 +198,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     line = _problem(field, kind, lo, inclusive, value)
     if line:
       lines.append(line)
+  line = _layouts_problem(config)
+  if line:
+    lines.append(line)
   if lines:
     raise ValueError(
       f"{len(lines)} config value(s) out of range:\n  " + "\n  ".join(lines) + "\nFix them in "

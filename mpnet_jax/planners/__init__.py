@@ -19,6 +19,7 @@ from mpnet_jax.planners.neural import (
   cloud_checker,
   plan,
   plan_queries,
+  robot_checker,
 )
 
 __all__ = (
@@ -30,4 +31,5 @@ __all__ = (
   "plan",
   "plan_hybrid",
   "plan_queries",
+  "robot_checker",
 )

@@ -28,19 +28,23 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mpnet_jax import worlds
+from mpnet_jax.robots import Robot
+from mpnet_jax.worlds import World, geometry
+
 PLANNERS = ("rrt_connect", "rrt_star", "informed_rrt_star", "bit_star")
 # Asymptotically optimal planners: they can be asked for a cost target.
 OPTIMAL_PLANNERS = ("rrt_star", "informed_rrt_star", "bit_star")
 
 
-def _boxes(box_centers, box_sizes) -> tuple[np.ndarray, np.ndarray]:
+def _box_corners(box_centers, box_sizes) -> tuple[np.ndarray, np.ndarray]:
   centers = np.asarray(box_centers, np.float64)
   sizes = np.asarray(box_sizes, np.float64)
   if centers.ndim != 2 or sizes.shape != centers.shape:
     raise ValueError(
       f"`box_centers` {centers.shape} and `box_sizes` {sizes.shape} must both be [K, D]."
     )
-  return centers - sizes / 2, centers + sizes / 2
+  return geometry.box_corners(np, centers, sizes)
 
 
 def segments_hit(starts, ends, box_centers, box_sizes, bounds=None) -> np.ndarray:
@@ -58,7 +62,7 @@ def segments_hit(starts, ends, box_centers, box_sizes, bounds=None) -> np.ndarra
     `[S]` bool, True where a segment touches a box, has a non-finite end or
     (with `bounds`) leaves the workspace.
   """
-  lo, hi = _boxes(box_centers, box_sizes)
+  lo, hi = _box_corners(box_centers, box_sizes)
   a = np.asarray(starts, np.float64).reshape(-1, lo.shape[-1])
   b = np.asarray(ends, np.float64).reshape(a.shape)
   bad = ~(np.all(np.isfinite(a), axis=-1) & np.all(np.isfinite(b), axis=-1))
@@ -69,17 +73,7 @@ def segments_hit(starts, ends, box_centers, box_sizes, bounds=None) -> np.ndarra
       bad = bad | out(a) | out(b)
   if a.shape[0] == 0 or lo.shape[0] == 0:
     return bad
-  a3, d = a[:, None, :], (b - a)[:, None, :]
-  moving = d != 0
-  with np.errstate(divide="ignore", invalid="ignore"):
-    t1 = (lo[None] - a3) / np.where(moving, d, 1.0)
-    t2 = (hi[None] - a3) / np.where(moving, d, 1.0)
-  inside = (a3 >= lo[None]) & (a3 <= hi[None])
-  near = np.where(moving, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf))
-  far = np.where(moving, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf))
-  enter = np.maximum(near.max(-1), 0.0)
-  leave = np.minimum(far.min(-1), 1.0)
-  return np.any(enter <= leave, axis=-1) | bad
+  return np.any(geometry.slab_hits(np, a, b, lo, hi), axis=-1) | bad
 
 
 def points_hit(points, box_centers, box_sizes, bounds=None) -> np.ndarray:
@@ -94,7 +88,9 @@ def path_cost(path) -> float:
   return float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
 
 
-def contract(path, box_centers, box_sizes, bounds=None) -> np.ndarray:
+def contract(
+  path, box_centers=None, box_sizes=None, bounds=None, *, segments_bad=None
+) -> np.ndarray:
   """Lazy states contraction in float64: from each kept state, jump to the furthest one it sees.
 
   Args:
@@ -102,21 +98,28 @@ def contract(path, box_centers, box_sizes, bounds=None) -> np.ndarray:
     box_centers: `[K, D]`.
     box_sizes: `[K, D]`.
     bounds: optional `[D, 2]` workspace bounds (see `segments_hit`).
+    segments_bad: instead of the boxes, any host test `(starts [S, D], ends
+      [S, D]) -> [S]` bool, e.g. `host_segment_test(robot, world, resolution)`.
 
   Returns:
     `[m, D]` with `m <= n`, the same first and last states.
   """
+  if segments_bad is None:
+    segments_bad = lambda a, b: segments_hit(a, b, box_centers, box_sizes, bounds)
   path = np.asarray(path, np.float64)
   n = len(path)
   keep, i = [0], 0
   while i < n - 1:
     later = np.arange(i + 2, n)
-    sees = ~segments_hit(
-      np.repeat(path[i : i + 1], len(later), 0), path[later], box_centers, box_sizes, bounds
-    )
+    sees = ~segments_bad(np.repeat(path[i : i + 1], len(later), 0), path[later])
     i = int(later[sees].max()) if sees.any() else i + 1
     keep.append(i)
   return path[keep]
+
+
+def host_segment_test(robot: Robot, world: World, resolution: float | None = None):
+  """`(starts [S, n], ends [S, n]) -> [S]` bool: `worlds.segments_collide_f64` at `resolution`."""
+  return lambda a, b: worlds.segments_collide_f64(robot, world, a, b, resolution=resolution)
 
 
 # ---------------------------------------------------------------------------
@@ -184,14 +187,25 @@ def plan_classical(
   start,
   goal,
   *,
-  box_centers,
-  box_sizes,
-  bounds,
+  box_centers=None,
+  box_sizes=None,
+  bounds=None,
+  robot: Robot | None = None,
+  world: World | None = None,
+  resolution: float | None = None,
   time_limit: float,
   cost_threshold: float = math.inf,
   seed: int = 0,
 ) -> ClassicalResult:
-  """One OMPL query in a box world, with exact state and motion checks.
+  """One OMPL query: a point among boxes (exact checks), or any robot in any world.
+
+  Give either `box_centers`, `box_sizes` and `bounds` (a point robot among
+  closed axis-aligned boxes: the state space is `bounds` widened to contain
+  start and goal, and states and motions are checked *exactly* by the slab
+  test in pure Python), or `robot` and `world` (the state space is the
+  robot's limits; states are checked by `worlds.states_collide_f64` and
+  motions by `worlds.segments_collide_f64` at `resolution`, the same check the
+  neural planner makes, in float64).
 
   Args:
     name: one of `PLANNERS`.
@@ -200,6 +214,10 @@ def plan_classical(
     box_centers: `[K, D]` boxes.
     box_sizes: `[K, D]`.
     bounds: `[D, 2]` state-space bounds (widened to contain start and goal).
+    robot: a `mpnet_jax.robots.Robot`, instead of the boxes.
+    world: its `mpnet_jax.worlds.World`.
+    resolution: joint-space step (max-norm) of the motion check, where the
+      robot's segments are not tested exactly.
     time_limit: seconds for `solve`.
     cost_threshold: the objective's cost threshold: `inf` stops an
       asymptotically optimal planner at its first solution; a finite value
@@ -216,43 +234,82 @@ def plan_classical(
     raise ValueError(f"Unknown classical planner {name!r}; expected one of {PLANNERS}.")
   if not time_limit > 0:
     raise ValueError(f"`time_limit` must be > 0 seconds, got {time_limit!r}.")
-  ob, og, ou = _ompl()
-  lo, hi = _boxes(box_centers, box_sizes)
   start = np.asarray(start, np.float64)
   goal = np.asarray(goal, np.float64)
-  bounds = np.asarray(bounds, np.float64)
-  dim = lo.shape[-1]
-  if start.shape != (dim,) or goal.shape != (dim,) or bounds.shape != (dim, 2):
-    raise ValueError(
-      f"`start` {start.shape}, `goal` {goal.shape} and `bounds` {bounds.shape} must be "
-      f"[{dim}], [{dim}] and [{dim}, 2]."
+  if robot is not None:
+    if world is None or box_centers is not None:
+      raise ValueError("Give `robot` with `world`, or the boxes, not both.")
+    if not worlds.exact_segments(robot, world):
+      worlds.num_segment_states(robot, resolution)
+    dim = robot.dof
+    if start.shape != (dim,) or goal.shape != (dim,):
+      raise ValueError(f"`start` {start.shape} and `goal` {goal.shape} must be [{dim}].")
+    if worlds.states_collide_f64(robot, world, np.stack([start, goal])).any():
+      return ClassicalResult(None, 0.0, math.inf)
+    low, high = np.asarray(robot.lower, np.float64), np.asarray(robot.upper, np.float64)
+    valid = lambda x: not worlds.states_collide_f64(robot, world, np.asarray(x))
+    motion = lambda x, y: (
+      not worlds.segments_collide_f64(
+        robot, world, np.asarray(x)[None], np.asarray(y)[None], resolution=resolution
+      )[0]
     )
-  if points_hit(np.stack([start, goal]), box_centers, box_sizes).any():
-    return ClassicalResult(None, 0.0, math.inf)
+  else:
+    if box_centers is None or box_sizes is None or bounds is None:
+      raise ValueError("Give `box_centers`, `box_sizes` and `bounds`, or `robot` and `world`.")
+    lo, hi = _box_corners(box_centers, box_sizes)
+    bounds = np.asarray(bounds, np.float64)
+    dim = lo.shape[-1]
+    if start.shape != (dim,) or goal.shape != (dim,) or bounds.shape != (dim, 2):
+      raise ValueError(
+        f"`start` {start.shape}, `goal` {goal.shape} and `bounds` {bounds.shape} must be "
+        f"[{dim}], [{dim}] and [{dim}, 2]."
+      )
+    if points_hit(np.stack([start, goal]), box_centers, box_sizes).any():
+      return ClassicalResult(None, 0.0, math.inf)
+    low = np.minimum(bounds[:, 0], np.minimum(start, goal))
+    high = np.maximum(bounds[:, 1], np.maximum(start, goal))
+    boxes = _box_lists(lo, hi)
+    valid = lambda x: _segment_free(x, x, boxes)
+    motion = lambda x, y: _segment_free(x, y, boxes)
+  path, elapsed = _solve(
+    name, start, goal, low, high, valid, motion, time_limit, cost_threshold, seed
+  )
+  if path is None:
+    return ClassicalResult(None, elapsed, math.inf)
+  if robot is not None:
+    hit = worlds.segments_collide_f64(robot, world, path[:-1], path[1:], resolution=resolution)
+  else:
+    hit = segments_hit(path[:-1], path[1:], box_centers, box_sizes)
+  if hit.any():
+    return ClassicalResult(None, elapsed, math.inf)
+  return ClassicalResult(path, elapsed, path_cost(path))
+
+
+def _solve(name, start, goal, low, high, valid, motion, time_limit, cost_threshold, seed):
+  """OMPL's `solve` on a real vector space `[low, high]` with Python state and motion checks.
+
+  Returns:
+    `(path [n, D] float64 from exactly start to exactly goal, or None, seconds)`.
+  """
+  ob, og, ou = _ompl()
+  dim = len(start)
   ou.RNG.setSeed(int(seed) % (2**31 - 2) + 1)
   space = ob.RealVectorStateSpace(dim)
   rv = ob.RealVectorBounds(dim)
-  low = np.minimum(bounds[:, 0], np.minimum(start, goal))
-  high = np.maximum(bounds[:, 1], np.maximum(start, goal))
   for d in range(dim):
     rv.setLow(d, float(low[d]))
     rv.setHigh(d, float(high[d]))
   space.setBounds(rv)
   si = ob.SpaceInformation(space)
-  boxes = _box_lists(lo, hi)
   axes = range(dim)
 
-  def valid(state) -> bool:
-    x = [state[d] for d in axes]
-    return _segment_free(x, x, boxes)
-
-  class ExactMotion(ob.MotionValidator):
+  class Motion(ob.MotionValidator):
     def checkMotion(self, s1, s2, *rest):  # noqa: N802 (OMPL's name)
-      return _segment_free([s1[d] for d in axes], [s2[d] for d in axes], boxes)
+      return motion([s1[d] for d in axes], [s2[d] for d in axes])
 
-  si.setStateValidityChecker(valid)
-  motion = ExactMotion(si)
-  si.setMotionValidator(motion)
+  si.setStateValidityChecker(lambda state: valid([state[d] for d in axes]))
+  checker = Motion(si)
+  si.setMotionValidator(checker)
   si.setup()
   pdef = ob.ProblemDefinition(si)
   s, g = si.allocState(), si.allocState()
@@ -274,10 +331,8 @@ def plan_classical(
   planner.solve(float(time_limit))
   elapsed = time.perf_counter() - t0
   if not pdef.hasExactSolution():
-    return ClassicalResult(None, elapsed, math.inf)
+    return None, elapsed
   states = pdef.getSolutionPath().getStates()
   path = np.array([[st[d] for d in axes] for st in states], np.float64)
   path[0], path[-1] = start, goal
-  if segments_hit(path[:-1], path[1:], box_centers, box_sizes).any():
-    return ClassicalResult(None, elapsed, math.inf)
-  return ClassicalResult(path, elapsed, path_cost(path))
+  return path, elapsed

@@ -1,4 +1,4 @@
-"""MPNet's hybrid planner (host side): the neural `plan`, then OMPL on each segment left in collision.
+"""MPNet's hybrid planner (host side): neural `plan`, then OMPL on each segment left colliding.
 
 Runs on the host and returns NumPy arrays; every check here is the float64
 one of `mpnet_jax.planners.classical`.
@@ -11,9 +11,12 @@ from typing import Any
 import jax
 import numpy as np
 
+from mpnet_jax import worlds
 from mpnet_jax.core import _checks
 from mpnet_jax.planners import classical
-from mpnet_jax.planners.neural import ApplyFn, Plan, box_checker, plan
+from mpnet_jax.planners.neural import ApplyFn, Plan, box_checker, plan, robot_checker
+from mpnet_jax.robots import Robot
+from mpnet_jax.worlds import World
 
 
 def plan_hybrid(
@@ -23,9 +26,12 @@ def plan_hybrid(
   start: jax.typing.ArrayLike,
   goal: jax.typing.ArrayLike,
   *,
-  box_centers: jax.typing.ArrayLike,
-  box_sizes: jax.typing.ArrayLike,
-  bounds: jax.typing.ArrayLike,
+  box_centers: jax.typing.ArrayLike | None = None,
+  box_sizes: jax.typing.ArrayLike | None = None,
+  bounds: jax.typing.ArrayLike | None = None,
+  robot: Robot | None = None,
+  world: World | None = None,
+  resolution: float | None = None,
   rng: jax.Array | None,
   fallback: str = "rrt_connect",
   fallback_time: float = 1.0,
@@ -48,6 +54,11 @@ def plan_hybrid(
     bounds: `[D, 2]` workspace bounds: every state must lie inside them (a
       state outside counts as colliding), and they are the classical
       planner's state space.
+    robot: instead of the boxes, any `mpnet_jax.robots.Robot`; its limits
+      play the part of `bounds`.
+    world: its `mpnet_jax.worlds.World`.
+    resolution: the joint-space step of the robot's segment checks (neural
+      and classical alike; see `mpnet_jax.worlds.segment_collides`).
     fallback: `'rrt_connect'`, `'rrt_star'`, `'informed_rrt_star'` or
       `'bit_star'`.
     fallback_time: seconds per segment for the classical planner.
@@ -63,20 +74,37 @@ def plan_hybrid(
   _checks.check_rank("goal", goal, 1)
   _checks.check_finite("start", start)
   _checks.check_finite("goal", goal)
-  _checks.check_rank("box_centers", box_centers, 2)
-  dim = np.shape(box_centers)[-1]
-  if np.shape(start) != (dim,) or np.shape(goal) != (dim,) or np.shape(bounds) != (dim, 2):
-    raise ValueError(
-      f"`start` {np.shape(start)}, `goal` {np.shape(goal)} and `bounds` {np.shape(bounds)} "
-      f"must be [{dim}], [{dim}] and [{dim}, 2] for {dim}-dimensional boxes."
-    )
+  if robot is None:
+    if box_centers is None or box_sizes is None or bounds is None:
+      raise ValueError("Give `box_centers`, `box_sizes` and `bounds`, or `robot` and `world`.")
+    _checks.check_rank("box_centers", box_centers, 2)
+    dim = np.shape(box_centers)[-1]
+    if np.shape(start) != (dim,) or np.shape(goal) != (dim,) or np.shape(bounds) != (dim, 2):
+      raise ValueError(
+        f"`start` {np.shape(start)}, `goal` {np.shape(goal)} and `bounds` {np.shape(bounds)} "
+        f"must be [{dim}], [{dim}] and [{dim}, 2] for {dim}-dimensional boxes."
+      )
+    centers = np.asarray(box_centers, np.float64)
+    sizes = np.asarray(box_sizes, np.float64)
+    bounds = np.asarray(bounds, np.float64)
+    checker = box_checker(centers, sizes)
+    geometry = dict(box_centers=centers, box_sizes=sizes, bounds=bounds)
+    segments_bad = lambda a, b: classical.segments_hit(a, b, centers, sizes, bounds)
+    points_bad = lambda p: classical.points_hit(p, centers, sizes, bounds)
+  else:
+    if world is None or box_centers is not None:
+      raise ValueError("Give `robot` with `world`, or the boxes, not both.")
+    dim = robot.dof
+    if np.shape(start) != (dim,) or np.shape(goal) != (dim,):
+      raise ValueError(f"`start` {np.shape(start)} and `goal` {np.shape(goal)} must be [{dim}].")
+    checker = robot_checker(robot, world, resolution=resolution)
+    geometry = dict(robot=robot, world=world, resolution=resolution)
+    segments_bad = classical.host_segment_test(robot, world, resolution)
+    points_bad = lambda p: worlds.states_collide_f64(robot, world, p)
   if fallback not in classical.PLANNERS:
     raise ValueError(f"Unknown fallback {fallback!r}; expected one of {classical.PLANNERS}.")
   if not fallback_time > 0:
     raise ValueError(f"`fallback_time` must be > 0 seconds, got {fallback_time!r}.")
-  centers = np.asarray(box_centers, np.float64)
-  sizes = np.asarray(box_sizes, np.float64)
-  bounds = np.asarray(bounds, np.float64)
   start64, goal64 = np.asarray(start, np.float64), np.asarray(goal, np.float64)
   if neural is None:
     neural = plan(
@@ -85,7 +113,7 @@ def plan_hybrid(
       encoding,
       start,
       goal,
-      segment_collides=box_checker(centers, sizes),
+      segment_collides=checker,
       rng=rng,
       bounds=bounds,
       **options,
@@ -98,10 +126,10 @@ def plan_hybrid(
   # first, as MPNet's replanning does, so that a state the float32 check let
   # through does not spoil both of its segments.
   keep = np.ones(n, bool)
-  keep[1:-1] = ~classical.points_hit(path[1:-1], centers, sizes, bounds)
+  keep[1:-1] = ~points_bad(path[1:-1])
   path = path[keep]
   n = len(path)
-  hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, bounds)
+  hits = segments_bad(path[:-1], path[1:])
   fallbacks = 0
 
   def classical_path(a, b):
@@ -111,9 +139,7 @@ def plan_hybrid(
       fallback,
       a,
       b,
-      box_centers=centers,
-      box_sizes=sizes,
-      bounds=bounds,
+      **geometry,
       time_limit=fallback_time,
       seed=seed + fallbacks - 1,
     ).path
@@ -125,16 +151,16 @@ def plan_hybrid(
       if found is not None:
         pieces.append(found[1:-1])
       pieces.append(path[k + 1][None])
-    path = classical.contract(np.concatenate(pieces), centers, sizes, bounds)
-    hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, bounds)
+    path = classical.contract(np.concatenate(pieces), segments_bad=segments_bad)
+    hits = segments_bad(path[:-1], path[1:])
   if hits.any():
     # Some segment's classical plan failed (its ends are neural states OMPL
     # could not join in time): plan the whole query classically instead.
     found = classical_path(start64, goal64)
     if found is not None:
-      path = classical.contract(found, centers, sizes, bounds)
-      hits = classical.segments_hit(path[:-1], path[1:], centers, sizes, bounds)
-  inside = classical.points_hit(path[[0, -1]], centers, sizes, bounds)
+      path = classical.contract(found, segments_bad=segments_bad)
+      hits = segments_bad(path[:-1], path[1:])
+  inside = points_bad(path[[0, -1]])
   width = max(len(neural.mask), len(path))
   points = np.broadcast_to(goal64, (width, path.shape[1])).copy()
   points[: len(path)] = path

@@ -28,7 +28,8 @@ Collision checkers are any jittable `segment_collides(a [D], b [D]) -> [] bool`:
 it passes within `radius` of a cloud point). A non-finite state is always
 treated as colliding, so a NaN prediction can never be reported as free.
 
-`plan_hybrid` (`mpnet_jax.planners.hybrid`, host side, NumPy out) runs `plan`, hands every segment still in
+`plan_hybrid` (`mpnet_jax.planners.hybrid`, host side, NumPy out) runs `plan`, hands every
+segment still in
 collision to an OMPL planner (`mpnet_jax.planners.classical`), then applies LSC and the
 final exact check.
 """
@@ -44,7 +45,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpnet_jax.core import _checks, metrics
+from mpnet_jax import robots, worlds
+from mpnet_jax.core import _checks
+from mpnet_jax.robots import Robot
+from mpnet_jax.worlds import World
 
 ApplyFn = Callable[..., jax.Array]
 SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -80,12 +84,47 @@ class Plan(NamedTuple):
 # Collision checkers.
 
 
+def robot_checker(robot: Robot, world: World, *, resolution: float | None = None) -> SegmentFn:
+  """The segment checker of `plan` for any robot in any world.
+
+  Args:
+    robot: a `mpnet_jax.robots.Robot`.
+    world: a `mpnet_jax.worlds.World`.
+    resolution: the joint-space step (max-norm) between checked states, for
+      robots and worlds whose segments are not tested exactly (see
+      `mpnet_jax.worlds.segment_collides`).
+
+  Returns:
+    `segment_collides(a [n], b [n]) -> [] bool`, jittable.
+  """
+  if not worlds.exact_segments(robot, world):
+    worlds.num_segment_states(robot, resolution)  # Refuses a bad resolution now.
+  dof = robot.dof
+
+  def segment_collides(a, b):
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    _check_dim(a, dof)
+    return worlds.segment_collides(robot, world, a, b, resolution=resolution)
+
+  return segment_collides
+
+
+def _unbounded(dim: int) -> np.ndarray:
+  return np.tile(np.array([[-np.inf, np.inf]]), (dim, 1))
+
+
+def _free_point(dim: int, bounds: Any | None = None) -> Robot:
+  """A point robot limited to `bounds` (any D, traced or not); without them, unbounded."""
+  lim = _unbounded(dim) if bounds is None else bounds
+  return Robot(lim[:, 0], lim[:, 1], robots.point_fk, np.zeros(1), ())
+
+
 def box_checker(
   box_centers: jax.typing.ArrayLike,
   box_sizes: jax.typing.ArrayLike,
   bounds: jax.typing.ArrayLike | None = None,
 ) -> SegmentFn:
-  """A segment checker against closed axis-aligned boxes (the slab method).
+  """A point robot among closed axis-aligned boxes: `robot_checker` with the exact slab test.
 
   The test is exact in the inputs' precision (float32 by default: a segment
   that grazes a corner to within float32 rounding can be judged either way;
@@ -112,25 +151,28 @@ def box_checker(
   _checks.check_finite("box_sizes", box_sizes)
   if _checks.is_concrete(box_sizes) and np.any(np.asarray(box_sizes) < 0):
     raise ValueError("`box_sizes` must be >= 0 (full side lengths); some are negative.")
-  centers, sizes = jnp.asarray(box_centers), jnp.asarray(box_sizes)
-  dim = centers.shape[-1]
+  dim = jnp.shape(box_centers)[-1]
   if bounds is not None:
     if np.shape(bounds) != (dim, 2):
       raise ValueError(f"`bounds` has shape {np.shape(bounds)}, expected ({dim}, 2).")
     _checks.check_finite("bounds", bounds)
-    bounds = jnp.asarray(bounds)
+  world = worlds.World(
+    _unbounded(dim) if bounds is None else bounds,
+    jnp.asarray(box_centers),
+    jnp.asarray(box_sizes),
+    None,
+    *_no_spheres(dim),
+    *_no_cylinders(),
+  )
+  return robot_checker(_free_point(dim, None if bounds is None else jnp.asarray(bounds)), world)
 
-  def segment_collides(a, b):
-    a, b = jnp.asarray(a), jnp.asarray(b)
-    _check_dim(a, dim)
-    hit = metrics.slab_hits(a[None], b[None], centers, sizes)[0]
-    if bounds is not None:
-      lo, hi = bounds[:, 0].astype(a.dtype), bounds[:, 1].astype(a.dtype)
-      inside = jnp.all((a >= lo) & (a <= hi)) & jnp.all((b >= lo) & (b <= hi))
-      hit = hit | ~inside
-    return hit
 
-  return segment_collides
+def _no_spheres(dim: int) -> tuple[np.ndarray, np.ndarray]:
+  return np.zeros((0, dim)), np.zeros((0,))
+
+
+def _no_cylinders() -> tuple[np.ndarray, ...]:
+  return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0,)), np.zeros((0,))
 
 
 def cloud_checker(
@@ -138,7 +180,9 @@ def cloud_checker(
   radius: jax.typing.ArrayLike,
   cloud_mask: jax.typing.ArrayLike | None = None,
 ) -> SegmentFn:
-  """A segment checker for users who only have an obstacle point cloud.
+  """A point robot among spheres of `radius` around cloud points, for users who only have a cloud.
+
+  `robot_checker` with the exact segment/sphere test.
 
   Args:
     cloud: `[M, D]` obstacle points.
@@ -159,24 +203,15 @@ def cloud_checker(
       f"`cloud_mask` has shape {jnp.shape(cloud_mask)}, expected {jnp.shape(cloud)[:1]}."
     )
   cloud = jnp.asarray(cloud)
-  keep = None if cloud_mask is None else jnp.asarray(cloud_mask, bool)
   dim = cloud.shape[-1]
-
-  def segment_collides(a, b):
-    a, b = jnp.asarray(a), jnp.asarray(b)
-    _check_dim(a, dim)
-    pts = cloud.astype(a.dtype)
-    d = b - a
-    sq_len = jnp.sum(d * d)
-    moving = sq_len > 0
-    t = jnp.where(moving, (pts - a) @ d / jnp.where(moving, sq_len, 1.0), 0.0)
-    closest = a + jnp.clip(t, 0.0, 1.0)[:, None] * d
-    hit = jnp.sum(jnp.square(pts - closest), axis=-1) <= jnp.square(radius)
-    if keep is not None:
-      hit = hit & keep
-    return jnp.any(hit)
-
-  return segment_collides
+  radii = jnp.broadcast_to(jnp.asarray(radius, cloud.dtype), cloud.shape[:1])
+  if cloud_mask is not None:
+    # A padded point gets a negative radius, which nothing is within.
+    radii = jnp.where(jnp.asarray(cloud_mask, bool), radii, -1.0)
+  world = worlds.World(
+    _unbounded(dim), np.zeros((0, dim)), np.zeros((0, dim)), None, cloud, radii, *_no_cylinders()
+  )
+  return robot_checker(_free_point(dim), world)
 
 
 def _check_dim(point: jax.Array, dim: int) -> None:
@@ -477,7 +512,8 @@ def plan(
 # Batched planning with boxes as arguments (one compilation for every environment).
 
 
-CHECKERS = ("box", "cloud")
+# The batched planner's checkers by name: `geometry -> segment_collides` factories.
+CHECKERS: dict[str, Callable[..., SegmentFn]] = {"box": box_checker, "cloud": cloud_checker}
 
 
 @functools.lru_cache(maxsize=32)
@@ -515,8 +551,8 @@ def batched_planner(
     The jitted function; the `Plan` it returns has a leading `[Q]` axis.
   """
   if checker not in CHECKERS:
-    raise ValueError(f"Unknown checker {checker!r}; expected one of {CHECKERS}.")
-  make_checker = box_checker if checker == "box" else cloud_checker
+    raise ValueError(f"Unknown checker {checker!r}; expected one of {tuple(CHECKERS)}.")
+  make_checker = CHECKERS[checker]
 
   def one(params, encoding, start, goal, geometry, key):
     # A third box geometry entry is the workspace bounds, checked per state.

@@ -123,12 +123,11 @@ def best_meta_stage(workdir: str) -> str | None:
 
 
 def _meta_from_stage(workdir: str, stage: str) -> variants.MetaVariant:
-  variants = layout.meta_variants(workdir)
+  known = layout.meta_variants(workdir)
   variant = variants.MetaVariant.from_stage_name(stage)
-  if variant is None or variant not in variants:
+  if variant is None or variant not in known:
     raise ValueError(
-      f"No meta-trained model {stage!r} in {workdir}/checkpoints; have "
-      f"{[v.method for v in variants]}."
+      f"No meta-trained model {stage!r} in {workdir}/checkpoints; have {[v.method for v in known]}."
     )
   return variant
 

@@ -71,7 +71,7 @@ def run_all(
   """Runs every stage of the study in `workdir`; returns `evaluate`'s result."""
   from mpnet_jax import data
 
-  variants = [variants.MetaVariant.parse(v) for v in config.pipeline.meta_variants]
+  meta_variants = [variants.MetaVariant.parse(v) for v in config.pipeline.meta_variants]
   done = lambda stage, epochs: layout.finished(workdir, stage, epochs)
   stages: list[tuple[str, Callable[[], bool], Callable[[], object]]] = [
     (
@@ -90,7 +90,7 @@ def run_all(
       lambda: train.pretrain_pnet(config, workdir),
     ),
   ]
-  if any(v.collision == "cnet" for v in variants):
+  if any(v.collision == "cnet" for v in meta_variants):
     stages.append(
       (
         "pretrain_cnet",
@@ -108,7 +108,7 @@ def run_all(
       lambda: evaluate.adapt_eval(config, workdir),
     )
   )
-  for variant in variants:
+  for variant in meta_variants:
     cfg = variant.configure(config)
     stages.append(
       (

@@ -476,7 +476,6 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   has none). Writes `DIR/checkpoints/cnet/`, `logs/cnet.jsonl` and
   `plots/cnet_curve.png`.
   """
-  from mpnet_jax import data
   from mpnet_jax.data import generation
 
   ds = layout.load_dataset(config, workdir)
@@ -485,7 +484,6 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
       f"The dataset in {layout.dataset_dir(workdir)} was not generated from environments "
       "(MPNet-format data); CNet pre-training needs `--mode=generate` data."
     )
-  env_seed = ds.config["data"]["env_seed"]
   enet = builders.build_enet(config)
   enet_state = jax.eval_shape(lambda: builders.enet_template(config, ds.clouds.shape[1]))
   enet_params = layout.restore_params(workdir, "enet", enet_state)
@@ -495,7 +493,7 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
     )
   )
   ids = tasks.cnet_env_ids(config, ds)
-  envs = [data.make_environment(config.env, int(i), env_seed) for i in ids]
+  envs = [generation.spec_environment(ds.config, int(i)) for i in ids]
   clouds = np.stack([generation.environment_cloud(ds.config, int(i)) for i in ids])
   codes = encode(jnp.asarray(_flat(clouds)))
   c = config.cnet
@@ -506,7 +504,7 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
 
   group = "unseen" if len(ds.unseen_envs) else "seen"
   rows = np.flatnonzero(np.isin(ds.env_ids, ds.unseen_envs if group == "unseen" else ds.seen_envs))
-  val_envs = [data.make_environment(config.env, int(ds.env_ids[r]), env_seed) for r in rows]
+  val_envs = [generation.spec_environment(ds.config, int(ds.env_ids[r])) for r in rows]
   val = tasks.cnet_samples(
     val_envs, ds.clouds[rows], seed=seeds.sample_seed(config.seed, "cnet_val"), **kw
   )

@@ -16,6 +16,10 @@ from mpnet_jax import data
 from mpnet_jax.core import metrics
 from mpnet_jax.data import datasets, generation
 
+# MPNet's Simple2D layout files (see tests/data/environments_test.py).
+SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "mpnet_simple2d")
+SHARED = os.environ.get("MPNET_SIMPLE2D_DIR", SHARED)
+
 
 def _config(seen=3, unseen=2, enet=5, family=simple2d):
   config = family.get_config("tiny")
@@ -62,9 +66,11 @@ def test_contract_shapes_and_splits(tiny):
   np.testing.assert_array_equal(ds.unseen_envs, [3, 4])
   np.testing.assert_array_equal(ds.split_counts, [[6, 2, 3]] * 3 + [[0, 2, 4]] * 2)
   assert ds.seed == 0 and ds.config["data"]["expert"] == "visibility"
-  # The boxes are MPNet's layouts; the clouds are the environments' seeded clouds.
+  # The boxes are the generated layouts of env_seed 0 (`mpnet_layouts` is off);
+  # the clouds are the environments' seeded clouds.
+  assert ds.config["data"]["mpnet_layouts"] == "" == ds.config["data"]["mpnet_layouts_sha256"]
   for row, env_id in enumerate(ds.env_ids):
-    env = data.simple2d_environment(int(env_id))
+    env = data.simple2d_environment(int(env_id), seed=0)
     np.testing.assert_array_equal(ds.box_centers[row], env.box_centers)
     np.testing.assert_array_equal(ds.clouds[row], generation.environment_cloud(ds.config, env_id))
   train = ds.split("train")
@@ -225,6 +231,56 @@ def test_other_config_in_same_directory_is_refused(tmp_path):
   config.data.num_train_paths = 6
   config.data.num_workers = 2
   assert data.generate_dataset(config, tmp_path, progress=False).num_skipped == 1
+
+
+@pytest.mark.skipif(not os.path.isdir(SHARED), reason="MPNet's raw Simple2D files are not here")
+def test_mpnet_layouts_give_mpnet_boxes_and_another_fingerprint(tmp_path):
+  config = _config(seen=2, unseen=0, enet=1)
+  config.data.mpnet_layouts = SHARED
+  data.generate_dataset(config, tmp_path / "mpnet", progress=False)
+  ds = data.load_dataset(tmp_path / "mpnet")
+  recorded = ds.config["data"]
+  assert recorded["mpnet_layouts"] == os.path.abspath(SHARED)
+  assert recorded["mpnet_layouts_sha256"] == data.read_mpnet_layouts(SHARED).sha256
+  for row in range(2):
+    mpnet = data.simple2d_environment(row, layouts=SHARED)
+    np.testing.assert_array_equal(ds.box_centers[row], mpnet.box_centers)
+    assert not np.array_equal(ds.box_centers[row], data.simple2d_environment(row).box_centers)
+    np.testing.assert_array_equal(ds.clouds[row], generation.environment_cloud(ds.config, row))
+    assert np.all(np.abs(ds.clouds[row] - np.repeat(mpnet.box_centers, 200, axis=0)) <= 2.5)
+  np.testing.assert_array_equal(
+    generation.spec_environment(ds.config, 1).box_centers, ds.box_centers[1]
+  )
+  # A dataset of other layouts is not reused: the default generator's is another config.
+  config.data.mpnet_layouts = ""
+  with pytest.raises(ValueError, match="another config"):
+    data.generate_dataset(config, tmp_path / "mpnet", progress=False)
+  # Bad folders are refused before anything is written, naming the field.
+  config.data.mpnet_layouts = str(tmp_path / "nowhere")
+  with pytest.raises(ValueError, match=r"config.data.mpnet_layouts`: .*nowhere' does not exist"):
+    data.generate_dataset(config, tmp_path / "other", progress=False)
+  (tmp_path / "empty").mkdir()
+  config.data.mpnet_layouts = str(tmp_path / "empty")
+  with pytest.raises(ValueError, match=r"config.data.mpnet_layouts`: .*obs\.dat' does not exist"):
+    data.generate_dataset(config, tmp_path / "other", progress=False)
+  config = _config(seen=1, unseen=0, enet=0, family=complex3d)
+  config.data.mpnet_layouts = SHARED
+  with pytest.raises(ValueError, match="world 'complex3d' takes no layouts"):
+    data.generate_dataset(config, tmp_path / "other", progress=False)
+  assert not os.path.exists(tmp_path / "other")
+  # Layout files whose content changed since generation are refused, not silently used.
+  copy = tmp_path / "copy"
+  copy.mkdir()
+  for name in ("obs.dat", "obs_perm2.dat"):
+    shutil.copyfile(os.path.join(SHARED, name), copy / name)  # Writable copies.
+  spec = dict(ds.config, data=dict(ds.config["data"], mpnet_layouts=str(copy)))
+  generation.spec_environment(spec, 0)
+  obs = np.fromfile(copy / "obs.dat")
+  obs[:40] = -obs[:40]
+  obs.tofile(copy / "obs.dat")
+  os.utime(copy / "obs.dat", ns=(1, 1))  # Another stamp, even within one clock tick.
+  with pytest.raises(ValueError, match="changed since this dataset was generated"):
+    generation.spec_environment(spec, 0)
 
 
 def test_config_errors(tmp_path):

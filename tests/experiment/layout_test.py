@@ -1,4 +1,4 @@
-"""Tests for mpnet_jax.experiment.layout: the layout, stage discovery, logs and missing-input errors."""
+"""Tests for experiment.layout: the layout, stage discovery, logs and missing-input errors."""
 
 import os
 

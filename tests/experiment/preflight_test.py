@@ -1,4 +1,4 @@
-"""Tests for mpnet_jax.experiment.preflight: config ranges and a writable workdir, also via the launcher."""
+"""Tests for experiment.preflight: config ranges and a writable workdir, also via the launcher."""
 
 import os
 import subprocess
@@ -10,6 +10,9 @@ from experiments.configs import complex3d, simple2d
 from mpnet_jax.experiment import preflight
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# MPNet's Simple2D layout files (see tests/data/environments_test.py).
+SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "mpnet_simple2d")
+SHARED = os.environ.get("MPNET_SIMPLE2D_DIR", SHARED)
 
 
 @pytest.mark.parametrize("module", [simple2d, complex3d])
@@ -63,6 +66,31 @@ def test_every_bad_field_is_listed_and_meta_is_checked_by_problems():
   preflight.check_config({"pnet": {"epochs": 1}})
   with pytest.raises(ValueError, match="config.pnet.epochs"):
     preflight.check_config({"pnet": {"epochs": -1}})
+
+
+def test_mpnet_layouts_must_be_a_folder_of_valid_files(tmp_path):
+  config = simple2d.get_config("tiny")
+  assert config.data.mpnet_layouts == ""  # Off: the project's generated layouts.
+  config.data.mpnet_layouts = str(tmp_path / "nowhere")
+  with pytest.raises(ValueError, match="1 config value") as err:
+    preflight.check_config(config)
+  assert f"config.data.mpnet_layouts is '{tmp_path / 'nowhere'}', which is not an existing" in (
+    str(err.value)
+  )
+  (tmp_path / "file").write_text("x")
+  config.data.mpnet_layouts = str(tmp_path / "file")
+  with pytest.raises(ValueError, match="config.data.mpnet_layouts is .*not an existing folder"):
+    preflight.check_config(config)
+  config.data.mpnet_layouts = str(tmp_path)
+  with pytest.raises(ValueError, match=r"config.data.mpnet_layouts: .*obs\.dat' does not exist"):
+    preflight.check_config(config)
+  if os.path.isdir(SHARED):
+    config.data.mpnet_layouts = SHARED
+    preflight.check_config(config)
+    config = complex3d.get_config("tiny")
+    config.data.mpnet_layouts = SHARED
+    with pytest.raises(ValueError, match="world 'complex3d' takes no layouts"):
+      preflight.check_config(config)
 
 
 def test_workdir_is_created_and_a_non_creatable_one_is_refused(tmp_path):
@@ -120,3 +148,7 @@ def test_launcher_refuses_before_any_work(tmp_path):
   proc = _launch(f"--workdir={tmp_path / 'file' / 'wd'}", "--mode=generate")
   assert proc.returncode == 1
   assert "file/wd' cannot be created" in proc.stderr
+  proc = _launch(f"--workdir={wd}", "--mode=generate", f"--config.data.mpnet_layouts={wd}_x")
+  assert proc.returncode == 1
+  assert "config.data.mpnet_layouts is" in proc.stderr and "not an existing folder" in proc.stderr
+  assert not wd.exists()

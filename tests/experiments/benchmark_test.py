@@ -1,4 +1,4 @@
-"""Tests for experiments/benchmark.py: golden FLOP counts and tiny smoke runs."""
+"""Tests for experiments/benchmark.py and its workload: golden FLOP counts and tiny smoke runs."""
 
 import dataclasses
 import json
@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from experiments import benchmark
+from experiments import workload as workload_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -48,9 +49,9 @@ def _check_record(record, method):
 def test_pnet_forward_flops_golden():
   # 32*1280 + 1280*1024 + 1024*896 + 896*768 + 768*512 + 512*384 + 384*256
   # + 256*256 + 256*128 + 128*64 + 64*32 + 32*2 = 3,754,048 weights.
-  shapes = benchmark.pnet_layer_shapes()
+  shapes = workload_lib.pnet_layer_shapes()
   assert shapes[0] == (32, 1280) and shapes[-1] == (32, 2) and len(shapes) == 12
-  assert benchmark.pnet_forward_flops(shapes) == 2 * 3_754_048
+  assert workload_lib.pnet_forward_flops(shapes) == 2 * 3_754_048
 
 
 def test_meta_step_flops_golden():
@@ -58,41 +59,41 @@ def test_meta_step_flops_golden():
   # Order 1: T * (A + 1) * 3R = 2 * 4 * 180 = 1440.
   # Order 2: T * (9A + 3) * R = 2 * 30 * 60 = 3600.
   sizes = dict(num_tasks=2, num_paths=2, rollout_steps=3, inner_steps=3, forward_flops=10)
-  assert benchmark.meta_step_flops(order=1, **sizes) == 1440
-  assert benchmark.meta_step_flops(order=2, **sizes) == 3600
+  assert workload_lib.meta_step_flops(order=1, **sizes) == 1440
+  assert workload_lib.meta_step_flops(order=2, **sizes) == 3600
   with pytest.raises(ValueError, match="order"):
-    benchmark.meta_step_flops(order=3, **sizes)
+    workload_lib.meta_step_flops(order=3, **sizes)
 
 
 def test_make_tasks_shapes_and_ranges():
-  tasks = benchmark.make_tasks(0, num_tasks=2, num_paths=5, num_points=7, cloud_size=15)
+  tasks = workload_lib.make_tasks(0, num_tasks=2, num_paths=5, num_points=7, cloud_size=15)
   assert tasks.encoding.shape == (2, 28)
   assert tasks.cloud.shape == (2, 15, 2)
   assert tasks.starts.shape == tasks.goals.shape == (2, 5, 2)
   assert tasks.expert.shape == (2, 5, 7, 2)
-  assert float(abs(tasks.starts).max()) <= benchmark.BOUND
+  assert float(abs(tasks.starts).max()) <= workload_lib.BOUND
   # The expert is the straight segment from start to goal, equally spaced.
   np.testing.assert_allclose(tasks.expert[:, :, 0], tasks.starts, atol=1e-6)
   np.testing.assert_allclose(tasks.expert[:, :, -1], tasks.goals, atol=1e-5)
   steps = np.linalg.norm(np.diff(np.asarray(tasks.expert), axis=2), axis=-1)
   np.testing.assert_allclose(steps, np.broadcast_to(steps[..., :1], steps.shape), rtol=1e-4)
   # The cloud lies in 5x5 boxes inside the workspace.
-  assert float(abs(tasks.cloud).max()) <= benchmark.BOUND
+  assert float(abs(tasks.cloud).max()) <= workload_lib.BOUND
 
 
 def test_run_benchmark_tiny_in_process():
   # FOMAML runs in test_main_isolated_subprocess; compilation dominates here.
   methods = ["maml", "metasgd"]
-  workload = benchmark.Workload(hidden=(16, 8), **TINY_WORKLOAD)
+  workload = workload_lib.Workload(hidden=(16, 8), **TINY_WORKLOAD)
   records = benchmark.run_benchmark(methods, workload, isolate=False, **TINY_RUN)
   assert [r["method"] for r in records] == methods
   for record, method in zip(records, methods, strict=True):
     _check_record(record, method)
   assert [r["order"] for r in records] == [2, 1]
-  flops = benchmark.pnet_forward_flops(benchmark.pnet_layer_shapes((16, 8)))
+  flops = workload_lib.pnet_forward_flops(workload_lib.pnet_layer_shapes((16, 8)))
   sizes = {k: TINY_WORKLOAD[k] for k in ("num_tasks", "num_paths", "rollout_steps", "inner_steps")}
   for record in records:
-    expected = benchmark.meta_step_flops(order=record["order"], forward_flops=flops, **sizes)
+    expected = workload_lib.meta_step_flops(order=record["order"], forward_flops=flops, **sizes)
     assert record["gflop"] == pytest.approx(expected / 1e9)
   table = benchmark.format_table(records)
   assert len(table.splitlines()) == 2 + len(records)
@@ -106,11 +107,11 @@ def test_run_benchmark_rejects_unknown_method():
 
 def test_workload_validates_and_round_trips_json():
   with pytest.raises(ValueError, match="metasgd_order"):
-    benchmark.Workload(metasgd_order=3)
-  workload = benchmark.Workload(hidden=[16, 8], **TINY_WORKLOAD)
+    workload_lib.Workload(metasgd_order=3)
+  workload = workload_lib.Workload(hidden=[16, 8], **TINY_WORKLOAD)
   assert workload.hidden == (16, 8)
   payload = json.loads(json.dumps(dataclasses.asdict(workload)))
-  assert benchmark.Workload(**payload) == workload
+  assert workload_lib.Workload(**payload) == workload
 
 
 def test_main_isolated_subprocess_against_torch(tmp_path):

@@ -1,6 +1,6 @@
 """Tests for experiments/torch_reference.py: the PyTorch meta-step is the JAX benchmark's.
 
-The equality tests run JAX's `benchmark.build_meta_step` (the library's
+The equality tests run JAX's `jax_step.build_meta_step` (the library's
 `meta_value_and_grad`) and `torch_reference.torch_meta_step` on the same
 parameters and tasks in float64, and require the meta-loss to agree to a
 relative 1e-10 and every gradient element to 1e-8 of the gradient's largest
@@ -20,10 +20,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from experiments import benchmark  # noqa: E402
+from experiments import jax_step  # noqa: E402
 from experiments import torch_reference as tr  # noqa: E402
+from experiments import workload as workload_lib  # noqa: E402
 
-WORKLOAD = benchmark.Workload(
+WORKLOAD = workload_lib.Workload(
   num_tasks=2,
   num_paths=4,
   rollout_steps=6,
@@ -84,7 +85,7 @@ def _with_reached_goals(params, tasks, options):
 
 @pytest.mark.parametrize("method", ["fomaml", "maml"])
 def test_torch_meta_step_equals_jax_in_float64(method, x64):
-  step, (params, tasks), order = benchmark.build_meta_step(method, WORKLOAD)
+  step, (params, tasks), order = jax_step.build_meta_step(method, WORKLOAD)
   options = tr.step_options(method, WORKLOAD)
   assert options["order"] == order
   to64 = lambda tree: jax.tree.map(
@@ -116,7 +117,7 @@ def test_torch_meta_step_equals_jax_in_float64(method, x64):
 
 
 def test_measure_torch_isolated_record():
-  workload = benchmark.Workload(
+  workload = workload_lib.Workload(
     num_tasks=2,
     num_paths=3,
     rollout_steps=3,
@@ -143,3 +144,26 @@ def test_measure_torch_isolated_record():
   assert record["grad_norm"] == pytest.approx(grad_norm, rel=1e-4)
   with pytest.raises(ValueError, match="method"):
     tr.step_options("metasgd", workload)
+
+
+def test_isolated_child_never_imports_jax(monkeypatch, capfd):
+  # The real isolated run, its child program extended by a check of its own modules.
+  check = (
+    "; loaded = sorted(m for m in sys.modules if m.partition('.')[0] in "
+    "('jax', 'jaxlib', 'flax', 'optax', 'mpnet_jax')); "
+    "assert 'jax' not in sys.modules and not loaded, loaded; "
+    "print('child without JAX:', len(sys.modules), 'modules')"
+  )
+  monkeypatch.setattr(tr, "_CHILD_CODE", tr._CHILD_CODE + check)
+  workload = workload_lib.Workload(
+    num_tasks=1,
+    num_paths=2,
+    rollout_steps=2,
+    inner_steps=1,
+    num_points=8,
+    cloud_size=7,
+    hidden=(4,),
+  )
+  record = tr.measure_torch_isolated("fomaml", workload, repeats=1, warmup=0, num_threads=1)
+  assert record["method"] == "fomaml" and math.isfinite(record["meta_loss"])
+  assert "child without JAX:" in capfd.readouterr().out

@@ -60,7 +60,8 @@ _TWO_DEVICES = textwrap.dedent(
   import jax.numpy as jnp
   import numpy as np
   import optax
-  from experiments import benchmark
+  from experiments import jax_step
+  from experiments import workload as workload_lib
   from experiments.configs import simple2d
   from mpnet_jax.experiment import builders
   from mpnet_jax.runtime import sharding
@@ -72,15 +73,15 @@ _TWO_DEVICES = textwrap.dedent(
   f64 = lambda t: jax.tree_util.tree_map(
     lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, t
   )
-  w = benchmark.Workload(num_tasks=4, num_paths=3, rollout_steps=4, inner_steps=2,
-                         num_points=16, cloud_size=32, hidden=(16, 8))
+  w = workload_lib.Workload(num_tasks=4, num_paths=3, rollout_steps=4, inner_steps=2,
+                            num_points=16, cloud_size=32, hidden=(16, 8))
   # MAML covers the gradient methods' path (task_parallel around meta_value_and_grad),
   # Reptile its own (the vmapped adaptation, per-task outputs concatenated).
   for method in ("maml", "reptile"):
-    config = benchmark.benchmark_config(method, w)
+    config = workload_lib.benchmark_config(method, w)
     config.meta.reptile_step_size = 0.5
     problem = builders.make_meta_problem(config)
-    params, tasks = benchmark.build_meta_step("fomaml", w)[1]
+    params, tasks = jax_step.build_meta_step("fomaml", w)[1]
     state = builders.meta_state(config, builders.init_meta_params(config, f64(params.pnet)))
     tasks = f64(tasks)
     results = []
@@ -102,12 +103,12 @@ _TWO_DEVICES = textwrap.dedent(
 
   # Data-parallel pre-training: PNet's step on a batch split over the devices.
   config.pnet.num_dropout_layers = 2  # Dropout on: its masks must not depend on the split.
-  pnet = problems.build_pnet(config)
+  pnet = builders.build_pnet(config)
   tx = optax.adagrad(1e-2)
   step, _ = train.make_pnet_step(pnet, tx)
   rng = np.random.default_rng(0)
   batch = (rng.normal(size=(8, 28 + 4)), rng.normal(size=(8, 2)))
-  state = problems.pnet_template(config)
+  state = builders.pnet_template(config)
   state = state._replace(params=f64(params.pnet), opt_state=f64(tx.init(f64(params.pnet))))
   one, _ = jax.jit(step)(state, f64(batch))
   two, _ = jax.jit(step)(sharding.replicate(state, mesh), sharding.shard_batch(f64(batch), mesh))

@@ -10,7 +10,7 @@ from mpnet_jax.runtime import watchdog
 _HANG = textwrap.dedent(
   """
   import time
-  from mpnet_jax import watchdog
+  from mpnet_jax.runtime import watchdog
   with watchdog.watch({seconds}, "demo stage") as dog:
     for step in range(3):
       time.sleep(0.2)

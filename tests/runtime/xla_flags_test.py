@@ -86,7 +86,8 @@ _EVALUATION_REPRODUCER = """
 import mpnet_jax
 mpnet_jax.apply_cpu_workarounds()
 import functools, jax, numpy as np
-from mpnet_jax import metrics, watchdog
+from mpnet_jax.core import metrics
+from mpnet_jax.runtime import watchdog
 # The reproducer that hung 4 of 4 times without the workaround: the evaluation's
 # `lax.map` over dense resamples, once per environment, 20 environments.
 rng = np.random.default_rng(0)

@@ -1,4 +1,4 @@
-"""Unit tests of mpnet_jax.stages.evaluate's host-side helpers (the loops run in the pipeline tests)."""
+"""Unit tests of stages.evaluate's host-side helpers (the loops run in the pipeline tests)."""
 
 import ml_collections
 import numpy as np

@@ -33,6 +33,7 @@ from mpnet_jax.core import adaptation, meta
 from mpnet_jax.experiment import builders, layout, tasks, variants
 from mpnet_jax.runtime import seeds
 from mpnet_jax.stages import meta_train, train
+from tests.shared_data import MPNET_SIMPLE2D
 
 # Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
 META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
@@ -41,6 +42,8 @@ META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
 def _config(**meta_fields):
   cfg = simple2d.get_config("tiny")
   cfg.data.num_workers = 1
+  # MPNet's layouts: the thresholds below were set on MPNet's environments.
+  cfg.data.mpnet_layouts = MPNET_SIMPLE2D
   cfg.meta.update(dict(META, **meta_fields))
   return cfg
 
@@ -116,13 +119,13 @@ def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
   kw = dict(lines_per_env=cfg.cnet.lines_per_env, points_per_line=cfg.cnet.points_per_line)
   # A constant predictor's MSE is the variance of the targets.
   ids = tasks.cnet_env_ids(cfg, ds)
-  envs = [data.make_environment(cfg.env, int(i)) for i in ids]
+  envs = [data.spec_environment(ds.config, int(i)) for i in ids]
   clouds = np.stack([data.generation.environment_cloud(ds.config, int(i)) for i in ids])
   *_, train_targets = tasks.cnet_samples(envs, clouds, seed=cfg.seed, **kw)
   assert log[-1]["train_loss"] < 0.6 * float(np.var(train_targets))
   # Validation is on the unseen environments, which CNet never saw.
   rows = np.flatnonzero(np.isin(ds.env_ids, ds.unseen_envs))
-  envs = [data.make_environment(cfg.env, int(ds.env_ids[r])) for r in rows]
+  envs = [data.spec_environment(ds.config, int(ds.env_ids[r])) for r in rows]
   seed = seeds.sample_seed(cfg.seed, "cnet_val")
   assert seed == cfg.seed + 1  # The value used before the seed streams had names.
   *_, val_targets = tasks.cnet_samples(envs, ds.clouds[rows], seed=seed, **kw)
@@ -230,6 +233,7 @@ def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
       "experiments.main",
       "--mode=meta_train",
       "--config=experiments/configs/simple2d.py:tiny",
+      f"--config.data.mpnet_layouts={MPNET_SIMPLE2D}",
       f"--workdir={wd}",
       "--config.data.num_workers=1",
       f"--config.num_devices={0 if num_devices == 2 else 1}",  # 0: every device.

@@ -1,4 +1,4 @@
-"""Tests for mpnet_jax.experiment.builders: samples, optimisers, meta variants, seeds and the meta problem.
+"""Tests for experiment builders, tasks and variants: samples, optimisers, meta problems, seeds.
 
 The meta-gradient of the path-planning instantiation with learned collision
 terms (RNet, CNet) is checked against finite differences, order 1 and 2, on a

@@ -1,0 +1,228 @@
+"""Collision of a robot with a world: states and segments, in JAX (jitted) and in float64 NumPy.
+
+`state_collides(robot, world, q)` is True when `q` is not finite, leaves the
+robot's limits, when a body sphere meets an obstacle, or when a self pair
+overlaps. `segment_collides(robot, world, a, b, *, resolution)` is exact for a
+point robot among axis-aligned boxes and spheres (the slab and closest-point
+tests); for any other robot or world it checks the states at most
+`resolution` apart in joint space (max-norm), both ends included, in one
+vectorised call of fixed size (jittable: the number of states is set by the
+limits, not by the segment).
+
+Each is written once against an array namespace: `state_collides` /
+`segment_collides` run in JAX (float32 by default, under `jit` and `vmap`),
+and `states_collide_f64` / `segments_collide_f64` are the same tests in float64
+NumPy for the host re-checks of planners, evaluation and data generation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from mpnet_jax.robots import Robot, body_spheres, within_limits
+from mpnet_jax.worlds import geometry
+from mpnet_jax.worlds.world import World
+
+# NumPy re-checks go through segments in chunks of this many, to bound memory.
+_HOST_CHUNK = 512
+
+
+def _cast(xp, x: Any, dtype) -> Any:
+  return xp.asarray(x, dtype)
+
+
+def _any_last(xp, hits: Any) -> Any:
+  return xp.any(hits, axis=-1)
+
+
+def obstacles_hit(xp, world: World, centres: Any, radii: Any) -> Any:
+  """`[...]` bool: a sphere of `(centres [..., B, W], radii [B])` meets an obstacle of `world`."""
+  dtype = centres.dtype
+  hit = xp.zeros(centres.shape[:-2], bool)
+  if np.shape(world.box_sizes)[0]:
+    rot = world.box_rotations
+    over = geometry.box_overlap(
+      xp,
+      centres,
+      radii,
+      _cast(xp, world.box_centers, dtype),
+      0.5 * _cast(xp, world.box_sizes, dtype),
+      None if rot is None else _cast(xp, rot, dtype),
+    )
+    hit = hit | xp.any(over, axis=(-1, -2))
+  if np.shape(world.sphere_radii)[0]:
+    over = geometry.sphere_overlap(
+      xp,
+      centres,
+      radii,
+      _cast(xp, world.sphere_centers, dtype),
+      _cast(xp, world.sphere_radii, dtype),
+    )
+    hit = hit | xp.any(over, axis=(-1, -2))
+  if np.shape(world.cylinder_radii)[0]:
+    over = geometry.cylinder_overlap(
+      xp,
+      centres,
+      radii,
+      _cast(xp, world.cylinder_centers, dtype),
+      _cast(xp, world.cylinder_rotations, dtype),
+      _cast(xp, world.cylinder_radii, dtype),
+      0.5 * _cast(xp, world.cylinder_heights, dtype),
+    )
+    hit = hit | xp.any(over, axis=(-1, -2))
+  return hit
+
+
+def self_hit(xp, robot: Robot, centres: Any, radii: Any) -> Any:
+  """`[...]` bool: two spheres of a self pair overlap (strictly: touching links are free)."""
+  pairs = robot.pairs
+  if pairs.shape[0] == 0:
+    return xp.zeros(centres.shape[:-2], bool)
+  d = centres[..., pairs[:, 0], :] - centres[..., pairs[:, 1], :]
+  reach = radii[pairs[:, 0]] + radii[pairs[:, 1]]
+  return xp.any(xp.sum(d * d, axis=-1) < reach * reach, axis=-1)
+
+
+def _states_hit(xp, robot: Robot, world: World, q: Any) -> Any:
+  """`[...]` bool for configurations `q [..., n]` (see the module docstring)."""
+  finite = xp.all(xp.isfinite(q), axis=-1)
+  safe = xp.where(finite[..., None], q, _cast(xp, robot.lower, q.dtype))
+  centres, radii = body_spheres(robot, safe)
+  return (
+    ~finite
+    | ~within_limits(robot, q)
+    | obstacles_hit(xp, world, centres, radii)
+    | self_hit(xp, robot, centres, radii)
+  )
+
+
+def exact_segments(robot: Robot, world: World) -> bool:
+  """Whether segments of `robot` in `world` are tested exactly (a point among boxes and spheres)."""
+  return robot.is_point and world.box_rotations is None and np.shape(world.cylinder_radii)[0] == 0
+
+
+def num_segment_states(robot: Robot, resolution: float) -> int:
+  """States a discretised segment check evaluates: enough for the longest segment in the limits."""
+  if resolution is None or not resolution > 0 or not math.isfinite(resolution):
+    raise ValueError(f"`resolution` must be a finite number > 0, got {resolution!r}.")
+  span = robot.span
+  if not math.isfinite(span):
+    raise ValueError(
+      f"{robot.name} has no finite `span` (its largest joint range, set by `make_robot`); "
+      "a discretised check needs it."
+    )
+  # One spare state: in float32 a segment's step count may round one above float64's.
+  return int(math.ceil(span / resolution)) + 2
+
+
+def _segments_hit(xp, robot: Robot, world: World, a: Any, b: Any, resolution: float | None) -> Any:
+  """`[...]` bool for segments `a -> b` (`[..., n]` each)."""
+  finite = xp.all(xp.isfinite(a), axis=-1) & xp.all(xp.isfinite(b), axis=-1)
+  lower = _cast(xp, robot.lower, a.dtype)
+  sa = xp.where(finite[..., None], a, lower)
+  sb = xp.where(finite[..., None], b, lower)
+  if exact_segments(robot, world):
+    dtype = a.dtype
+    # The limits are a box, so the segment stays inside exactly when both ends do.
+    hit = ~finite | ~within_limits(robot, a) | ~within_limits(robot, b)
+    if np.shape(world.box_sizes)[0]:
+      lo, hi = geometry.box_corners(
+        xp, _cast(xp, world.box_centers, dtype), _cast(xp, world.box_sizes, dtype)
+      )
+      hit = hit | xp.any(geometry.slab_hits(xp, sa, sb, lo, hi), axis=-1)
+    if np.shape(world.sphere_radii)[0]:
+      centers = _cast(xp, world.sphere_centers, dtype)
+      radii = _cast(xp, world.sphere_radii, dtype)
+      hit = hit | xp.any(geometry.segment_sphere_hits(xp, sa, sb, centers, radii), axis=-1)
+    return hit
+  num = num_segment_states(robot, resolution)
+  d = sb - sa
+  span = xp.max(xp.abs(d), axis=-1)  # [...]
+  steps = xp.maximum(xp.ceil(span / resolution), 1.0)
+  i = xp.arange(num, dtype=a.dtype)
+  t = xp.minimum(i / steps[..., None], 1.0)  # [..., N]
+  # The last state is always the end itself (a longer segment leaves the limits anyway).
+  t = xp.where(i == num - 1, 1.0, t)
+  states = sa[..., None, :] + t[..., None] * d[..., None, :]
+  states = xp.where((t == 1.0)[..., None], sb[..., None, :], states)
+  return ~finite | xp.any(_states_hit(xp, robot, world, states), axis=-1)
+
+
+def _check_q(robot: Robot, name: str, q: Any) -> None:
+  if np.shape(q)[-1:] != (robot.dof,):
+    raise ValueError(
+      f"`{name}` has shape {np.shape(q)}; expected [..., {robot.dof}] for {robot.name}."
+    )
+
+
+def state_collides(robot: Robot, world: World, q: Any) -> Any:
+  """Whether configuration `q` collides (JAX; jittable and vmappable).
+
+  Args:
+    robot: the robot.
+    world: the world.
+    q: `[n]` (or `[..., n]`) configurations.
+
+  Returns:
+    `[]` (or `[...]`) bool: `q` is not finite, leaves the limits, a body sphere
+    meets an obstacle (touching counts), or a self pair overlaps.
+  """
+  _check_q(robot, "q", q)
+  q = jnp.asarray(q)
+  if not jnp.issubdtype(q.dtype, jnp.floating):
+    q = q.astype(jnp.float32)
+  return _states_hit(jnp, robot, world, q)
+
+
+def segment_collides(
+  robot: Robot, world: World, a: Any, b: Any, *, resolution: float | None = None
+) -> Any:
+  """Whether the straight joint-space segment `a -> b` collides (JAX; jittable and vmappable).
+
+  Args:
+    robot: the robot.
+    world: the world.
+    a: `[n]` (or `[..., n]`) start configurations.
+    b: the same shape, end configurations.
+    resolution: the largest joint-space step (max-norm) between checked
+      states; not used (and may be None) where the test is exact, a point
+      robot among axis-aligned boxes and spheres.
+
+  Returns:
+    `[]` (or `[...]`) bool.
+  """
+  _check_q(robot, "a", a)
+  _check_q(robot, "b", b)
+  a, b = jnp.asarray(a), jnp.asarray(b)
+  dtype = jnp.result_type(a.dtype, b.dtype, jnp.float32)
+  return _segments_hit(jnp, robot, world, a.astype(dtype), b.astype(dtype), resolution)
+
+
+def states_collide_f64(robot: Robot, world: World, q: Any) -> np.ndarray:
+  """`state_collides` in float64 NumPy, for the host re-checks: `q [..., n] -> [...]` bool."""
+  _check_q(robot, "q", q)
+  q = np.asarray(q, np.float64)
+  with np.errstate(invalid="ignore"):
+    return np.asarray(_states_hit(np, robot, world, q))
+
+
+def segments_collide_f64(
+  robot: Robot, world: World, a: Any, b: Any, *, resolution: float | None = None
+) -> np.ndarray:
+  """`segment_collides` in float64 NumPy: `a, b [S, n] -> [S]` bool (chunked to bound memory)."""
+  _check_q(robot, "a", a)
+  a = np.asarray(a, np.float64)
+  b = np.asarray(b, np.float64)
+  if b.shape != a.shape:
+    raise ValueError(f"`b` has shape {b.shape}, expected {a.shape} like `a`.")
+  flat_a, flat_b = a.reshape(-1, robot.dof), b.reshape(-1, robot.dof)
+  out = np.empty(flat_a.shape[0], bool)
+  with np.errstate(invalid="ignore"):
+    for lo in range(0, flat_a.shape[0], _HOST_CHUNK):
+      hi = lo + _HOST_CHUNK
+      out[lo:hi] = _segments_hit(np, robot, world, flat_a[lo:hi], flat_b[lo:hi], resolution)
+  return out.reshape(a.shape[:-1])

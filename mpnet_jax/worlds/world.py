@@ -1,0 +1,149 @@
+"""What a robot moves among: the `World` record (bounds, obstacle primitives, point cloud).
+
+A world is a pytree record. Obstacles are primitives: boxes (axis-aligned, or
+rotated by `box_rotations`), spheres and cylinders (3D only); the point cloud
+is what a sensor sees of them, the input of ENet and of the collision term.
+Arrays are host NumPy (float64) when built here; jitted code casts them to
+the dtype of the configurations it checks.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class World:
+  """A workspace with obstacle primitives and a point cloud.
+
+  Attributes:
+    bounds: `[W, 2]` workspace low and high per axis.
+    box_centers: `[K, W]` box centres.
+    box_sizes: `[K, W]` full edge lengths (>= 0).
+    box_rotations: `[K, W, W]` rotation of each box (columns: its axes in the
+      world frame), or None for axis-aligned boxes.
+    sphere_centers: `[S, W]`.
+    sphere_radii: `[S]`.
+    cylinder_centers: `[C, 3]` (`[0, W]` in 2D).
+    cylinder_rotations: `[C, 3, 3]`; the cylinder's axis is its local z.
+    cylinder_radii: `[C]`.
+    cylinder_heights: `[C]` full lengths along the axis.
+    cloud: `[M, W]` obstacle points, or None.
+  """
+
+  bounds: Any  # [W, 2]
+  box_centers: Any  # [K, W]
+  box_sizes: Any  # [K, W]
+  box_rotations: Any  # [K, W, W] or None
+  sphere_centers: Any  # [S, W]
+  sphere_radii: Any  # [S]
+  cylinder_centers: Any  # [C, 3]
+  cylinder_rotations: Any  # [C, 3, 3]
+  cylinder_radii: Any  # [C]
+  cylinder_heights: Any  # [C]
+  cloud: Any = None  # [M, W]
+
+  @property
+  def dim(self) -> int:
+    """The workspace dimension W."""
+    return int(np.shape(self.bounds)[0])
+
+  @property
+  def only_axis_aligned_boxes(self) -> bool:
+    """True when every obstacle is an axis-aligned box (the point robot's exact slab case)."""
+    return (
+      self.box_rotations is None
+      and np.shape(self.sphere_radii)[0] == 0
+      and np.shape(self.cylinder_radii)[0] == 0
+    )
+
+  def with_cloud(self, cloud: Any) -> World:
+    """The same world with point cloud `cloud [M, W]`."""
+    cloud = np.asarray(cloud, np.float64)
+    if cloud.ndim != 2 or cloud.shape[1] != self.dim:
+      raise ValueError(f"`cloud` must have shape [M, {self.dim}], got {cloud.shape}.")
+    return self.replace(cloud=cloud)
+
+
+def _array(name: str, value: Any, shape: tuple, *, nonneg: bool = False) -> np.ndarray:
+  arr = np.asarray(value, np.float64)
+  if arr.size == 0:
+    arr = arr.reshape(shape)
+  if arr.shape != shape:
+    raise ValueError(f"`{name}` has shape {arr.shape}, expected {shape}.")
+  if not np.all(np.isfinite(arr)):
+    raise ValueError(f"`{name}` must be finite.")
+  if nonneg and np.any(arr < 0):
+    raise ValueError(f"`{name}` must be >= 0, got min {arr.min()}.")
+  return arr
+
+
+def _rotations(name: str, value: Any, count: int, dim: int) -> np.ndarray:
+  rot = _array(name, value, (count, dim, dim))
+  err = np.abs(np.einsum("kij,kil->kjl", rot, rot) - np.eye(dim)).max(initial=0.0)
+  if err > 1e-6:
+    raise ValueError(f"`{name}` must hold rotation matrices (R^T R = I); off by {err:.3g}.")
+  return rot
+
+
+def make_world(
+  bounds: Any,
+  *,
+  box_centers: Any = (),
+  box_sizes: Any = (),
+  box_rotations: Any | None = None,
+  sphere_centers: Any = (),
+  sphere_radii: Any = (),
+  cylinder_centers: Any = (),
+  cylinder_rotations: Any = (),
+  cylinder_radii: Any = (),
+  cylinder_heights: Any = (),
+  cloud: Any | None = None,
+) -> World:
+  """Builds a `World`, checking every shape and value (float64 NumPy arrays).
+
+  Raises:
+    ValueError: naming the field, the shape or value seen and the one expected.
+  """
+  bounds = np.asarray(bounds, np.float64)
+  if bounds.ndim != 2 or bounds.shape[1] != 2 or bounds.shape[0] not in (2, 3):
+    raise ValueError(f"`bounds` must have shape [W, 2] with W = 2 or 3, got {bounds.shape}.")
+  if not np.all(bounds[:, 1] > bounds[:, 0]):
+    raise ValueError(f"`bounds` must have low < high in every row, got {bounds.tolist()}.")
+  w = bounds.shape[0]
+  k = int(np.size(box_centers) // w)
+  centers = _array("box_centers", box_centers, (k, w))
+  sizes = _array("box_sizes", box_sizes, (k, w), nonneg=True)
+  rotations = None if box_rotations is None else _rotations("box_rotations", box_rotations, k, w)
+  s = int(np.size(sphere_radii))
+  s_centers = _array("sphere_centers", sphere_centers, (s, w))
+  s_radii = _array("sphere_radii", sphere_radii, (s,), nonneg=True)
+  c = int(np.size(cylinder_radii))
+  if c and w != 3:
+    raise ValueError("cylinders need a 3D workspace.")
+  c_centers = _array("cylinder_centers", cylinder_centers, (c, 3))
+  c_rot = _rotations("cylinder_rotations", cylinder_rotations, c, 3)
+  c_radii = _array("cylinder_radii", cylinder_radii, (c,), nonneg=True)
+  c_heights = _array("cylinder_heights", cylinder_heights, (c,), nonneg=True)
+  world = World(
+    bounds, centers, sizes, rotations, s_centers, s_radii, c_centers, c_rot, c_radii, c_heights
+  )
+  return world if cloud is None else world.with_cloud(cloud)
+
+
+def box_world(bounds: Any, centers: Any, sizes: Any, *, cloud: Any | None = None) -> World:
+  """A world of closed axis-aligned boxes.
+
+  Args:
+    bounds: `[W, 2]` workspace bounds.
+    centers: `[K, W]` box centres.
+    sizes: `[K, W]` full edge lengths.
+    cloud: optional `[M, W]` point cloud.
+
+  Returns:
+    The `World`.
+  """
+  return make_world(bounds, box_centers=centers, box_sizes=sizes, cloud=cloud)

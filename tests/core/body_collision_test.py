@@ -1,0 +1,113 @@
+"""Tests for the body-sphere collision term of L_adapt (losses, nearest, adaptation) on an arm."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnet_jax import robots
+from mpnet_jax.core import adaptation, losses, models, nearest
+from tests import planar_arm
+
+
+def _cloud(rng, m=300):
+  return rng.uniform(-3.5, 3.5, (m, 2))
+
+
+def test_a_point_robot_body_term_is_the_seed_term_exactly():
+  rng = np.random.default_rng(0)
+  cloud = jnp.asarray(_cloud(rng), jnp.float32)
+  path = jnp.asarray(rng.uniform(-3, 3, (40, 2)), jnp.float32)
+  point = robots.point_robot(np.array([[-4.0, 4.0], [-4.0, 4.0]]))
+  assert float(losses.body_collision_term(point, path, cloud)) == float(
+    losses.collision_term(path, cloud)
+  )
+
+
+def test_arm_body_term_equals_float64_brute_force(x64):
+  rng = np.random.default_rng(1)
+  cloud = _cloud(rng)
+  q = rng.uniform(-np.pi, np.pi, (25, 3))
+  want = 0.0
+  for x in q:
+    for c in planar_arm.fk_reference(x):
+      d = np.min(np.linalg.norm(cloud - c, axis=-1)) - planar_arm.RADIUS
+      want += 1.0 / (1.0 + np.exp(d))
+  arm = planar_arm.arm()
+  got = losses.body_collision_term(arm, jnp.asarray(q), jnp.asarray(cloud))
+  np.testing.assert_allclose(float(got), want, rtol=1e-12)
+  got32 = jax.jit(lambda q, c: losses.body_collision_term(arm, q, c))(
+    jnp.asarray(q, jnp.float32), jnp.asarray(cloud, jnp.float32)
+  )
+  np.testing.assert_allclose(float(got32), want, rtol=1e-5)
+
+
+def test_arm_body_term_gradient_matches_finite_differences(x64):
+  rng = np.random.default_rng(2)
+  cloud = jnp.asarray(_cloud(rng, 80))
+  q = jnp.asarray(rng.uniform(-np.pi, np.pi, (6, 3)))
+  arm = planar_arm.arm()
+  fn = lambda q: losses.body_collision_term(arm, q, cloud, temperature=0.3)
+  grad = jax.grad(fn)(q)
+  eps = 1e-6
+  fd = np.zeros(q.shape)
+  for idx in np.ndindex(*q.shape):
+    e = np.zeros(q.shape)
+    e[idx] = eps
+    fd[idx] = (fn(q + e) - fn(q - e)) / (2 * eps)
+  np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-9)
+
+
+def test_grid_body_term_equals_brute_force_value_and_gradient(x64):
+  rng = np.random.default_rng(3)
+  cloud = _cloud(rng)
+  grid = nearest.build_grid(cloud, lower=-4.5, upper=4.5, cells_per_axis=16)
+  arm = planar_arm.arm()
+  q = jnp.asarray(rng.uniform(-np.pi, np.pi, (2, 10, 3)))  # [P, N, n]
+  c = jnp.asarray(cloud)
+
+  def on_grid(q):
+    centres, radii = robots.body_spheres(arm, q)
+    return jnp.sum(nearest.grid_body_collision_term(centres, radii, c, grid))
+
+  brute = lambda q: sum(losses.body_collision_term(arm, q[i], c) for i in range(2))
+  np.testing.assert_allclose(on_grid(q), brute(q), rtol=1e-12)
+  np.testing.assert_allclose(jax.grad(on_grid)(q), jax.grad(brute)(q), rtol=1e-10, atol=1e-12)
+
+
+def test_adapt_loss_on_the_arm_runs_under_jit_and_grad_with_and_without_the_grid():
+  rng = np.random.default_rng(4)
+  arm = planar_arm.arm()
+  cloud = _cloud(rng).astype(np.float32)
+  pnet = models.PNet(out_dim=3, hidden=(16, 8), num_dropout_layers=0)
+  enc = jnp.zeros(4)
+  x = jnp.zeros(4 + 3 + 3)
+  params = pnet.init(jax.random.PRNGKey(0), x)["params"]
+  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  starts = jnp.asarray(rng.uniform(-1, 1, (3, 3)), jnp.float32)
+  goals = jnp.asarray(rng.uniform(-1, 1, (3, 3)), jnp.float32)
+  spec = adaptation.RolloutSpec(num_steps=4, num_points=12)
+  task = adaptation.PathTask(enc, jnp.asarray(cloud), starts, goals)
+  grid = nearest.build_grid(cloud, lower=-4.5, upper=4.5, cells_per_axis=16)
+  loss = adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, robot=arm)
+  value, grad = jax.jit(jax.value_and_grad(loss))(params, task)
+  value_g, grad_g = jax.jit(jax.value_and_grad(loss))(params, task._replace(grid=grid))
+  np.testing.assert_allclose(value_g, value, rtol=1e-5)
+  for a, b in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(grad_g), strict=True):
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+  # Without the robot, a 3-joint configuration is not a point of the 2D cloud.
+  with pytest.raises(ValueError):
+    adaptation.make_adapt_loss(apply_fn, spec, rho=1.0)(params, task)
+  with pytest.raises(ValueError, match=r"expected \[P, 3\]"):
+    adaptation.adapt_pnet(
+      params,
+      task,
+      starts[:, :2],
+      goals[:, :2],
+      steps=1,
+      rho=1.0,
+      apply_fn=apply_fn,
+      spec=spec,
+      robot=arm,
+      inner_tx=adaptation.inner_optimizer(1e-3, 25.0),
+    )

@@ -1,0 +1,142 @@
+"""Tests for planners.robot_checker: planning for a robot the library has never seen."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnet_jax import planners, robots, worlds
+from tests import planar_arm
+
+RESOLUTION = 0.05
+
+
+def _world():
+  # A bar above the base: the extended arm cannot swing over it, a folded one can.
+  return worlds.box_world(np.array([[-4.0, 4.0], [-4.0, 4.0]]), [[0.0, 2.5]], [[2.0, 0.6]])
+
+
+def _via_policy(via):
+  """A stand-in network written outside the library: each end steps to the via configuration."""
+
+  def apply_fn(params, x, key=None):
+    del key
+    return params + 0.0 * x[-3:]
+
+  return apply_fn, jnp.asarray(via, jnp.float32)
+
+
+@functools.cache
+def _planner():
+  """`plan` for the arm, compiled once: the via configuration is the network's parameter."""
+  checker = planners.robot_checker(planar_arm.arm(), _world(), resolution=RESOLUTION)
+  apply_fn, _ = _via_policy(np.zeros(3))
+  return jax.jit(
+    lambda p, s, g: planners.plan(
+      apply_fn,
+      p,
+      jnp.zeros(4),
+      s,
+      g,
+      segment_collides=checker,
+      rng=None,
+      max_steps=6,
+      num_replans=2,
+    )
+  )
+
+
+def _plan(via):
+  run = _planner()
+  out = run(jnp.asarray(via, jnp.float32), START.astype(np.float32), GOAL.astype(np.float32))
+  return jax.device_get(out)
+
+
+START = np.array([0.0, 0.0, 0.0])
+GOAL = np.array([np.pi * 0.95, 0.0, 0.0])
+VIA = np.array([0.75, 2.6, -2.4])  # Found by a float64 search; the test checks it.
+
+
+def test_plan_with_robot_checker_moves_the_arm_around_the_bar():
+  arm, world = planar_arm.arm(), _world()
+  dense = lambda a, b: worlds.segments_collide_f64(arm, world, a, b, resolution=RESOLUTION / 10)
+  # The premise, in float64 and ten times denser: the direct motion hits the
+  # bar, the motions through the via configuration do not.
+  assert dense(START[None], GOAL[None])[0]
+  assert not dense(np.stack([START, VIA]), np.stack([VIA, GOAL])).any()
+  out = _plan(VIA)
+  assert bool(out.success)
+  path = out.points[out.mask]
+  np.testing.assert_allclose(path[0], START, atol=1e-6)
+  np.testing.assert_allclose(path[-1], GOAL, atol=1e-6)
+  assert len(path) == 3
+  np.testing.assert_allclose(path[1], VIA, atol=1e-6)
+  # Every reported success holds in float64, densely.
+  assert not dense(path[:-1].astype(np.float64), path[1:].astype(np.float64)).any()
+
+
+def test_a_via_configuration_in_collision_is_never_a_success():
+  arm, world = planar_arm.arm(), _world()
+  bad_via = np.array([np.pi / 2, 0.0, 0.0])  # Extended arm through the bar.
+  assert worlds.states_collide_f64(arm, world, bad_via)
+  out = _plan(bad_via)
+  assert not bool(out.success)
+  assert int(out.num_replans) == 2
+
+
+def test_robot_checker_refuses_a_missing_resolution_and_a_wrong_state():
+  arm, world = planar_arm.arm(), _world()
+  with pytest.raises(ValueError, match="`resolution` must be a finite number > 0"):
+    planners.robot_checker(arm, world)
+  checker = planners.robot_checker(arm, world, resolution=RESOLUTION)
+  with pytest.raises(ValueError, match=r"expected \(3,\)"):
+    checker(jnp.zeros(2), jnp.zeros(2))
+  # Point robots among boxes need no resolution: their test is exact.
+  point = robots.point_robot(world.bounds)
+  exact = planners.robot_checker(point, world)
+  assert bool(exact(jnp.array([-3.0, 2.5]), jnp.array([3.0, 2.5])))
+  assert not bool(exact(jnp.array([-3.0, 0.0]), jnp.array([3.0, 0.0])))
+
+
+def test_ompl_and_the_hybrid_planner_plan_the_arm_in_joint_space():
+  pytest.importorskip("ompl")
+  from mpnet_jax.planners import classical
+
+  arm, world = planar_arm.arm(), _world()
+  dense = lambda a, b: worlds.segments_collide_f64(arm, world, a, b, resolution=RESOLUTION / 10)
+  found = classical.plan_classical(
+    "rrt_connect", START, GOAL, robot=arm, world=world, resolution=RESOLUTION, time_limit=10.0
+  )
+  assert found.path is not None
+  np.testing.assert_array_equal(found.path[[0, -1]], np.stack([START, GOAL]))
+  assert not worlds.segments_collide_f64(
+    arm, world, found.path[:-1], found.path[1:], resolution=RESOLUTION
+  ).any()
+  assert found.cost >= np.linalg.norm(GOAL - START)
+  # The neural plan through a colliding via configuration fails; the hybrid
+  # planner hands its colliding segments to OMPL and succeeds, in float64.
+  neural = _plan(np.array([np.pi / 2, 0.0, 0.0]))
+  assert not bool(neural.success)
+  apply_fn, params = _via_policy(np.zeros(3))
+  out = planners.plan_hybrid(
+    apply_fn,
+    params,
+    jnp.zeros(4),
+    START,
+    GOAL,
+    robot=arm,
+    world=world,
+    resolution=RESOLUTION,
+    rng=None,
+    neural=neural,
+    fallback_time=10.0,
+  )
+  assert bool(out.success) and int(out.num_fallbacks) >= 1
+  path = out.points[out.mask]
+  np.testing.assert_array_equal(path[[0, -1]], np.stack([START, GOAL]))
+  assert not worlds.segments_collide_f64(
+    arm, world, path[:-1], path[1:], resolution=RESOLUTION
+  ).any()
+  assert dense(path[:-1], path[1:]).sum() <= 1  # Ten times denser: at most a graze.

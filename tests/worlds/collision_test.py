@@ -1,0 +1,142 @@
+"""Tests for mpnet_jax.worlds.collision: point robots and an arm, JAX against float64 NumPy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnet_jax import robots, worlds
+from mpnet_jax.core import metrics
+from mpnet_jax.planners import classical
+from tests import planar_arm
+
+BOUNDS = np.array([[-20.0, 20.0], [-20.0, 20.0]])
+
+
+def _box_world(rng, k=7, dim=2):
+  centers = rng.uniform(-15, 15, (k, dim))
+  sizes = rng.uniform(2, 6, (k, dim))
+  return worlds.box_world(BOUNDS[:1].repeat(dim, 0), centers, sizes)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_point_robot_states_and_segments_equal_the_box_tests(dim):
+  rng = np.random.default_rng(dim)
+  world = _box_world(rng, dim=dim)
+  robot = robots.point_robot(world.bounds)
+  q = rng.uniform(-22, 22, (500, dim))
+  want = np.array(metrics.points_in_boxes(q, world.box_centers, world.box_sizes))
+  want |= np.any(np.abs(q) > 20, axis=-1)
+  np.testing.assert_array_equal(worlds.states_collide_f64(robot, world, q), want)
+  got = jax.jit(jax.vmap(lambda x: worlds.state_collides(robot, world, x)))(q.astype(np.float32))
+  np.testing.assert_array_equal(got, want)
+  a, b = rng.uniform(-21, 21, (500, dim)), rng.uniform(-21, 21, (500, dim))
+  want = classical.segments_hit(a, b, world.box_centers, world.box_sizes, world.bounds)
+  np.testing.assert_array_equal(worlds.segments_collide_f64(robot, world, a, b), want)
+  seg = jax.jit(jax.vmap(lambda x, y: worlds.segment_collides(robot, world, x, y)))
+  np.testing.assert_array_equal(seg(a.astype(np.float32), b.astype(np.float32)), want)
+
+
+def test_non_finite_configurations_collide_everywhere():
+  world = _box_world(np.random.default_rng(0))
+  arm = planar_arm.arm()
+  for robot in (robots.point_robot(BOUNDS), arm):
+    n = robot.dof
+    state = jax.jit(lambda q, robot=robot: worlds.state_collides(robot, world, q))
+    seg = jax.jit(
+      lambda a, b, robot=robot: worlds.segment_collides(robot, world, a, b, resolution=0.1)
+    )
+    for bad in (np.nan, np.inf, -np.inf):
+      q = np.zeros(n)
+      q[0] = bad
+      assert bool(state(q.astype(np.float32)))
+      assert bool(worlds.states_collide_f64(robot, world, q))
+      assert bool(seg(q.astype(np.float32), np.zeros(n, np.float32)))
+      assert worlds.segments_collide_f64(robot, world, np.zeros((1, n)), q[None], resolution=0.1)[0]
+
+
+def _arm_world():
+  return worlds.make_world(
+    np.array([[-4.0, 4.0], [-4.0, 4.0]]),
+    box_centers=[[0.0, 2.5]],
+    box_sizes=[[2.0, 0.6]],
+    sphere_centers=[[2.2, -1.5]],
+    sphere_radii=[0.4],
+  )
+
+
+def _arm_brute_force(q, world, arm):
+  """Float64 loops: limits, every sphere against every obstacle, every self pair."""
+  if not np.all(np.isfinite(q)) or np.any(np.abs(q) > np.pi):
+    return True
+  c = planar_arm.fk_reference(q)
+  r = planar_arm.RADIUS
+  lo = world.box_centers - world.box_sizes / 2
+  hi = world.box_centers + world.box_sizes / 2
+  for p in c:
+    for k in range(len(lo)):
+      if np.linalg.norm(p - np.clip(p, lo[k], hi[k])) <= r:
+        return True
+    for s, rs in zip(world.sphere_centers, world.sphere_radii, strict=True):
+      if np.linalg.norm(p - s) <= r + rs:
+        return True
+  return any(np.linalg.norm(c[i] - c[j]) < 2 * r for i, j in arm.pairs)
+
+
+def test_arm_states_equal_float64_brute_force_and_f32_agrees():
+  arm, world = planar_arm.arm(), _arm_world()
+  rng = np.random.default_rng(1)
+  q = rng.uniform(-3.3, 3.3, (400, 3))
+  q[:50, 1:] = rng.uniform(2.6, 3.1, (50, 2)) * rng.choice([-1, 1], (50, 2))  # Folded: self pairs.
+  want = np.array([_arm_brute_force(x, world, arm) for x in q])
+  assert want.any() and not want.all()
+  np.testing.assert_array_equal(worlds.states_collide_f64(arm, world, q), want)
+  centres = planar_arm.fk(q)
+  np.testing.assert_allclose(centres, np.stack([planar_arm.fk_reference(x) for x in q]), atol=1e-12)
+  got = jax.jit(lambda x: worlds.state_collides(arm, world, x))(jnp.asarray(q, jnp.float32))
+  assert np.mean(np.asarray(got) == want) > 0.99  # f32 may differ only at contact.
+
+
+def test_arm_segments_check_every_state_at_most_resolution_apart():
+  arm, world = planar_arm.arm(), _arm_world()
+  rng = np.random.default_rng(2)
+  a, b = rng.uniform(-3, 3, (60, 3)), rng.uniform(-3, 3, (60, 3))
+  b[:5] = a[:5]
+  res = 0.1
+  want = []
+  for x, y in zip(a, b, strict=True):
+    k = max(int(np.ceil(np.max(np.abs(y - x)) / res)), 1)
+    states = [x + (i / k) * (y - x) for i in range(k)] + [y]
+    gaps = [np.max(np.abs(s1 - s0)) for s0, s1 in zip(states[:-1], states[1:], strict=True)]
+    assert max(gaps, default=0.0) <= res + 1e-12
+    want.append(any(_arm_brute_force(s, world, arm) for s in states))
+  want = np.array(want)
+  assert want.any() and not want.all()
+  np.testing.assert_array_equal(worlds.segments_collide_f64(arm, world, a, b, resolution=res), want)
+  seg = jax.jit(jax.vmap(lambda x, y: worlds.segment_collides(arm, world, x, y, resolution=res)))
+  got = np.asarray(seg(a.astype(np.float32), b.astype(np.float32)))
+  assert np.mean(got == want) > 0.95
+  with pytest.raises(ValueError, match="`resolution` must be a finite number > 0"):
+    worlds.segment_collides(arm, world, a[0], b[0])
+
+
+def test_float32_step_counts_never_leave_a_gap_wider_than_the_resolution():
+  """A span that float32 divides into one step more than float64 still fits the state buffer."""
+  lim = 2.8973
+  resolution = 2 * lim / 23
+  robot = robots.make_robot([-lim, -1.0], [lim, 1.0], robots.point_fk, np.zeros(1))
+  # Not a point among boxes only (a cylinder-free, rotated box), so the check is discretised.
+  rot = np.eye(2)[None]
+  for x in np.linspace(-lim + 0.2, lim - 0.2, 41):
+    world = worlds.make_world(
+      np.array([[-5.0, 5.0], [-5.0, 5.0]]),
+      box_centers=[[x, 0.0]],
+      box_sizes=[[1.2 * resolution, 0.5]],
+      box_rotations=rot,
+    )
+    a, b = np.array([-lim, 0.0]), np.array([lim, 0.0])
+    assert worlds.segments_collide_f64(robot, world, a[None], b[None], resolution=resolution)[0]
+    got = worlds.segment_collides(
+      robot, world, a.astype(np.float32), b.astype(np.float32), resolution=resolution
+    )
+    assert bool(got), x
