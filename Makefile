@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(LAUNCH) --mode=all
 
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 tests
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadgroup tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check mpnet_jax experiments tests

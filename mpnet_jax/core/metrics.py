@@ -22,9 +22,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mpnet_jax import robots, worlds
 from mpnet_jax.core import _checks, losses, splines
 from mpnet_jax.core._numerics import previous_real_index
-from mpnet_jax.worlds import geometry
+from mpnet_jax.robots import Robot
+from mpnet_jax.worlds import World, geometry
 
 
 def _sq_distances(x: jax.Array, y: jax.Array) -> jax.Array:
@@ -56,6 +58,46 @@ def collision_percentage(
     sq = jnp.where(jnp.asarray(cloud_mask, bool)[None, :], sq, jnp.inf)
   hit = jnp.min(sq, axis=-1) <= jnp.square(epsilon)
   return jnp.mean(hit.astype(points.dtype))
+
+
+def body_collision_percentage(
+  robot: Robot,
+  configurations: jax.typing.ArrayLike,
+  cloud: jax.typing.ArrayLike,
+  epsilon: jax.typing.ArrayLike,
+  cloud_mask: jax.typing.ArrayLike | None = None,
+) -> jax.Array:
+  """Fraction of the states whose body has a sphere within `epsilon` of a cloud point.
+
+  A sphere of radius r at centre c is within `epsilon` when the nearest cloud
+  point is at most `epsilon + r` from c. For a point robot this is
+  `collision_percentage(configurations, cloud, epsilon)`.
+
+  Args:
+    robot: a `mpnet_jax.robots.Robot`.
+    configurations: `[N, n]` path states.
+    cloud: `[M, W]` obstacle cloud.
+    epsilon: `[]` distance threshold.
+    cloud_mask: optional `[M]` bool; False marks padded cloud points.
+
+  Returns:
+    `[]` fraction in [0, 1].
+  """
+  _checks.check_rank("configurations", configurations, 2)
+  _checks.check_nonnegative("epsilon", epsilon)
+  centres, radii = robots.body_spheres(robot, jnp.asarray(configurations))  # [N, B, W]
+  cloud = jnp.asarray(cloud, centres.dtype)
+  keep = None if cloud_mask is None else jnp.asarray(cloud_mask, bool)
+
+  def state_hit(c):  # [B, W] -> [] bool, one state at a time: [B, M] differences.
+    sq = _sq_distances(c, cloud)
+    if keep is not None:
+      sq = jnp.where(keep[None, :], sq, jnp.inf)
+    reach = jnp.asarray(epsilon, c.dtype) + radii
+    return jnp.any(jnp.min(sq, axis=-1) <= jnp.square(reach))
+
+  hit = jax.lax.map(state_hit, centres, batch_size=16)
+  return jnp.mean(hit.astype(centres.dtype))
 
 
 def collision_rate(percentages: jax.typing.ArrayLike, gamma: jax.typing.ArrayLike) -> jax.Array:
@@ -217,6 +259,42 @@ def path_in_collision(
   return jnp.any(segments_in_collision(starts, ends, box_centers, box_sizes))
 
 
+def robot_path_in_collision(
+  robot: Robot,
+  world: World,
+  points: jax.typing.ArrayLike,
+  mask: jax.typing.ArrayLike | None = None,
+  *,
+  resolution: float | None = None,
+) -> jax.Array:
+  """Whether the polyline through the real waypoints collides, by `worlds.segment_collides`.
+
+  Exact for a point robot among axis-aligned boxes (then it is
+  `path_in_collision`); otherwise states at most `resolution` apart.
+
+  Args:
+    robot: the robot.
+    world: the world.
+    points: `[T, n]` waypoints.
+    mask: optional `[T]` bool of real waypoints; padding is skipped.
+    resolution: see `worlds.segment_collides`.
+
+  Returns:
+    `[]` bool.
+  """
+  points = jnp.asarray(points)
+  t_len = points.shape[0]
+  mask = jnp.ones((t_len,), bool) if mask is None else jnp.asarray(mask, bool)
+  prev = previous_real_index(mask)
+  first = jnp.argmax(mask)
+  starts = points[jnp.where(prev >= 0, prev, first)]
+  ends = jnp.where(mask[:, None], points, starts)
+  hits = jax.vmap(lambda a, b: worlds.segment_collides(robot, world, a, b, resolution=resolution))(
+    starts, ends
+  )
+  return jnp.any(hits)
+
+
 class PathMetrics(NamedTuple):
   """Per-path evaluation measures (the seed's section 4.1.3).
 
@@ -262,6 +340,9 @@ def evaluate_paths(
   num_points_collision: int = 1000,
   order: int = 2,
   merge_fraction: float = splines.DEFAULT_MERGE_FRACTION,
+  robot: Robot | None = None,
+  world: World | None = None,
+  resolution: float | None = None,
 ) -> PathMetrics:
   """Measures a batch of predicted paths of one environment against experts.
 
@@ -279,6 +360,12 @@ def evaluate_paths(
     num_points_collision: equidistant points for the collision fraction.
     order: spline order.
     merge_fraction: see `splines.resample_path`.
+    robot: the robot of the configurations (None: points of the cloud's
+      workspace); the collision fraction then counts states whose body is
+      within `epsilon` of the cloud (`body_collision_percentage`).
+    world: instead of the boxes, the world of the exact check
+      (`robot_path_in_collision`; a point robot when `robot` is None).
+    resolution: the joint-space step of that check, where it is not exact.
 
   Returns:
     `PathMetrics` with `[P]` fields.
@@ -289,8 +376,10 @@ def evaluate_paths(
     raise ValueError(
       f"`points` holds {jnp.shape(points)[0]} paths but `expert` holds {jnp.shape(expert)[0]}."
     )
-  _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
-  _checks.check_last_dim("expert", expert, jnp.shape(cloud)[-1], other="`cloud`")
+  body = None if robot is None or robot.is_point else robot
+  if body is None:
+    _checks.check_last_dim("points", points, jnp.shape(cloud)[-1], other="`cloud`")
+    _checks.check_last_dim("expert", expert, jnp.shape(cloud)[-1], other="`cloud`")
   cloud = jnp.asarray(cloud)
   resample = lambda n: jax.vmap(
     lambda p, m: splines.resample_path(p, n, m, order, merge_fraction=merge_fraction)
@@ -304,8 +393,19 @@ def evaluate_paths(
   waypoint_lengths = jax.vmap(losses.path_length)(real_points, mask)
   l2 = jax.vmap(losses.supervised_l2)(pred, ref)
   # A few paths at a time: the dense [N, M, D] differences dominate memory.
-  frac = jax.lax.map(lambda d: collision_percentage(d, cloud, epsilon), dense, batch_size=8)
-  if box_centers is None:
+  if body is None:
+    frac = jax.lax.map(lambda d: collision_percentage(d, cloud, epsilon), dense, batch_size=8)
+  else:
+    frac = jax.vmap(lambda d: body_collision_percentage(body, d, cloud, epsilon))(dense)
+  if world is not None:
+    if robot is None:
+      dim = jnp.shape(points)[-1]
+      lim = jnp.tile(jnp.array([[-jnp.inf, jnp.inf]]), (dim, 1))
+      robot = Robot(lim[:, 0], lim[:, 1], robots.point_fk, jnp.zeros(1), ())
+    exact = jax.vmap(
+      lambda p, m: robot_path_in_collision(robot, world, p, m, resolution=resolution)
+    )(points, mask)
+  elif box_centers is None:
     exact = jnp.zeros(frac.shape, bool)
   else:
     exact = jax.vmap(lambda p, m: path_in_collision(p, box_centers, box_sizes, m))(points, mask)

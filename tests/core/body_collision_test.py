@@ -111,3 +111,75 @@ def test_adapt_loss_on_the_arm_runs_under_jit_and_grad_with_and_without_the_grid
       robot=arm,
       inner_tx=adaptation.inner_optimizer(1e-3, 25.0),
     )
+
+
+def test_body_collision_percentage_equals_float64_brute_force(x64):
+  from mpnet_jax.core import metrics
+
+  rng = np.random.default_rng(5)
+  cloud = _cloud(rng, 12)  # Sparse, so that some states are clear.
+  q = rng.uniform(-np.pi, np.pi, (40, 3))
+  eps = 0.1
+  want = np.mean(
+    [
+      any(
+        np.min(np.linalg.norm(cloud - c, axis=-1)) <= eps + planar_arm.RADIUS
+        for c in planar_arm.fk_reference(x)
+      )
+      for x in q
+    ]
+  )
+  assert 0 < want < 1
+  got = metrics.body_collision_percentage(planar_arm.arm(), jnp.asarray(q), jnp.asarray(cloud), eps)
+  assert float(got) == pytest.approx(want, abs=1e-12)
+  point = robots.point_robot(np.array([[-4.0, 4.0], [-4.0, 4.0]]))
+  pts = jnp.asarray(rng.uniform(-3, 3, (50, 2)))
+  assert float(metrics.body_collision_percentage(point, pts, jnp.asarray(cloud), 0.3)) == float(
+    metrics.collision_percentage(pts, jnp.asarray(cloud), 0.3)
+  )
+
+
+def test_evaluate_paths_with_a_world_equals_the_box_check_and_the_arm_float64_check():
+  from mpnet_jax import worlds
+  from mpnet_jax.core import metrics
+
+  rng = np.random.default_rng(6)
+  # Point robot: the world's exact check is the boxes' one.
+  centers, sizes = rng.uniform(-3, 3, (4, 2)), rng.uniform(0.5, 1.5, (4, 2))
+  world = worlds.box_world(np.array([[-4.0, 4.0], [-4.0, 4.0]]), centers, sizes)
+  pts = jnp.asarray(rng.uniform(-3.5, 3.5, (6, 5, 2)), jnp.float32)
+  mask = jnp.asarray(np.arange(5) < rng.integers(2, 6, (6, 1)))
+  cloud = jnp.asarray(_cloud(rng), jnp.float32)
+  kw = dict(num_points_l2=16, num_points_collision=32)
+  args = (pts, mask, jnp.ones(6, bool), pts, mask, cloud, 0.2)
+  with_boxes = metrics.evaluate_paths(*args, centers, sizes, **kw)
+  with_world = metrics.evaluate_paths(*args, world=world, **kw)
+  np.testing.assert_array_equal(with_world.exact_collision, with_boxes.exact_collision)
+  assert with_boxes.exact_collision.any() and not with_boxes.exact_collision.all()
+  # The arm: the exact flag is the float64 segment check of its waypoints.
+  arm = planar_arm.arm()
+  q = jnp.asarray(rng.uniform(-3, 3, (4, 3, 3)), jnp.float32)
+  qmask = jnp.ones((4, 3), bool)
+  out = metrics.evaluate_paths(
+    q,
+    qmask,
+    jnp.ones(4, bool),
+    q,
+    qmask,
+    cloud,
+    0.1,
+    robot=arm,
+    world=world,
+    resolution=0.1,
+    **kw,
+  )
+  want = [
+    worlds.segments_collide_f64(
+      arm, world, np.asarray(p[:-1]), np.asarray(p[1:]), resolution=0.1
+    ).any()
+    for p in q
+  ]
+  np.testing.assert_array_equal(out.exact_collision, want)
+  assert out.collision_fraction.shape == (4,) and np.all(
+    (out.collision_fraction >= 0) & (out.collision_fraction <= 1)
+  )

@@ -20,6 +20,9 @@ import pytest
 
 from mpnet_jax.experiment import layout
 
+# One worker builds this module's trained workdir once (`make test` runs `--dist loadgroup`).
+pytestmark = pytest.mark.xdist_group("pipeline")
+
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SMALL = [
   "--config.data.num_workers=1",

@@ -35,6 +35,9 @@ from mpnet_jax.runtime import seeds
 from mpnet_jax.stages import meta_train, train
 from tests.shared_data import MPNET_SIMPLE2D
 
+# One worker builds this module's trained workdir once (`make test` runs `--dist loadgroup`).
+pytestmark = pytest.mark.xdist_group("meta_train")
+
 # Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
 META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
 
