@@ -399,9 +399,7 @@ def evaluate_paths(
     frac = jax.vmap(lambda d: body_collision_percentage(body, d, cloud, epsilon))(dense)
   if world is not None:
     if robot is None:
-      dim = jnp.shape(points)[-1]
-      lim = jnp.tile(jnp.array([[-jnp.inf, jnp.inf]]), (dim, 1))
-      robot = Robot(lim[:, 0], lim[:, 1], robots.point_fk, jnp.zeros(1), ())
+      robot = robots.free_point(jnp.shape(points)[-1])
     exact = jax.vmap(
       lambda p, m: robot_path_in_collision(robot, world, p, m, resolution=resolution)
     )(points, mask)

@@ -113,12 +113,6 @@ def _unbounded(dim: int) -> np.ndarray:
   return np.tile(np.array([[-np.inf, np.inf]]), (dim, 1))
 
 
-def _free_point(dim: int, bounds: Any | None = None) -> Robot:
-  """A point robot limited to `bounds` (any D, traced or not); without them, unbounded."""
-  lim = _unbounded(dim) if bounds is None else bounds
-  return Robot(lim[:, 0], lim[:, 1], robots.point_fk, np.zeros(1), ())
-
-
 def box_checker(
   box_centers: jax.typing.ArrayLike,
   box_sizes: jax.typing.ArrayLike,
@@ -164,7 +158,8 @@ def box_checker(
     *_no_spheres(dim),
     *_no_cylinders(),
   )
-  return robot_checker(_free_point(dim, None if bounds is None else jnp.asarray(bounds)), world)
+  point = robots.free_point(dim, None if bounds is None else jnp.asarray(bounds))
+  return robot_checker(point, world)
 
 
 def _no_spheres(dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -211,7 +206,7 @@ def cloud_checker(
   world = worlds.World(
     _unbounded(dim), np.zeros((0, dim)), np.zeros((0, dim)), None, cloud, radii, *_no_cylinders()
   )
-  return robot_checker(_free_point(dim), world)
+  return robot_checker(robots.free_point(dim), world)
 
 
 def _check_dim(point: jax.Array, dim: int) -> None:

@@ -177,6 +177,16 @@ def point_robot(bounds: Any, *, name: str = "point") -> Robot:
   return make_robot(bounds[:, 0], bounds[:, 1], point_fk, np.zeros(1), None, name=name)
 
 
+def free_point(dim: int, bounds: Any | None = None) -> Robot:
+  """A point robot of a `dim`-dimensional space, unchecked: the checkers' internal point.
+
+  Unlike `point_robot`, `bounds` may have any number of rows and be traced;
+  without `bounds` the limits are infinite (no limit check).
+  """
+  lim = np.tile(np.array([[-np.inf, np.inf]]), (dim, 1)) if bounds is None else bounds
+  return Robot(lim[:, 0], lim[:, 1], point_fk, np.zeros(1), ())
+
+
 def body_spheres(robot: Robot, q: Any) -> tuple[Any, Any]:
   """The body's spheres at configurations `q`.
 
