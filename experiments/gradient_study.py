@@ -69,8 +69,8 @@ SETTINGS = (
 
 def meta_batch(config: ml_collections.ConfigDict, workdir: str) -> adaptation.PathTask:
   """The meta-batch of meta-step 0 (`meta_training.meta_train`'s), experts resampled."""
-  ds = layout.load_dataset(config, workdir)
-  train = layout.split_problems(workdir, ds, "train", "seen", as_numpy=True)
+  ds = layout.workdir_dataset(config, workdir)
+  train = layout.workdir_split(workdir, ds, "train", "seen", as_numpy=True)
   m, spec = config.meta, builders.rollout_spec(config)
   batch, mask = tasks.sample_meta_batch(
     train, seeds.epoch_rng(config.seed, 0), m.tasks_per_step, m.paths_per_task, m.paths_per_env
@@ -95,7 +95,7 @@ def meta_gradients(
   """`(g1, g2)`: the first- and second-order meta-gradients of PNet's parameters.
 
   Both come from `meta.meta_value_and_grad` on the MAML problem of `config`
-  (`problems.make_meta_problem`, its inner loop and `L_meta`), at `order=1` and
+  (`builders.make_meta_problem`, its inner loop and `L_meta`), at `order=1` and
   `order=2`, in `dtype` (float64 needs `jax.enable_x64`).
   """
   cast = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)

@@ -2,7 +2,7 @@
 
 One meta-step is one call of the jitted `mpnet_jax.core.meta.meta_value_and_grad`
 (`L_adapt` inner loss, `L_meta` outer loss) on an `experiments.workload`
-workload, built by `problems.make_meta_problem` as in training.
+workload, built by `builders.make_meta_problem` as in training.
 `measure_method` compiles and times it, with this machine's matmul reference
 rates measured between the timed meta-steps; `measure_method_isolated` runs
 that in a fresh Python process, so that its peak RSS is its own. The program
@@ -41,7 +41,7 @@ def build_meta_step(
   """The meta-step of `method` and its arguments, ready to `jax.jit`.
 
   The losses, the inner loop (clipped SGD, or clipped Meta-SGD) and the
-  meta-parameters come from `problems.make_meta_problem`, as in training. PNet
+  meta-parameters come from `builders.make_meta_problem`, as in training. PNet
   is freshly initialised (dropout off, as in adaptation). Meta-SGD's learning
   rates start at the inner step size everywhere.
 

@@ -4,7 +4,7 @@
         --repeats=1 --warmup=1 [--num_threads=1] [--json_out=/tmp/torch.json]
 
 `torch_meta_step` computes what `jax_step.build_meta_step` computes (the
-library's `meta.meta_value_and_grad` with `problems.make_meta_problem`'s losses
+library's `meta.meta_value_and_grad` with `builders.make_meta_problem`'s losses
 and inner loop), written the way learn2learn's MAML is: the parameters are a
 functional list of tensors, each inner step is `torch.autograd.grad` of
 `L_adapt` with `create_graph=(order == 2)`, and first order (FOMAML) takes
@@ -117,7 +117,7 @@ def params_from_jax(theta: Any, dtype: torch.dtype | None = None) -> list[torch.
   """PNet's flax parameters as the tensor list of `torch_meta_step`.
 
   Args:
-    theta: `problems.MetaParams` (its `pnet`, as `jax_step.build_meta_step`
+    theta: `builders.MetaParams` (its `pnet`, as `jax_step.build_meta_step`
       returns) or PNet's flax parameter dict.
     dtype: torch dtype; None keeps the arrays' own.
 
@@ -159,7 +159,7 @@ def step_options(method: str, workload: workload_lib.Workload) -> dict[str, Any]
   """The keyword options of `torch_meta_step` for the JAX benchmark's `method` and `workload`.
 
   They are read from `workload.benchmark_config` (the paper's Simple2D config),
-  as `problems.make_meta_problem` reads them.
+  as `builders.make_meta_problem` reads them.
 
   Raises:
     ValueError: for a method other than 'fomaml' or 'maml', or a config whose

@@ -89,7 +89,7 @@ def make_tasks(
     A `PathTask` with `encoding [T, 28]`, `cloud [T, M, 2]`, `starts` and
     `goals [T, P, 2]` and `expert [T, P, N, 2]` (straight start-goal segments at
     `N = num_points` equidistant points), and with `cloud_grid` each cloud's
-    nearest-point grid over the workspace (`problems.cloud_grids`, as training).
+    nearest-point grid over the workspace (`tasks.cloud_grids`, as training).
   """
   rng = np.random.default_rng(seed)
   centers = rng.uniform(-BOUND + BOX_SIZE, BOUND - BOX_SIZE, (num_tasks, NUM_BOXES, 1, DIM))

@@ -111,7 +111,7 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.meta.inner_steps = 5  # A.
   # The fields below with a variant key ('rho', 't', 'step', 'opt') are study options of
   # `config.pipeline.meta_variants` (e.g. 'fomaml:rho=0.5'); they name the stage when they
-  # differ from the seed's values given here (problems.VARIANT_OPTIONS).
+  # differ from the seed's values given here (variants.VARIANT_OPTIONS).
   config.meta.rho = 1.0  # 'rho': analytic collision weight (RNet and CNet drop it).
   config.meta.temperature = 0.0  # 't': > 0 switches the inner collision term to a soft-min.
   config.meta.outer_optimizer = "sgd"  # 'opt': chain(clip_by_global_norm, sgd(beta)), the seed's.

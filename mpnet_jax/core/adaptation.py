@@ -6,7 +6,7 @@ rollout is resampled equidistantly along a polyharmonic spline, and the mean of
     L_adapt = path length + rho * sum_n sigmoid(-min_m ||p_n - o_m||)
 
 over the batch is descended for a few steps. No expert path is used, so this
-runs at test time. The inner loop is `mpnet_jax.core.meta.adapt` (one `lax.scan`),
+runs at test time. The inner loop is `mpnet_jax.core.meta.inner_adapt` (one `lax.scan`),
 the same loop the meta-learners differentiate through.
 
 Learned collision terms (the seed's section 3.4) plug in as a `collision_fn`
@@ -49,7 +49,7 @@ class PathTask(NamedTuple):
     goals: `[P, n]` goal configurations.
     expert: `[P, N, D]` expert paths resampled to `N` equidistant points (used
       only by supervised meta-losses; `None` at test time).
-    grid: optional `nearest.CloudGrid` of `cloud` (`problems.cloud_grids`):
+    grid: optional `nearest.CloudGrid` of `cloud` (`tasks.cloud_grids`):
       the hard-min collision term then searches each point's cell's few
       candidates instead of all `M` points (same value and gradient).
   """
@@ -87,7 +87,7 @@ _DEFAULT_SPEC = RolloutSpec()
 
 
 class AdaptResult(NamedTuple):
-  """Output of `adapt`.
+  """Output of `adapt_pnet`.
 
   Attributes:
     params: adapted PNet parameters.

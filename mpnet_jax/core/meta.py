@@ -9,7 +9,7 @@ any pytree. A batch of tasks is a pytree whose leaves share a leading task axis
 * `meta_loss(params, task) -> []`: the outer loss evaluated at the adapted
   parameters, for MPNet the supervised L2 to the expert path `L_meta`.
 
-The inner loop (`adapt`) is a `lax.scan` of `num_steps` updates by an optax
+The inner loop (`inner_adapt`) is a `lax.scan` of `num_steps` updates by an optax
 transformation. `meta_value_and_grad` differentiates the outer loss through it:
 
 * `order=2` is full MAML (the inner `jax.grad` is differentiated again);
@@ -282,7 +282,7 @@ def meta_value_and_grad(
   """Meta-loss and its gradient w.r.t. the initial parameters, over tasks.
 
   For each task, `params` are adapted with `num_steps` updates of `inner_tx`
-  on `adapt_loss` (see `adapt`); the task's outer loss is `meta_loss` at the
+  on `adapt_loss` (see `inner_adapt`); the task's outer loss is `meta_loss` at the
   adapted parameters (or, with `msl_weights`, the weighted sum over steps
   i = 1..num_steps of `meta_loss` after step i). Loss and gradient are the
   means over the task axis.

@@ -335,7 +335,7 @@ def pnet_problem(config: ml_collections.ConfigDict, rho: Any) -> MetaProblem:
   """Adapted PNet's problem: the analytic collision term at `rho`, clipped SGD, no remat.
 
   It is the analytic-collision meta problem, with `config.adapt.temperature`;
-  adapt `MetaParams(pnet=params)` with `adapt`.
+  adapt `MetaParams(pnet=params)` with `adapt_to_task`.
   """
   return make_meta_problem(
     config, MetaVariant("fomaml"), rho=rho, temperature=config.adapt.temperature, remat=False

@@ -100,7 +100,7 @@ def write_json(path: str, value: Any) -> None:
   atomic_text(path, json.dumps(value, indent=2))
 
 
-def load_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_enet: bool = False):
+def workdir_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_enet: bool = False):
   """Loads `DIR/dataset`, checking it exists and matches `config.dim`."""
   from mpnet_jax import data  # The data layer is only needed by the stages.
 
@@ -160,13 +160,13 @@ def load_encodings(workdir: str, env_ids: np.ndarray) -> np.ndarray:
   return out
 
 
-def split_problems(
+def workdir_split(
   workdir: str, ds, name: str, group: str, *, as_numpy: bool = False, grid: bool = False
 ) -> tasks.SplitProblems:
   """The `SplitProblems` of split `name` over environment group `group`, with their encodings.
 
   With `grid`, each task carries its cloud's nearest-point grid over the
-  dataset's workspace (`problems.cloud_grids`).
+  dataset's workspace (`tasks.cloud_grids`).
   """
   split = ds.split(name, group)
   return tasks.split_problems(
@@ -378,7 +378,7 @@ def restore_meta_params(
 ) -> builders.MetaParams:
   """The `MetaParams` of the latest checkpoint of `variant` (default: `config.meta`'s).
 
-  Adapt them with `problems.adapt(problems.make_meta_problem(config, variant), params, task,
+  Adapt them with `builders.adapt_to_task(builders.make_meta_problem(config, variant), params, task,
   steps=A)`.
 
   Raises:

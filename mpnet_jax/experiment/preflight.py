@@ -3,7 +3,7 @@
 `check_config(config)` rejects out-of-range values (negative epochs or
 learning rates, negative rho, counts of 0, ...) with one ValueError naming
 every bad field, the value seen and the range expected; `config.meta` is
-checked by `problems.check_meta_config`. Fields a config does not have are
+checked by `variants.check_meta_config`. Fields a config does not have are
 skipped, so partial configs (tests, notebooks) pass. A non-empty
 `data.mpnet_layouts` must be a folder holding valid MPNet layout files, for a
 world that takes them. `check_workdir(workdir)`
@@ -184,7 +184,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   rates > 0, batch sizes and path counts >= 1, rho >= 0, ...) and a set
   `data.mpnet_layouts` (an existing folder with valid MPNet layout files, for
   a world that takes them), then `config.meta` with
-  `problems.check_meta_config` when the config has one.
+  `variants.check_meta_config` when the config has one.
 
   Raises:
     ValueError: listing each bad field (`config.<field> must be ..., got

@@ -588,7 +588,7 @@ def benchmark_planners(
 
 def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
   check_planner_config(config)
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   models = load_models(config, workdir, config.planner.models)
   if not models:
     raise ValueError("config.planner.models selects no model to plan with.")
@@ -668,7 +668,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
 
   check_planner_config(config)
   c = config.plan
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   env_id = int(c.env_id)
   groups = {int(e): "seen" for e in ds.seen_envs} | {int(e): "unseen" for e in ds.unseen_envs}
   if env_id not in groups:
@@ -677,7 +677,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
     )
   split = ds.split("test", groups[env_id])
   row = int(np.nonzero(np.asarray(split.env_ids) == env_id)[0][0])
-  split_problems = layout.split_problems(workdir, ds, "test", groups[env_id])
+  split_problems = layout.workdir_split(workdir, ds, "test", groups[env_id])
   expert = None
   if len(c.start) or len(c.goal):
     start, goal = np.asarray(c.start, np.float64), np.asarray(c.goal, np.float64)

@@ -5,7 +5,7 @@ test environment (seen and unseen separately), PNet is refined on the test
 start/goal pairs with A steps of the unsupervised loss, rolled out, and
 measured against the expert paths. `evaluate(config, workdir)` adds the expert
 paths and every meta-learned model of the workdir. Every model adapts through
-`problems.adapt` (Adapted PNet is the analytic-collision meta problem). The
+`builders.adapt_to_task` (Adapted PNet is the analytic-collision meta problem). The
 per-environment work is one jitted function; the Python loop is over
 environments only. Tables and figures are written by `reporting`.
 
@@ -56,8 +56,8 @@ def make_env_evaluator(
 ):
   """A jitted `(meta_params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps)`.
 
-  Adapts with `problems.adapt` on `problem_fn(rho)` (Adapted PNet:
-  `lambda rho: problems.pnet_problem(config, rho)`; a meta-learned model
+  Adapts with `builders.adapt_to_task` on `problem_fn(rho)` (Adapted PNet:
+  `lambda rho: builders.pnet_problem(config, rho)`; a meta-learned model
   ignores `rho`), rolls out and measures one environment. Returns
   `(PathMetrics, loss_before, loss_after, resampled)`, with `resampled [P,
   num_points_l2, D]` the predicted paths.
@@ -261,7 +261,7 @@ def adapt_eval(
 
 
 def _adapt_eval(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   params, run = layout.restore_pnet(config, workdir), pnet_evaluator(config)
   records = []
   for group, _, split in _test_splits(config, ds, workdir):
@@ -345,7 +345,7 @@ def evaluate(
 
 
 def _evaluate(config, workdir: str, *, progress: bool) -> dict[str, Any]:
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   pnet_params, pnet_run = layout.restore_pnet(config, workdir), pnet_evaluator(config)
   models = load_meta_models(config, workdir)
   rhos = [float(r) for r in config.adapt.rhos]

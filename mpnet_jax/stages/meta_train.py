@@ -4,9 +4,9 @@ Environments are tasks. The jitted `meta_step(state, tasks) -> (state,
 metrics)` adapts PNet with A steps of the unsupervised `L_adapt` per
 environment and updates the meta-parameters on the supervised `L_meta` (MAML,
 FOMAML, Meta-SGD) or moves PNet towards the adapted parameters (Reptile). The
-losses and inner loop come from `problems.make_meta_problem`; `meta_train`
+losses and inner loop come from `builders.make_meta_problem`; `meta_train`
 runs the meta-step through `train.fit`, the same loop as pre-training, with a
-validation that adapts each environment through `problems.adapt`.
+validation that adapts each environment through `builders.adapt_to_task`.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def make_meta_step(
     `inner_steps` steps of `L_adapt` (with the MAML++ multi-step loss when
     `msl_epochs` is set, annealed by `state.epoch`), then one `outer_tx` step
     on every meta-parameter.
-  * Reptile: each task adapts PNet (`meta.adapt`, vmapped) and
+  * Reptile: each task adapts PNet (`meta.inner_adapt`, vmapped) and
     `meta.reptile_update` moves PNet towards the mean adapted parameters. A
     learned collision term has no Reptile update; it takes an `outer_tx` step
     on its first-order `L_meta` gradient through the adaptation (one
@@ -53,9 +53,9 @@ def make_meta_step(
   parameters and optimiser state as they were and counts one skip.
 
   Args:
-    problem: from `problems.make_meta_problem`.
-    outer_tx: the outer optimiser (see `problems.meta_outer_optimizer`).
-    method: one of `problems.META_METHODS`.
+    problem: from `builders.make_meta_problem`.
+    outer_tx: the outer optimiser (see `builders.meta_outer_optimizer`).
+    method: one of `variants.META_METHODS`.
     inner_steps: A.
     msl_epochs: MSL annealing epochs, or None for the final-step loss only.
     reptile_step_size: Reptile's outer step size.
@@ -190,7 +190,7 @@ def make_meta_validator(problem: MetaProblem, *, steps: int):
 
   Each environment of `tasks` (a `PathTask` of `[E, ...]` arrays with
   `expert [E, P, N, D]`) is adapted with `steps` steps of the method's own
-  `L_adapt` (`problems.adapt`). Row `e` holds the sums of the per-path L2 over
+  `L_adapt` (`builders.adapt_to_task`). Row `e` holds the sums of the per-path L2 over
   its real paths (`path_mask [E, P]`), before and after adaptation; divide by
   the path counts for means.
   """
@@ -238,10 +238,10 @@ def meta_train(
   """
   stage = variants.check_meta_config(config).stage_name
   m = config.meta
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   problem = builders.make_meta_problem(config)
   state = init_meta_state(config, workdir)
-  train_problems = layout.split_problems(
+  train_problems = layout.workdir_split(
     workdir, ds, "train", "seen", as_numpy=True, grid=config.rollout.get("cloud_grid", False)
   )
   spec = builders.rollout_spec(config)
@@ -251,7 +251,7 @@ def meta_train(
     )
   )
   # Seen and unseen validation environments in one call (one compilation).
-  val = layout.split_problems(
+  val = layout.workdir_split(
     workdir, ds, "val", "all", as_numpy=True, grid=config.rollout.get("cloud_grid", False)
   )
   val_task = val.task._replace(expert=resample(val.expert, val.expert_mask))

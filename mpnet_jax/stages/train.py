@@ -402,7 +402,7 @@ def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   Writes `DIR/checkpoints/enet/`, `logs/enet.jsonl`, `plots/enet_curve.png`
   and `dataset/encodings.npz` (`env_ids [E]`, `encodings [E, latent]`).
   """
-  ds = layout.load_dataset(config, workdir, load_enet=True)
+  ds = layout.workdir_dataset(config, workdir, load_enet=True)
   if ds.enet_clouds is None or len(ds.enet_clouds) == 0:
     raise ValueError(
       f"The dataset in {layout.dataset_dir(workdir)} has no ENet cloud set (data.num_enet_clouds)."
@@ -436,7 +436,7 @@ def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   logged each epoch. Writes `DIR/checkpoints/pnet/`, `logs/pnet.jsonl`
   and `plots/pnet_curve.png`.
   """
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   tx = builders.make_optimizer(config.pnet)
   train_step, eval_loss = make_pnet_step(builders.build_pnet(config), tx)
 
@@ -471,14 +471,14 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   Environments are the first `config.cnet.num_envs` ids that are not unseen
   (the seed used 5000 Simple2D environments), with the clouds the dataset
   generator gives them, encoded by the trained ENet. Samples are points of
-  random free start/goal lines (`problems.cnet_samples`). Validation is the
+  random free start/goal lines (`tasks.cnet_samples`). Validation is the
   same regression on the dataset's unseen environments (its seen ones when it
   has none). Writes `DIR/checkpoints/cnet/`, `logs/cnet.jsonl` and
   `plots/cnet_curve.png`.
   """
   from mpnet_jax.data import generation
 
-  ds = layout.load_dataset(config, workdir)
+  ds = layout.workdir_dataset(config, workdir)
   if "env" not in ds.config:
     raise ValueError(
       f"The dataset in {layout.dataset_dir(workdir)} was not generated from environments "

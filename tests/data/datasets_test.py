@@ -15,10 +15,10 @@ from experiments.configs import complex3d, simple2d
 from mpnet_jax import data
 from mpnet_jax.core import metrics
 from mpnet_jax.data import datasets, generation
+from tests.shared_data import MPNET_SIMPLE2D
 
 # MPNet's Simple2D layout files (see tests/data/environments_test.py).
-SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "mpnet_simple2d")
-SHARED = os.environ.get("MPNET_SIMPLE2D_DIR", SHARED)
+SHARED = MPNET_SIMPLE2D
 
 
 def _config(seen=3, unseen=2, enet=5, family=simple2d):

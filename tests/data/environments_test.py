@@ -11,9 +11,9 @@ import pytest
 
 from mpnet_jax import data
 from mpnet_jax.data import environments
+from tests.shared_data import MPNET_SIMPLE2D
 
-SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "mpnet_simple2d")
-SHARED = os.environ.get("MPNET_SIMPLE2D_DIR", SHARED)
+SHARED = MPNET_SIMPLE2D
 needs_mpnet_files = pytest.mark.skipif(
   not os.path.isdir(SHARED), reason="MPNet's raw Simple2D files are not here"
 )

@@ -67,7 +67,7 @@ def test_missing_inputs_name_the_mode_to_run(tmp_path):
   cfg = simple2d.get_config("tiny")
   wd = str(tmp_path)
   with pytest.raises(FileNotFoundError, match="--mode=generate"):
-    layout.load_dataset(cfg, wd)
+    layout.workdir_dataset(cfg, wd)
   with pytest.raises(FileNotFoundError, match="--mode=pretrain_pnet"):
     layout.restore_pnet(cfg, wd)
   with pytest.raises(FileNotFoundError, match="--mode=meta_train"):

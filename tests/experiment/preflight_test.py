@@ -8,11 +8,11 @@ import pytest
 
 from experiments.configs import complex3d, simple2d
 from mpnet_jax.experiment import preflight
+from tests.shared_data import MPNET_SIMPLE2D
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # MPNet's Simple2D layout files (see tests/data/environments_test.py).
-SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "mpnet_simple2d")
-SHARED = os.environ.get("MPNET_SIMPLE2D_DIR", SHARED)
+SHARED = MPNET_SIMPLE2D
 
 
 @pytest.mark.parametrize("module", [simple2d, complex3d])

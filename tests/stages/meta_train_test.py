@@ -118,7 +118,7 @@ def test_pretrain_cnet_learns_the_analytic_cost(cnet_workdir):
   cfg = _config()
   log = layout.read_log(cnet_workdir, "cnet")
   assert [r["epoch"] for r in log] == list(range(21))
-  ds = layout.load_dataset(cfg, cnet_workdir)
+  ds = layout.workdir_dataset(cfg, cnet_workdir)
   kw = dict(lines_per_env=cfg.cnet.lines_per_env, points_per_line=cfg.cnet.points_per_line)
   # A constant predictor's MSE is the variance of the targets.
   ids = tasks.cnet_env_ids(cfg, ds)
@@ -185,8 +185,8 @@ def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   if cfg.meta.collision == "rnet":  # Zero-initialised output layer, now non-zero.
     assert float(jnp.max(jnp.abs(restored.loss["output"]["kernel"]))) > 0
   problem = builders.make_meta_problem(cfg)
-  ds = layout.load_dataset(cfg, workdir)
-  split = layout.split_problems(workdir, ds, "val", "unseen", as_numpy=True)
+  ds = layout.workdir_dataset(cfg, workdir)
+  split = layout.workdir_split(workdir, ds, "val", "unseen", as_numpy=True)
   task = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), split.task)
   adapted, before, after = jax.jit(lambda p: builders.adapt_to_task(problem, p, task, steps=2))(
     restored
@@ -267,8 +267,8 @@ def test_meta_step_skips_a_non_finite_batch(workdir, key):
   cfg = _config(**CASES[key])  # The end-to-end runs' step: compiled once.
   m = cfg.meta
   step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
-  ds = layout.load_dataset(cfg, workdir)
-  split = layout.split_problems(workdir, ds, "train", "seen", as_numpy=True)
+  ds = layout.workdir_dataset(cfg, workdir)
+  split = layout.workdir_split(workdir, ds, "train", "seen", as_numpy=True)
   batch, mask = tasks.sample_meta_batch(
     split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
   )
