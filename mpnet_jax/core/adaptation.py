@@ -47,7 +47,7 @@ class PathTask(NamedTuple):
     starts: `[P, n]` start configurations (points of the workspace for a
       point robot, n = W).
     goals: `[P, n]` goal configurations.
-    expert: `[P, N, D]` expert paths resampled to `N` equidistant points (used
+    expert: `[P, N, n]` expert paths resampled to `N` equidistant points (used
       only by supervised meta-losses; `None` at test time).
     grid: optional `nearest.CloudGrid` of `cloud` (`tasks.cloud_grids`):
       the hard-min collision term then searches each point's cell's few
@@ -55,10 +55,10 @@ class PathTask(NamedTuple):
   """
 
   encoding: jax.Array  # [E]
-  cloud: jax.Array  # [M, D]
-  starts: jax.Array  # [P, D]
-  goals: jax.Array  # [P, D]
-  expert: jax.Array | None = None  # [P, N, D]
+  cloud: jax.Array  # [M, W]
+  starts: jax.Array  # [P, n]
+  goals: jax.Array  # [P, n]
+  expert: jax.Array | None = None  # [P, N, n]
   grid: nearest.CloudGrid | None = None
 
 
