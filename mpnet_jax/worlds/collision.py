@@ -40,8 +40,13 @@ def _any_last(xp, hits: Any) -> Any:
 
 
 def obstacles_hit(xp, world: World, centres: Any, radii: Any) -> Any:
-  """`[...]` bool: a sphere of `(centres [..., B, W], radii [B])` meets an obstacle of `world`."""
+  """`[...]` bool: a sphere of `(centres [..., B, W], radii [B])` meets an obstacle of `world`.
+
+  Obstacles are padded by `world.margin` (the spheres grow by it instead: the same test, exactly).
+  """
   dtype = centres.dtype
+  if world.margin:
+    radii = radii + world.margin
   hit = xp.zeros(centres.shape[:-2], bool)
   if np.shape(world.box_sizes)[0]:
     rot = world.box_rotations
@@ -102,7 +107,12 @@ def _states_hit(xp, robot: Robot, world: World, q: Any) -> Any:
 
 def exact_segments(robot: Robot, world: World) -> bool:
   """Whether segments of `robot` in `world` are tested exactly (a point among boxes and spheres)."""
-  return robot.is_point and world.box_rotations is None and np.shape(world.cylinder_radii)[0] == 0
+  return (
+    robot.is_point
+    and not world.margin
+    and world.box_rotations is None
+    and np.shape(world.cylinder_radii)[0] == 0
+  )
 
 
 def num_segment_states(robot: Robot, resolution: float) -> int:

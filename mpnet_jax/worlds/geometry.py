@@ -101,7 +101,11 @@ def slab_hits(xp, starts: Any, ends: Any, lo: Any, hi: Any) -> Any:
   outside it. Exact in the inputs' precision.
   """
   a = starts[..., None, :]  # [..., 1, W]
-  d = ends[..., None, :] - a
+  return _slab(xp, a, ends[..., None, :] - a, lo, hi)
+
+
+def _slab(xp, a: Any, d: Any, lo: Any, hi: Any) -> Any:
+  """The slab test of segments `a + t d` against boxes `[lo, hi]` (broadcast `[..., K, W]`)."""
   moving = d != 0
   safe = xp.where(moving, d, 1.0)
   with _errstate(xp):
@@ -112,6 +116,49 @@ def slab_hits(xp, starts: Any, ends: Any, lo: Any, hi: Any) -> Any:
   far = xp.where(moving, xp.maximum(t1, t2), xp.where(inside, xp.inf, -xp.inf))
   enter = xp.maximum(xp.max(near, axis=-1), 0.0)
   leave = xp.minimum(xp.min(far, axis=-1), 1.0)
+  return enter <= leave
+
+
+def segment_box_hits(xp, starts: Any, ends: Any, box_centers, half, rotations=None) -> Any:
+  """`[..., K]` bool: the closed segment meets closed (maybe rotated) box k (exact slab test)."""
+  a = to_local(xp, starts, box_centers, rotations)  # [..., K, W]
+  b = to_local(xp, ends, box_centers, rotations)
+  return _slab(xp, a, b - a, -half, half)
+
+
+def segment_cylinder_hits(
+  xp, starts: Any, ends: Any, cyl_centers, rotations, cyl_radii, half_heights
+) -> Any:
+  """`[..., C]` bool: the closed segment meets closed cylinder c (exact).
+
+  In the cylinder's frame the segment `a + t d` is inside the infinite
+  cylinder for `t` between the roots of a quadratic, and inside the slab
+  `|z| <= h` on an interval; it meets the cylinder when both intervals and
+  `[0, 1]` share a point.
+  """
+  a = to_local(xp, starts, cyl_centers, rotations)  # [..., C, 3]
+  d = to_local(xp, ends, cyl_centers, rotations) - a
+  qa = d[..., 0] ** 2 + d[..., 1] ** 2
+  qb = 2 * (a[..., 0] * d[..., 0] + a[..., 1] * d[..., 1])
+  qc = a[..., 0] ** 2 + a[..., 1] ** 2 - cyl_radii**2
+  disc = qb * qb - 4 * qa * qc
+  moving = qa > 0
+  root = xp.sqrt(xp.maximum(disc, 0.0))
+  safe = xp.where(moving, 2 * qa, 1.0)
+  r_lo = xp.where(moving, (-qb - root) / safe, xp.where(qc <= 0, -xp.inf, xp.inf))
+  r_hi = xp.where(moving, (-qb + root) / safe, xp.where(qc <= 0, xp.inf, -xp.inf))
+  r_hi = xp.where(moving & (disc < 0), -xp.inf, r_hi)
+  dz = d[..., 2]
+  zmov = dz != 0
+  zsafe = xp.where(zmov, dz, 1.0)
+  with _errstate(xp):
+    z1 = (-half_heights - a[..., 2]) / zsafe
+    z2 = (half_heights - a[..., 2]) / zsafe
+  in_slab = xp.abs(a[..., 2]) <= half_heights
+  z_lo = xp.where(zmov, xp.minimum(z1, z2), xp.where(in_slab, -xp.inf, xp.inf))
+  z_hi = xp.where(zmov, xp.maximum(z1, z2), xp.where(in_slab, xp.inf, -xp.inf))
+  enter = xp.maximum(xp.maximum(r_lo, z_lo), 0.0)
+  leave = xp.minimum(xp.minimum(r_hi, z_hi), 1.0)
   return enter <= leave
 
 

@@ -32,6 +32,10 @@ class World:
     cylinder_radii: `[C]`.
     cylinder_heights: `[C]` full lengths along the axis.
     cloud: `[M, W]` obstacle points, or None.
+    margin: static padding of every obstacle (a body sphere collides within
+      `margin` of one); 0 by default. A sphere of radius r against a padded
+      obstacle is the sphere of radius `r + margin` against the obstacle, so
+      the tests stay exact.
   """
 
   bounds: Any  # [W, 2]
@@ -45,6 +49,7 @@ class World:
   cylinder_radii: Any  # [C]
   cylinder_heights: Any  # [C]
   cloud: Any = None  # [M, W]
+  margin: float = struct.field(pytree_node=False, default=0.0)
 
   @property
   def dim(self) -> int:
@@ -102,6 +107,7 @@ def make_world(
   cylinder_radii: Any = (),
   cylinder_heights: Any = (),
   cloud: Any | None = None,
+  margin: float = 0.0,
 ) -> World:
   """Builds a `World`, checking every shape and value (float64 NumPy arrays).
 
@@ -128,8 +134,21 @@ def make_world(
   c_rot = _rotations("cylinder_rotations", cylinder_rotations, c, 3)
   c_radii = _array("cylinder_radii", cylinder_radii, (c,), nonneg=True)
   c_heights = _array("cylinder_heights", cylinder_heights, (c,), nonneg=True)
+  margin = float(margin)
+  if not (np.isfinite(margin) and margin >= 0):
+    raise ValueError(f"`margin` must be finite and >= 0, got {margin}.")
   world = World(
-    bounds, centers, sizes, rotations, s_centers, s_radii, c_centers, c_rot, c_radii, c_heights
+    bounds,
+    centers,
+    sizes,
+    rotations,
+    s_centers,
+    s_radii,
+    c_centers,
+    c_rot,
+    c_radii,
+    c_heights,
+    margin=margin,
   )
   return world if cloud is None else world.with_cloud(cloud)
 
