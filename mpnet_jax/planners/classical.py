@@ -149,11 +149,21 @@ class ClassicalResult(NamedTuple):
       no exact solution was found (or it failed the exact re-check).
     time_s: wall time of OMPL's `solve`.
     cost: path length, or inf.
+    simplify_s: wall time of OMPL's path simplification (0 when not asked).
+    state_checks: calls of the state validity checker (solve and simplify).
+    motion_checks: calls of the motion validator (solve and simplify).
+    reason: why there is no path (`''` on success): `'start invalid'`,
+      `'goal invalid'`, `'no solution'` (none within the time limit) or
+      `'re-check failed'` (OMPL's path failed the float64 re-check).
   """
 
   path: np.ndarray | None
   time_s: float
   cost: float
+  simplify_s: float = 0.0
+  state_checks: int = 0
+  motion_checks: int = 0
+  reason: str = ""
 
 
 def _box_lists(lo: np.ndarray, hi: np.ndarray) -> list[tuple[tuple[float, float], ...]]:
@@ -196,6 +206,7 @@ def plan_classical(
   time_limit: float,
   cost_threshold: float = math.inf,
   seed: int = 0,
+  simplify: bool = False,
 ) -> ClassicalResult:
   """One OMPL query: a point among boxes (exact checks), or any robot in any world.
 
@@ -223,6 +234,8 @@ def plan_classical(
       asymptotically optimal planner at its first solution; a finite value
       stops it once its path is at most that long.
     seed: OMPL's global seed, set before the query.
+    simplify: run OMPL's `PathSimplifier.simplifyMax` on the solution (what
+      the field reports for RRT-Connect); its time is `simplify_s`.
 
   Returns:
     A `ClassicalResult`.
@@ -244,8 +257,9 @@ def plan_classical(
     dim = robot.dof
     if start.shape != (dim,) or goal.shape != (dim,):
       raise ValueError(f"`start` {start.shape} and `goal` {goal.shape} must be [{dim}].")
-    if worlds.states_collide_f64(robot, world, np.stack([start, goal])).any():
-      return ClassicalResult(None, 0.0, math.inf)
+    ends = worlds.states_collide_f64(robot, world, np.stack([start, goal]))
+    if ends.any():
+      return ClassicalResult(None, 0.0, math.inf, reason=_ends_reason(ends))
     low, high = np.asarray(robot.lower, np.float64), np.asarray(robot.upper, np.float64)
     valid = lambda x: not worlds.states_collide_f64(robot, world, np.asarray(x))
     motion = lambda x, y: (
@@ -264,32 +278,50 @@ def plan_classical(
         f"`start` {start.shape}, `goal` {goal.shape} and `bounds` {bounds.shape} must be "
         f"[{dim}], [{dim}] and [{dim}, 2]."
       )
-    if points_hit(np.stack([start, goal]), box_centers, box_sizes).any():
-      return ClassicalResult(None, 0.0, math.inf)
+    ends = points_hit(np.stack([start, goal]), box_centers, box_sizes)
+    if ends.any():
+      return ClassicalResult(None, 0.0, math.inf, reason=_ends_reason(ends))
     low = np.minimum(bounds[:, 0], np.minimum(start, goal))
     high = np.maximum(bounds[:, 1], np.maximum(start, goal))
     boxes = _box_lists(lo, hi)
     valid = lambda x: _segment_free(x, x, boxes)
     motion = lambda x, y: _segment_free(x, y, boxes)
-  path, elapsed = _solve(
-    name, start, goal, low, high, valid, motion, time_limit, cost_threshold, seed
+  solved = _solve(
+    name, start, goal, low, high, valid, motion, time_limit, cost_threshold, seed, simplify
+  )
+  path, elapsed = solved.path, solved.time_s
+  counts = dict(
+    simplify_s=solved.simplify_s,
+    state_checks=solved.state_checks,
+    motion_checks=solved.motion_checks,
   )
   if path is None:
-    return ClassicalResult(None, elapsed, math.inf)
+    return ClassicalResult(None, elapsed, math.inf, reason="no solution", **counts)
   if robot is not None:
     hit = worlds.segments_collide_f64(robot, world, path[:-1], path[1:], resolution=resolution)
   else:
     hit = segments_hit(path[:-1], path[1:], box_centers, box_sizes)
   if hit.any():
-    return ClassicalResult(None, elapsed, math.inf)
-  return ClassicalResult(path, elapsed, path_cost(path))
+    return ClassicalResult(None, elapsed, math.inf, reason="re-check failed", **counts)
+  return ClassicalResult(path, elapsed, path_cost(path), **counts)
 
 
-def _solve(name, start, goal, low, high, valid, motion, time_limit, cost_threshold, seed):
+def _ends_reason(invalid: np.ndarray) -> str:
+  return (
+    "start and goal invalid"
+    if invalid.all()
+    else ("start invalid" if invalid[0] else "goal invalid")
+  )
+
+
+def _solve(
+  name, start, goal, low, high, valid, motion, time_limit, cost_threshold, seed, simplify=False
+) -> ClassicalResult:
   """OMPL's `solve` on a real vector space `[low, high]` with Python state and motion checks.
 
   Returns:
-    `(path [n, D] float64 from exactly start to exactly goal, or None, seconds)`.
+    A `ClassicalResult` whose path (`[n, D]` float64 from exactly start to
+    exactly goal, or None) is not yet re-checked, and whose cost is unset.
   """
   ob, og, ou = _ompl()
   dim = len(start)
@@ -303,11 +335,18 @@ def _solve(name, start, goal, low, high, valid, motion, time_limit, cost_thresho
   si = ob.SpaceInformation(space)
   axes = range(dim)
 
+  calls = [0, 0]  # state checks, motion checks
+
   class Motion(ob.MotionValidator):
     def checkMotion(self, s1, s2, *rest):  # noqa: N802 (OMPL's name)
+      calls[1] += 1
       return motion([s1[d] for d in axes], [s2[d] for d in axes])
 
-  si.setStateValidityChecker(lambda state: valid([state[d] for d in axes]))
+  def state_valid(state) -> bool:
+    calls[0] += 1
+    return valid([state[d] for d in axes])
+
+  si.setStateValidityChecker(state_valid)
   checker = Motion(si)
   si.setMotionValidator(checker)
   si.setup()
@@ -331,8 +370,14 @@ def _solve(name, start, goal, low, high, valid, motion, time_limit, cost_thresho
   planner.solve(float(time_limit))
   elapsed = time.perf_counter() - t0
   if not pdef.hasExactSolution():
-    return None, elapsed
-  states = pdef.getSolutionPath().getStates()
+    return ClassicalResult(None, elapsed, math.inf, 0.0, calls[0], calls[1])
+  solution = pdef.getSolutionPath()
+  simplify_s = 0.0
+  if simplify:
+    t0 = time.perf_counter()
+    og.PathSimplifier(si).simplifyMax(solution)
+    simplify_s = time.perf_counter() - t0
+  states = solution.getStates()
   path = np.array([[st[d] for d in axes] for st in states], np.float64)
   path[0], path[-1] = start, goal
-  return path, elapsed
+  return ClassicalResult(path, elapsed, math.inf, simplify_s, calls[0], calls[1])

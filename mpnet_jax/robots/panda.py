@@ -143,6 +143,11 @@ def kinematic_chain(urdf: str, joints: tuple[str, ...]) -> tuple[KinematicChain,
   if not os.path.isfile(urdf):
     raise FileNotFoundError(f"URDF not found: {urdf}")
   try:
+    # yourdfpy's parser recovers from malformed XML (a truncated file loads as a partial tree).
+    ET.parse(urdf)
+  except ET.ParseError as e:
+    raise ValueError(f"{urdf}: not readable XML ({e})") from e
+  try:
     model = yourdfpy.URDF.load(
       urdf,
       load_meshes=False,
@@ -154,10 +159,6 @@ def kinematic_chain(urdf: str, joints: tuple[str, ...]) -> tuple[KinematicChain,
     raise ValueError(f"{urdf}: not a readable URDF ({type(e).__name__}: {e})") from e
   robot = model.robot
   by_child = {j.child: j for j in robot.joints}
-  names = [link.name for link in robot.links]
-  roots = [n for n in names if n not in by_child]
-  if len(roots) != 1:
-    raise _bad(urdf, "links", f"expected one root link, found {roots}")
   known = {j.name: j for j in robot.joints}
   lower, upper = [], []
   for name in joints:
@@ -170,6 +171,11 @@ def kinematic_chain(urdf: str, joints: tuple[str, ...]) -> tuple[KinematicChain,
       raise _bad(urdf, f"joint {name!r}", "has no <limit lower upper>")
     lower.append(joint.limit.lower)
     upper.append(joint.limit.upper)
+  # After the joints: a URDF missing a joint of `q` is split in two trees, and the joint names it.
+  names = [link.name for link in robot.links]
+  roots = [n for n in names if n not in by_child]
+  if len(roots) != 1:
+    raise _bad(urdf, "links", f"expected one root link, found {roots}")
   # Topological order from the root, children in file order.
   children: dict[str, list[str]] = {}
   for j in robot.joints:
@@ -209,7 +215,9 @@ def kinematic_chain(urdf: str, joints: tuple[str, ...]) -> tuple[KinematicChain,
     np.asarray(translations, np.float64),
     np.asarray(axes, np.float64),
     tuple(joint_of),
-    np.asarray(sphere_link, np.int64),
+    # int32, as `Robot.pairs`: JAX caches the device copy of a NumPy index by identity, so an
+    # int64 index used once without x64 breaks the same chain under `jax.enable_x64`.
+    np.asarray(sphere_link, np.int32),
     np.asarray(local_centres, np.float64),
     tuple(order),
   )
@@ -285,4 +293,4 @@ def panda(*, urdf: str, srdf: str, joints: tuple[str, ...] = PANDA_JOINTS) -> Ro
   """
   chain, (lower, upper), radii = kinematic_chain(urdf, tuple(joints))
   pairs = self_collision_pairs(chain, disabled_link_pairs(srdf))
-  return make_robot(lower, upper, chain, radii, pairs, name="panda")
+  return make_robot(lower, upper, chain, radii, pairs, name="panda", groups=chain.sphere_link)

@@ -52,6 +52,12 @@ class Robot:
     name: a label for messages and tables (static).
     span: the largest joint range `max(upper - lower)` (static; `make_robot`
       sets it), which sizes the discretised segment checks.
+    groups: static `[B]` rigid group of each sphere (a link), or `()` for
+      none. The float64 host checks test a group's bounding sphere first and
+      its member spheres only where it is near an obstacle or another group.
+    group_radii: static `[G]` radius of each group's bounding sphere about
+      its member centres' mean (`make_robot` computes it and checks that each
+      group is rigid).
   """
 
   lower: Any  # [n]
@@ -61,6 +67,8 @@ class Robot:
   self_pairs: Any = struct.field(pytree_node=False)  # [P, 2] int, as a tuple of pairs
   name: str = struct.field(pytree_node=False, default="robot")
   span: float = struct.field(pytree_node=False, default=math.nan)
+  groups: tuple = struct.field(pytree_node=False, default=())
+  group_radii: tuple = struct.field(pytree_node=False, default=())
 
   def __post_init__(self):
     if not isinstance(self.self_pairs, tuple):
@@ -94,7 +102,14 @@ class Robot:
 
 
 def make_robot(
-  lower: Any, upper: Any, fk: FkFn, radii: Any, self_pairs: Any = None, *, name: str = "robot"
+  lower: Any,
+  upper: Any,
+  fk: FkFn,
+  radii: Any,
+  self_pairs: Any = None,
+  *,
+  name: str = "robot",
+  groups: Any = None,
 ) -> Robot:
   """Builds a `Robot` from host arrays, checking every shape and value.
 
@@ -105,6 +120,9 @@ def make_robot(
     radii: `[B]` radii >= 0.
     self_pairs: `[P, 2]` int indices into the spheres, or None for none.
     name: a label.
+    groups: optional `[B]` int rigid group (link) of each sphere, for the host
+      checks' bounding spheres; the distances within a group must not depend
+      on `q`.
 
   Returns:
     The `Robot`, its arrays float64 / int32 NumPy.
@@ -150,7 +168,40 @@ def make_robot(
   if self_pairs.size and (self_pairs.min() < 0 or self_pairs.max() >= radii.size):
     raise ValueError(f"`self_pairs` must index the {radii.size} spheres.")
   span = float(np.max(upper - lower))
-  return Robot(lower, upper, fk, radii, self_pairs, name=name, span=span)
+  group_ids, group_radii = _groups(groups, radii, [centres, np.asarray(batched[0])])
+  return Robot(
+    lower,
+    upper,
+    fk,
+    radii,
+    self_pairs,
+    name=name,
+    span=span,
+    groups=group_ids,
+    group_radii=group_radii,
+  )
+
+
+def _groups(groups: Any, radii: np.ndarray, poses: list[np.ndarray]) -> tuple[tuple, tuple]:
+  """`(groups, bounding radii)`, checking that each group is rigid across `poses`."""
+  if groups is None:
+    return (), ()
+  ids = np.asarray(groups)
+  if ids.shape != radii.shape or not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0:
+    raise ValueError(f"`groups` must be [B] = [{radii.size}] ints >= 0, got {ids.shape}.")
+  ids = np.unique(ids, return_inverse=True)[1].reshape(-1)
+  bounds = []
+  for pose in poses:
+    per = []
+    for g in range(ids.max() + 1):
+      members = pose[ids == g]
+      mean = members.mean(axis=0)
+      per.append(np.max(np.linalg.norm(members - mean, axis=-1) + radii[ids == g]))
+    bounds.append(per)
+  bounds = np.asarray(bounds)
+  if np.max(np.abs(bounds - bounds[0])) > 1e-9:
+    raise ValueError("`groups` must be rigid: a group's sphere distances change with `q`.")
+  return tuple(int(i) for i in ids), tuple(float(r) for r in bounds.max(axis=0))
 
 
 def point_fk(q: Any) -> Any:

@@ -46,6 +46,7 @@ from mpnet_jax.experiment.builders import MetaParams
 from mpnet_jax.experiment.tasks import SplitProblems
 from mpnet_jax.planners import classical
 from mpnet_jax.runtime import seeds, watchdog
+from mpnet_jax.stages import benchmark_mbm
 from mpnet_jax.viz import reporting
 
 
@@ -577,12 +578,16 @@ def benchmark_planners(
   """MPNet NR/HR and OMPL's planners on the same test queries; writes `results/planners.*`.
 
   A stage that makes no progress for `config.watchdog_seconds` stops the
-  process (`mpnet_jax.runtime.watchdog`).
+  process (`mpnet_jax.runtime.watchdog`). On a Panda config
+  (`config.robot == 'panda'`) it runs `benchmark_mbm.run`: OMPL's planners on
+  MotionBenchMaker's problems, with a `family` field in every record.
 
   Returns:
     The records of `planners.json`.
   """
   with watchdog.watch(config.get("watchdog_seconds", 0), "benchmark_planners"):
+    if config.get("robot") == "panda":
+      return benchmark_mbm.run(config, workdir, progress=progress)
     return _benchmark_planners(config, workdir, progress=progress)
 
 

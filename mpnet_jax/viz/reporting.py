@@ -136,6 +136,8 @@ def write_results(
 
 def planners_table(records: Sequence[dict[str, Any]]) -> str:
   """Markdown: one row per planner, model and target, per split."""
+  if any("family" in r for r in records):
+    return family_table(records)
   header = ["planner", "model / target", "split", "queries"] + [t for _, t in PLANNER_COLUMNS]
   lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
   fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
@@ -151,6 +153,35 @@ def planners_table(records: Sequence[dict[str, Any]]) -> str:
         f"| expert | dataset ({cost:.3f} mean cost) | {split} | {rows[0]['num_queries']} |"
         + " |" * len(PLANNER_COLUMNS)
       )
+  return "\n".join(lines) + "\n"
+
+
+FAMILY_COLUMNS = (
+  ("success_rate", "success"),
+  ("time_median_s", "median s"),
+  ("time_mean_s", "mean s"),
+  ("time_p95_s", "p95 s"),
+  ("simplify_median_s", "simplify median s"),
+  ("cost_mean", "cost"),
+  ("state_checks_mean", "state checks"),
+  ("motion_checks_mean", "motion checks"),
+)
+
+
+def family_table(records: Sequence[dict[str, Any]]) -> str:
+  """Markdown: one row per planner and problem family (MotionBenchMaker's records)."""
+  header = ["planner", "model", "family", "solved / valid"] + [t for _, t in FAMILY_COLUMNS]
+  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+  fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+  for r in records:
+    cells = [
+      r["planner"],
+      r["model"],
+      r.get("family", ""),
+      f"{r.get('num_solved')} / {r.get('num_valid')}",
+    ]
+    cells += [fmt(r.get(k)) for k, _ in FAMILY_COLUMNS]
+    lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines) + "\n"
 
 

@@ -17,6 +17,7 @@ NumPy for the host re-checks of planners, evaluation and data generation.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -84,12 +85,16 @@ def obstacles_hit(xp, world: World, centres: Any, radii: Any) -> Any:
 
 def self_hit(xp, robot: Robot, centres: Any, radii: Any) -> Any:
   """`[...]` bool: two spheres of a self pair overlap (strictly: touching links are free)."""
-  pairs = robot.pairs
+  return _pairs_hit(xp, robot.pairs, centres, radii)
+
+
+def _pairs_hit(xp, pairs: np.ndarray, centres: Any, radii: Any) -> Any:
   if pairs.shape[0] == 0:
     return xp.zeros(centres.shape[:-2], bool)
-  d = centres[..., pairs[:, 0], :] - centres[..., pairs[:, 1], :]
+  d = xp.take(centres, pairs[:, 0], axis=-2) - xp.take(centres, pairs[:, 1], axis=-2)
   reach = radii[pairs[:, 0]] + radii[pairs[:, 1]]
-  return xp.any(xp.sum(d * d, axis=-1) < reach * reach, axis=-1)
+  sq = xp.einsum("...pw,...pw->...p", d, d)
+  return xp.any(sq < reach * reach, axis=-1)
 
 
 def _states_hit(xp, robot: Robot, world: World, q: Any) -> Any:
@@ -103,6 +108,120 @@ def _states_hit(xp, robot: Robot, world: World, q: Any) -> Any:
     | obstacles_hit(xp, world, centres, radii)
     | self_hit(xp, robot, centres, radii)
   )
+
+
+# Slack of the host checks' bounding spheres (m): pruning stays exact despite rounding.
+_BOUND_SLACK = 1e-9
+
+
+def _subset(world: World, keep: dict[str, np.ndarray]) -> World:
+  """The world with only the obstacles marked in `keep` (per primitive kind)."""
+  box, sph, cyl = keep["box"], keep["sphere"], keep["cylinder"]
+  rot = world.box_rotations
+  return world.replace(
+    box_centers=np.asarray(world.box_centers)[box],
+    box_sizes=np.asarray(world.box_sizes)[box],
+    box_rotations=None if rot is None else np.asarray(rot)[box],
+    sphere_centers=np.asarray(world.sphere_centers)[sph],
+    sphere_radii=np.asarray(world.sphere_radii)[sph],
+    cylinder_centers=np.asarray(world.cylinder_centers)[cyl],
+    cylinder_rotations=np.asarray(world.cylinder_rotations)[cyl],
+    cylinder_radii=np.asarray(world.cylinder_radii)[cyl],
+    cylinder_heights=np.asarray(world.cylinder_heights)[cyl],
+  )
+
+
+def _near_obstacles(world: World, centres: np.ndarray, radii: np.ndarray) -> dict[str, np.ndarray]:
+  """Per kind, `[S, G, K]` bool: bounding sphere g of state s meets obstacle k (padded)."""
+  r = radii + world.margin
+  out = {}
+  k = np.shape(world.box_sizes)[0]
+  out["box"] = (
+    geometry.box_overlap(
+      np, centres, r, world.box_centers, 0.5 * np.asarray(world.box_sizes), world.box_rotations
+    )
+    if k
+    else np.zeros((*centres.shape[:-1], 0), bool)
+  )
+  k = np.shape(world.sphere_radii)[0]
+  out["sphere"] = (
+    geometry.sphere_overlap(np, centres, r, world.sphere_centers, world.sphere_radii)
+    if k
+    else np.zeros((*centres.shape[:-1], 0), bool)
+  )
+  k = np.shape(world.cylinder_radii)[0]
+  out["cylinder"] = (
+    geometry.cylinder_overlap(
+      np,
+      centres,
+      r,
+      world.cylinder_centers,
+      world.cylinder_rotations,
+      world.cylinder_radii,
+      0.5 * np.asarray(world.cylinder_heights),
+    )
+    if k
+    else np.zeros((*centres.shape[:-1], 0), bool)
+  )
+  return out
+
+
+@functools.lru_cache(maxsize=16)
+def _group_tables(groups: tuple, self_pairs: tuple):
+  """`(ids [B], mean [G, B], group pairs [GP, 2], pair -> group pair [P])` of a robot's groups."""
+  ids = np.asarray(groups)
+  onehot = (ids[None, :] == np.arange(ids.max() + 1)[:, None]).astype(np.float64)
+  mean = onehot / onehot.sum(axis=1, keepdims=True)
+  pairs = np.asarray(self_pairs, np.int64).reshape(-1, 2)
+  gpairs, inverse = np.unique(ids[pairs], axis=0, return_inverse=True)
+  return ids, mean, gpairs.reshape(-1, 2), inverse.reshape(-1)
+
+
+def _host_states_hit(robot: Robot, world: World, q: np.ndarray) -> np.ndarray:
+  """`_states_hit` in NumPy with a broadphase over the robot's rigid groups; the same result.
+
+  A group's bounding sphere contains its spheres, so a sphere can meet an
+  obstacle (or a sphere of another group) only where its group's bounding
+  sphere does. The exact tests then run on the states, spheres, obstacles and
+  pairs that some bounding sphere flagged, in one call each.
+  """
+  if not robot.groups:
+    return _states_hit(np, robot, world, q)
+  lead = q.shape[:-1]
+  q = q.reshape(-1, robot.dof)
+  finite = np.all(np.isfinite(q), axis=-1)
+  safe = np.where(finite[:, None], q, np.asarray(robot.lower))
+  centres, radii = body_spheres(robot, safe)  # [S, B, W], [B]
+  ids, mean, gpairs, inverse = _group_tables(robot.groups, robot.self_pairs)
+  gc = np.einsum("gb,sbw->sgw", mean, centres)  # [S, G, W]
+  gr = np.asarray(robot.group_radii) + _BOUND_SLACK
+  hit = ~finite | ~within_limits(robot, q)
+  # Obstacles.
+  near = _near_obstacles(world, gc, gr)
+  rows = np.zeros(q.shape[0], bool)
+  spheres = np.zeros(ids.size, bool)
+  keep = {}
+  for kind, n in near.items():
+    rows |= n.any(axis=(1, 2))
+    spheres |= n.any(axis=(0, 2))[ids]
+    keep[kind] = n.any(axis=(0, 1))
+  if rows.any():
+    sub = np.flatnonzero(rows)
+    sph = np.flatnonzero(spheres)
+    fine = obstacles_hit(np, _subset(world, keep), centres[sub][:, sph], radii[sph])
+    hit[sub] |= fine
+  # Self pairs, through the pairs of groups they join.
+  pairs = robot.pairs
+  if pairs.shape[0]:
+    d = gc[:, gpairs[:, 0]] - gc[:, gpairs[:, 1]]
+    reach = gr[gpairs[:, 0]] + gr[gpairs[:, 1]]
+    close = np.einsum("spw,spw->sp", d, d) < reach * reach  # [S, GP]
+    live = close.any(axis=0)[inverse]  # [P] sphere pairs worth testing
+    rows = close.any(axis=1)
+    if rows.any() and live.any():
+      sub = np.flatnonzero(rows)
+      hit[sub] |= _pairs_hit(np, pairs[live], centres[sub], radii)
+  return hit.reshape(lead)
 
 
 def exact_segments(robot: Robot, world: World) -> bool:
@@ -217,7 +336,7 @@ def states_collide_f64(robot: Robot, world: World, q: Any) -> np.ndarray:
   _check_q(robot, "q", q)
   q = np.asarray(q, np.float64)
   with np.errstate(invalid="ignore"):
-    return np.asarray(_states_hit(np, robot, world, q))
+    return np.asarray(_host_states_hit(robot, world, q))
 
 
 def segments_collide_f64(
@@ -231,8 +350,47 @@ def segments_collide_f64(
     raise ValueError(f"`b` has shape {b.shape}, expected {a.shape} like `a`.")
   flat_a, flat_b = a.reshape(-1, robot.dof), b.reshape(-1, robot.dof)
   out = np.empty(flat_a.shape[0], bool)
+  exact = exact_segments(robot, world)
   with np.errstate(invalid="ignore"):
     for lo in range(0, flat_a.shape[0], _HOST_CHUNK):
       hi = lo + _HOST_CHUNK
-      out[lo:hi] = _segments_hit(np, robot, world, flat_a[lo:hi], flat_b[lo:hi], resolution)
+      if exact:
+        out[lo:hi] = _segments_hit(np, robot, world, flat_a[lo:hi], flat_b[lo:hi], resolution)
+      else:
+        out[lo:hi] = _host_segments_hit(robot, world, flat_a[lo:hi], flat_b[lo:hi], resolution)
   return out.reshape(a.shape[:-1])
+
+
+def _host_segments_hit(robot: Robot, world: World, a, b, resolution: float) -> np.ndarray:
+  """The discretised segment check in NumPy: the same states as `_segments_hit`, fewer calls.
+
+  Segment s checks the states `t = i / steps_s`, `i = 0 .. steps_s`, exactly
+  the set the fixed-size JAX check evaluates (whose extra states repeat the
+  end). The states go coarse to fine (every 16th, then every 8th, ... then
+  all), and a segment stops at its first colliding state, so a colliding
+  motion usually costs a fraction of the states.
+  """
+  num_segment_states(robot, resolution)
+  finite = np.all(np.isfinite(a), axis=-1) & np.all(np.isfinite(b), axis=-1)
+  hit = ~finite
+  d = b - a
+  span = np.max(np.abs(np.where(finite[:, None], d, 0.0)), axis=-1)
+  steps = np.maximum(np.ceil(span / resolution), 1.0)  # [S]
+  most = int(steps.max(initial=1.0))
+  done = np.zeros(most + 1, bool)
+  stride = 1 << max(most.bit_length() - 1, 0)
+  while True:
+    idx = np.arange(0, most + 1, stride)
+    idx = idx[~done[idx]]
+    if stride == 1 << max(most.bit_length() - 1, 0):
+      idx = np.union1d(idx, [most])  # Both ends come first.
+    done[idx] = True
+    live = np.flatnonzero(~hit)
+    if live.size and idx.size:
+      t = np.minimum(idx[None, :] / steps[live, None], 1.0)  # [L, I]
+      states = a[live, None, :] + t[..., None] * d[live, None, :]
+      states = np.where((t == 1.0)[..., None], b[live, None, :], states)
+      hit[live] |= np.any(_host_states_hit(robot, world, states), axis=-1)
+    if stride == 1 or not (~hit).any():
+      return hit
+    stride //= 2

@@ -1,0 +1,113 @@
+"""The Franka Panda in joint space on MotionBenchMaker's problems.
+
+The robot files and the 700 problems (7 families x 100) are read from
+`config.data.mbm_dir` (`panda_spherized.urdf`, `panda.srdf`,
+`problems.tar.bz2`; `make mbm-data` fetches them into `~/.cache/mpnet_jax/panda_mbm`,
+see `../shared/panda_mbm/README.md`). The environment variable `MPNET_MBM_DIR`
+overrides the default folder.
+
+`--mode=generate` makes expert data: new scenes of each family
+(`mpnet_jax.data.mbm_scenes`), start and goal pairs drawn like the family's
+requests, and OMPL's simplified RRT-Connect paths. `--mode=benchmark_planners`
+runs OMPL's planners on MotionBenchMaker's problems, which are the test set
+and are never trained on; its records add a `family` field.
+
+Variants (`--config=experiments/configs/panda.py:<variant>`):
+
+- `default` / `small`: the study size: 7 families x 20 training scenes x 50
+  paths, 2 unseen scenes a family; every problem of the benchmark.
+- `tiny`: 2 scenes of one family with a few paths; the first 2 problems of
+  2 families. Seconds; for tests and smoke runs.
+"""
+
+import os
+
+import ml_collections
+
+from mpnet_jax.data import mbm
+
+
+def default_mbm_dir() -> str:
+  """`$MPNET_MBM_DIR`, else the cache folder `make mbm-data` fills."""
+  return os.environ.get("MPNET_MBM_DIR") or os.path.expanduser("~/.cache/mpnet_jax/panda_mbm")
+
+
+def small() -> ml_collections.ConfigDict:
+  """The study-size Panda config."""
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+  config.robot = "panda"
+  config.env = "panda_mbm"
+  config.dim = 7  # Joint space.
+  config.watchdog_seconds = 3600.0
+
+  config.data = ml_collections.ConfigDict()
+  config.data.mbm_dir = default_mbm_dir()
+  config.data.mbm_families = mbm.FAMILIES
+  # Obstacle padding of every collision check (m); 0 as MotionBenchMaker and VAMP.
+  config.data.margin = 0.0
+  config.data.env_seed = 0
+  # Scenes per family: `num_seen_envs` and `num_unseen_envs` count scenes over all
+  # families (environment i is of family i % len(mbm_families)).
+  config.data.num_seen_envs = 140
+  config.data.num_unseen_envs = 14
+  config.data.num_train_paths = 50
+  config.data.num_val_paths = 5
+  config.data.num_test_paths = 5
+  config.data.num_unseen_val_paths = 5
+  config.data.num_unseen_test_paths = 5
+  config.data.num_enet_clouds = 0
+  # Spread of the new scenes about the family's mean, in units of the spread of
+  # MotionBenchMaker's 100 scenes (1: the same spread).
+  config.data.scene_spread = 1.0
+  # Start and goal: a random problem's of the family, plus Gaussian joint noise (rad).
+  config.data.query_noise = 0.1
+  config.data.cloud_size = 2000
+  # A camera position [x, y, z] (m) that sees the scene; () keeps every exposed surface.
+  config.data.camera = ()
+  config.data.expert = "rrt_connect"  # OMPL's RRT-Connect, simplified.
+  config.data.expert_time = 5.0  # Seconds per expert query.
+  config.data.resolution = 0.05  # Joint-space step (rad, max-norm) of every motion check.
+  config.data.max_waypoints = 32
+  config.data.num_workers = 0  # 0: one per CPU core.
+  config.data.shard = ""
+
+  config.planner = ml_collections.ConfigDict()
+  config.planner.classical = ("rrt_connect", "bit_star", "informed_rrt_star")
+  config.planner.classical_time = 10.0  # OMPL's budget per problem (seconds).
+  config.planner.resolution = 0.05  # The motion validator's joint-space step (rad).
+  config.planner.mbm_per_family = 0  # Problems per family; 0: all 100.
+  config.planner.num_workers = 2
+  return config
+
+
+def tiny() -> ml_collections.ConfigDict:
+  config = small()
+  config.data.mbm_families = ("table_pick",)
+  config.data.num_seen_envs = 2
+  config.data.num_unseen_envs = 1
+  config.data.num_train_paths = 3
+  config.data.num_val_paths = 1
+  config.data.num_test_paths = 1
+  config.data.num_unseen_val_paths = 1
+  config.data.num_unseen_test_paths = 1
+  config.data.cloud_size = 256
+  config.data.num_workers = 1
+  config.planner.classical = ("rrt_connect", "bit_star")
+  config.planner.classical_time = 2.0
+  config.planner.mbm_per_family = 2
+  config.planner.num_workers = 1
+  return config
+
+
+VARIANTS = {"default": small, "small": small, "tiny": tiny}
+
+
+def get_config(variant: str = "default") -> ml_collections.ConfigDict:
+  """The Panda config of `variant` ('default', 'small', 'tiny')."""
+  variant = variant or "default"
+  if variant not in VARIANTS:
+    raise ValueError(
+      f"Unknown panda config variant {variant!r}; expected one of {tuple(VARIANTS)}."
+    )
+  return VARIANTS[variant]()
