@@ -113,6 +113,9 @@ class Dataset:
       out in this order along P (see the module docstring).
     enet_clouds: `[N, M, D]` float32 ENet cloud set, or None.
     enet_env_ids: `[N]` environment ids of `enet_clouds`, or None.
+    worlds: per row, the environment's `mpnet_jax.worlds.World` (with its
+      cloud), for robot datasets whose obstacles are general primitives (the
+      Panda's); None for box datasets.
   """
 
   config: dict[str, Any]
@@ -129,6 +132,7 @@ class Dataset:
   split_counts: np.ndarray
   enet_clouds: np.ndarray | None = None
   enet_env_ids: np.ndarray | None = None
+  worlds: tuple | None = None
 
   @property
   def dof(self) -> int:
@@ -249,6 +253,10 @@ def _env_done(path: str, fingerprint: str, env_id: int | None = None) -> bool:
     if str(record["fingerprint"]) != fingerprint:
       return False
     check_env_arrays(record, path=path, env_id=env_id, has_boxes="box_centers" in record)
+    if "world_bounds" in record:
+      from mpnet_jax.data import mbm_scenes
+
+      mbm_scenes.world_from_arrays(record, record["cloud"])
   except Exception:  # A damaged file is regenerated.
     return False
   return True
@@ -472,6 +480,20 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
         f"expected {meta['num_enet_clouds']}."
       )
   boxes = meta["has_boxes"]
+  robot_worlds = None
+  if meta.get("has_worlds"):
+    from mpnet_jax.data import mbm_scenes
+
+    robot_worlds = []
+    for i, r in zip(ids, records, strict=True):
+      try:
+        robot_worlds.append(mbm_scenes.world_from_arrays(r, r["cloud"]))
+      except (ValueError, KeyError) as e:
+        raise ValueError(
+          f"{env_file(directory, i)!r} (environment {i}): its world is damaged ({e}); "
+          "regenerate it (--mode=generate repairs damaged files)."
+        ) from e
+    robot_worlds = tuple(robot_worlds)
   return Dataset(
     config=meta["config"],
     seed=meta.get("seed"),
@@ -487,6 +509,7 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
     split_counts=np.stack([r["split_counts"] for r in records]).astype(np.int32),
     enet_clouds=enet,
     enet_env_ids=enet_ids,
+    worlds=robot_worlds,
   )
 
 

@@ -54,6 +54,10 @@ def _to_dict(config) -> dict[str, Any]:
 def _generation_spec(config) -> dict[str, Any]:
   """Validates a full config and returns the JSON-able part that fixes the output."""
   config = _to_dict(config)
+  if config.get("robot") == "panda":
+    from mpnet_jax.data import mbm_scenes
+
+    return mbm_scenes.generation_spec(config)
   for field in ("seed", "env", "dim", "data"):
     if field not in config:
       raise ValueError(f"`config.{field}` is missing; expected the fields seed, env, dim, data.")
@@ -198,6 +202,10 @@ def generate_environment(
   Raises:
     RuntimeError: if the expert keeps failing (e.g. a fully blocked workspace).
   """
+  if spec["env"] == "panda_mbm":
+    from mpnet_jax.data import mbm_scenes
+
+    return mbm_scenes.generate_environment(spec, env_id, counts)
   data = spec["data"]
   env = spec_environment(spec, env_id)
   cloud = env.sample_cloud(seeds.env_sequence(spec["seed"], env_id, "cloud"))
@@ -470,7 +478,13 @@ def generate_dataset(
   seen = list(range(num_seen))
   unseen = list(range(num_seen, num_seen + num_unseen))
   counts = _group_counts(data)
-  bounds = spec_environment(spec, 0).bounds
+  robot_worlds = spec["env"] == "panda_mbm"
+  if robot_worlds:
+    from mpnet_jax.data import mbm
+
+    bounds = mbm.PANDA_WORKSPACE
+  else:
+    bounds = spec_environment(spec, 0).bounds
   meta = {
     "format": datasets.FORMAT,
     "version": datasets.VERSION,
@@ -484,7 +498,8 @@ def generate_dataset(
     "split_counts": {k: list(v) for k, v in counts.items()},
     "num_enet_clouds": data["num_enet_clouds"],
     "enet_chunk_size": datasets.ENET_CHUNK,
-    "has_boxes": True,
+    "has_boxes": not robot_worlds,
+    "has_worlds": robot_worlds,
   }
   datasets._write_json(meta_path, meta)
   for stale in glob.glob(os.path.join(directory, "envs", "*.tmp*")):

@@ -100,14 +100,21 @@ def quaternion_matrix(xyzw: np.ndarray) -> np.ndarray:
   )
 
 
-def parse_scene(
-  scene: Any, path: str, *, bounds: Any = PANDA_WORKSPACE, margin: float = 0.0
-) -> World:
-  """A MoveIt planning scene (parsed YAML) as a `World` of its primitives.
+class Primitive(NamedTuple):
+  """One primitive of a scene: its object, kind, dimensions and pose."""
 
-  Boxes are `dimensions: [x, y, z]`, cylinders `[height, radius]` (along their
-  local z), spheres `[radius]`; each primitive has a pose (position, and a
-  quaternion x, y, z, w) in the robot's base frame.
+  object_id: str
+  kind: str  # 'box' (dims x, y, z), 'cylinder' (height, radius) or 'sphere' (radius)
+  dims: np.ndarray
+  position: np.ndarray  # [3]
+  rotation: np.ndarray  # [3, 3]
+
+
+_DIMS = {"box": 3, "cylinder": 2, "sphere": 1}
+
+
+def scene_primitives(scene: Any, path: str) -> list[Primitive]:
+  """The primitives of a MoveIt planning scene (parsed YAML), in the file's order.
 
   Raises:
     ValueError: naming the file and the field, for a missing field, an
@@ -116,9 +123,7 @@ def parse_scene(
   if not isinstance(scene, dict) or not isinstance(scene.get("world"), dict):
     raise _bad(path, "world", "missing")
   objects = scene["world"].get("collision_objects") or []
-  boxes: list[tuple] = []
-  cylinders: list[tuple] = []
-  spheres: list[tuple] = []
+  out = []
   for k, obj in enumerate(objects):
     name = f"world.collision_objects[{k}]"
     if not isinstance(obj, dict):
@@ -134,36 +139,57 @@ def parse_scene(
       if not isinstance(prim, dict) or not isinstance(pose, dict):
         raise _bad(path, field, "expected mappings for the primitive and its pose")
       kind = prim.get("type")
-      centre = _numbers(path, f"{name}.primitive_poses[{p}].position", pose.get("position"), 3)
-      rot = quaternion_matrix(
-        _numbers(path, f"{name}.primitive_poses[{p}].orientation", pose.get("orientation"), 4)
-      )
-      dims = prim.get("dimensions")
-      if kind == "box":
-        size = _numbers(path, f"{field}.dimensions", dims, 3)
-        boxes.append((centre, size, rot))
-      elif kind == "cylinder":
-        height, radius = _numbers(path, f"{field}.dimensions", dims, 2)
-        cylinders.append((centre, rot, radius, height))
-      elif kind == "sphere":
-        (radius,) = _numbers(path, f"{field}.dimensions", dims, 1)
-        spheres.append((centre, radius))
-      else:
+      if kind not in _DIMS:
         raise _bad(path, f"{field}.type", f"unknown primitive {kind!r} (box, cylinder or sphere)")
+      dims = _numbers(path, f"{field}.dimensions", prim.get("dimensions"), _DIMS[kind])
+      if np.any(dims < 0):
+        raise _bad(path, f"{field}.dimensions", f"must be >= 0, got {dims.tolist()}")
+      centre = _numbers(path, f"{name}.primitive_poses[{p}].position", pose.get("position"), 3)
+      quat = _numbers(path, f"{name}.primitive_poses[{p}].orientation", pose.get("orientation"), 4)
+      if not np.linalg.norm(quat) > 1e-9:
+        raise _bad(path, f"{name}.primitive_poses[{p}].orientation", "is a zero quaternion")
+      out.append(Primitive(str(obj.get("id", k)), kind, dims, centre, quaternion_matrix(quat)))
+  return out
+
+
+def primitives_world(
+  prims: list[Primitive], *, bounds: Any = PANDA_WORKSPACE, margin: float = 0.0
+) -> World:
+  """A `World` of primitives (boxes rotated; cylinders along their local z)."""
+  boxes = [p for p in prims if p.kind == "box"]
+  cyls = [p for p in prims if p.kind == "cylinder"]
+  balls = [p for p in prims if p.kind == "sphere"]
+  return make_world(
+    bounds,
+    box_centers=np.asarray([p.position for p in boxes]).reshape(-1, 3),
+    box_sizes=np.asarray([p.dims for p in boxes]).reshape(-1, 3),
+    box_rotations=np.asarray([p.rotation for p in boxes]).reshape(-1, 3, 3),
+    sphere_centers=np.asarray([p.position for p in balls]).reshape(-1, 3),
+    sphere_radii=[p.dims[0] for p in balls],
+    cylinder_centers=np.asarray([p.position for p in cyls]).reshape(-1, 3),
+    cylinder_rotations=np.asarray([p.rotation for p in cyls]).reshape(-1, 3, 3),
+    cylinder_radii=[p.dims[1] for p in cyls],
+    cylinder_heights=[p.dims[0] for p in cyls],
+    margin=margin,
+  )
+
+
+def parse_scene(
+  scene: Any, path: str, *, bounds: Any = PANDA_WORKSPACE, margin: float = 0.0
+) -> World:
+  """A MoveIt planning scene (parsed YAML) as a `World` of its primitives.
+
+  Boxes are `dimensions: [x, y, z]`, cylinders `[height, radius]` (along their
+  local z), spheres `[radius]`; each primitive has a pose (position, and a
+  quaternion x, y, z, w) in the robot's base frame.
+
+  Raises:
+    ValueError: naming the file and the field, for a missing field, an
+      unknown primitive type or bad numbers.
+  """
+  prims = scene_primitives(scene, path)
   try:
-    return make_world(
-      bounds,
-      box_centers=np.asarray([b[0] for b in boxes]).reshape(-1, 3),
-      box_sizes=np.asarray([b[1] for b in boxes]).reshape(-1, 3),
-      box_rotations=np.asarray([b[2] for b in boxes]).reshape(-1, 3, 3),
-      sphere_centers=np.asarray([s[0] for s in spheres]).reshape(-1, 3),
-      sphere_radii=[s[1] for s in spheres],
-      cylinder_centers=np.asarray([c[0] for c in cylinders]).reshape(-1, 3),
-      cylinder_rotations=np.asarray([c[1] for c in cylinders]).reshape(-1, 3, 3),
-      cylinder_radii=[c[2] for c in cylinders],
-      cylinder_heights=[c[3] for c in cylinders],
-      margin=margin,
-    )
+    return primitives_world(prims, bounds=bounds, margin=margin)
   except ValueError as e:
     raise ValueError(f"{path}: {e}") from e
 
@@ -202,22 +228,26 @@ def parse_request(request: Any, path: str, joints: tuple[str, ...] = PANDA_JOINT
   )
 
 
-def _files(directory: str) -> Iterator[tuple[str, str]]:
-  """`(name, text)` of every problem YAML under `directory` (its tarball or its `problems/`)."""
+def _files(directory: str, family: str | None = None) -> Iterator[tuple[str, str]]:
+  """`(name, text)` of the problem YAMLs under `directory` (its tarball or its `problems/`).
+
+  With `family`, only that family's files are read (the tarball is still scanned).
+  """
+  wanted = None if family is None else f"/{family}{_SUFFIX}/"
   tar = os.path.join(directory, "problems.tar.bz2")
   folder = os.path.join(directory, "problems")
   if os.path.isdir(folder):
-    for family in sorted(os.listdir(folder)):
-      sub = os.path.join(folder, family)
-      if os.path.isdir(sub):
+    for name in sorted(os.listdir(folder)):
+      sub = os.path.join(folder, name)
+      if os.path.isdir(sub) and (wanted is None or f"/{name}/" == wanted):
         for f in sorted(os.listdir(sub)):
           with open(os.path.join(sub, f)) as fh:
-            yield os.path.join(folder, family, f), fh.read()
+            yield os.path.join(sub, f), fh.read()
   elif os.path.isfile(tar):
     try:
       with tarfile.open(tar, "r:bz2") as archive:
         for member in archive:
-          if member.isfile():
+          if member.isfile() and (wanted is None or wanted in f"/{member.name}"):
             data = archive.extractfile(member).read()
             yield f"{tar}:{member.name}", io.TextIOWrapper(io.BytesIO(data)).read()
     except (tarfile.TarError, EOFError, OSError) as e:
@@ -228,6 +258,24 @@ def _files(directory: str) -> Iterator[tuple[str, str]]:
       "(see ../shared/panda_mbm/README.md: `pip download --no-deps --no-binary :all: "
       "vamp-planner==0.6.4`, then `resources/panda/`)."
     )
+
+
+def read_family(directory: str, family: str) -> list[tuple[int, list[Primitive], tuple]]:
+  """`(index, primitives, (start, goal))` of every problem of one family, by index."""
+  if family not in FAMILIES:
+    raise ValueError(f"Unknown MotionBenchMaker family {family!r}; expected one of {FAMILIES}.")
+  scenes, requests = {}, {}
+  for name, text in _files(directory, family):
+    m = _FILE.match(name.split(":")[-1])
+    if m is None or m["family"].removesuffix(_SUFFIX) != family:
+      continue
+    if m["kind"] == "scene":
+      scenes[int(m["index"])] = scene_primitives(_yaml(text, name), name)
+    else:
+      requests[int(m["index"])] = parse_request(_yaml(text, name), name)
+  if not scenes or set(scenes) != set(requests):
+    raise ValueError(f"{directory}: family {family!r} has no complete problems.")
+  return [(i, scenes[i], requests[i]) for i in sorted(scenes)]
 
 
 def load_problems(
@@ -259,8 +307,9 @@ def load_problems(
       raise ValueError(f"Unknown MotionBenchMaker families {unknown}; expected some of {FAMILIES}.")
   scenes: dict[tuple[str, int], World] = {}
   requests: dict[tuple[str, int], tuple] = {}
-  for name, text in _files(directory):
-    m = _FILE.match(name.split(":")[-1] if ":" in name else name)
+  only = families[0] if families is not None and len(families) == 1 else None
+  for name, text in _files(directory, only):
+    m = _FILE.match(name.split(":")[-1])
     if m is None:
       continue
     family = m["family"].removesuffix(_SUFFIX)

@@ -28,7 +28,14 @@ INIT_OFFSETS = {"enet": 0, "pnet": 1, "rnet": 2, "cnet": 3}
 # `seed + offset` of host-side sample sets.
 SAMPLE_OFFSETS = {"cnet_train": 0, "cnet_val": 1}
 # Streams of `SeedSequence([seed, env_id, stream])`.
-ENV_STREAMS = {"cloud": 0, "query": 1, "expert": 2, "compare_experts": 7, "cnet_lines": 11}
+ENV_STREAMS = {
+  "cloud": 0,
+  "query": 1,
+  "expert": 2,
+  "compare_experts": 7,
+  "cnet_lines": 11,
+  "scene": 13,
+}
 # `fold_in(PRNGKey(seed), PLANNER_STREAM)`: "PLAN" in ASCII.
 PLANNER_STREAM = 0x504C414E
 # OMPL's seed of query q is `seed * CLASSICAL_STRIDE + q`.
