@@ -102,8 +102,20 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return a, cd - a @ cs
 
 
-def _mean_rotation(rots: np.ndarray) -> np.ndarray:
-  return Rotation.from_matrix(rots).mean().as_matrix()
+def _mean_rotation(rots: np.ndarray, iterations: int = 100) -> np.ndarray:
+  """The Karcher mean of `rots [n, 3, 3]`: the rotation about which their rotation vectors
+  (`_rotvecs`) average to zero, so `mean @ exp(deviation)` gives each back exactly.
+
+  (The chordal mean, `Rotation.mean`, which starts the iteration, leaves them off
+  centre by up to 0.06 rad on MotionBenchMaker's fixtures, which turn by up to 1.7 rad.)
+  """
+  mean = Rotation.from_matrix(rots).mean()
+  for _ in range(iterations):
+    step = (mean.inv() * Rotation.from_matrix(rots)).as_rotvec().mean(axis=0)
+    if not np.linalg.norm(step) > 1e-13:
+      break
+    mean = mean * Rotation.from_rotvec(step)
+  return mean.as_matrix()
 
 
 def _rotvecs(mean: np.ndarray, rots: np.ndarray) -> np.ndarray:
@@ -303,7 +315,6 @@ def env_family(spec: Mapping[str, Any], env_id: int) -> str:
 def spec_robot(spec: Mapping[str, Any]) -> Robot:
   """The Panda of a spec's `mbm_dir`."""
   import os
-
 
   folder = spec["data"]["mbm_dir"]
   return _cached_panda(
