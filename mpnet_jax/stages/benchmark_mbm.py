@@ -91,6 +91,18 @@ def read_rows(path: str, settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
   return rows
 
 
+def _end_last_line(path: str) -> None:
+  """Ends a last line cut off by a kill, so the next row appended starts a line of its own."""
+  if not os.path.exists(path) or not os.path.getsize(path):
+    return
+  with open(path, "rb") as f:
+    f.seek(-1, os.SEEK_END)
+    cut = f.read(1) != b"\n"
+  if cut:
+    with open(path, "ab") as f:
+      f.write(b"\n")
+
+
 def _stats(values: Sequence[float], prefix: str) -> dict[str, float]:
   v = np.asarray(values, float)
   if not v.size:
@@ -194,6 +206,7 @@ def classical_baselines(
     if _query_key(planner, p.family, p.index) not in done
   ]
   os.makedirs(os.path.dirname(os.path.abspath(rows_path)), exist_ok=True)
+  _end_last_line(rows_path)
   bar = tqdm(total=len(todo), desc="OMPL on MotionBenchMaker", disable=not progress, unit="query")
   with open(rows_path, "a") as out:
 

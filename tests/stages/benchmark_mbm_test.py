@@ -1,0 +1,273 @@
+"""Tests for mpnet_jax.stages.benchmark_mbm: OMPL's baselines on MotionBenchMaker's problems,
+their records, resumption from the rows file, and `benchmark_planners` on a Panda config."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from experiments.configs import panda
+from mpnet_jax import worlds
+from mpnet_jax.data import mbm
+from mpnet_jax.planners import classical
+from mpnet_jax.stages import benchmark_mbm, benchmark_planners
+from tests.shared_data import PANDA_MBM
+
+pytestmark = pytest.mark.skipif(
+  not os.path.isfile(os.path.join(PANDA_MBM, "problems.tar.bz2")),
+  reason=f"MotionBenchMaker's problems are not in {PANDA_MBM}",
+)
+
+PLANNERS = ("rrt_connect", "bit_star")
+BUDGET, RESOLUTION, SEED = 2.0, 0.05, 0
+# table_pick 41's goal collides (MotionBenchMaker ships a few such problems).
+INDICES = (1, 2, 41)
+
+
+def _config():
+  config = panda.get_config("tiny")
+  config.data.mbm_dir = PANDA_MBM
+  return config
+
+
+@pytest.fixture(scope="module")
+def robot():
+  return benchmark_mbm.panda_robot(_config())
+
+
+@pytest.fixture(scope="module")
+def problems():
+  table = mbm.load_problems(PANDA_MBM, families=("table_pick",))
+  return [p for p in table if p.index in INDICES]
+
+
+def _baselines(problems, robot, rows_path, budget=BUDGET):
+  return benchmark_mbm.classical_baselines(
+    problems,
+    robot,
+    planners=PLANNERS,
+    budget=budget,
+    resolution=RESOLUTION,
+    seed=SEED,
+    rows_path=str(rows_path),
+    progress=False,
+  )
+
+
+@pytest.fixture(scope="module")
+def first_run(problems, robot, tmp_path_factory):
+  rows_path = tmp_path_factory.mktemp("mbm") / "rows.jsonl"
+  records, curves = _baselines(problems, robot, rows_path)
+  return rows_path, records, curves
+
+
+def _settings(budget=BUDGET):
+  return {"budget": budget, "resolution": RESOLUTION, "seed": SEED}
+
+
+def _dump(records):
+  return json.dumps(records, sort_keys=True)
+
+
+def test_records_per_planner_and_family(first_run, problems, robot):
+  rows_path, records, curves = first_run
+  assert [(p.family, p.index) for p in problems] == [("table_pick", i) for i in INDICES]
+  ends = worlds.states_collide_f64(
+    robot, problems[2].world, np.stack([problems[2].start, problems[2].goal])
+  )
+  np.testing.assert_array_equal(ends, [False, True])
+  assert [(r["planner"], r["family"]) for r in records] == [
+    (p, f) for p in PLANNERS for f in ("table_pick", "all")
+  ]
+  rows = benchmark_mbm.read_rows(str(rows_path), _settings())
+  assert len(rows) == len(PLANNERS) * len(INDICES)
+  for record in records:
+    mine = [r for r in rows.values() if r["planner"] == record["planner"]]
+    assert record["split"] == benchmark_mbm.SPLIT
+    assert record["num_queries"] == 3 and record["num_valid"] == 2
+    assert record["invalid"] == ["table_pick 41: goal invalid"]
+    solved = [r for r in mine if r["valid"] and r["ok"]]
+    assert record["num_solved"] == len(solved)
+    assert record["success_rate"] == len(solved) / 2
+    assert record["budget_s"] == BUDGET and record["resolution"] == RESOLUTION
+    assert record["model"] == (
+      "simplified" if record["planner"] == "rrt_connect" else "first solution"
+    )
+    if solved:
+      assert record["time_median_s"] == pytest.approx(np.median([r["time_s"] for r in solved]))
+      assert record["cost_mean"] == pytest.approx(np.mean([r["cost"] for r in solved]))
+    valid = [r for r in mine if r["valid"]]
+    assert record["state_checks_mean"] == pytest.approx(np.mean([r["state_checks"] for r in valid]))
+  # These two problems are easy: both planners solve them within the budget.
+  assert all(r["success_rate"] == 1.0 for r in records)
+  for key, row in rows.items():
+    assert key == f"{row['planner']}/{row['family']}/{row['index']}"
+    if row["index"] == 41:
+      assert not row["valid"] and not row["ok"] and row["reason"] == "goal invalid"
+      assert row["state_checks"] == 0 and row["time_s"] == 0.0
+    else:
+      assert row["valid"] and row["ok"] and row["reason"] == "" and row["waypoints"] >= 2
+      assert 0 < row["time_s"] <= BUDGET + 1.0 and row["state_checks"] > 0
+      assert (row["simplify_s"] > 0) == (row["planner"] == "rrt_connect")
+  for planner in PLANNERS:
+    times, ok = curves[planner]
+    assert times.shape == ok.shape == (2,) and ok.all()
+
+
+def test_solved_paths_are_free_under_a_dense_check(problems, robot):
+  for planner in PLANNERS:
+    p = problems[1]
+    r = classical.plan_classical(
+      planner,
+      p.start,
+      p.goal,
+      robot=robot,
+      world=p.world,
+      resolution=RESOLUTION,
+      time_limit=BUDGET,
+      seed=SEED + 1,
+      simplify=planner == "rrt_connect",
+    )
+    assert isinstance(r, classical.ClassicalResult)
+    assert r.reason == "" and r.path is not None and r.state_checks > 0 and r.motion_checks > 0
+    assert (r.simplify_s > 0) == (planner == "rrt_connect")
+    path = r.path
+    np.testing.assert_array_equal(path[0], p.start)
+    np.testing.assert_array_equal(path[-1], p.goal)
+    assert r.cost == pytest.approx(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
+    # In float64, states a tenth of the planner's resolution apart (max-norm) on every segment.
+    dense = []
+    for a, b in zip(path[:-1], path[1:], strict=True):
+      steps = int(np.ceil(np.abs(b - a).max() / (RESOLUTION / 10)))
+      dense.append(a + np.linspace(0.0, 1.0, steps + 1)[:, None] * (b - a))
+    dense = np.concatenate(dense)
+    assert len(dense) > 10 * len(path)
+    assert not worlds.states_collide_f64(robot, p.world, dense).any()
+  # The invalid problem is refused before OMPL runs.
+  bad = problems[2]
+  r = classical.plan_classical(
+    "rrt_connect",
+    bad.start,
+    bad.goal,
+    robot=robot,
+    world=bad.world,
+    resolution=RESOLUTION,
+    time_limit=BUDGET,
+  )
+  assert r.path is None and r.reason == "goal invalid" and r.state_checks == 0
+
+
+def _fake_solve(calls):
+  """A `_solve_one` that records its queries and answers at once (solved in 0.1 s, but 41)."""
+
+  def solve(args):
+    planner, problem, _, budget, resolution, seed = args
+    calls.append((planner, problem.index))
+    valid = problem.index != 41
+    return {
+      "key": f"{planner}/{problem.family}/{problem.index}",
+      "planner": planner,
+      "family": problem.family,
+      "index": int(problem.index),
+      "valid": valid,
+      "ok": valid,
+      "reason": "" if valid else "goal invalid",
+      "time_s": 0.1,
+      "simplify_s": 0.0,
+      "cost": 1.0,
+      "waypoints": 2,
+      "state_checks": 1,
+      "motion_checks": 1,
+    }
+
+  return solve
+
+
+def test_resume_reuses_finished_rows(first_run, problems, robot, tmp_path, monkeypatch):
+  rows_path, records, curves = first_run
+  path = tmp_path / "rows.jsonl"
+  path.write_bytes(rows_path.read_bytes())
+  lines = path.read_text().splitlines(keepends=True)
+  assert len(lines) == 6
+
+  def refuse(args):
+    raise AssertionError(f"OMPL ran again for {args[0]} on {args[1].index}")
+
+  monkeypatch.setattr(benchmark_mbm, "_solve_one", refuse)
+  again, again_curves = _baselines(problems, robot, path)
+  assert _dump(again) == _dump(records)
+  for planner in PLANNERS:
+    np.testing.assert_array_equal(again_curves[planner][0], curves[planner][0])
+  assert path.read_text().splitlines(keepends=True) == lines  # Nothing appended.
+
+  # A last line cut off by a kill is ignored, and that query alone is redone.
+  path.write_text("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+  last = json.loads(lines[-1])
+  calls = []
+  monkeypatch.setattr(benchmark_mbm, "_solve_one", _fake_solve(calls))
+  redone, _ = _baselines(problems, robot, path)
+  assert calls == [(last["planner"], last["index"])]
+  assert len(benchmark_mbm.read_rows(str(path), _settings())) == 6
+  assert [r["num_solved"] for r in redone] == [r["num_solved"] for r in records]
+
+  # Rows made with another budget are not reused: every query runs again.
+  calls.clear()
+  other, _ = _baselines(problems, robot, path, budget=1.0)
+  assert sorted(calls) == sorted((p, i) for p in PLANNERS for i in INDICES)
+  assert all(r["budget_s"] == 1.0 for r in other)
+  assert len(benchmark_mbm.read_rows(str(path), _settings(1.0))) == 6
+  assert len(benchmark_mbm.read_rows(str(path), _settings())) == 6
+  # Other seeds or resolutions are other settings too.
+  assert benchmark_mbm.read_rows(str(path), dict(_settings(), seed=1)) == {}
+  assert benchmark_mbm.read_rows(str(path), dict(_settings(), resolution=0.1)) == {}
+
+
+def test_bad_arguments(problems, robot, tmp_path):
+  with pytest.raises(ValueError, match="prm"):
+    benchmark_mbm.classical_baselines(
+      problems,
+      robot,
+      planners=("prm",),
+      budget=1.0,
+      resolution=0.05,
+      seed=0,
+      rows_path=str(tmp_path / "r.jsonl"),
+      progress=False,
+    )
+  with pytest.raises(ValueError, match="budget"):
+    benchmark_mbm.classical_baselines(
+      problems,
+      robot,
+      planners=PLANNERS,
+      budget=0.0,
+      resolution=0.05,
+      seed=0,
+      rows_path=str(tmp_path / "r.jsonl"),
+      progress=False,
+    )
+
+
+def test_benchmark_planners_on_the_tiny_panda_config(tmp_path):
+  config = _config()
+  workdir = str(tmp_path / "work")
+  records = benchmark_planners.benchmark_planners(config, workdir, progress=False)
+  results = os.path.join(workdir, "results")
+  with open(os.path.join(results, "planners.json")) as f:
+    stored = json.load(f)
+  assert len(stored) == len(records) == 4  # 2 planners x (table_pick, all)
+  assert all("family" in r for r in stored)
+  assert [(r["planner"], r["family"]) for r in stored] == [
+    (p, f) for p in ("rrt_connect", "bit_star") for f in ("table_pick", "all")
+  ]
+  assert all(r["num_queries"] == 2 and r["split"] == "mbm" for r in stored)
+  assert all(r["budget_s"] == config.planner.classical_time for r in stored)
+  assert all(not math.isnan(r["success_rate"]) for r in stored)
+  table = open(os.path.join(results, "planners.md")).read()
+  assert "rrt_connect" in table and "bit_star" in table
+  assert os.path.isfile(os.path.join(results, "planners.csv"))
+  assert os.path.isfile(os.path.join(results, "mbm_classical_rows.jsonl"))
+  for ext in ("png", "pdf"):
+    figure = os.path.join(workdir, "figures", f"planners_success_vs_time_mbm.{ext}")
+    assert os.path.getsize(figure) > 0
