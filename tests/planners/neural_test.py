@@ -332,11 +332,17 @@ def test_cloud_checker_matches_brute_force_sampling():
   cloud = rng.uniform(-3, 3, (200, 2)).astype(np.float32)
   radius = 0.3
   chk = jax.jit(planners.cloud_checker(cloud, radius))
+  t = np.linspace(0, 1, 20001)
   for _ in range(200):
     a, b = rng.uniform(-5, 5, (2, 2)).astype(np.float32)
-    t = np.linspace(0, 1, 20001)[:, None]
-    pts = a + t * (b - a)
-    dist = np.sqrt(((pts[:, None] - cloud[None]) ** 2).sum(-1)).min()
+    # The distance of 20001 equidistant samples of the segment to the cloud. A cloud
+    # point's squared distance to a + t (b - a) is convex in t: its nearest sample is one
+    # of the two around its projection, so those give every sample's minimum.
+    d = (b - a).astype(np.float64)
+    proj = np.clip((cloud - a) @ d / (d @ d), 0.0, 1.0)
+    i = np.minimum(np.floor(proj * (len(t) - 1)).astype(int), len(t) - 2)
+    pts = a + t[np.stack([i, i + 1])][..., None] * (b - a)  # [2, M, 2]
+    dist = np.sqrt(((pts - cloud[None]) ** 2).sum(-1)).min()
     if abs(dist - radius) < 1e-3:
       continue  # Too close to call with sampling.
     assert bool(chk(a, b)) == (dist <= radius)
