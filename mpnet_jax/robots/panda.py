@@ -109,13 +109,27 @@ class KinematicChain:
   def __call__(self, q: Any) -> Any:
     xp = array_namespace(q)
     rots, trans = self.link_transforms(q)
-    rot = xp.stack(rots)[self.sphere_link]  # [B, 3, 3, ...]
-    pos = xp.stack(trans)[self.sphere_link]  # [B, 3, ...]
-    local = xp.asarray(self.local_centres, q.dtype)[
-      (slice(None), None, slice(None)) + (None,) * (q.ndim - 1)
-    ]
-    centres = xp.sum(rot * local, axis=2) + pos  # [B, 3, ...]: R c + p
+    pad = (None,) * (q.ndim - 1)
+    per_link, order = [], []
+    for link in dict.fromkeys(self.sphere_link.tolist()):
+      idx = np.flatnonzero(self.sphere_link == link)
+      local = xp.asarray(self.local_centres[idx], q.dtype)  # [b, 3]
+      # R c + p for the link's spheres, batch last: [b, 3, ...].
+      rot, pos = rots[link], trans[link]
+      per_link.append(
+        _sum3(rot[None, :, j] * local[(slice(None), j, None) + pad] for j in range(3)) + pos[None]
+      )
+      order.append(idx)
+    centres = xp.concatenate(per_link, axis=0)  # [B, 3, ...] in the links' order
+    order = np.concatenate(order)
+    if not np.array_equal(order, np.arange(order.size)):
+      centres = centres[np.argsort(order)]
     return xp.moveaxis(xp.moveaxis(centres, 0, -1), 0, -1)  # [..., B, 3]
+
+
+def _sum3(terms) -> Any:
+  a, b, c = terms
+  return a + b + c
 
 
 def _bad(path: str, field: str, message: str) -> ValueError:

@@ -91,9 +91,12 @@ def self_hit(xp, robot: Robot, centres: Any, radii: Any) -> Any:
 def _pairs_hit(xp, pairs: np.ndarray, centres: Any, radii: Any) -> Any:
   if pairs.shape[0] == 0:
     return xp.zeros(centres.shape[:-2], bool)
-  d = xp.take(centres, pairs[:, 0], axis=-2) - xp.take(centres, pairs[:, 1], axis=-2)
   reach = radii[pairs[:, 0]] + radii[pairs[:, 1]]
-  sq = xp.einsum("...pw,...pw->...p", d, d)
+  # Per axis (a trailing axis of size 3 does not vectorise on CPU; see geometry.local_axes).
+  sq = 0.0
+  for w in range(centres.shape[-1]):
+    c = centres[..., w]
+    sq = sq + (xp.take(c, pairs[:, 0], axis=-1) - xp.take(c, pairs[:, 1], axis=-1)) ** 2
   return xp.any(sq < reach * reach, axis=-1)
 
 

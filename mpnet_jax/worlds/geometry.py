@@ -35,10 +35,29 @@ class _Null:
 
 def to_local(xp, points: Any, centers: Any, rotations: Any | None) -> Any:
   """`[..., K, W]` coordinates of `points [..., W]` in each frame (`R^T (p - c)`; no R: `p - c`)."""
-  d = points[..., None, :] - centers
+  return xp.stack(local_axes(xp, points, centers, rotations), axis=-1)
+
+
+def local_axes(xp, points: Any, centers: Any, rotations: Any | None) -> list[Any]:
+  """`to_local` as W arrays `[..., K]`, one per local axis.
+
+  Written per axis, with the frames on the last axis: on CPU, products and
+  sums over a trailing axis of size 3 (or a batched 3 x 3 matmul) do not
+  vectorise, and the sphere tests below ran 20-50 times slower that way.
+  """
+  w = points.shape[-1]
+  d = [points[..., None, i] - centers[:, i] for i in range(w)]
   if rotations is None:
     return d
-  return xp.einsum("...kw,kwv->...kv", d, rotations, optimize=True)  # NumPy: BLAS, 10x faster
+  return [_sum(d[i] * rotations[:, i, v] for i in range(w)) for v in range(w)]
+
+
+def _sum(terms) -> Any:
+  terms = list(terms)
+  out = terms[0]
+  for t in terms[1:]:
+    out = out + t
+  return out
 
 
 def box_overlap(xp, centers: Any, radii: Any, box_centers, half, rotations=None) -> Any:
@@ -56,18 +75,22 @@ def box_overlap(xp, centers: Any, radii: Any, box_centers, half, rotations=None)
     half: `[K, W]` half-extents.
     rotations: optional `[K, W, W]` box axes (columns); None: axis-aligned.
   """
-  q = xp.abs(to_local(xp, centers, box_centers, rotations)) - half  # [..., K, W]
-  inside = xp.all(q <= 0, axis=-1)
-  out = xp.maximum(q, 0)
+  local = local_axes(xp, centers, box_centers, rotations)
+  q = [xp.abs(x) - half[:, v] for v, x in enumerate(local)]  # W x [..., K]
+  inside = q[0] <= 0
+  for x in q[1:]:
+    inside = inside & (x <= 0)
+  out = _sum(xp.maximum(x, 0) ** 2 for x in q)
   r = xp.asarray(radii)[..., None]
-  return inside | ((r > 0) & (xp.sum(out * out, axis=-1) <= r * r))
+  return inside | ((r > 0) & (out <= r * r))
 
 
 def sphere_overlap(xp, centers: Any, radii: Any, other_centers: Any, other_radii: Any) -> Any:
   """`[..., S]` bool: sphere `(centers [..., W], radii [...])` meets sphere s (touching counts)."""
-  d = centers[..., None, :] - other_centers
+  w = centers.shape[-1]
+  sq = _sum((centers[..., None, i] - other_centers[:, i]) ** 2 for i in range(w))
   reach = xp.asarray(radii)[..., None] + other_radii
-  return _within(xp, d, reach)
+  return (reach >= 0) & (sq <= reach * reach)
 
 
 def _within(xp, d: Any, reach: Any) -> Any:
@@ -83,9 +106,9 @@ def cylinder_overlap(
   The cylinder's axis is its local z axis; `cyl_radii [C]` and
   `half_heights [C]` are its radius and half length.
   """
-  local = to_local(xp, centers, cyl_centers, rotations)  # [..., C, 3]
-  radial = xp.sqrt(local[..., 0] ** 2 + local[..., 1] ** 2) - cyl_radii
-  axial = xp.abs(local[..., 2]) - half_heights
+  local = local_axes(xp, centers, cyl_centers, rotations)  # 3 x [..., C]
+  radial = xp.sqrt(local[0] ** 2 + local[1] ** 2) - cyl_radii
+  axial = xp.abs(local[2]) - half_heights
   inside = (radial <= 0) & (axial <= 0)
   out_r, out_a = xp.maximum(radial, 0), xp.maximum(axial, 0)
   r = xp.asarray(radii)[..., None]
