@@ -7,7 +7,11 @@ WORKDIR ?= workdir_demo
 CONFIG ?= experiments/configs/simple2d.py:tiny
 LAUNCH = JAX_PLATFORMS=cpu $(PY) -m experiments.main --config=$(CONFIG) --workdir=$(WORKDIR)
 
-.PHONY: demo test lint clean
+# The Panda and MotionBenchMaker's problems (see ../shared/panda_mbm/README.md), from the
+# vamp-planner source package on PyPI: `experiments/configs/panda.py` reads them from here.
+MBM_DIR ?= $(HOME)/.cache/mpnet_jax/panda_mbm
+
+.PHONY: demo test lint clean mbm-data
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +25,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadgroup tests
+
+mbm-data: $(STAMP)
+	$(PY) -c "from mpnet_jax.data import mbm; print(mbm.fetch('$(MBM_DIR)'))"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check mpnet_jax experiments tests

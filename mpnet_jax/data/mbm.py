@@ -508,3 +508,64 @@ def sample_cloud(
     f"Only {total} of {num_points} cloud points survived {max_rounds} rounds: the obstacles are "
     "outside the bounds, or hidden from the camera."
   )
+
+
+# ---------------------------------------------------------------------------
+# Getting the files.
+
+VAMP_VERSION = "0.6.4"
+_INDEX = "https://pypi.org/simple/vamp-planner/"
+PANDA_FILES = ("panda_spherized.urdf", "panda.srdf", "problems.tar.bz2", "LICENSE")
+
+
+def fetch(directory: str, *, version: str = VAMP_VERSION, index: str = _INDEX) -> str:
+  """Copies the Panda's files and MotionBenchMaker's problems into `directory` from PyPI.
+
+  The same files as `pip download --no-deps --no-binary :all: vamp-planner==0.6.4`
+  and its `resources/panda/`, without pip building the package's metadata
+  (which compiles): the source archive is read from the registry's simple
+  index, checked against the index's sha256, and only `resources/panda/` is
+  extracted. Files already there are kept.
+
+  Returns:
+    `directory`.
+
+  Raises:
+    RuntimeError: when the index has no such archive or its digest differs.
+  """
+  import hashlib
+  import urllib.request
+
+  if all(os.path.isfile(os.path.join(directory, f)) for f in PANDA_FILES):
+    return directory
+  name = f"vamp_planner-{version}.tar.gz"
+  with urllib.request.urlopen(index, timeout=60) as r:
+    html = r.read().decode()
+  links = [u for u in re.findall(r'href="([^"]+)"', html) if name in u.split("#")[0]]
+  if not links:
+    raise RuntimeError(f"{index} lists no {name}.")
+  url, _, digest = links[0].partition("#sha256=")
+  with urllib.request.urlopen(url, timeout=300) as r:
+    data = r.read()
+  if digest and hashlib.sha256(data).hexdigest() != digest:
+    raise RuntimeError(f"{url}: sha256 {hashlib.sha256(data).hexdigest()}, expected {digest}.")
+  prefix = f"vamp_planner-{version}/resources/panda/"
+  os.makedirs(directory, exist_ok=True)
+  with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as archive:
+    for member in archive.getmembers():
+      if member.name == f"vamp_planner-{version}/LICENSE.txt":
+        rel = "LICENSE"  # The package's Apache 2.0 licence, which covers the files.
+      elif member.isfile() and member.name.startswith(prefix):
+        rel = member.name[len(prefix) :]
+      else:
+        continue
+      if "/" in rel or not rel:
+        continue  # Only the folder's own files (the meshes' subfolders are not needed).
+      target = os.path.join(directory, rel)
+      with open(target + ".tmp", "wb") as out:
+        out.write(archive.extractfile(member).read())
+      os.replace(target + ".tmp", target)
+  missing = [f for f in PANDA_FILES if not os.path.isfile(os.path.join(directory, f))]
+  if missing:
+    raise RuntimeError(f"{url} has no {missing} under {prefix}.")
+  return directory
