@@ -17,7 +17,7 @@ from mpnet_jax.worlds.collision import (
   state_collides,
   states_collide_f64,
 )
-from mpnet_jax.worlds.world import World, box_world, make_world
+from mpnet_jax.worlds.world import World, box_world, make_world, pad_world
 
 __all__ = (
   "World",
@@ -25,6 +25,7 @@ __all__ = (
   "exact_segments",
   "geometry",
   "make_world",
+  "pad_world",
   "num_segment_states",
   "segment_collides",
   "segments_collide_f64",

@@ -166,3 +166,46 @@ def box_world(bounds: Any, centers: Any, sizes: Any, *, cloud: Any | None = None
     The `World`.
   """
   return make_world(bounds, box_centers=centers, box_sizes=sizes, cloud=cloud)
+
+
+# Where `pad_world` puts its empty obstacles: far outside any workspace (m or units).
+PAD_DISTANCE = 1e4
+
+
+def pad_world(world: World, *, boxes: int = 0, spheres: int = 0, cylinders: int = 0) -> World:
+  """`world` with empty obstacles (size 0, `PAD_DISTANCE` away) up to these counts.
+
+  Worlds of one padded shape share one compiled check (for example a batch
+  of MotionBenchMaker scenes of several families); the padding meets no
+  body within `PAD_DISTANCE / 2` of the origin, whatever the margin.
+
+  Raises:
+    ValueError: when the world already has more obstacles of a kind.
+  """
+  dim = world.dim
+  have = {
+    "boxes": np.shape(world.box_sizes)[0],
+    "spheres": np.shape(world.sphere_radii)[0],
+    "cylinders": np.shape(world.cylinder_radii)[0],
+  }
+  want = {"boxes": boxes, "spheres": spheres, "cylinders": cylinders}
+  for kind in have:
+    if want[kind] < have[kind]:
+      raise ValueError(f"The world has {have[kind]} {kind}, more than the {want[kind]} asked for.")
+  if cylinders and dim != 3:
+    raise ValueError("cylinders need a 3D workspace.")
+  far = lambda n, w: np.full((n, w), PAD_DISTANCE)
+  nb, ns, nc = (want[k] - have[k] for k in ("boxes", "spheres", "cylinders"))
+  eye = lambda n, w: np.tile(np.eye(w), (n, 1, 1))
+  rot = world.box_rotations
+  return world.replace(
+    box_centers=np.concatenate([world.box_centers, far(nb, dim)]),
+    box_sizes=np.concatenate([world.box_sizes, np.zeros((nb, dim))]),
+    box_rotations=None if rot is None else np.concatenate([rot, eye(nb, dim)]),
+    sphere_centers=np.concatenate([world.sphere_centers, far(ns, dim)]),
+    sphere_radii=np.concatenate([world.sphere_radii, np.zeros(ns)]),
+    cylinder_centers=np.concatenate([world.cylinder_centers, far(nc, 3)]),
+    cylinder_rotations=np.concatenate([world.cylinder_rotations, eye(nc, 3)]),
+    cylinder_radii=np.concatenate([world.cylinder_radii, np.zeros(nc)]),
+    cylinder_heights=np.concatenate([world.cylinder_heights, np.zeros(nc)]),
+  )

@@ -236,20 +236,7 @@ def test_parse_scene_and_request_name_the_file_and_the_field():
 
 def _padded(world, boxes, cylinders):
   """`world` with empty far-away boxes and cylinders up to the counts (one shape for all)."""
-  k, c = len(world.box_sizes), len(world.cylinder_radii)
-  far = np.full((1, 3), 50.0)
-  return worlds.make_world(
-    world.bounds,
-    box_centers=np.concatenate([world.box_centers, far.repeat(boxes - k, 0)]),
-    box_sizes=np.concatenate([world.box_sizes, np.zeros((boxes - k, 3))]),
-    box_rotations=np.concatenate([world.box_rotations, np.tile(np.eye(3), (boxes - k, 1, 1))]),
-    cylinder_centers=np.concatenate([world.cylinder_centers, far.repeat(cylinders - c, 0)]),
-    cylinder_rotations=np.concatenate(
-      [world.cylinder_rotations, np.tile(np.eye(3), (cylinders - c, 1, 1))]
-    ),
-    cylinder_radii=np.concatenate([world.cylinder_radii, np.zeros(cylinders - c)]),
-    cylinder_heights=np.concatenate([world.cylinder_heights, np.zeros(cylinders - c)]),
-  )
+  return worlds.pad_world(world, boxes=boxes, cylinders=cylinders)
 
 
 def test_exactly_one_start_or_goal_is_invalid(problems, robot):

@@ -111,23 +111,7 @@ def _bisect(robot, world, free, hit, tol=1e-7):
 
 def _padded(world, boxes=11, cylinders=10, spheres=1):
   """`world` with far-away empty obstacles up to these counts: one shape, one compiled check."""
-  k, c, s = len(world.box_sizes), len(world.cylinder_radii), len(world.sphere_radii)
-  far = np.full((1, 3), 50.0)
-  return worlds.make_world(
-    world.bounds,
-    box_centers=np.concatenate([world.box_centers, far.repeat(boxes - k, 0)]),
-    box_sizes=np.concatenate([world.box_sizes, np.zeros((boxes - k, 3))]),
-    box_rotations=np.concatenate([world.box_rotations, np.tile(np.eye(3), (boxes - k, 1, 1))]),
-    cylinder_centers=np.concatenate([world.cylinder_centers, far.repeat(cylinders - c, 0)]),
-    cylinder_rotations=np.concatenate(
-      [world.cylinder_rotations, np.tile(np.eye(3), (cylinders - c, 1, 1))]
-    ),
-    cylinder_radii=np.concatenate([world.cylinder_radii, np.zeros(cylinders - c)]),
-    cylinder_heights=np.concatenate([world.cylinder_heights, np.zeros(cylinders - c)]),
-    sphere_centers=np.concatenate([world.sphere_centers, far.repeat(spheres - s, 0)]),
-    sphere_radii=np.concatenate([world.sphere_radii, np.zeros(spheres - s)]),
-    margin=world.margin,
-  )
+  return worlds.pad_world(world, boxes=boxes, cylinders=cylinders, spheres=spheres)
 
 
 @pytest.fixture(scope="module")

@@ -85,3 +85,36 @@ def test_worlds_batch_as_pytrees_under_vmap():
     bool(worlds.states_collide_f64(robot, w, np.asarray(x))) for w, x in zip(many, q, strict=True)
   ]
   np.testing.assert_array_equal(got, want)
+
+
+def test_pad_world_adds_obstacles_that_never_collide_and_refuses_to_shrink():
+  rng = np.random.default_rng(3)
+  rot = np.linalg.qr(rng.normal(size=(2, 3, 3)))[0]
+  rot *= np.sign(np.linalg.det(rot))[:, None, None]  # proper rotations
+  world = worlds.make_world(
+    np.array([[-2.0, 2.0]] * 3),
+    box_centers=rng.uniform(-1, 1, (2, 3)),
+    box_sizes=rng.uniform(0.2, 0.8, (2, 3)),
+    box_rotations=rot,
+    sphere_centers=rng.uniform(-1, 1, (1, 3)),
+    sphere_radii=[0.3],
+    margin=0.05,
+  )
+  padded = worlds.pad_world(world, boxes=5, spheres=3, cylinders=2)
+  assert padded.box_sizes.shape == (5, 3) and padded.box_rotations.shape == (5, 3, 3)
+  assert padded.sphere_radii.shape == (3,) and padded.cylinder_radii.shape == (2,)
+  # A ball robot anywhere near the workspace sees the same obstacles.
+  ball = robots.make_robot(
+    np.full(3, -1e5), np.full(3, 1e5), lambda q: q[..., None, :] + 0.0, np.array([0.25])
+  )
+  q = np.concatenate([rng.uniform(-2, 2, (2000, 3)), np.full((1, 3), 1e3)])
+  expected = worlds.states_collide_f64(ball, world, q)
+  assert expected.any() and not expected.all()
+  np.testing.assert_array_equal(worlds.states_collide_f64(ball, padded, q), expected)
+  np.testing.assert_array_equal(np.asarray(worlds.state_collides(ball, padded, q)), expected)
+  with pytest.raises(ValueError, match="2 boxes, more than the 1"):
+    worlds.pad_world(world, boxes=1, spheres=3)
+  with pytest.raises(ValueError, match="3D"):
+    worlds.pad_world(
+      worlds.box_world(np.array([[0.0, 1.0]] * 2), [[0.5, 0.5]], [[0.1, 0.1]]), boxes=1, cylinders=1
+    )
