@@ -8,22 +8,33 @@ overrides the default folder.
 
 `--mode=generate` makes expert data: new scenes of each family
 (`mpnet_jax.data.mbm_scenes`), start and goal pairs drawn like the family's
-requests, and OMPL's simplified RRT-Connect paths. `--mode=benchmark_planners`
-runs OMPL's planners on MotionBenchMaker's problems, which are the test set
-and are never trained on; its records add a `family` field.
+requests, and OMPL's simplified RRT-Connect paths. `--mode=pretrain_enet` and
+`--mode=pretrain_pnet` pre-train MPNet on it through the point worlds' code,
+with the training sub-configs of `experiments.configs.training`: ENet encodes
+the `[M, 3]` cloud (`workspace_dim` = 3, MPNet's 3D widths), PNet maps
+`[encoding, q, q_goal]` to the next of the 7 joints (`dim` = 7). The Panda
+has no ENet cloud set yet, so ENet trains on the seen scenes' clouds
+(`enet.train_clouds = 'seen'`). `--mode=benchmark_planners` runs OMPL's
+planners on MotionBenchMaker's problems, which are the test set and are never
+trained on; its records add a `family` field. `adapt_eval`, `meta_train`,
+`evaluate`, `plan` and `pretrain_cnet` are not yet available for the Panda
+(`--mode=all` skips them).
 
 Variants (`--config=experiments/configs/panda.py:<variant>`):
 
 - `default` / `small`: the study size: 7 families x 20 training scenes x 50
-  paths, 2 unseen scenes a family; every problem of the benchmark.
+  paths, 2 unseen scenes a family; every problem of the benchmark; the
+  training sizes of `training.small`.
 - `tiny`: 2 scenes of one family with a few paths; the first 2 problems of
-  2 families. Seconds; for tests and smoke runs.
+  2 families; the toy models of `training.tiny`. Seconds; for tests and smoke
+  runs.
 """
 
 import os
 
 import ml_collections
 
+from experiments.configs import training
 from mpnet_jax.data import mbm
 
 
@@ -32,13 +43,14 @@ def default_mbm_dir() -> str:
   return os.environ.get("MPNET_MBM_DIR") or os.path.expanduser("~/.cache/mpnet_jax/panda_mbm")
 
 
-def small() -> ml_collections.ConfigDict:
-  """The study-size Panda config."""
+def _panda() -> ml_collections.ConfigDict:
+  """The study-size Panda fields, without the training sub-configs."""
   config = ml_collections.ConfigDict()
   config.seed = 0
   config.robot = "panda"
   config.env = "panda_mbm"
-  config.dim = 7  # Joint space.
+  config.dim = 7  # Joint space: PNet's output, the paths' configurations.
+  config.workspace_dim = 3  # The clouds' points: ENet's input is cloud_size * 3 wide.
   config.watchdog_seconds = 3600.0
 
   config.data = ml_collections.ConfigDict()
@@ -81,8 +93,28 @@ def small() -> ml_collections.ConfigDict:
   return config
 
 
+def _with_training(config: ml_collections.ConfigDict, shrink) -> ml_collections.ConfigDict:
+  """`config` with the training sub-configs (`training.add_training_configs`, then `shrink`).
+
+  The Panda's own planner fields (OMPL's baselines on MotionBenchMaker) are kept
+  over the shared ones; the Panda has no ENet cloud set (`data.num_enet_clouds`
+  = 0), so ENet trains on the seen scenes' clouds.
+  """
+  panda_planner = config.planner.to_dict()
+  config = shrink(training.add_training_configs(config))
+  for field, value in panda_planner.items():
+    config.planner[field] = value
+  config.enet.train_clouds = "seen"
+  return config
+
+
+def small() -> ml_collections.ConfigDict:
+  """The study-size Panda config."""
+  return _with_training(_panda(), training.small)
+
+
 def tiny() -> ml_collections.ConfigDict:
-  config = small()
+  config = _panda()
   config.data.mbm_families = ("table_pick",)
   config.data.num_seen_envs = 2
   config.data.num_unseen_envs = 1
@@ -97,7 +129,7 @@ def tiny() -> ml_collections.ConfigDict:
   config.planner.classical_time = 2.0
   config.planner.mbm_per_family = 2
   config.planner.num_workers = 1
-  return config
+  return _with_training(config, training.tiny)
 
 
 VARIANTS = {"default": small, "small": small, "tiny": tiny}

@@ -2,7 +2,10 @@
 
 `add_training_configs(config)` adds `enet`, `pnet`, `rollout`, `adapt`,
 `eval`, `meta`, `rnet`, `cnet`, `planner`, `plan` and `pipeline` with the
-paper's values to a config whose `dim` is set: ENet 400 epochs, PNet 500
+paper's values to a config whose `dim` (the configuration's, PNet's output) is
+set; ENet's widths follow the workspace dimension `config.workspace_dim` (the
+clouds' points: 3 for the Panda), which a point world's config leaves unset
+(its workspace is its configuration space, `dim`): ENet 400 epochs, PNet 500
 epochs, adaptation alpha = 1e-4, clipnorm 25, rho in {0.5, 1, 2}, A in
 {1, 5, 10}; meta-learning (section 4.3.1) beta = 1e-4, global-norm clipping 25,
 A = 5, with the inner loop of adaptation (`adapt.alpha`, `adapt.clipnorm`,
@@ -17,7 +20,7 @@ import ml_collections
 
 from mpnet_jax.core import models
 
-# MPNet's ENet widths and code size per dimension (Qureshi et al., 2019).
+# MPNet's ENet widths and code size per workspace dimension (Qureshi et al., 2019).
 _ENET = {
   2: (models.ENET_2D_HIDDEN, models.ENET_2D_LATENT),
   3: (models.ENET_3D_HIDDEN, models.ENET_3D_LATENT),
@@ -36,7 +39,13 @@ def select_variant(env: str, paper, variants, variant: str) -> ml_collections.Co
 
 def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """Adds the pre-training, rollout, adaptation, evaluation and planning fields (paper values)."""
-  hidden, latent = _ENET[config.dim]
+  workspace = config.get("workspace_dim", config.dim)
+  if workspace not in _ENET:
+    raise ValueError(
+      f"The workspace dimension (config.workspace_dim, else config.dim) is {workspace!r}; "
+      f"MPNet's ENet widths exist for {tuple(_ENET)}."
+    )
+  hidden, latent = _ENET[workspace]
 
   # A stage with no finished step (or evaluated environment, or planned query) for this
   # many seconds is taken to hang and stops the process with exit code 75 and every

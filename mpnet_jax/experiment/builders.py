@@ -1,14 +1,18 @@
 """Config to objects: models, optimisers, states, rollout specs, apply functions and meta problems.
 
 Every loop builds what it needs from a config here, once; nothing here touches
-the file system. The meta problem of a `MetaVariant` (`make_meta_problem`) and
-`adapt_to_task`, the one test-time adaptation entry point, serve training and
-test time alike: Adapted PNet is the analytic-collision problem (`pnet_problem`).
+the file system, except `world_robot`, which reads a Panda config's robot files
+(`config.data.mbm_dir`) once per folder. The meta problem of a `MetaVariant`
+(`make_meta_problem`) and `adapt_to_task`, the one test-time adaptation entry
+point, serve training and test time alike: Adapted PNet is the
+analytic-collision problem (`pnet_problem`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -149,13 +153,72 @@ def build_pnet(config: ml_collections.ConfigDict) -> models.PNet:
   )
 
 
+def workspace_dim(config: ml_collections.ConfigDict) -> int:
+  """W, the dimension of the workspace (the clouds' points): `config.workspace_dim`.
+
+  A point world's config has no such field: its workspace is its configuration
+  space, W = `config.dim`. The Panda's is 3 (`config.dim` = 7 joints).
+  """
+  return int(config.get("workspace_dim", config.dim))
+
+
+def is_panda(config: ml_collections.ConfigDict) -> bool:
+  """Whether `config` is a Panda config (`config.robot == 'panda'`)."""
+  return config.get("robot") == "panda"
+
+
+def check_point_world(config: ml_collections.ConfigDict, stage: str) -> None:
+  """Refuses a stage that only the point worlds have yet (a Panda config: `config.robot`).
+
+  Raises:
+    ValueError: naming the stage, on a Panda config.
+  """
+  if is_panda(config):
+    raise ValueError(
+      f"`{stage}` is not yet available for the Panda (config.robot = 'panda'): it needs the "
+      "point worlds' obstacle boxes and point-robot collision terms. On a Panda config run "
+      "generate, pretrain_enet, pretrain_pnet and benchmark_planners (OMPL's baselines)."
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _panda_robot(folder: str) -> robots.Robot:
+  from mpnet_jax.robots.panda import panda
+
+  return panda(
+    urdf=os.path.join(folder, "panda_spherized.urdf"), srdf=os.path.join(folder, "panda.srdf")
+  )
+
+
 def world_robot(config: ml_collections.ConfigDict) -> robots.Robot:
-  """The robot of the configured world (`config.env`): a point robot for Simple2D and Complex3D."""
+  """The robot of the configured world.
+
+  A Panda config (`config.robot == 'panda'`) gives the Franka Panda of
+  `config.data.mbm_dir` (`panda_spherized.urdf`, `panda.srdf`; read once per
+  folder); the point worlds (`config.env` 'simple2d', 'complex3d') a point robot.
+
+  Raises:
+    ValueError: a Panda config whose `data.mbm_dir` lacks the robot files.
+  """
+  if is_panda(config):
+    folder = os.path.abspath(os.path.expanduser(str(config.data.get("mbm_dir", "") or "")))
+    need = ("panda_spherized.urdf", "panda.srdf")
+    if not all(os.path.isfile(os.path.join(folder, f)) for f in need):
+      raise ValueError(
+        f"`config.data.mbm_dir` is {folder!r}; it must be a folder with {need} (`make "
+        "mbm-data` fetches them: see ../shared/panda_mbm/README.md)."
+      )
+    return _panda_robot(folder)
   return environments.world_robot(config.env)
 
 
 def _encoding_scale(config: ml_collections.ConfigDict) -> tuple[float, ...]:
-  """RNet's and CNet's positional-encoding scale: the robot's limits mapped to [-1, 1]."""
+  """The positional-encoding scale of RNet and CNet: the robot's limits mapped to [-1, 1].
+
+  (PNet itself has no positional encoding: it takes raw configurations.) A
+  point world's is 1 / its workspace bound (1/20 on [-20, 20]); the Panda's is
+  1 / max(|lower|, |upper|) of each joint.
+  """
   robot = world_robot(config)
   return models.limits_scale(robot.lower, robot.upper)
 
@@ -190,15 +253,23 @@ def init_state(model, inputs: tuple, tx: optax.GradientTransformation, key) -> T
 
 
 def enet_template(config: ml_collections.ConfigDict, cloud_size: int) -> TrainState:
-  """A freshly initialised ENet state (also the restore target)."""
-  inputs = (jnp.zeros((1, cloud_size * config.dim)),)
+  """A freshly initialised ENet state (also the restore target).
+
+  ENet's input is a flattened cloud of `cloud_size` workspace points,
+  `cloud_size * workspace_dim(config)` wide.
+  """
+  inputs = (jnp.zeros((1, cloud_size * workspace_dim(config))),)
   return init_state(
     build_enet(config), inputs, make_optimizer(config.enet), seeds.init_key(config.seed, "enet")
   )
 
 
 def pnet_template(config: ml_collections.ConfigDict) -> TrainState:
-  """A freshly initialised PNet state (also the restore target)."""
+  """A freshly initialised PNet state (also the restore target).
+
+  PNet maps `[encoding, q, q_goal]` (`enet.latent + 2 * config.dim` wide, `dim`
+  the DOF) to the next configuration (`config.dim`).
+  """
   inputs = (jnp.zeros((1, config.enet.latent + 2 * config.dim)),)
   return init_state(
     build_pnet(config), inputs, make_optimizer(config.pnet), seeds.init_key(config.seed, "pnet")

@@ -101,7 +101,12 @@ def write_json(path: str, value: Any) -> None:
 
 
 def workdir_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_enet: bool = False):
-  """Loads `DIR/dataset`, checking it exists and matches `config.dim`."""
+  """Loads `DIR/dataset`, checking it exists and matches the config.
+
+  The paths' configurations must have `config.dim` coordinates (the DOF) and
+  the clouds' points `config.workspace_dim` (absent: `config.dim`, a point
+  world's workspace being its configuration space).
+  """
   from mpnet_jax import data  # The data layer is only needed by the stages.
 
   directory = dataset_dir(workdir)
@@ -111,6 +116,13 @@ def workdir_dataset(config: ml_collections.ConfigDict, workdir: str, *, load_ene
   if ds.dim != config.dim:
     raise ValueError(
       f"config.dim is {config.dim} but the dataset in {directory} has dimension {ds.dim}."
+    )
+  workspace = builders.workspace_dim(config)
+  if ds.workspace_dim != workspace:
+    raise ValueError(
+      f"The config's workspace dimension (config.workspace_dim, else config.dim) is "
+      f"{workspace} but the clouds of the dataset in {directory} have {ds.workspace_dim} "
+      "coordinates."
     )
   return ds
 

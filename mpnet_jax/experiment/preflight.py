@@ -31,6 +31,7 @@ from mpnet_jax.experiment import variants
 _RULES: tuple[tuple[str, str, float, bool], ...] = (
   ("seed", "int", 0, True),
   ("dim", "int", 1, True),
+  ("workspace_dim", "int", 1, True),
   ("watchdog_seconds", "num", 0, True),
   ("num_devices", "int", 0, True),
   *(

@@ -671,6 +671,7 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
   from mpnet_jax import data
   from mpnet_jax.viz import figures
 
+  builders.check_point_world(config, "plan")
   check_planner_config(config)
   c = config.plan
   ds = layout.workdir_dataset(config, workdir)
@@ -681,6 +682,11 @@ def plan_query(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any
       f"config.plan.env_id is {env_id}; the dataset has environments {sorted(groups)}."
     )
   split = ds.split("test", groups[env_id])
+  if split.box_centers is None:
+    raise ValueError(
+      f"--mode=plan needs the dataset's obstacle boxes (exact checks); the dataset in "
+      f"{layout.dataset_dir(workdir)} has none."
+    )
   row = int(np.nonzero(np.asarray(split.env_ids) == env_id)[0][0])
   split_problems = layout.workdir_split(workdir, ds, "test", groups[env_id])
   expert = None

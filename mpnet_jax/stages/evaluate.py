@@ -256,6 +256,7 @@ def adapt_eval(
   Returns:
     The list of records written to `adapt_eval.json`.
   """
+  builders.check_point_world(config, "adapt_eval")
   with watchdog.watch(config.get("watchdog_seconds", 0), "adapt_eval"):
     return _adapt_eval(config, workdir, progress=progress)
 
@@ -340,6 +341,7 @@ def evaluate(
   Returns:
     `{"config": ..., "records": [...], "figures": [paths]}`.
   """
+  builders.check_point_world(config, "evaluate")
   with watchdog.watch(config.get("watchdog_seconds", 0), "evaluate"):
     return _evaluate(config, workdir, progress=progress)
 

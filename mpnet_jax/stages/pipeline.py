@@ -9,6 +9,11 @@ A stage counts as done when its final checkpoint is there; `evaluate` and
 `benchmark_planners` when their results are newer than every checkpoint and
 were computed with this config (`results.json` and `planners_meta.json` hold
 it). An interrupted stage resumes from its last checkpoint.
+
+On a Panda config (`config.robot == 'panda'`) it runs generate -> pretrain
+ENet -> pretrain PNet -> benchmark_planners (OMPL's baselines on
+MotionBenchMaker); the stages the Panda does not have yet (`PANDA_PENDING`:
+pretrain_cnet, adapt_eval, meta_train, evaluate) are skipped with a log line.
 """
 
 from __future__ import annotations
@@ -20,8 +25,12 @@ from collections.abc import Callable
 import ml_collections
 from absl import logging
 
-from mpnet_jax.experiment import layout, variants
+from mpnet_jax.experiment import builders, layout, variants
 from mpnet_jax.stages import benchmark_planners, evaluate, meta_train, train
+
+# The stages a Panda config skips: not yet available for the Panda (the adaptation loss
+# with the body-sphere term and the neural planner on the Panda are later work).
+PANDA_PENDING = ("pretrain_cnet", "adapt_eval", "meta_train", "evaluate")
 
 # Config fields that change neither `evaluate`'s nor the planner benchmark's results.
 _RESULT_NEUTRAL_FIELDS = (
@@ -68,9 +77,14 @@ def run_all(
   *,
   log: Callable[[str], None] = logging.info,
 ):
-  """Runs every stage of the study in `workdir`; returns `evaluate`'s result."""
+  """Runs every stage of the study in `workdir`; returns `evaluate`'s result.
+
+  On a Panda config the `PANDA_PENDING` stages are logged as skipped and the
+  result is None.
+  """
   from mpnet_jax import data
 
+  panda = builders.is_panda(config)
   meta_variants = [variants.MetaVariant.parse(v) for v in config.pipeline.meta_variants]
   done = lambda stage, epochs: layout.finished(workdir, stage, epochs)
   stages: list[tuple[str, Callable[[], bool], Callable[[], object]]] = [
@@ -90,7 +104,7 @@ def run_all(
       lambda: train.pretrain_pnet(config, workdir),
     ),
   ]
-  if any(v.collision == "cnet" for v in meta_variants):
+  if any(v.collision == "cnet" for v in meta_variants) and not panda:
     stages.append(
       (
         "pretrain_cnet",
@@ -98,16 +112,19 @@ def run_all(
         lambda: train.pretrain_cnet(config, workdir),
       )
     )
-  stages.append(
-    (
-      "adapt_eval",
-      lambda: (
-        os.path.exists(layout.results_path(workdir, "adapt_eval.json"))
-        and _same_config(layout.results_path(workdir, "adapt_eval_meta.json"), config, log)
-      ),
-      lambda: evaluate.adapt_eval(config, workdir),
+  if panda:
+    meta_variants = []
+  else:
+    stages.append(
+      (
+        "adapt_eval",
+        lambda: (
+          os.path.exists(layout.results_path(workdir, "adapt_eval.json"))
+          and _same_config(layout.results_path(workdir, "adapt_eval_meta.json"), config, log)
+        ),
+        lambda: evaluate.adapt_eval(config, workdir),
+      )
     )
-  )
   for variant in meta_variants:
     cfg = variant.configure(config)
     stages.append(
@@ -123,13 +140,18 @@ def run_all(
       continue
     log(f"[all] {name} ...")
     run()
-  results = layout.results_path(workdir, "results.json")
-  if _up_to_date(results, results, config, workdir, log, "evaluate"):
-    with open(results) as f:
-      result = json.load(f)
+  result = None
+  if panda:
+    for name in PANDA_PENDING:
+      log(f"[all] {name}: not yet available for the Panda (config.robot = 'panda'), skipped")
   else:
-    log("[all] evaluate ...")
-    result = evaluate.evaluate(config, workdir)
+    results = layout.results_path(workdir, "results.json")
+    if _up_to_date(results, results, config, workdir, log, "evaluate"):
+      with open(results) as f:
+        result = json.load(f)
+    else:
+      log("[all] evaluate ...")
+      result = evaluate.evaluate(config, workdir)
   planners = layout.results_path(workdir, "planners.json")
   planners_meta = layout.results_path(workdir, "planners_meta.json")
   if not _up_to_date(planners, planners_meta, config, workdir, log, "benchmark_planners"):

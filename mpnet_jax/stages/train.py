@@ -396,24 +396,39 @@ def _metadata(config: ml_collections.ConfigDict, stage: str, **extra) -> dict[st
 
 
 def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
-  """Trains ENet on the ENet cloud set, then stores the dataset's encodings.
+  """Trains ENet on its training clouds, then stores the dataset's encodings.
 
-  Validation is the reconstruction loss on the dataset's own environment clouds.
-  Writes `DIR/checkpoints/enet/`, `logs/enet.jsonl`, `plots/enet_curve.png`
-  and `dataset/encodings.npz` (`env_ids [E]`, `encodings [E, latent]`).
+  The training clouds are `config.enet.train_clouds`: 'enet_set' (the default
+  when the field is absent, as in the point worlds' configs) is the dataset's
+  ENet cloud set; 'seen' is the seen environments' own clouds (the Panda,
+  which has no ENet set yet). Each cloud is flattened to `M * W` inputs, W
+  the workspace dimension. Validation is the reconstruction loss on the
+  dataset's own environment clouds. Writes `DIR/checkpoints/enet/`,
+  `logs/enet.jsonl`, `plots/enet_curve.png` and `dataset/encodings.npz`
+  (`env_ids [E]`, `encodings [E, latent]`).
   """
-  ds = layout.workdir_dataset(config, workdir, load_enet=True)
-  if ds.enet_clouds is None or len(ds.enet_clouds) == 0:
-    raise ValueError(
-      f"The dataset in {layout.dataset_dir(workdir)} has no ENet cloud set (data.num_enet_clouds)."
-    )
+  source = config.enet.get("train_clouds", "enet_set")
+  if source not in ("enet_set", "seen"):
+    raise ValueError(f"config.enet.train_clouds is {source!r}; expected 'enet_set' or 'seen'.")
+  ds = layout.workdir_dataset(config, workdir, load_enet=source == "enet_set")
+  if source == "seen":
+    clouds = ds.clouds[np.isin(ds.env_ids, ds.seen_envs)]
+    if not len(clouds):
+      raise ValueError(f"The dataset in {layout.dataset_dir(workdir)} has no seen environments.")
+  else:
+    clouds = ds.enet_clouds
+    if clouds is None or len(clouds) == 0:
+      raise ValueError(
+        f"The dataset in {layout.dataset_dir(workdir)} has no ENet cloud set "
+        "(data.num_enet_clouds)."
+      )
   enet = builders.build_enet(config)
   tx = builders.make_optimizer(config.enet)
   train_step, loss_fn = make_enet_step(enet, tx, penalty=config.enet.penalty)
   val = jnp.asarray(_flat(ds.clouds))
   state = fit(
     train_step,
-    shuffled_batches(_flat(ds.enet_clouds), config.enet.batch_size, config.seed),
+    shuffled_batches(_flat(clouds), config.enet.batch_size, config.seed),
     jax.jit(lambda p: loss_fn(p, val)),
     stage="enet",
     workdir=workdir,
@@ -478,6 +493,7 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   """
   from mpnet_jax.data import generation
 
+  builders.check_point_world(config, "pretrain_cnet")
   ds = layout.workdir_dataset(config, workdir)
   if "env" not in ds.config:
     raise ValueError(

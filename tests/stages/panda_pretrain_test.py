@@ -1,0 +1,167 @@
+"""Pre-training on the Panda through the point worlds' code: ENet on `[M, 3]` clouds, PNet in
+the 7-joint space, the joint limits' encoding scale, the stages the Panda does not have yet, and
+`run_all` on a tiny Panda config."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.configs import panda, simple2d
+from mpnet_jax import data
+from mpnet_jax.core import losses, models
+from mpnet_jax.experiment import builders, layout, tasks
+from mpnet_jax.stages import (
+  benchmark_mbm,
+  benchmark_planners,
+  evaluate,
+  meta_train,
+  pipeline,
+  train,
+)
+from tests.shared_data import PANDA_MBM
+
+pytestmark = pytest.mark.skipif(
+  not os.path.isfile(os.path.join(PANDA_MBM, "problems.tar.bz2")),
+  reason=f"MotionBenchMaker's problems are not in {PANDA_MBM}",
+)
+
+CLOUD_SIZE = 128
+ENET_EPOCHS, PNET_EPOCHS = 2, 8
+
+
+def _config():
+  """`panda.py:tiny`, smaller: 2 seen + 1 unseen table_pick scenes, a few paths, few epochs."""
+  config = panda.get_config("tiny")
+  d = config.data
+  d.mbm_dir = PANDA_MBM
+  d.num_seen_envs, d.num_unseen_envs = 2, 1
+  d.num_train_paths, d.num_val_paths, d.num_test_paths = 3, 1, 1
+  d.num_unseen_val_paths, d.num_unseen_test_paths = 1, 1
+  d.expert_time = 2.0
+  d.cloud_size = CLOUD_SIZE
+  d.num_workers = 1
+  config.enet.epochs = ENET_EPOCHS
+  config.pnet.epochs = PNET_EPOCHS
+  config.planner.update(classical=("rrt_connect",), classical_time=0.5, mbm_per_family=1)
+  return config
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  config = _config()
+  workdir = str(tmp_path_factory.mktemp("panda_pretrain"))
+  data.generate_dataset(config, layout.dataset_dir(workdir), progress=False)
+  train.pretrain_enet(config, workdir)
+  train.pretrain_pnet(config, workdir)
+  return config, workdir
+
+
+def test_config_dimensions():
+  config = panda.get_config("tiny")
+  assert (config.dim, config.workspace_dim) == (7, 3)
+  assert config.enet.latent == models.ENET_3D_LATENT
+  assert panda.get_config("small").enet.hidden == models.ENET_3D_HIDDEN
+  # The Panda's own planner fields survive the shared training sub-configs.
+  assert config.planner.classical == ("rrt_connect", "bit_star")
+  assert (config.planner.classical_time, config.planner.mbm_per_family) == (2.0, 2)
+  assert "max_steps" in config.planner and "workspace_dim" not in simple2d.get_config("tiny")
+
+
+def test_enet_and_pnet_widths_and_checkpoints(trained):
+  config, workdir = trained
+  ds = layout.workdir_dataset(config, workdir)
+  assert (ds.dof, ds.workspace_dim) == (7, 3) and ds.clouds.shape[1:] == (CLOUD_SIZE, 3)
+  assert layout.finished(workdir, "enet", ENET_EPOCHS)
+  assert layout.finished(workdir, "pnet", PNET_EPOCHS)
+  enet = layout.restore_params(
+    workdir, "enet", jax.eval_shape(lambda: builders.enet_template(config, CLOUD_SIZE))
+  )
+  assert enet["encoder"]["dense_0"]["kernel"].shape[0] == CLOUD_SIZE * 3
+  assert enet["decoder"][f"dense_{len(config.enet.hidden)}"]["kernel"].shape[1] == CLOUD_SIZE * 3
+  pnet = layout.restore_pnet(config, workdir)
+  assert pnet["dense_0"]["kernel"].shape[0] == config.enet.latent + 14
+  assert pnet["output"]["kernel"].shape[1] == 7
+  with np.load(layout.encodings_path(workdir)) as z:
+    assert z["encodings"].shape == (3, config.enet.latent)
+    assert np.isfinite(z["encodings"]).all()
+  for stage, epochs in (("enet", ENET_EPOCHS), ("pnet", PNET_EPOCHS)):
+    rows = layout.read_log(workdir, stage)
+    assert [r["epoch"] for r in rows] == list(range(epochs + 1))
+    assert all(np.isfinite(r["train_loss"]) for r in rows[1:])
+    assert os.path.isfile(os.path.join(workdir, "plots", f"{stage}_curve.png"))
+
+
+def test_pnet_learns_the_training_paths(trained):
+  config, workdir = trained
+  ds = layout.workdir_dataset(config, workdir)
+  split = ds.split("train", "seen")
+  inputs, targets = tasks.pnet_samples(
+    layout.load_encodings(workdir, split.env_ids), split.paths, split.path_lengths
+  )
+  apply_fn = builders.pnet_apply_fn(config)
+  start = builders.pnet_template(config).params
+  final = layout.restore_pnet(config, workdir)
+  out = apply_fn(final, jnp.asarray(inputs))
+  assert out.shape == (len(inputs), 7) and bool(jnp.isfinite(out).all())
+  mse = lambda p: float(losses.pnet_mse(apply_fn(p, jnp.asarray(inputs)), jnp.asarray(targets)))
+  assert mse(final) < mse(start)
+
+
+def test_encoding_scale_is_the_panda_limits():
+  config = _config()
+  robot = builders.world_robot(config)
+  assert builders.world_robot(config) is robot  # Read once per folder.
+  expected = benchmark_mbm.panda_robot(config)
+  np.testing.assert_array_equal(robot.lower, expected.lower)
+  np.testing.assert_array_equal(robot.upper, expected.upper)
+  scale = builders._encoding_scale(config)
+  assert len(scale) == 7
+  assert scale == models.limits_scale(expected.lower, expected.upper)
+  assert builders._encoding_scale(simple2d.get_config("tiny")) == (1 / 20, 1 / 20)
+  bad = _config()
+  bad.data.mbm_dir = os.path.dirname(PANDA_MBM)
+  with pytest.raises(ValueError, match="mbm_dir"):
+    builders.world_robot(bad)
+
+
+@pytest.mark.parametrize(
+  "stage, run",
+  [
+    ("adapt_eval", evaluate.adapt_eval),
+    ("evaluate", evaluate.evaluate),
+    ("meta_train", meta_train.meta_train),
+    ("plan", benchmark_planners.plan_query),
+    ("pretrain_cnet", train.pretrain_cnet),
+  ],
+)
+def test_stages_the_panda_lacks_refuse_clearly(stage, run, tmp_path):
+  with pytest.raises(ValueError, match=f"`{stage}` is not yet available for the Panda"):
+    run(_config(), str(tmp_path))
+
+
+def test_dataset_workspace_must_match(trained):
+  config, workdir = trained
+  config = config.copy_and_resolve_references()
+  config.workspace_dim = 7
+  with pytest.raises(ValueError, match="clouds of the dataset .* have 3 coordinates"):
+    layout.workdir_dataset(config, workdir)
+
+
+def test_run_all_skips_the_stages_the_panda_lacks(trained):
+  config, workdir = trained
+  lines = []
+  assert pipeline.run_all(config, workdir, log=lines.append) is None
+  for stage in ("generate", "pretrain_enet", "pretrain_pnet"):
+    assert f"[all] {stage}: outputs exist, skipped" in lines
+  for stage in pipeline.PANDA_PENDING:
+    assert f"[all] {stage}: not yet available for the Panda (config.robot = 'panda'), skipped" in (
+      lines
+    )
+  assert "[all] benchmark_planners ..." in lines
+  assert os.path.isfile(layout.results_path(workdir, "planners.json"))
+  again = []
+  pipeline.run_all(config, workdir, log=again.append)
+  assert "[all] benchmark_planners ..." not in again
