@@ -1,9 +1,29 @@
-"""Shared test set-up: CPU only, quiet, deterministic, with the library's XLA:CPU workaround."""
+"""Shared test set-up: CPU only, quiet, deterministic, with the library's XLA:CPU workaround.
+
+The session shares one JAX persistent compilation cache, in a fresh temporary
+folder removed at the end: with `-n 2` both workers, and the processes the
+tests start (launcher runs, notebook kernels), inherit its environment
+variables, so a computation compiled once in the session (the tiny config's
+training, adaptation, evaluation and planning steps) is loaded, not
+recompiled, by every later process or jitted function that lowers the same
+program. A `JAX_COMPILATION_CACHE_DIR` set by the caller is used as it is.
+"""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# Before JAX is imported (it reads these variables then). Set here, in the process that
+# starts the session (xdist's controller), the workers find them and use the same folder.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  _OWN_CACHE = tempfile.mkdtemp(prefix="mpnet_jax_test_cache_")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+  # A size limit turns on the cache's file lock: processes never read a half-written entry.
+  os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 * 2**30))
 
 # The test session is a program that runs the library's loops: like
 # `experiments/main.py`, it applies the XLA:CPU workaround before any JAX computation.
@@ -13,6 +33,12 @@ mpnet_jax.apply_cpu_workarounds()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+
+def pytest_unconfigure(config):
+  del config
+  if _OWN_CACHE is not None:
+    shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

@@ -9,10 +9,9 @@ smaller pieces are in `problems_test.py`.)
 * The non-finite guard: a NaN batch is skipped and counted, in the pure step
   and in the training loop.
 
-A module fixture builds one tiny workdir (dataset, ENet, PNet). JAX's
-persistent compilation cache (in a temporary folder) is on for this module, so
-runs that compile the same computation (resume, the guard's loop run) compile
-it once.
+A module fixture builds one tiny workdir (dataset, ENet, PNet). The session's
+JAX persistent compilation cache (conftest.py) lets runs that compile the same
+computation (resume, the guard's loop run, the launcher's process) compile it once.
 """
 
 import os
@@ -25,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.configs import simple2d
 from mpnet_jax import data
@@ -53,12 +51,8 @@ def _config(**meta_fields):
 
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
-  cache = str(tmp_path_factory.mktemp("jax_cache"))
-  previous = {
-    k: getattr(jax.config, k)
-    for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
-  }
-  jax.config.update("jax_compilation_cache_dir", cache)
+  # Every compilation of this module is cached, not only those over the default second.
+  previous = jax.config.jax_persistent_cache_min_compile_time_secs
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   wd = str(tmp_path_factory.mktemp("meta"))
   cfg = _config()
@@ -66,9 +60,7 @@ def workdir(tmp_path_factory):
   train.pretrain_enet(cfg, wd)
   train.pretrain_pnet(cfg, wd)
   yield wd
-  for k, v in previous.items():
-    jax.config.update(k, v)
-  compilation_cache.reset_cache()  # Later tests do not write into the temporary folder.
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
 
 
 def _linked_workdir(src: str, dst: str, *, copy_dataset: bool = False) -> str:
