@@ -10,6 +10,11 @@ from nbclient import NotebookClient
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOKS = sorted(glob.glob(os.path.join(ROOT, "notebooks", "*.ipynb")))
 
+# One worker runs the notebooks one after another (`make test` runs `--dist loadgroup`):
+# each loads what an earlier one compiled (the tiny config's training, adaptation and
+# evaluation steps) from the session's compilation cache (conftest.py).
+pytestmark = pytest.mark.xdist_group("notebooks")
+
 
 def test_there_are_notebooks():
   names = {os.path.basename(p) for p in NOTEBOOKS}
