@@ -97,9 +97,10 @@ def test_adapt_vmaps_over_environments():
       spec=SPEC,
     ).losses
   )
-  batched = jax.vmap(run)(both)
-  np.testing.assert_allclose(np.asarray(batched[0]), np.asarray(run(task)), rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(run(other)), rtol=1e-5)
+  # Compiled (half the time of op-by-op dispatch); one compilation serves both environments.
+  batched, single = jax.jit(jax.vmap(run))(both), jax.jit(run)
+  np.testing.assert_allclose(np.asarray(batched[0]), np.asarray(single(task)), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(single(other)), rtol=1e-5)
 
 
 def test_meta_loss_is_l2_to_resampled_expert():
