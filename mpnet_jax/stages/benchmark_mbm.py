@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from mpnet_jax.planners import classical
 from mpnet_jax.robots import Robot
+from mpnet_jax.runtime import watchdog
 
 SPLIT = "mbm"
 
@@ -208,6 +209,7 @@ def classical_baselines(
   os.makedirs(os.path.dirname(os.path.abspath(rows_path)), exist_ok=True)
   _end_last_line(rows_path)
   bar = tqdm(total=len(todo), desc="OMPL on MotionBenchMaker", disable=not progress, unit="query")
+  finished: list[str] = []
   with open(rows_path, "a") as out:
 
     def keep(row):
@@ -216,6 +218,8 @@ def classical_baselines(
       out.flush()
       done[row["key"]] = row
       bar.update(1)
+      finished.append(row["key"])  # (a disabled bar counts nothing)
+      watchdog.kick(f"{len(finished)} of {len(todo)} MotionBenchMaker queries")
 
     if num_workers <= 1:
       for args in todo:

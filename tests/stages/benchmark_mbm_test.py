@@ -271,3 +271,29 @@ def test_benchmark_planners_on_the_tiny_panda_config(tmp_path):
   for ext in ("png", "pdf"):
     figure = os.path.join(workdir, "figures", f"planners_success_vs_time_mbm.{ext}")
     assert os.path.getsize(figure) > 0
+
+
+def test_every_finished_query_kicks_the_watchdog(problems, robot, tmp_path, monkeypatch):
+  # A long benchmark is watched (`config.watchdog_seconds`); without kicks it was
+  # stopped after an hour of honest progress.
+  kicks = []
+  monkeypatch.setattr(benchmark_mbm.watchdog, "kick", lambda what="": kicks.append(what))
+  fake = lambda args: {
+    "key": benchmark_mbm._query_key(args[0], args[1].family, args[1].index),
+    "planner": args[0],
+    "family": args[1].family,
+    "index": int(args[1].index),
+    "valid": True,
+    "ok": True,
+    "reason": "",
+    "time_s": 0.1,
+    "simplify_s": 0.0,
+    "cost": 1.0,
+    "waypoints": 2,
+    "state_checks": 1,
+    "motion_checks": 1,
+  }
+  monkeypatch.setattr(benchmark_mbm, "_solve_one", fake)
+  _baselines(problems, robot, tmp_path / "rows.jsonl")
+  assert len(kicks) == len(PLANNERS) * len(problems)
+  assert kicks[-1] == f"{len(kicks)} of {len(kicks)} MotionBenchMaker queries"
