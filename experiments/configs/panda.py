@@ -22,12 +22,14 @@ trained on; its records add a `family` field. `adapt_eval`, `meta_train`,
 
 Variants (`--config=experiments/configs/panda.py:<variant>`):
 
-- `default` / `small`: the study size: 7 families x 20 training scenes x 50
-  paths, 2 unseen scenes a family; every problem of the benchmark; the
-  training sizes of `training.small`.
-- `tiny`: 2 scenes of one family with a few paths; the first 2 problems of
-  2 families; the toy models of `training.tiny`. Seconds; for tests and smoke
-  runs.
+- `default` / `small`: the study size: 7 families x 10 seen scenes x
+  (20 train, 2 val, 2 test) paths, 2 unseen scenes a family x (2, 2): 1,736
+  expert paths, about an hour on 2 cores at the rate `tiny` was generated
+  (3.6 s a simplified RRT-Connect path under load; an estimate, not a run);
+  every problem of the benchmark; the training sizes of `training.small`.
+- `tiny`: 2 seen and 1 unseen `table_pick` scenes with a few paths; the
+  first 2 `table_pick` problems; the toy models of `training.tiny`. About a
+  minute; for tests and smoke runs.
 """
 
 import os
@@ -61,13 +63,13 @@ def _panda() -> ml_collections.ConfigDict:
   config.data.env_seed = 0
   # Scenes per family: `num_seen_envs` and `num_unseen_envs` count scenes over all
   # families (environment i is of family i % len(mbm_families)).
-  config.data.num_seen_envs = 140
+  config.data.num_seen_envs = 70
   config.data.num_unseen_envs = 14
-  config.data.num_train_paths = 50
-  config.data.num_val_paths = 5
-  config.data.num_test_paths = 5
-  config.data.num_unseen_val_paths = 5
-  config.data.num_unseen_test_paths = 5
+  config.data.num_train_paths = 20
+  config.data.num_val_paths = 2
+  config.data.num_test_paths = 2
+  config.data.num_unseen_val_paths = 2
+  config.data.num_unseen_test_paths = 2
   config.data.num_enet_clouds = 0
   # Spread of the new scenes about the family's mean, in units of the spread of
   # MotionBenchMaker's 100 scenes (1: the same spread).
