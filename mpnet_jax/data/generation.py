@@ -260,7 +260,7 @@ def generate_environment(
   }
 
 
-def _worker_init(parent_pid: int | None = None) -> None:
+def worker_init(parent_pid: int | None = None) -> None:
   """Sets a pool worker up: CPU only, SIGINT left to the parent, and exit when the parent dies.
 
   Many processes must not share one accelerator, so JAX runs on the CPU. A
@@ -370,11 +370,11 @@ def _run_pool(tasks: list, workers: int, bar) -> None:
   forever and hanging. On SIGINT (KeyboardInterrupt) or SIGTERM the workers are
   terminated before the exception goes on (SIGTERM becomes `SystemExit(143)`);
   finished environment files are kept, and a rerun resumes. Workers exit by
-  themselves when this process dies (`_worker_init`).
+  themselves when this process dies (`worker_init`).
   """
   context = multiprocessing.get_context("spawn")
   ex = futures.ProcessPoolExecutor(
-    workers, mp_context=context, initializer=_worker_init, initargs=(os.getpid(),)
+    workers, mp_context=context, initializer=worker_init, initargs=(os.getpid(),)
   )
   main = threading.current_thread() is threading.main_thread()
   previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None

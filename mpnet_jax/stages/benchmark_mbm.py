@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from mpnet_jax.data import generation
 from mpnet_jax.planners import classical
 from mpnet_jax.robots import Robot
 from mpnet_jax.runtime import watchdog
@@ -226,7 +227,10 @@ def classical_baselines(
         keep(_solve_one(args))
     else:
       ctx = multiprocessing.get_context("spawn")
-      with futures.ProcessPoolExecutor(num_workers, mp_context=ctx) as pool:
+      # Workers exit when this process dies (a watchdog stop or a SIGKILL leaves none behind).
+      with futures.ProcessPoolExecutor(
+        num_workers, mp_context=ctx, initializer=generation.worker_init, initargs=(os.getpid(),)
+      ) as pool:
         for row in pool.map(_solve_one, todo, chunksize=1):
           keep(row)
   bar.close()

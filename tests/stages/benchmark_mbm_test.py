@@ -297,3 +297,71 @@ def test_every_finished_query_kicks_the_watchdog(problems, robot, tmp_path, monk
   _baselines(problems, robot, tmp_path / "rows.jsonl")
   assert len(kicks) == len(PLANNERS) * len(problems)
   assert kicks[-1] == f"{len(kicks)} of {len(kicks)} MotionBenchMaker queries"
+
+
+_LONG_BENCHMARK = """
+import sys
+from mpnet_jax.data import mbm
+from mpnet_jax.stages import benchmark_mbm
+
+if __name__ == "__main__":
+  folder, rows = sys.argv[1], sys.argv[2]
+  problems = mbm.load_problems(folder, families=("cage",))  # hard: long queries
+  from mpnet_jax.robots.panda import panda
+  robot = panda(urdf=folder + "/panda_spherized.urdf", srdf=folder + "/panda.srdf")
+  benchmark_mbm.classical_baselines(
+    problems, robot, planners=("rrt_connect",), budget=30.0, resolution=0.05, seed=0,
+    rows_path=rows, num_workers=2, progress=False,
+  )
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads processes from /proc")
+def test_no_worker_outlives_a_killed_benchmark(tmp_path):
+  # The first 700-problem run was stopped by its watchdog (`os._exit`) and left its two
+  # OMPL workers running for an hour; workers now exit with their parent.
+  import signal
+  import subprocess
+  import sys
+  import time
+
+  from tests.data.datasets_test import _alive, _children
+
+  script = tmp_path / "bench.py"
+  script.write_text(_LONG_BENCHMARK)
+  env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
+  proc = subprocess.Popen(
+    [sys.executable, str(script), PANDA_MBM, str(tmp_path / "rows.jsonl")],
+    env=env,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
+  try:
+    deadline = time.time() + 120
+    while time.time() < deadline:
+      workers = [c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)]
+      if len(workers) >= 2:
+        break
+      assert proc.poll() is None, proc.stderr.read()
+      time.sleep(0.2)
+    else:
+      pytest.fail("the pool did not start")
+    time.sleep(2.0)  # The workers are planning.
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    deadline = time.time() + 20
+    while time.time() < deadline and any(map(_alive, workers)):
+      time.sleep(0.1)
+    assert not [pid for pid in workers if _alive(pid)]
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+      proc.wait()
+
+
+def _cmdline(pid):
+  try:
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+      return f.read().replace(b"\0", b" ").decode()
+  except OSError:
+    return ""
