@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import glob
 import json
+import math
 import multiprocessing
 import os
 import signal
@@ -69,14 +70,7 @@ def _generation_spec(config) -> dict[str, Any]:
   family = environments.world_family(env)
   if dim != family.dim:
     raise ValueError(f"`config.dim` is {dim}, but world {env!r} has dim {family.dim}.")
-  for field, kind in _DATA_FIELDS.items():
-    if field not in data:
-      raise ValueError(f"`config.data.{field}` is missing.")
-    if kind is int and (isinstance(data[field], bool) or not isinstance(data[field], int)):
-      raise ValueError(f"`config.data.{field}` must be an int, got {data[field]!r}.")
-  for field in _DATA_FIELDS:
-    if _DATA_FIELDS[field] is int and field != "env_seed" and data[field] < 0:
-      raise ValueError(f"`config.data.{field}` must be >= 0, got {data[field]}.")
+  check_data_fields(data, _DATA_FIELDS, checked=(int,))
   if data["num_seen_envs"] + data["num_unseen_envs"] == 0:
     raise ValueError("`config.data.num_seen_envs` and `num_unseen_envs` are both 0.")
   if data["max_waypoints"] < 2:
@@ -109,6 +103,40 @@ def _generation_spec(config) -> dict[str, Any]:
     if name != data["expert"]:
       data.pop(name, None)
   return {"seed": int(config["seed"]), "env": env, "dim": int(dim), "data": data}
+
+
+_KIND_NAMES = {int: "an int", float: "a finite number", str: "a string"}
+
+
+def check_data_fields(
+  data: Mapping[str, Any],
+  fields: Mapping[str, type],
+  *,
+  checked: tuple[type, ...] = (int, float, str),
+) -> None:
+  """Every field of `fields` is in `data`, of its kind where the kind is in `checked`, and
+  numbers of those kinds (but `env_seed`) are >= 0.
+
+  Raises:
+    ValueError: naming the first bad field (`config.data.<field> ...`).
+  """
+  for field, kind in fields.items():
+    if field not in data:
+      raise ValueError(f"`config.data.{field}` is missing.")
+    if kind not in checked:
+      continue
+    v = data[field]
+    if kind is int:
+      ok = isinstance(v, int) and not isinstance(v, bool)
+    elif kind is float:
+      ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    else:
+      ok = isinstance(v, kind)
+    if not ok:
+      raise ValueError(f"`config.data.{field}` must be {_KIND_NAMES[kind]}, got {v!r}.")
+  for field, kind in fields.items():
+    if kind in checked and kind in (int, float) and field != "env_seed" and data[field] < 0:
+      raise ValueError(f"`config.data.{field}` must be >= 0, got {data[field]}.")
 
 
 def _layouts_spec(env: str, layouts: Any) -> dict[str, str]:

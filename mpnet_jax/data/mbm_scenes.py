@@ -22,6 +22,7 @@ one of them (each is a fresh draw).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
@@ -37,6 +38,10 @@ from mpnet_jax.runtime import seeds
 ENV = "panda_mbm"
 EXPERTS = ("rrt_connect", "bit_star")
 WORLD_PREFIX = "world_"
+# The array fields of a `World` an env file stores (its cloud is the file's `cloud`).
+WORLD_FIELDS = tuple(
+  f.name for f in dataclasses.fields(worlds.World) if f.name not in ("cloud", "margin")
+)
 
 
 class FamilyModel(NamedTuple):
@@ -255,23 +260,10 @@ def generation_spec(config: Mapping[str, Any]) -> dict[str, Any]:
   import hashlib
   import os
 
+  from mpnet_jax.data import generation
+
   data = dict(config["data"])
-  for field, kind in _FIELDS.items():
-    if field not in data:
-      raise ValueError(f"`config.data.{field}` is missing.")
-    v = data[field]
-    ok = (
-      isinstance(v, str)
-      if kind is str
-      else (not isinstance(v, bool) and isinstance(v, int))
-      if kind is int
-      else isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-    )
-    if not ok:
-      raise ValueError(f"`config.data.{field}` must be a {kind.__name__}, got {v!r}.")
-  for field in _FIELDS:
-    if _FIELDS[field] in (int, float) and field != "env_seed" and data[field] < 0:
-      raise ValueError(f"`config.data.{field}` must be >= 0, got {data[field]}.")
+  generation.check_data_fields(data, _FIELDS)
   families = tuple(data.get("mbm_families") or ())
   bad = [f for f in families if f not in mbm.FAMILIES]
   if not families or bad:
@@ -358,18 +350,7 @@ def spec_world(spec: Mapping[str, Any], env_id: int) -> Any:
 def world_arrays(world: Any) -> dict[str, np.ndarray]:
   """A `World` as env-file arrays (`world_<field>`)."""
   out = {}
-  for field in (
-    "bounds",
-    "box_centers",
-    "box_sizes",
-    "box_rotations",
-    "sphere_centers",
-    "sphere_radii",
-    "cylinder_centers",
-    "cylinder_rotations",
-    "cylinder_radii",
-    "cylinder_heights",
-  ):
+  for field in WORLD_FIELDS:
     value = getattr(world, field)
     if value is not None:
       out[WORLD_PREFIX + field] = np.asarray(value, np.float64)
