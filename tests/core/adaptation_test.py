@@ -66,7 +66,7 @@ def test_adapt_lowers_the_unsupervised_loss():
       t.goals,
       steps=5,
       rho=1.0,
-      inner_tx=adaptation.inner_optimizer(1e-3, 25.0),
+      inner_tx=adaptation.inner_optimizer(1e-3, 10.0),
       apply_fn=apply_fn,
       spec=SPEC,
     )
@@ -75,9 +75,24 @@ def test_adapt_lowers_the_unsupervised_loss():
   chex.assert_shape(result.losses, (6,))
   assert np.all(np.isfinite(np.asarray(result.losses)))
   assert float(result.losses[-1]) < float(result.losses[0])
-  # The first recorded loss is the loss of the unadapted parameters.
+  # Five steps written out: the gradient of L_adapt, clipped to global norm 10 by hand,
+  # times -alpha; the losses are those before each step, then the adapted parameters'
+  # (the first loss is the unadapted parameters').
   loss_fn = adaptation.make_adapt_loss(apply_fn, SPEC, rho=1.0)
-  np.testing.assert_allclose(float(result.losses[0]), float(loss_fn(params, task)), rtol=1e-5)
+  value_and_grad = jax.jit(jax.value_and_grad(loss_fn))
+  p, want = params, []
+  for _ in range(5):
+    value, grads = value_and_grad(p, task)
+    norm = np.sqrt(sum(np.sum(np.square(g)) for g in jax.tree_util.tree_leaves(grads)))
+    scale = 1e-3 * min(1.0, 10.0 / float(norm))
+    assert norm > 10.0  # The clip is active.
+    p = jax.tree_util.tree_map(lambda w, g, s=scale: w - s * g, p, grads)
+    want.append(float(value))
+  want.append(float(value_and_grad(p, task)[0]))
+  np.testing.assert_allclose(np.asarray(result.losses), want, rtol=1e-5)
+  chex.assert_trees_all_close(result.params, p, rtol=1e-5, atol=1e-7)
+  moved = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))), p, params)
+  assert min(jax.tree_util.tree_leaves(moved)) > 0  # Every parameter took the steps.
 
 
 def test_adapt_vmaps_over_environments():

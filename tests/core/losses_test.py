@@ -105,10 +105,43 @@ def test_collision_term_gradient_safe_at_zero_distance():
   np.testing.assert_allclose(g[1], -sig * (1 - sig) * np.array([0.5, 0.2]) / d, rtol=1e-5)
 
 
+def _soft_min_reference(points, cloud, temperature, cloud_mask=None):
+  """float64 NumPy: `-T log sum_m exp(-d_nm / T)` over the real cloud points, by brute force."""
+  points, cloud = np.asarray(points, np.float64), np.asarray(cloud, np.float64)
+  if cloud_mask is not None:
+    cloud = cloud[np.asarray(cloud_mask, bool)]
+  d = np.sqrt(((points[:, None, :] - cloud[None, :, :]) ** 2).sum(-1))  # [N, M]
+  low = d.min(axis=1, keepdims=True)  # Shifted for a stable log-sum-exp.
+  return low[:, 0] - temperature * np.log(np.exp(-(d - low) / temperature).sum(axis=1))
+
+
 def test_soft_min_approaches_hard_min_and_matches_finite_differences(x64):
   rng = np.random.default_rng(2)
   pts, cloud = jnp.asarray(rng.uniform(-2, 2, (5, 2))), jnp.asarray(rng.uniform(-2, 2, (30, 2)))
+  sigmoid_sum = lambda d: np.sum(1.0 / (1.0 + np.exp(d)))
+  # The soft minimum and its collision term against the brute-force formula.
+  for temperature in (1e-3, 0.3, 2.0):
+    ref = _soft_min_reference(pts, cloud, temperature)
+    got = losses.nearest_distance(pts, cloud, temperature=temperature)
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-12, atol=1e-12)
+    soft = losses.collision_term(pts, cloud, temperature=temperature)
+    np.testing.assert_allclose(float(soft), sigmoid_sum(ref), rtol=1e-12)
+  # Padded cloud points take no part in the soft minimum.
+  padded = jnp.concatenate([cloud, jnp.zeros((6, 2))])
+  mask = np.arange(36) < 30
+  np.testing.assert_allclose(
+    np.asarray(losses.nearest_distance(pts, padded, mask, temperature=0.3)),
+    _soft_min_reference(pts, padded, 0.3, mask),
+    rtol=1e-12,
+    atol=1e-12,
+  )
+  # The soft minimum is below the hard one by at most T log M, and tends to it.
+  hard_d = np.asarray(losses.nearest_distance(pts, cloud))
+  np.testing.assert_allclose(hard_d, _brute_nearest(np.asarray(pts), np.asarray(cloud)), rtol=1e-12)
+  soft_d = _soft_min_reference(pts, cloud, 0.3)
+  assert np.all(soft_d <= hard_d) and np.all(soft_d >= hard_d - 0.3 * np.log(30))
   hard = losses.collision_term(pts, cloud)
+  np.testing.assert_allclose(float(hard), sigmoid_sum(hard_d), rtol=1e-12)
   soft = losses.collision_term(pts, cloud, temperature=1e-3)
   np.testing.assert_allclose(float(soft), float(hard), atol=1e-2)
   f = lambda p: losses.collision_term(p, cloud, temperature=0.3)

@@ -38,12 +38,44 @@ def test_pnet_samples_hand_values():
     tasks.pnet_samples(enc[:1], paths, lengths)
 
 
-def test_make_optimizer_choices_and_error():
-  cfg = ml_collections.ConfigDict({"optimizer": "adam", "learning_rate": 0.1, "clipnorm": 1.0})
+def _hand_updates(name, lr, clipnorm, grads):
+  """float64 updates of two steps, written out: global-norm clipping, then the optimiser.
+
+  optax's defaults: Adam b1 = 0.9, b2 = 0.999, eps = 1e-8 (bias-corrected);
+  Adagrad's accumulator starts at 0.1, eps = 1e-7.
+  """
+  m = v = np.zeros(2)
+  acc = np.full(2, 0.1)
+  out = []
+  for t, g in enumerate(grads, 1):
+    g = np.asarray(g, np.float64)
+    if clipnorm:
+      g = g * min(1.0, clipnorm / np.linalg.norm(g))
+    if name == "sgd":
+      out.append(-lr * g)
+    elif name == "adam":
+      m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g**2
+      m_hat, v_hat = m / (1 - 0.9**t), v / (1 - 0.999**t)
+      out.append(-lr * m_hat / (np.sqrt(v_hat) + 1e-8))
+    else:
+      acc = acc + g**2
+      out.append(-lr * g / np.sqrt(acc + 1e-7))
+  return out
+
+
+@pytest.mark.parametrize("clipnorm", [1.0, 0.0])
+@pytest.mark.parametrize("name", ["adam", "sgd", "adagrad"])
+def test_make_optimizer_choices_and_error(name, clipnorm):
+  cfg = ml_collections.ConfigDict({"optimizer": name, "learning_rate": 0.1, "clipnorm": clipnorm})
   tx = builders.make_optimizer(cfg)
-  g = {"w": jnp.array([30.0, 40.0])}
-  updates, _ = tx.update(g, tx.init(g))
-  assert np.all(np.isfinite(np.asarray(updates["w"])))
+  # The second gradient is under the clip norm: clipped or not, it differs from the first's
+  # direction, so Adam's moments are exercised past its sign-like first step.
+  grads = [np.array([30.0, 40.0]), np.array([-0.3, 0.1])]
+  state = tx.init({"w": jnp.zeros(2)})
+  want = _hand_updates(name, 0.1, clipnorm, grads)
+  for g, ref in zip(grads, want, strict=True):
+    updates, state = tx.update({"w": jnp.asarray(g, jnp.float32)}, state)
+    np.testing.assert_allclose(np.asarray(updates["w"]), ref, rtol=1e-5, atol=1e-7)
   cfg.optimizer = "lamb2"
   with pytest.raises(ValueError, match="optimizer"):
     builders.make_optimizer(cfg)
