@@ -58,18 +58,61 @@ def test_rollout_not_reached_appends_goal():
   assert not bool(out.reached)
 
 
+def _reference_rollout(predict, start, goal, num_steps, goal_tolerance):
+  """Plain Python: predictions until one is within tolerance, the goal once, then padding.
+
+  `predict(current) -> next`. Returns `(points [num_steps + 2, D], mask, reached)`;
+  the appended last point is the goal, real unless the goal was already emitted.
+  """
+  points, mask, current, reached, emitted = [start], [True], start, False, False
+  for _ in range(num_steps):
+    if reached:
+      points.append(goal)
+      mask.append(not emitted)
+      emitted = True
+    else:
+      current = predict(current)
+      points.append(current)
+      mask.append(True)
+      reached = bool(np.linalg.norm(current - goal) <= goal_tolerance)
+  points.append(goal)
+  mask.append(not emitted)
+  return np.stack(points), np.array(mask), reached
+
+
 def test_rollout_reached_on_last_step_masks_appended_goal():
-  out = rollout_lib.rollout(
-    step_toward_goal(1.0),
-    None,
-    jnp.zeros(1),
-    jnp.zeros(2),
-    jnp.array([0.0, 3.0]),
-    num_steps=3,
-    goal_tolerance=0.1,
-  )
-  np.testing.assert_array_equal(np.asarray(out.mask), [1, 1, 1, 1, 1])
-  assert bool(out.reached)
+  goal = np.array([0.0, 3.0])
+
+  def predict(cur):  # `step_toward_goal(1.0)` in NumPy.
+    dist = np.linalg.norm(goal - cur)
+    return cur + (goal - cur) / max(dist, 1e-9) * min(1.0, dist)
+
+  # Reached on the last of 3 steps: the appended goal is the one goal point, real.
+  # One step more: the goal follows the hit as padding's first (real) point, and the
+  # appended goal is masked. One step fewer: not reached, the appended goal is real.
+  cases = {3: ([1] * 5, True), 4: ([1] * 5 + [0], True), 2: ([1] * 4, False)}
+  outs = {}
+  for num_steps, (mask, reached) in cases.items():
+    out = outs[num_steps] = rollout_lib.rollout(
+      step_toward_goal(1.0),
+      None,
+      jnp.zeros(1),
+      jnp.zeros(2),
+      jnp.asarray(goal),
+      num_steps=num_steps,
+      goal_tolerance=0.1,
+    )
+    ref_points, ref_mask, ref_reached = _reference_rollout(
+      predict, np.zeros(2), goal, num_steps, 0.1
+    )
+    np.testing.assert_array_equal(ref_mask, mask)
+    assert ref_reached == reached
+    np.testing.assert_array_equal(np.asarray(out.mask), mask)
+    assert bool(out.reached) == reached
+    np.testing.assert_allclose(np.asarray(out.points), ref_points, atol=1e-6)
+  # By hand: predictions 1, 2, 3 (the last on the goal), then the appended goal.
+  np.testing.assert_allclose(np.asarray(outs[3].points)[:, 1], [0, 1, 2, 3, 3], atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(outs[3].points)[:, 0], 0.0)
 
 
 def test_rollout_vmap_equals_loop_and_jit():
@@ -122,6 +165,17 @@ def test_rollout_dropout_rng_is_passed_per_step():
   steps = np.diff(np.asarray(a.points[:5]), axis=0)
   assert not np.allclose(steps[0], steps[1])  # a fresh key every step
   assert not np.allclose(np.asarray(a.points), np.asarray(b.points))
+  # Step k's key is `jax.random.split(rng, num_steps)[k]`: the walk's steps are those draws.
+  for out, seed in ((a, 0), (b, 1)):
+    keys = jax.random.split(jax.random.PRNGKey(seed), 4)
+    draws = np.stack([np.asarray(jax.random.normal(k, (2,))) for k in keys])
+    np.testing.assert_allclose(np.diff(np.asarray(out.points[:5]), axis=0), draws, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(out.points[-1]), [50.0, 50.0])
+  # Without an rng, the key-less call is made.
+  c = rollout_lib.rollout(
+    lambda params, x: x[-4:-2] + 1.0, None, jnp.zeros(1), jnp.zeros(2), jnp.ones(2) * 50, **kw
+  )
+  np.testing.assert_allclose(np.asarray(c.points[:5, 0]), [0, 1, 2, 3, 4])
 
 
 @pytest.mark.parametrize(

@@ -74,11 +74,22 @@ def test_resample_equal_spacing_on_polylines():
     out = np.asarray(splines.resample_path(pts, 100))
     gaps = np.linalg.norm(np.diff(out, axis=0), axis=1)
     assert np.max(np.abs(gaps / gaps.mean() - 1.0)) < 0.01, trial
+    # The points of the independent float64 rebuild, to float32 rounding (~2e-7 L).
+    length = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+    ref = _numpy_resample(pts.astype(np.float32), None, 100)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-5 * length, err_msg=str(trial))
   # A staircase with sharp corners: chords fall below arcs at the bends, but the
   # spread stays within 1% at a practical resolution.
   stairs = np.array([[0.0, 0], [1, 0], [1, 1], [2, 1], [2, 2]])
-  gaps = np.linalg.norm(np.diff(np.asarray(splines.resample_path(stairs, 100)), axis=0), axis=1)
+  out = np.asarray(splines.resample_path(stairs, 100))
+  gaps = np.linalg.norm(np.diff(out, axis=0), axis=1)
   assert np.std(gaps) / np.mean(gaps) < 0.01
+  np.testing.assert_allclose(out, _numpy_resample(stairs, None, 100), rtol=0, atol=1e-5 * 4)
+  # It is the spline through the corners, not the polyline: it swings off the stairs.
+  a, b = stairs[:-1], stairs[1:]
+  s = np.clip(np.einsum("qsd,sd->qs", out[:, None] - a, b - a) / np.sum((b - a) ** 2, -1), 0, 1)
+  off = np.linalg.norm(out[:, None] - (a + s[..., None] * (b - a)), axis=-1).min(axis=1)
+  assert off.max() > 0.02, off.max()
 
 
 def test_resample_straight_line_is_uniform_linspace(x64):
@@ -220,6 +231,32 @@ def _merge_reference(points, mask, min_distance):
   return keep
 
 
+def _numpy_resample(points, mask, num_points, order=2, oversample=8, merge_fraction=0.25):
+  """`resample_path` rebuilt from its docstring in float64 NumPy, with SciPy's spline.
+
+  Independent of the library: the merging is `_merge_reference`, the knots the
+  normalised cumulative chords through the kept waypoints (with the documented
+  1e-4 L floor), and the curve SciPy's polyharmonic `RBFInterpolator` (kernel
+  of the order, plus a linear polynomial). Its arc length is measured on
+  `oversample * num_points` uniform parameters and inverted piecewise linearly.
+  """
+  points = np.asarray(points, np.float64)
+  mask = np.ones(len(points), bool) if mask is None else np.asarray(mask, bool)
+  real = points[mask]
+  length = np.linalg.norm(np.diff(real, axis=0), axis=1).sum()
+  kept = points[_merge_reference(points, mask, merge_fraction * length / num_points)]
+  chords = np.linalg.norm(np.diff(kept, axis=0), axis=1)
+  floor = 1e-4 * chords.sum() + 1e-8
+  t = np.concatenate([[0.0], np.cumsum(np.maximum(chords, floor))])
+  curve = RBFInterpolator((t / t[-1])[:, None], kept, kernel=KERNELS[order], degree=1)
+  dense_t = np.linspace(0.0, 1.0, oversample * num_points)
+  chords = np.linalg.norm(np.diff(curve(dense_t[:, None]), axis=0), axis=1)
+  arc = np.concatenate([[0.0], np.cumsum(chords)])
+  out = curve(np.interp(np.linspace(0.0, 1.0, num_points) * arc[-1], arc, dense_t)[:, None])
+  out[0], out[-1] = real[0], real[-1]
+  return out
+
+
 def test_merge_close_waypoints_matches_a_python_reference():
   rng = np.random.default_rng(2)
   for trial in range(20):
@@ -327,6 +364,27 @@ def test_resample_matches_the_seed_implementation_to_rounding_in_f64(x64, order)
   new = jax.jit(lambda: derivatives(lambda p, m: splines.resample_path(p, 40, m, order)))()
   ref = jax.jit(lambda: derivatives(lambda p, m: _seed_resample(p, m, 40, order)))()
   np.testing.assert_allclose(np.asarray(new[0]), np.asarray(ref[0]), rtol=0, atol=1e-10 * scale)
+  # The values, and directional derivatives by central differences, against the
+  # independent NumPy/SciPy rebuild (the seed shares `spline_knots` and `_solve`).
+  pts64, masks64, c64, d64 = (np.asarray(x, np.float64) for x in (pts, masks, c, direction))
+  masks64 = masks64.astype(bool)
+  objective = lambda p: sum(
+    np.sum(c64[i] * _numpy_resample(p[i], masks64[i], 40, order)) for i in range(len(p))
+  )
+  independent = np.stack(
+    [_numpy_resample(p, m, 40, order) for p, m in zip(pts64, masks64, strict=True)]
+  )
+  np.testing.assert_allclose(np.asarray(new[0]), independent, rtol=0, atol=1e-10 * scale)
+  eps = 1e-6
+  slope = np.sum(np.asarray(new[1]) * d64)
+  fd = (objective(pts64 + eps * d64) - objective(pts64 - eps * d64)) / (2 * eps)
+  np.testing.assert_allclose(slope, fd, rtol=1e-6)
+  if order == 2:  # The curvature along `direction`, d' H d, by second differences. The
+    # path has kinks (arc-length inversion, merging) within ~1e-3 of it: a small step.
+    eps = 3e-5
+    f_plus, f_0, f_minus = (objective(pts64 + k * eps * d64) for k in (1, 0, -1))
+    curvature = np.sum(np.asarray(new[2]) * d64)
+    np.testing.assert_allclose(curvature, (f_plus - 2 * f_0 + f_minus) / eps**2, rtol=1e-3)
   for got, want in zip(new[1:], ref[1:], strict=True):
     got, want = np.asarray(got), np.asarray(want)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())
