@@ -15,6 +15,13 @@ Generation (environments, experts, the process pool) is in `generation`.
 - `enet/clouds_{chunk:05d}.npy` `[<=chunk_size, M, D]` float32 and
   `enet/env_ids.npy`: ENet's separate cloud set, one cloud per environment id.
 
+**Ranges.** Every array is checked on load against what the dataset
+declares (`declared_ranges`): waypoints lie in the workspace `bounds` (point
+worlds) or the robot's joint limits (the Panda's, from the URDF of
+`config.data.mbm_dir`) up to `RANGE_TOLERANCE`, boxes have positive sizes and
+lie in the workspace, clouds lie in the workspace plus `CLOUD_MARGIN`, and each
+path's padding repeats its goal.
+
 **Path layout.** Along an environment's path axis P, the first
 `split_counts[0]` paths are training paths, the next `split_counts[1]`
 validation and the next `split_counts[2]` test paths; the rest (when seen and
@@ -242,8 +249,9 @@ def _write_env(path: str, arrays: Mapping[str, np.ndarray]) -> None:
 def _env_done(path: str, fingerprint: str, env_id: int | None = None) -> bool:
   """True when `path` is a readable, valid env file made with `fingerprint`.
 
-  Every array is read and checked (`check_env_arrays`), not only the
-  fingerprint, so a file with a damaged member or value is regenerated.
+  Every array is read and checked (`check_env_arrays`, against the ranges
+  that the folder's `dataset.json` declares), not only the fingerprint, so a
+  file with a damaged member or value is regenerated.
   """
   if not os.path.exists(path):
     return False
@@ -252,7 +260,13 @@ def _env_done(path: str, fingerprint: str, env_id: int | None = None) -> bool:
       record = {k: z[k] for k in z.files}
     if str(record["fingerprint"]) != fingerprint:
       return False
-    check_env_arrays(record, path=path, env_id=env_id, has_boxes="box_centers" in record)
+    check_env_arrays(
+      record,
+      path=path,
+      env_id=env_id,
+      has_boxes="box_centers" in record,
+      ranges=_folder_ranges(os.path.dirname(os.path.dirname(path))),
+    )
     if "world_bounds" in record:
       from mpnet_jax.data import mbm_scenes
 
@@ -260,6 +274,58 @@ def _env_done(path: str, fingerprint: str, env_id: int | None = None) -> bool:
   except Exception:  # A damaged file is regenerated.
     return False
   return True
+
+
+# How far values may lie outside the ranges a dataset declares, as a fraction of
+# each axis' extent: waypoints and boxes (float32 rounding of values on a bound),
+# and cloud points (a sensor's cloud may graze a little past the workspace).
+RANGE_TOLERANCE = 1e-3
+CLOUD_MARGIN = 0.05
+
+
+class Ranges(NamedTuple):
+  """The ranges a dataset declares for its arrays (`declared_ranges`)."""
+
+  workspace: np.ndarray  # [W, 2] bounds of the clouds and boxes.
+  configuration: np.ndarray  # [n, 2] bounds of the waypoints.
+  configuration_name: str  # What `configuration` is, for the messages.
+
+
+def declared_ranges(bounds, config: Mapping[str, Any]) -> Ranges:
+  """The ranges of a dataset with workspace `bounds [W, 2]` and generation `config`.
+
+  The waypoints of a point world lie in its workspace bounds; those of a
+  robot dataset (`config['robot'] == 'panda'`) in the robot's joint limits,
+  read from the URDF in `config['data']['mbm_dir']`.
+
+  Raises:
+    ValueError: when the bounds are not `[W, 2]` with low < high, or the
+      robot's limits cannot be read.
+  """
+  bounds = np.asarray(bounds, np.float64)
+  if bounds.ndim != 2 or bounds.shape[1] != 2 or not np.all(bounds[:, 1] > bounds[:, 0]):
+    raise ValueError(
+      f"The dataset's `bounds` are {bounds.tolist()}; expected [W, 2] with low < high."
+    )
+  if config.get("robot") != "panda":
+    return Ranges(bounds, bounds, "the workspace bounds")
+  from mpnet_jax.data import mbm_scenes
+
+  try:
+    robot = mbm_scenes.spec_robot(config)
+  except (OSError, ValueError, KeyError) as e:
+    raise ValueError(
+      f"The Panda's joint limits, which bound the dataset's waypoints, cannot be read from "
+      f"`config.data.mbm_dir` {config.get('data', {}).get('mbm_dir')!r} ({e})."
+    ) from e
+  limits = np.stack([np.asarray(robot.lower), np.asarray(robot.upper)], axis=1).astype(np.float64)
+  return Ranges(bounds, limits, "the Panda's joint limits")
+
+
+def _folder_ranges(directory: str) -> Ranges:
+  """The `declared_ranges` of the `dataset.json` of the dataset folder `directory`."""
+  meta = read_meta(os.path.join(directory, "dataset.json"))
+  return declared_ranges(meta["bounds"], meta.get("config") or {})
 
 
 _ENV_FIELDS = ("cloud", "paths", "path_lengths", "split_counts")
@@ -274,28 +340,135 @@ def _non_finite(value: np.ndarray) -> tuple[int, tuple[int, ...]] | None:
   return int(bad.sum()), tuple(int(i) for i in np.argwhere(bad)[0])
 
 
+def _outside(
+  value: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[int, tuple[int, ...]] | None:
+  """`(count, index of the first)` of the entries of `value` outside `[lo, hi]`, or None.
+
+  `lo` and `hi` broadcast against `value` (per coordinate, on its last axis).
+  """
+  bad = (value < lo) | (value > hi)
+  if not bad.any():
+    return None
+  return int(bad.sum()), tuple(int(i) for i in np.argwhere(bad)[0])
+
+
+def _slack(bounds: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+  """`bounds [n, 2]` widened on each axis by `fraction` of its extent: `(lo [n], hi [n])`."""
+  pad = fraction * (bounds[:, 1] - bounds[:, 0])
+  return bounds[:, 0] - pad, bounds[:, 1] + pad
+
+
+def _fmt(values) -> str:
+  return "[" + ", ".join(f"{v:.6g}" for v in np.ravel(values)) + "]"
+
+
+def _bounds_text(bounds: np.ndarray) -> str:
+  return "[" + ", ".join(f"[{lo:.6g}, {hi:.6g}]" for lo, hi in bounds) + "]"
+
+
+def _check_ranges(
+  record: Mapping[str, np.ndarray], ranges: Ranges, where: str, hint: str, *, has_boxes: bool
+) -> None:
+  """The range checks of `check_env_arrays` (shapes, finiteness and counts already checked)."""
+  workspace, config = np.asarray(ranges.workspace), np.asarray(ranges.configuration)
+  cloud, paths = np.asarray(record["cloud"]), np.asarray(record["paths"])
+  for key, value, rows, name in (
+    ("cloud", cloud, workspace, "the workspace"),
+    ("paths", paths, config, ranges.configuration_name),
+  ):
+    if value.shape[-1] != len(rows):
+      raise ValueError(
+        f"{where}: `{key}` has shape {value.shape}, with {value.shape[-1]} coordinates; "
+        f"expected {len(rows)} like {name} {_bounds_text(rows)}{hint}"
+      )
+  # Waypoints: within the bounds or joint limits, up to float32 rounding.
+  lo, hi = _slack(config, RANGE_TOLERANCE)
+  found = _outside(paths, lo, hi)
+  if found:
+    count, (j, t, a) = found
+    raise ValueError(
+      f"{where}: `paths` has {count} waypoint coordinate(s) outside {ranges.configuration_name} "
+      f"{_bounds_text(config)} (tolerance {RANGE_TOLERANCE:g} of each range), the first "
+      f"{paths[j, t, a]:.6g} at index {(j, t, a)} (path {j}, waypoint {t}, coordinate {a}){hint}"
+    )
+  # Clouds: within the workspace plus a margin.
+  lo, hi = _slack(workspace, CLOUD_MARGIN)
+  found = _outside(cloud, lo, hi)
+  if found:
+    count, (m, a) = found
+    raise ValueError(
+      f"{where}: `cloud` has {count} coordinate(s) outside the workspace "
+      f"{_bounds_text(workspace)} plus a margin of {CLOUD_MARGIN:g} of each range, the first "
+      f"{cloud[m, a]:.6g} at index {(m, a)} (point {m}, coordinate {a}){hint}"
+    )
+  # The padding after a path's last waypoint repeats it, so the path's start is
+  # `paths[j, 0]` and its goal both its last waypoint and the padded end.
+  lengths = np.asarray(record["path_lengths"]).astype(np.int64)
+  if len(paths):
+    goals = paths[np.arange(len(paths)), lengths - 1]  # [P, n]
+    padding = np.arange(paths.shape[1])[None, :] >= lengths[:, None]  # [P, W]
+    bad = padding & np.any(paths != goals[:, None], axis=-1)
+    if bad.any():
+      j, t = (int(i) for i in np.argwhere(bad)[0])
+      raise ValueError(
+        f"{where}: `paths` path {j} has {int(bad[j].sum())} padding waypoint(s) after its "
+        f"last waypoint {int(lengths[j]) - 1} (`path_lengths`) that are not its goal "
+        f"{_fmt(goals[j])}, the first {_fmt(paths[j, t])} at waypoint {t}; the padding must "
+        f"repeat the goal, so that the path's start and goal are its first and last "
+        f"waypoints{hint}"
+      )
+  if not has_boxes:
+    return
+  centers, sizes = np.asarray(record["box_centers"]), np.asarray(record["box_sizes"])
+  if centers.shape != sizes.shape or centers.shape[-1] != len(workspace):
+    raise ValueError(
+      f"{where}: `box_centers` {centers.shape} and `box_sizes` {sizes.shape} must both be "
+      f"[K, {len(workspace)}] like the workspace {_bounds_text(workspace)}{hint}"
+    )
+  lo, hi = _slack(workspace, RANGE_TOLERANCE)
+  found = _outside(np.stack([centers - sizes / 2, centers + sizes / 2], axis=1), lo, hi)
+  if found:
+    count, (k, side, a) = found
+    span = [centers[k, a] - sizes[k, a] / 2, centers[k, a] + sizes[k, a] / 2]
+    raise ValueError(
+      f"{where}: `box_centers` box {k} (centre {_fmt(centers[k])}, `box_sizes` "
+      f"{_fmt(sizes[k])}) spans {_fmt(span)} on axis {a}, outside the workspace "
+      f"{_bounds_text(workspace)} (tolerance {RANGE_TOLERANCE:g} of each range){hint}"
+    )
+
+
 def check_env_arrays(
   record: Mapping[str, np.ndarray],
   *,
   path: str,
   env_id: int | None = None,
   has_boxes: bool = True,
+  ranges: Ranges | None = None,
 ) -> None:
   """Validates the arrays of one environment file; the host-boundary check of `load_dataset`.
 
   Args:
-    record: The file's arrays (`cloud [M, D]`, `paths [P, W, D]`,
+    record: The file's arrays (`cloud [M, W]`, `paths [P, T, n]`,
       `path_lengths [P]`, `split_counts [3]`, and with `has_boxes` also
-      `box_centers [K, D]`, `box_sizes [K, D]`).
+      `box_centers [K, W]`, `box_sizes [K, W]`).
     path: The file, for the messages.
     env_id: Its environment id, for the messages.
     has_boxes: Whether the box arrays are required.
+    ranges: What the dataset declares (`declared_ranges`); None skips the
+      range checks.
 
   Raises:
     ValueError: naming the file, the environment and the field, when a field
       is missing or has the wrong rank, a cloud, box or waypoint value is NaN
-      or inf, a box size is negative, a waypoint count is below 2 or above
-      the waypoint axis W, or the split counts do not add up to P.
+      or inf, a waypoint count is below 2 or above the waypoint axis T, or
+      the split counts do not add up to P, or a box size is not positive;
+      and, with `ranges`, when a waypoint lies outside the workspace bounds
+      (point worlds) or the robot's joint limits by more than
+      `RANGE_TOLERANCE` of the range, a cloud point outside the workspace by
+      more than `CLOUD_MARGIN`, a box reaches outside the workspace, the
+      coordinate counts differ from the ranges', or a path's padding does
+      not repeat its goal (its last waypoint).
   """
   where = f"{path!r}" + ("" if env_id is None else f" (environment {env_id})")
   hint = "; regenerate it (--mode=generate repairs damaged files)."
@@ -321,8 +494,15 @@ def check_env_arrays(
         f"{where}: `{key}` has {count} non-finite value(s) (NaN or inf), the "
         f"first at index {first}: {value[first]}{hint}"
       )
-  if has_boxes and (np.asarray(record["box_sizes"]) < 0).any():
-    raise ValueError(f"{where}: `box_sizes` has a negative size{hint}")
+  if has_boxes:
+    sizes = np.asarray(record["box_sizes"])
+    bad = np.argwhere(sizes <= 0)
+    if bad.size:
+      k, a = (int(i) for i in bad[0])
+      raise ValueError(
+        f"{where}: `box_sizes` has {len(bad)} size(s) <= 0, the first {sizes[k, a]:.6g} at "
+        f"index {(k, a)} (box {k}, axis {a}); expected positive edge lengths{hint}"
+      )
   paths, lengths = np.asarray(record["paths"]), np.asarray(record["path_lengths"])
   counts = np.asarray(record["split_counts"])
   num_paths, width = paths.shape[0], paths.shape[1]
@@ -343,6 +523,42 @@ def check_env_arrays(
       f"{where}: `path_lengths` has {bad.size} waypoint count(s) outside [2, {width}] (the "
       f"waypoint axis W of `paths` {paths.shape}), the first {int(lengths[j])} for path {j}"
       f"{hint}"
+    )
+  if ranges is not None:
+    _check_ranges(record, ranges, where, hint, has_boxes=has_boxes)
+
+
+def check_encodings(encodings: np.ndarray, *, path: str, env_ids: np.ndarray, width: int) -> None:
+  """Validates ENet's encodings of some environments (`dataset/encodings.npz`'s rows).
+
+  Args:
+    encodings: `[E, width]` the encodings of `env_ids`, row by row.
+    path: The file, for the messages.
+    env_ids: `[E]` their environment ids, for the messages.
+    width: The declared width (the config's `enet.latent`).
+
+  Raises:
+    ValueError: naming the file, the environments and the field, when the
+      encodings are not `[E, width]` or not finite.
+  """
+  encodings, env_ids = np.asarray(encodings), np.asarray(env_ids).reshape(-1)
+  hint = "; rerun --mode=pretrain_enet."
+  ids = env_ids.tolist()
+  if encodings.ndim != 2 or len(encodings) != len(env_ids):
+    raise ValueError(
+      f"{path!r}: `encodings` of environments {ids} have shape {encodings.shape}; expected "
+      f"[{len(env_ids)}, {width}]{hint}"
+    )
+  if encodings.shape[1] != width:
+    raise ValueError(
+      f"{path!r}: `encodings` of environments {ids} have width {encodings.shape[1]}; expected "
+      f"the declared width {width} (config.enet.latent){hint}"
+    )
+  bad = ~np.isfinite(encodings).all(axis=1)
+  if bad.any():
+    raise ValueError(
+      f"{path!r}: `encodings` of environment(s) {env_ids[bad].tolist()} are not finite (NaN "
+      f"or inf){hint}"
     )
 
 
@@ -373,8 +589,12 @@ def read_meta(meta_path: str) -> dict[str, Any]:
   return meta
 
 
-def _load_enet_chunk(path: str) -> np.ndarray:
-  """One ENet cloud chunk `[N, M, D]`, checked readable and finite."""
+def _load_enet_chunk(path: str, workspace: np.ndarray | None = None) -> np.ndarray:
+  """One ENet cloud chunk `[N, M, W]`, checked readable, finite and within the workspace.
+
+  The clouds must lie within `workspace [W, 2]` (default: the bounds of the
+  dataset folder's `dataset.json`) plus `CLOUD_MARGIN`.
+  """
   try:
     chunk = np.load(path)
   except Exception as e:
@@ -390,6 +610,23 @@ def _load_enet_chunk(path: str) -> np.ndarray:
     raise ValueError(
       f"ENet cloud chunk {path!r} has {count} non-finite value(s) (NaN or inf), the "
       f"first at index {first} (cloud {first[0]} of the chunk); regenerate it."
+    )
+  if workspace is None:
+    workspace = _folder_ranges(os.path.dirname(os.path.dirname(path))).workspace
+  workspace = np.asarray(workspace, np.float64)
+  if chunk.shape[-1] != len(workspace):
+    raise ValueError(
+      f"ENet cloud chunk {path!r} has shape {chunk.shape}, with {chunk.shape[-1]} coordinates; "
+      f"expected {len(workspace)} like the workspace {_bounds_text(workspace)}; regenerate it."
+    )
+  found = _outside(chunk, *_slack(workspace, CLOUD_MARGIN))
+  if found:
+    count, (c, m, a) = found
+    raise ValueError(
+      f"ENet cloud chunk {path!r}: `clouds` has {count} coordinate(s) outside the workspace "
+      f"{_bounds_text(workspace)} plus a margin of {CLOUD_MARGIN:g} of each range, the first "
+      f"{chunk[c, m, a]:.6g} at index {(c, m, a)} (cloud {c} of the chunk, point {m}, "
+      f"coordinate {a}); regenerate it."
     )
   return chunk
 
@@ -408,8 +645,13 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
     ValueError: naming the file, if `dataset.json` or an environment file is
       missing, unreadable, or disagrees with the others in shape; and naming
       the file, environment and field, if a cloud, box or waypoint value is
-      NaN or inf or a waypoint count is below 2 or above the waypoint axis
-      (`check_env_arrays`), or an ENet cloud chunk is damaged.
+      NaN or inf, a waypoint count is below 2 or above the waypoint axis, or
+      a value lies outside the ranges the dataset declares
+      (`declared_ranges`: waypoints in the workspace bounds or the robot's
+      joint limits, boxes of positive sizes inside the workspace, clouds in
+      the workspace plus a margin, paths padded with their goal;
+      `check_env_arrays`), or an ENet cloud chunk is damaged or outside the
+      workspace.
   """
   directory = os.fspath(directory)
   meta_path = os.path.join(directory, "dataset.json")
@@ -429,6 +671,10 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
       f"Dataset {directory!r} is incomplete: {len(missing)} environment files are missing "
       f"(first {env_file(directory, missing[0])!r}); rerun generation to finish it."
     )
+  try:
+    ranges = declared_ranges(meta["bounds"], meta.get("config") or {})
+  except ValueError as e:
+    raise ValueError(f"{meta_path!r}: {e}") from e
   records = [_load_npz(env_file(directory, i)) for i in ids]
   for i, r in zip(ids, records, strict=True):
     if meta.get("fingerprint") and str(r.get("fingerprint")) != meta["fingerprint"]:
@@ -436,7 +682,9 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
         f"{env_file(directory, i)!r} was made with another config than "
         f"{meta_path!r}; regenerate it."
       )
-    check_env_arrays(r, path=env_file(directory, i), env_id=i, has_boxes=meta["has_boxes"])
+    check_env_arrays(
+      r, path=env_file(directory, i), env_id=i, has_boxes=meta["has_boxes"], ranges=ranges
+    )
   first = records[0]
   for i, r in zip(ids, records, strict=True):
     for key in ("cloud",) + (("box_centers",) if meta["has_boxes"] else ()):
@@ -467,7 +715,7 @@ def load_dataset(directory: str | os.PathLike, *, load_enet: bool = True) -> Dat
         f"{enet_dir!r} holds {len(chunk_paths)} cloud chunks; expected "
         f"{expected}. Rerun generation to finish it."
       )
-    enet = np.concatenate([_load_enet_chunk(p) for p in chunk_paths])
+    enet = np.concatenate([_load_enet_chunk(p, ranges.workspace) for p in chunk_paths])
     try:
       enet_ids = np.load(os.path.join(enet_dir, "env_ids.npy"))
     except Exception as e:
@@ -537,6 +785,7 @@ def save_dataset(dataset: Dataset, directory: str | os.PathLike) -> None:
       f"`dataset.env_ids` {dataset.env_ids.tolist()} must be the seen then the "
       f"unseen environments {order.tolist()}."
     )
+  ranges = declared_ranges(dataset.bounds, dataset.config)
   for row, env_id in enumerate(dataset.env_ids):
     total = int(dataset.split_counts[row].sum())
     arrays = {
@@ -552,7 +801,9 @@ def save_dataset(dataset: Dataset, directory: str | os.PathLike) -> None:
       arrays["box_sizes"] = dataset.box_sizes[row]
     path = env_file(directory, int(env_id))
     # What `load_dataset` would refuse is not written.
-    check_env_arrays(arrays, path=path, env_id=int(env_id), has_boxes="box_centers" in arrays)
+    check_env_arrays(
+      arrays, path=path, env_id=int(env_id), has_boxes="box_centers" in arrays, ranges=ranges
+    )
     _write_env(path, arrays)
   num_enet = 0 if dataset.enet_clouds is None else len(dataset.enet_clouds)
   if num_enet:

@@ -395,6 +395,25 @@ def _metadata(config: ml_collections.ConfigDict, stage: str, **extra) -> dict[st
   return {"config": config.to_dict(), "stage": stage, **extra}
 
 
+def load_encodings(
+  config: ml_collections.ConfigDict, workdir: str, env_ids: np.ndarray
+) -> np.ndarray:
+  """`[len(env_ids), enet.latent]` ENet encodings (`layout.load_encodings`), checked.
+
+  Raises:
+    ValueError: naming the file, the environments and the field, when they
+      are not of the declared width `config.enet.latent` or not finite
+      (`datasets.check_encodings`).
+  """
+  from mpnet_jax.data import datasets
+
+  codes = layout.load_encodings(workdir, env_ids)
+  datasets.check_encodings(
+    codes, path=layout.encodings_path(workdir), env_ids=env_ids, width=config.enet.latent
+  )
+  return codes
+
+
 def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
   """Trains ENet on its training clouds, then stores the dataset's encodings.
 
@@ -456,11 +475,7 @@ def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   train_step, eval_loss = make_pnet_step(builders.build_pnet(config), tx)
 
   def samples(split):
-    codes = layout.load_encodings(workdir, split.env_ids)
-    if codes.shape[1] != config.enet.latent:
-      raise ValueError(
-        f"Encodings have width {codes.shape[1]} but config.enet.latent is {config.enet.latent}."
-      )
+    codes = load_encodings(config, workdir, split.env_ids)
     return tasks.pnet_samples(codes, split.paths, split.path_lengths)
 
   train = samples(ds.split("train", "seen"))
@@ -524,7 +539,7 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   val = tasks.cnet_samples(
     val_envs, ds.clouds[rows], seed=seeds.sample_seed(config.seed, "cnet_val"), **kw
   )
-  val_codes = jnp.asarray(layout.load_encodings(workdir, ds.env_ids[rows]))
+  val_codes = jnp.asarray(load_encodings(config, workdir, ds.env_ids[rows]))
 
   cnet = builders.build_cnet(config)
   tx = builders.make_optimizer(c)
