@@ -10,6 +10,15 @@ A stage counts as done when its final checkpoint is there; `evaluate` and
 were computed with this config (`results.json` and `planners_meta.json` hold
 it). An interrupted stage resumes from its last checkpoint.
 
+A finished training stage is checked as a resumed one is
+(`train.finished_stage`): one whose checkpoint was trained with another
+config (beyond the fields that do not change it) is refused, naming the
+fields, unless `--allow_config_change` is given, and then kept as trained.
+A finished training stage that starts from one which trains in this run (an
+upstream stage given more epochs, or deleted) is refused before anything
+trains: its model would be kept, trained from the old one; it is not
+retrained by itself.
+
 On a Panda config (`config.robot == 'panda'`) it runs generate -> pretrain
 ENet -> pretrain PNet -> benchmark_planners (OMPL's baselines on
 MotionBenchMaker); the stages the Panda does not have yet (`PANDA_PENDING`:
@@ -71,6 +80,42 @@ def _up_to_date(path, meta_path, config, workdir, log, stage) -> bool:
   return True
 
 
+def check_dependencies(workdir: str, training: list[tuple[str, str, int, tuple[str, ...]]]) -> None:
+  """Refuses a finished training stage that starts from one which will train in this run.
+
+  Args:
+    workdir: The experiment directory.
+    training: `(stage name, checkpoint stage, epochs, the checkpoint stages it
+      starts from)` of each training stage `run_all` runs, in order.
+
+  Raises:
+    ValueError: naming both stages and the checkpoint to delete, when a
+      stage is finished and one it starts from has fewer epochs than its
+      config asks for (or none): `--mode=all` would train that one and keep
+      the finished stage's model, made from the old one.
+  """
+  latest = {stage: layout.latest_step(workdir, stage) for _, stage, _, _ in training}
+  names = {stage: name for name, stage, _, _ in training}
+  pending = {
+    stage: epochs
+    for _, stage, epochs, _ in training
+    if latest[stage] is None or latest[stage] < epochs
+  }
+  for name, stage, _, starts_from in training:
+    moved = [s for s in starts_from if s in pending]
+    if stage in pending or not moved:
+      continue
+    upstream = moved[0]
+    at = "no checkpoint" if latest[upstream] is None else f"checkpoint at epoch {latest[upstream]}"
+    folder = layout.checkpoint_dir(workdir, stage)
+    raise ValueError(
+      f"[all] {name}: its checkpoint in {folder!r} is finished, but it starts from "
+      f"{names[upstream]}'s model, which trains in this run ({at} of {pending[upstream]} "
+      "epochs), so its finished model, made from the old one, would be kept. Delete "
+      f"{folder!r} to train {name} again from the new one, or use a new --workdir."
+    )
+
+
 def run_all(
   config: ml_collections.ConfigDict,
   workdir: str,
@@ -86,7 +131,12 @@ def run_all(
 
   panda = builders.is_panda(config)
   meta_variants = [variants.MetaVariant.parse(v) for v in config.pipeline.meta_variants]
-  done = lambda stage, epochs: layout.finished(workdir, stage, epochs)
+  done = lambda stage, epochs, cfg=config: train.finished_stage(cfg, workdir, stage, epochs)
+  # (stage name, checkpoint stage, epochs, the checkpoint stages it starts from).
+  training = [
+    ("pretrain_enet", "enet", config.enet.epochs, ()),
+    ("pretrain_pnet", "pnet", config.pnet.epochs, ("enet",)),
+  ]
   stages: list[tuple[str, Callable[[], bool], Callable[[], object]]] = [
     (
       "generate",
@@ -105,6 +155,7 @@ def run_all(
     ),
   ]
   if any(v.collision == "cnet" for v in meta_variants) and not panda:
+    training.append(("pretrain_cnet", "cnet", config.cnet.epochs, ("enet",)))
     stages.append(
       (
         "pretrain_cnet",
@@ -127,13 +178,18 @@ def run_all(
     )
   for variant in meta_variants:
     cfg = variant.configure(config)
+    starts_from = ("enet", "pnet") + (("cnet",) if variant.collision == "cnet" else ())
+    training.append(
+      (f"meta_train ({variant.stage_name})", variant.stage_name, cfg.meta.epochs, starts_from)
+    )
     stages.append(
       (
         f"meta_train ({variant.stage_name})",
-        lambda cfg=cfg, stage=variant.stage_name: done(stage, cfg.meta.epochs),
+        lambda cfg=cfg, stage=variant.stage_name: done(stage, cfg.meta.epochs, cfg),
         lambda cfg=cfg: meta_train.meta_train(cfg, workdir),
       )
     )
+  check_dependencies(workdir, training)
   for name, finished, run in stages:
     if finished():
       log(f"[all] {name}: outputs exist, skipped")

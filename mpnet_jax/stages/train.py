@@ -11,13 +11,20 @@ from the stage's last checkpoint (see `mpnet_jax.experiment.layout`).
 `make_train_step(loss_fn, tx)` is the one gradient step of the library:
 `value_and_grad`, then `apply_gradients`.
 
-**Config drift.** A resumed stage compares the config saved with its
-checkpoint (`metadata['config']`) with the current one, and refuses to go on
-with a ValueError listing every differing dotted field (`old -> new`), unless
-config changes are allowed (`fit(..., allow_config_change=True)`, or
+**Config drift.** A stage with a checkpoint, whether it has epochs left or
+is finished, compares the config saved with its checkpoint
+(`metadata['config']`) with the current one, and refuses to go on with a
+ValueError listing every differing dotted field (`old -> new`), unless config
+changes are allowed (`fit(..., allow_config_change=True)`, or
 `with config_changes_allowed():` around a stage, which the launcher's
-`--allow_config_change` does). Some fields may always differ
-(`RESUMABLE_FIELDS`): they do not change what the stage computes.
+`--allow_config_change` does). Allowed, a stage with epochs left trains them
+with the new values from its checkpoint, and a finished stage keeps its model
+as trained (it is not retrained; a larger epoch count trains on from it, and
+a new workdir, or deleting `DIR/checkpoints/<stage>`, trains it afresh).
+Some fields may always differ: those that change what no stage computes
+(`RESUMABLE_FIELDS`) and, per pre-training stage, the sections it never
+reads (`STAGE_FREE_FIELDS`). `finished_stage` applies the same check to a
+finished stage without running it (`--mode=all`).
 """
 
 from __future__ import annotations
@@ -68,6 +75,18 @@ RESUMABLE_FIELDS = (
   "pipeline.*",
 )
 
+# Sections of the config that only later stages read (adaptation and
+# meta-training), free for every pre-training stage.
+_LATER_SECTIONS = ("adapt.*", "meta.*", "rnet.*", "rollout.*")
+# Per pre-training stage, the config fields it never reads, directly or
+# through the stages it starts from (ENet's encodings feed PNet and CNet): they
+# may differ from its checkpoint's as `RESUMABLE_FIELDS` may.
+STAGE_FREE_FIELDS = {
+  "enet": _LATER_SECTIONS + ("pnet.*", "cnet.*"),
+  "pnet": _LATER_SECTIONS + ("cnet.*",),
+  "cnet": _LATER_SECTIONS + ("pnet.*",),
+}
+
 _ALLOW_CONFIG_CHANGE = contextvars.ContextVar("allow_config_change", default=False)
 
 
@@ -85,14 +104,18 @@ def config_changes_allowed(allow: bool = True) -> Iterator[None]:
     _ALLOW_CONFIG_CHANGE.reset(token)
 
 
-def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+def config_changes(
+  saved: Mapping[str, Any], current: Mapping[str, Any], *, stage: str | None = None
+) -> list[str]:
   """The dotted fields where `current` differs from `saved`, as `'field: old -> new'` lines.
 
   Both are config dicts (`config.to_dict()`; tuples and lists compare equal).
-  Fields matching `RESUMABLE_FIELDS` are left out; a field present on one side
-  only is shown as `<absent>` on the other (`workdir.config_diff`).
+  Fields matching `RESUMABLE_FIELDS`, or `STAGE_FREE_FIELDS[stage]`, are left
+  out; a field present on one side only is shown as `<absent>` on the other
+  (`workdir.config_diff`).
   """
-  return layout.config_diff(saved, current, ignore=RESUMABLE_FIELDS)
+  ignore = RESUMABLE_FIELDS + STAGE_FREE_FIELDS.get(stage, ())
+  return layout.config_diff(saved, current, ignore=ignore)
 
 
 def check_resumed_config(
@@ -102,8 +125,18 @@ def check_resumed_config(
   stage: str,
   where: str,
   allow: bool,
+  finished: bool = False,
 ) -> None:
   """Refuses a resume whose config differs from the checkpoint's (see `config_changes`).
+
+  Args:
+    saved: The checkpoint's config dict (None: nothing to compare).
+    current: The run's config dict (None: nothing to compare).
+    stage: The stage, for the messages and `STAGE_FREE_FIELDS`.
+    where: The checkpoint (e.g. `'epoch 3 in DIR/checkpoints/pnet'`).
+    allow: Whether changes are allowed (then logged as a warning).
+    finished: Whether the stage has no epochs left: allowed, its model is
+      kept as trained, and the messages say so.
 
   Raises:
     ValueError: listing each differing field (`old -> new`), unless `allow`,
@@ -111,24 +144,91 @@ def check_resumed_config(
   """
   if not saved or not current:
     return
-  lines = config_changes(saved, current)
+  lines = config_changes(saved, current, stage=stage)
   if not lines:
     return
   listing = "\n  ".join(lines)
   if allow:
-    logging.warning(
-      "Stage %r resumes from %s with %d changed config field(s) (allowed):\n  %s",
-      stage,
-      where,
-      len(lines),
-      listing,
-    )
+    if finished:
+      logging.warning(
+        "Stage %r is finished (%s) and has %d changed config field(s) (allowed); its model is "
+        "kept as trained with the saved values, not retrained:\n  %s",
+        stage,
+        where,
+        len(lines),
+        listing,
+      )
+    else:
+      logging.warning(
+        "Stage %r resumes from %s with %d changed config field(s) (allowed):\n  %s",
+        stage,
+        where,
+        len(lines),
+        listing,
+      )
     return
+  if finished:
+    raise ValueError(
+      f"Stage {stage!r} is finished ({where}) and was trained with another config; "
+      f"{len(lines)} field(s) differ (saved -> now):\n  {listing}\nIts model would not change. "
+      "Rerun with the saved values, use a new --workdir (or delete the checkpoint folder to "
+      "train the stage again), or pass --allow_config_change to keep the finished model as "
+      "trained (more epochs then train on from it with the new values)."
+    )
   raise ValueError(
     f"Stage {stage!r} resumes from {where}, which was trained with another config; "
     f"{len(lines)} field(s) differ (saved -> now):\n  {listing}\nRerun with the saved "
     "values, use a new --workdir, or pass --allow_config_change to go on with the new ones."
   )
+
+
+def finished_stage(
+  config: ml_collections.ConfigDict | Mapping[str, Any],
+  workdir: str,
+  stage: str,
+  epochs: int,
+  *,
+  allow: bool | None = None,
+) -> bool:
+  """Whether `stage` is finished (`layout.finished`), its config checked as `fit` checks it.
+
+  `--mode=all` calls this instead of running a finished stage: a finished
+  stage whose saved config differs from `config` is refused, or, allowed,
+  kept as trained (`check_resumed_config`).
+
+  Args:
+    config: The stage's config (a ConfigDict or its dict).
+    workdir: The experiment directory.
+    stage: The checkpoint stage (`'enet'`, `'pnet'`, `'cnet'`, a meta stage).
+    epochs: The stage's epoch count.
+    allow: Whether config changes are allowed; None takes
+      `config_changes_allowed`'s setting (default False).
+
+  Returns:
+    True when the stage has a checkpoint at `epochs` or later.
+
+  Raises:
+    ValueError: when it is finished with another config and changes are not
+      allowed.
+  """
+  step = layout.latest_step(workdir, stage)
+  if step is None or step < epochs:
+    return False
+  ckpt = layout.checkpointer(workdir, stage)
+  try:
+    saved = ckpt.restore_metadata(step).get("config")
+  finally:
+    ckpt.close()
+  current = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+  check_resumed_config(
+    saved,
+    current,
+    stage=stage,
+    where=f"epoch {step} in {layout.checkpoint_dir(workdir, stage)}",
+    allow=_ALLOW_CONFIG_CHANGE.get() if allow is None else allow,
+    finished=True,
+  )
+  return True
 
 
 def apply_gradients(
@@ -274,10 +374,11 @@ def fit(
     curve_keys: the log keys of `DIR/plots/<stage>_curve.png` (default
       `train_loss` and the validation keys).
     progress: show a tqdm bar.
-    allow_config_change: when a resumed stage has epochs left, whether
-      `metadata['config']` may differ from the checkpoint's (beyond
-      `RESUMABLE_FIELDS`); None takes `config_changes_allowed`'s setting
-      (default False).
+    allow_config_change: when the stage has a checkpoint (epochs left or
+      finished), whether `metadata['config']` may differ from the
+      checkpoint's (beyond `RESUMABLE_FIELDS` and `STAGE_FREE_FIELDS`); None
+      takes `config_changes_allowed`'s setting (default False). Allowed, a
+      finished stage returns its checkpointed state (nothing is retrained).
     watchdog_seconds: stop the process (`mpnet_jax.runtime.watchdog`) when no step
       finishes for this long (a hang); None or 0: no watchdog. With `scan`,
       an epoch is one step.
@@ -290,8 +391,8 @@ def fit(
     The final state.
 
   Raises:
-    ValueError: when resuming with a changed config that is not allowed (see
-      `check_resumed_config`).
+    ValueError: when resuming, or rerunning a finished stage, with a changed
+      config that is not allowed (see `check_resumed_config`).
   """
 
   def evaluate(params) -> dict[str, float]:
@@ -303,7 +404,8 @@ def fit(
     return {"val_loss": float(value)}
 
   ckpt, state, start_epoch = layout.resume(workdir, stage, state)
-  if 0 < start_epoch < num_epochs and metadata and "config" in metadata:
+  # A finished stage is checked too: it would return a model of the saved config.
+  if start_epoch > 0 and metadata and "config" in metadata:
     if allow_config_change is None:
       allow_config_change = _ALLOW_CONFIG_CHANGE.get()
     try:
@@ -314,6 +416,7 @@ def fit(
         stage=stage,
         where=f"epoch {start_epoch} in {ckpt.directory}",
         allow=allow_config_change,
+        finished=start_epoch >= num_epochs,
       )
     except Exception:
       ckpt.close()
