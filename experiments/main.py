@@ -7,9 +7,11 @@ Modes map to library functions taking `(config, workdir)`; all logic lives in
 `mpnet_jax` (and the `experiments.compare_experts` study). The launcher applies
 the XLA:CPU workaround before any JAX computation and prints the tables of the
 evaluation modes. Before the mode runs, it rejects out-of-range config values
-and a workdir it cannot write (`mpnet_jax.experiment.preflight`). A stage resumed with a
-config that differs from its checkpoint's is refused unless
-`--allow_config_change` is given (see `mpnet_jax.stages.train`).
+and a workdir it cannot write (`mpnet_jax.experiment.preflight`). A stage resumed, or a
+finished one rerun, with a config that differs from its checkpoint's is refused (exit
+code 1, naming the fields) unless `--allow_config_change` is given; then a resumed
+stage trains on with the new values and a finished one is kept as trained (see
+`mpnet_jax.stages.train`).
 
 Multi-host training: start the same command on every host with
 `--distributed` (and, outside SLURM, Open MPI or a TPU pod, where JAX finds the
@@ -55,7 +57,8 @@ flags.DEFINE_enum("mode", "generate", list(MODES), "Pipeline stage to run.")
 flags.DEFINE_bool(
   "allow_config_change",
   False,
-  "Let a resumed stage go on with a config that differs from its checkpoint's.",
+  "Let a stage go on with a config that differs from its checkpoint's: a resumed stage "
+  "trains its remaining epochs with the new values, a finished one is kept as trained.",
 )
 flags.DEFINE_bool(
   "distributed",
