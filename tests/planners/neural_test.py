@@ -72,12 +72,18 @@ def real(p: planners.Plan) -> np.ndarray:
   return np.asarray(p.points)[np.asarray(p.mask)]
 
 
-def assert_valid_success(p, start, goal, centers, sizes):
+def assert_valid_success(p, start, goal, centers, sizes, bounds=None):
+  """A success's path: exact ends, no segment in a closed box (float64 slab test and dense
+  NumPy samples), every state within `bounds` (so every segment is: boxes are convex)."""
   path = np.asarray(real(p), np.float64)
+  assert len(path) >= 2 and np.all(np.isfinite(path))
   np.testing.assert_array_equal(path[0], np.asarray(start, path.dtype))
   np.testing.assert_array_equal(path[-1], np.asarray(goal, path.dtype))
   assert not classical.segments_hit(path[:-1], path[1:], centers, sizes).any()
-  assert not dense_hits(path, np.asarray(centers), np.asarray(sizes))
+  assert not dense_hits(path, np.asarray(centers, np.float64), np.asarray(sizes, np.float64))
+  if bounds is not None:
+    bounds = np.asarray(bounds, np.float64)
+    assert np.all((path >= bounds[:, 0]) & (path <= bounds[:, 1])), path
 
 
 def plan_2d(fn, start, goal, **kwargs):
@@ -377,15 +383,20 @@ def test_contract_matches_the_pure_planners_lsc():
 
 
 def test_env_grouped_batching_equals_per_query_parameters():
-  # A policy whose step size is its parameter; two environments of three queries.
+  # A noisy detour policy whose step size is its parameter; two environments of three
+  # queries, each across the box, so that every plan calls the policy.
+  blocked = planners.box_checker(BOX_C, BOX_S)
+
   def fn(step, x, key=None):
     cur, tgt = x[-4:-2], x[-2:]
-    delta = tgt - cur
-    nxt = cur + delta / jnp.maximum(jnp.linalg.norm(delta), 1e-9) * step
+    via = jnp.array([jnp.sign(cur[0]) * 3.0, 3.0])
+    delta = jnp.where(blocked(cur, tgt) & (cur[1] < 3.0 - 1e-6), via, tgt) - cur
+    dist = jnp.linalg.norm(delta)
+    nxt = cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(step, dist)
     return nxt if key is None else nxt + 0.3 * jax.random.normal(key, (2,))
 
-  rng = np.random.default_rng(5)
-  starts, goals = _free_queries(rng, BOX_C, BOX_S, 6, 2)
+  starts = np.array([[-5, 0.5], [-5, -1.0], [-4, 1.5], [-5, 0.0], [-4.5, -0.5], [-5, 1.0]])
+  goals = starts * [-1, 1]
   steps = jnp.array([0.7, 1.3])
   env_pos = np.array([0, 0, 0, 1, 1, 1])
   keys = jax.random.split(jax.random.PRNGKey(2), 6)
@@ -403,6 +414,16 @@ def test_env_grouped_batching_equals_per_query_parameters():
   for field in ("points", "mask", "success", "num_calls", "num_replans"):
     got = np.asarray(getattr(grouped, field))
     np.testing.assert_allclose(got.reshape(6, *got.shape[2:]), getattr(per_query, field), atol=1e-5)
+  # Every success of either batching is a real path, checked on its own.
+  flat = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape(6, *x.shape[2:]), grouped)
+  for plans in (per_query, flat):
+    ok = np.asarray(plans.success)
+    assert ok.sum() >= 5, ok
+    for q in np.flatnonzero(ok):
+      row = jax.tree_util.tree_map(lambda x, q=q: np.asarray(x)[q], plans)
+      assert_valid_success(row, s32[q], g32[q], BOX_C, BOX_S)
+  # Every plan called the policy, so each query used its environment's step size.
+  assert np.all(np.asarray(per_query.num_calls) > 0), per_query.num_calls
   with pytest.raises(ValueError, match="params_axis"):
     planners.batched_planner(fn, params_axis=1)
 
@@ -411,27 +432,55 @@ def test_jit_equals_eager():
   kwargs = dict(segment_collides=planners.box_checker(BOX_C, BOX_S), num_replans=3)
   fn = greedy_nd(1.0, 2, noise=0.8)
   args = (jnp.zeros(3), jnp.array([-5.0, 0.5]), jnp.array([5.0, -0.5]))
-  key = jax.random.PRNGKey(4)
+  key = jax.random.PRNGKey(2)  # Solved in the last of the 3 rounds.
   eager = planners.plan(fn, None, *args, rng=key, **kwargs)
   jitted = jax.jit(lambda e, s, g, k: planners.plan(fn, None, e, s, g, rng=k, **kwargs))(*args, key)
   for a, b in zip(eager, jitted, strict=True):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+  # The plan they agree on is a real success, found by replanning.
+  assert bool(eager.success) and int(eager.num_replans) == 3
+  assert_valid_success(eager, args[1], args[2], BOX_C, BOX_S)
 
 
 def test_goal_inside_obstacle_or_outside_bounds_fails_without_replanning():
-  p = plan_2d(greedy(1.0), [-5.0, 5.0], [0.0, 0.0], rng=jax.random.PRNGKey(0))
-  assert not bool(p.success) and int(p.num_replans) == 0
+  # A noisy policy (each round would differ) with up to 10 rounds or none.
+  fn = greedy_nd(1.0, 2, noise=0.5)
   chk = planners.box_checker(BOX_C, BOX_S, bounds=[[-6.0, 6.0], [-6.0, 6.0]])
-  p = planners.plan(
-    greedy(1.0),
-    None,
-    jnp.zeros(3),
-    jnp.array([-5.0, 5.0]),
-    jnp.array([7.0, 5.0]),
-    segment_collides=chk,
-    rng=None,
-  )
-  assert not bool(p.success)
+  plan = {
+    r: jax.jit(
+      lambda s, g, b, r=r: planners.plan(
+        fn,
+        None,
+        jnp.zeros(3),
+        s,
+        g,
+        segment_collides=chk,
+        rng=jax.random.PRNGKey(0),
+        bounds=b,
+        num_replans=r,
+      )
+    )
+    for r in (10, 0)
+  }
+  room = np.array([[-6.0, 6.0], [-6.0, 6.0]])
+  cases = {
+    "goal in the box": ([-5.0, 5.0], [0.0, 0.0], room),
+    "goal outside the checker's bounds": ([-5.0, 5.0], [7.0, 5.0], room),
+    "goal outside the planner's bounds": ([-5.0, 5.0], [5.5, 5.0], room - [[0, 1], [0, 0]]),
+  }
+  for name, (start, goal, bounds) in cases.items():
+    args = (jnp.asarray(start), jnp.asarray(goal), jnp.asarray(bounds, jnp.float32))
+    p, none = plan[10](*args), plan[0](*args)
+    assert not bool(p.success) and int(p.num_replans) == 0, name
+    # No round ran: the first march's calls only (at most max_steps = 80), and the plan
+    # is the one made with replanning turned off.
+    assert int(p.num_calls) <= 80, name
+    for a, b in zip(p, none, strict=True):
+      np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+  # The control: the box between free ends in bounds, and rounds do run.
+  args = (jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0]), jnp.asarray(room, jnp.float32))
+  p = plan[10](*args)
+  assert int(p.num_replans) >= 1 and int(p.num_calls) > int(plan[0](*args).num_calls)
 
 
 def test_plan_bounds_drop_states_outside_the_workspace():
@@ -442,6 +491,11 @@ def test_plan_bounds_drop_states_outside_the_workspace():
     p = plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=bounds, num_replans=2)
     assert bool(p.success) == ok
     assert np.all(real(p)[:, 1] <= top)
+    if ok:
+      assert_valid_success(p, [-5.0, 0.0], [5.0, 0.0], BOX_C, BOX_S, bounds)
+      assert np.max(real(p)[:, 1]) > 2.2  # The room was needed: it went over the cap.
+    else:  # It did try: all the replanning rounds ran.
+      assert int(p.num_replans) == 2
   with pytest.raises(ValueError, match="bounds"):
     plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=np.zeros((3, 2)))
 
