@@ -14,9 +14,19 @@ from mpnet_jax.data import environments
 from tests.shared_data import MPNET_SIMPLE2D
 
 SHARED = MPNET_SIMPLE2D
-needs_mpnet_files = pytest.mark.skipif(
-  not os.path.isdir(SHARED), reason="MPNet's raw Simple2D files are not here"
-)
+
+
+@pytest.fixture
+def mpnet_files():
+  """MPNet's Simple2D files (`../shared/mpnet_simple2d`, which CI has): absent is a failure."""
+  for name in ("obs.dat", "obs_perm2.dat"):
+    path = os.path.join(SHARED, name)
+    assert os.path.isfile(path), (
+      f"{path} is missing: these tests read MPNet's Simple2D files from ../shared/ "
+      "(or the folder MPNET_SIMPLE2D_DIR names); they are not skipped."
+    )
+  return SHARED
+
 
 # obs[perm[0]] of MPNet's files, printed once from the raw files.
 ENV0_CENTERS = np.array(
@@ -40,8 +50,7 @@ def _inside(points, center, size):
   )
 
 
-@needs_mpnet_files
-def test_simple2d_env0_golden():
+def test_simple2d_env0_golden(mpnet_files):
   env = data.simple2d_environment(0, layouts=SHARED)
   np.testing.assert_array_equal(env.box_centers, ENV0_CENTERS)
   np.testing.assert_array_equal(env.box_sizes, np.full((7, 2), 5.0))
@@ -49,8 +58,7 @@ def test_simple2d_env0_golden():
   assert env.dim == 2 and env.num_boxes == 7 and env.cloud_size == 1400
 
 
-@needs_mpnet_files
-def test_simple2d_matches_mpnet_files():
+def test_simple2d_matches_mpnet_files(mpnet_files):
   obs = np.fromfile(os.path.join(SHARED, "obs.dat"))[:40].reshape(20, 2)
   perm = np.fromfile(os.path.join(SHARED, "obs_perm2.dat"), dtype=np.int32).reshape(-1, 7)
   assert perm.shape == (77520, 7)
@@ -123,8 +131,7 @@ def test_simple2d_generated_layouts_are_deterministic_from_the_seed():
   np.testing.assert_array_equal(data.simple2d_environment(42).box_centers, before)
 
 
-@needs_mpnet_files
-def test_generated_layouts_differ_from_mpnet_layouts():
+def test_generated_layouts_differ_from_mpnet_layouts(mpnet_files):
   a = data.simple2d_environment(0)
   b = data.simple2d_environment(0, layouts=SHARED)
   assert not {tuple(c) for c in a.box_centers} & {tuple(c) for c in b.box_centers}
@@ -138,8 +145,7 @@ def _copy_layouts(tmp_path):
   return folder
 
 
-@needs_mpnet_files
-def test_mpnet_layout_errors_name_the_file_and_the_problem(tmp_path):
+def test_mpnet_layout_errors_name_the_file_and_the_problem(tmp_path, mpnet_files):
   with pytest.raises(ValueError, match=r"folder '.*nowhere' does not exist"):
     data.simple2d_environment(0, layouts=tmp_path / "nowhere")
   with pytest.raises(ValueError, match="must be a folder path"):
@@ -195,8 +201,7 @@ def test_mpnet_layout_errors_name_the_file_and_the_problem(tmp_path):
   )
 
 
-@needs_mpnet_files
-def test_changed_layout_files_are_read_again(tmp_path):
+def test_changed_layout_files_are_read_again(tmp_path, mpnet_files):
   folder = _copy_layouts(tmp_path)
   first = data.simple2d_environment(0, layouts=folder).box_centers
   obs = np.fromfile(folder / "obs.dat")

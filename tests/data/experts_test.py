@@ -91,14 +91,24 @@ def test_visibility_simple2d_valid_and_no_longer_than_others():
   _assert_valid(env, vis, starts, goals)
   road = data.RoadmapExpert(env, num_nodes=400, seed=0).plan(starts, goals)
   rrt = data.RRTStarExpert(env, max_iterations=300, seed=0).plan(starts[:6], goals[:6])
+  # Every query is solved by all three, so every comparison below runs.
+  assert len(vis) == len(road) == 25 and len(rrt) == 6
+  assert all(p is not None for p in road + rrt)
+  blocked = 0
   for q in range(25):
-    if road[q] is not None:
-      assert data.path_cost(vis[q]) <= data.path_cost(road[q]) + 1e-2
-    # Every path is at least the straight-line distance.
+    assert data.path_cost(vis[q]) <= data.path_cost(road[q]) + 1e-2
+    # Every path is at least the straight-line distance, and is the straight line when
+    # that is free (dense NumPy check).
+    straight = np.stack([starts[q], goals[q]])
     assert data.path_cost(vis[q]) >= np.linalg.norm(goals[q] - starts[q]) - 1e-12
+    if _dense_hits(straight, env.box_centers, env.box_sizes):
+      blocked += 1
+      assert len(vis[q]) > 2
+    else:
+      np.testing.assert_array_equal(vis[q], straight)
+  assert 5 <= blocked < 25  # Both kinds of query are exercised.
   for q in range(6):
-    if rrt[q] is not None:
-      assert data.path_cost(vis[q]) <= data.path_cost(rrt[q]) + 1e-2
+    assert data.path_cost(vis[q]) <= data.path_cost(rrt[q]) + 1e-2
 
 
 def test_roadmap_valid_2d_and_3d():
@@ -144,8 +154,11 @@ def test_rrt_star_3d_valid():
   env = data.complex3d_environment(3)
   starts, goals = _queries(env, 2, seed=8)
   paths = data.RRTStarExpert(env, max_iterations=300, seed=2).plan(starts, goals)
-  ok = [q for q, p in enumerate(paths) if p is not None]
-  _assert_valid(env, [paths[q] for q in ok], starts[ok], goals[ok])
+  assert len(paths) == 2 and all(p is not None for p in paths)  # Both solved.
+  _assert_valid(env, paths, starts, goals)
+  for q, path in enumerate(paths):
+    assert path.shape[1] == 3 and np.all(np.abs(path) <= 20)
+    assert data.path_cost(path) >= np.linalg.norm(goals[q] - starts[q]) - 1e-12
 
 
 @pytest.mark.parametrize("name", ["visibility", "roadmap", "rrt_star"])

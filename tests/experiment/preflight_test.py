@@ -104,20 +104,33 @@ def test_workdir_is_created_and_a_non_creatable_one_is_refused(tmp_path):
     preflight.check_workdir(str(tmp_path / "file" / "wd"))
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes through chmod")
-def test_read_only_workdir_or_subfolder_is_refused(tmp_path):
+def test_read_only_workdir_or_subfolder_is_refused(tmp_path, monkeypatch):
+  # Read-only folders, faulted at the probe's write (chmod does not stop root, and CI runs
+  # as root): `mkstemp` in a listed folder raises what a read-only folder raises.
+  mkstemp, read_only, probed = preflight.tempfile.mkstemp, set(), []
+
+  def faulty_mkstemp(*args, dir=None, **kwargs):
+    probed.append(os.path.realpath(dir))
+    if os.path.realpath(dir) in read_only:
+      raise PermissionError(13, "Permission denied", dir)
+    return mkstemp(*args, dir=dir, **kwargs)
+
+  monkeypatch.setattr(preflight.tempfile, "mkstemp", faulty_mkstemp)
   wd = tmp_path / "wd"
   (wd / "checkpoints").mkdir(parents=True)
-  os.chmod(wd / "checkpoints", 0o500)
-  try:
-    with pytest.raises(ValueError, match=r"cannot write into '.*checkpoints'"):
-      preflight.check_workdir(str(wd))
-    os.chmod(wd, 0o500)
-    with pytest.raises(ValueError, match=r"--workdir '.*wd' is not writable"):
-      preflight.check_workdir(str(wd))
-  finally:
-    os.chmod(wd, 0o700)
-    os.chmod(wd / "checkpoints", 0o700)
+  (wd / "not_a_stage_folder").mkdir()
+  preflight.check_workdir(str(wd))  # Writable: passes, and leaves no probe file behind.
+  assert sorted(os.listdir(wd)) == ["checkpoints", "not_a_stage_folder"]
+  assert not os.listdir(wd / "checkpoints")
+  assert os.path.realpath(wd / "checkpoints") in probed  # Existing sub-folders are probed.
+  read_only.add(os.path.realpath(wd / "checkpoints"))
+  with pytest.raises(ValueError, match=r"is not writable: cannot write into '.*checkpoints'"):
+    preflight.check_workdir(str(wd))
+  read_only.add(os.path.realpath(wd))
+  with pytest.raises(ValueError, match=r"--workdir '.*wd' is not writable: cannot write into '.*wd'"):
+    preflight.check_workdir(str(wd))
+  read_only.clear()
+  preflight.check_workdir(str(wd))  # Writable again.
 
 
 def test_unwritable_folder_message(tmp_path, monkeypatch):
