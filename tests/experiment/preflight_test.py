@@ -127,7 +127,8 @@ def test_read_only_workdir_or_subfolder_is_refused(tmp_path, monkeypatch):
   with pytest.raises(ValueError, match=r"is not writable: cannot write into '.*checkpoints'"):
     preflight.check_workdir(str(wd))
   read_only.add(os.path.realpath(wd))
-  with pytest.raises(ValueError, match=r"--workdir '.*wd' is not writable: cannot write into '.*wd'"):
+  match = r"--workdir '.*wd' is not writable: cannot write into '.*wd'"
+  with pytest.raises(ValueError, match=match):
     preflight.check_workdir(str(wd))
   read_only.clear()
   preflight.check_workdir(str(wd))  # Writable again.
