@@ -38,24 +38,78 @@ def _regression_setup(seed=0):
   return state, step, (x, y), jax.jit(lambda p: eval_loss(p, val))
 
 
+def _recorded(batches, calls, on_call=None):
+  """`batches`, recording each epoch it is asked for (the epochs a `fit` call trains)."""
+
+  def recorded(epoch):
+    calls.append(epoch)
+    if on_call is not None:
+      on_call(epoch)
+    return batches(epoch)
+
+  return recorded
+
+
+def _snapshot(folder):
+  """`{relative path: (size, mtime_ns, bytes)}` of every file under `folder`."""
+  files = sorted(p for p in folder.rglob("*") if p.is_file())
+  assert files, folder
+  return {
+    str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+    for p in files
+  }
+
+
 def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
   state, step, data, eval_fn = _regression_setup()
   batches = train.shuffled_batches(data, 16, 3)
   kw = dict(stage="toy", progress=False)
+  calls = {"full": [], "first": [], "resumed": []}
   full = train.fit(
-    step, batches, eval_fn, workdir=str(tmp_path / "a"), state=state, num_epochs=6, **kw
+    step,
+    _recorded(batches, calls["full"]),
+    eval_fn,
+    workdir=str(tmp_path / "a"),
+    state=state,
+    num_epochs=6,
+    **kw,
   )
   # Interrupted: 3 epochs, then a new process-like call continues to 6.
-  train.fit(step, batches, eval_fn, workdir=str(tmp_path / "b"), state=state, num_epochs=3, **kw)
-  resumed = train.fit(
-    step, batches, eval_fn, workdir=str(tmp_path / "b"), state=state, num_epochs=6, **kw
+  train.fit(
+    step,
+    _recorded(batches, calls["first"]),
+    eval_fn,
+    workdir=str(tmp_path / "b"),
+    state=state,
+    num_epochs=3,
+    **kw,
   )
+  ckpt_dir = tmp_path / "b" / "checkpoints" / "toy"
+  finished, first_log = _snapshot(ckpt_dir / "3"), layout.read_log(str(tmp_path / "b"), "toy")
+  intact = []  # Step 3 while epoch 5 is asked for (saving step 5 later drops it: two are kept).
+  check = lambda epoch: intact.append(_snapshot(ckpt_dir / "3") == finished) if epoch == 4 else None
+  resumed = train.fit(
+    step,
+    _recorded(batches, calls["resumed"], check),
+    eval_fn,
+    workdir=str(tmp_path / "b"),
+    state=state,
+    num_epochs=6,
+    **kw,
+  )
+  # It resumed at epoch 3 (a restart from scratch would train epochs 0-5 again) ...
+  assert calls == {"full": [0, 1, 2, 3, 4, 5], "first": [0, 1, 2], "resumed": [3, 4, 5]}
+  saved = layout.checkpointer(str(tmp_path / "b"), "toy").restore_metadata(6)
+  assert saved["start_epoch"] == 3 and saved["epoch"] == 6
+  assert intact == [True]  # ... without rewriting the finished step 3 ...
+  # ... or the log lines of the epochs it had (their timings included).
+  log = layout.read_log(str(tmp_path / "b"), "toy")
+  assert log[:4] == first_log
   assert int(resumed.step) == int(full.step) == 6 * 4
   for a, b in zip(
     jax.tree_util.tree_leaves(full.params), jax.tree_util.tree_leaves(resumed.params), strict=True
   ):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  log = layout.read_log(str(tmp_path / "b"), "toy")
   assert [r["epoch"] for r in log] == list(range(7))
   assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"]
   assert os.path.exists(tmp_path / "b" / "plots" / "toy_curve.png")
@@ -106,16 +160,28 @@ def test_fit_ignores_half_written_checkpoint_and_stale_log(tmp_path):
   kw = dict(stage="toy", progress=False, workdir=str(tmp_path))
   train.fit(step, batches, eval_fn, state=state, num_epochs=2, **kw)
   ckpt_dir = tmp_path / "checkpoints" / "toy"
+  logged = layout.read_log(str(tmp_path), "toy")
   # A run killed while writing epoch 3: a temporary folder and a logged line.
   (ckpt_dir / "3.orbax-checkpoint-tmp").mkdir()
   (ckpt_dir / "3.orbax-checkpoint-tmp" / "junk").write_text("partial")
   with open(tmp_path / "logs" / "toy.jsonl", "a") as f:
     f.write(json.dumps({"epoch": 3, "train_loss": 123.0}) + "\n")
-  out = train.fit(step, batches, eval_fn, state=state, num_epochs=3, **kw)
+  finished = _snapshot(ckpt_dir / "2")
+  calls = []
+  out = train.fit(step, _recorded(batches, calls), eval_fn, state=state, num_epochs=3, **kw)
   assert int(out.epoch) == 3
-  epochs = [r["epoch"] for r in layout.read_log(str(tmp_path), "toy")]
-  assert epochs == [0, 1, 2, 3]
-  assert all(r.get("train_loss") != 123.0 for r in layout.read_log(str(tmp_path), "toy"))
+  # It resumed from step 2 (not from scratch, and not from the half-written step 3):
+  # it trained epoch 3 only, and left step 2 as it was.
+  assert calls == [2]
+  saved = layout.checkpointer(str(tmp_path), "toy").restore_metadata(3)
+  assert saved["start_epoch"] == 2 and saved["epoch"] == 3
+  assert _snapshot(ckpt_dir / "2") == finished
+  assert layout.latest_step(str(tmp_path), "toy") == 3
+  log = layout.read_log(str(tmp_path), "toy")
+  assert [r["epoch"] for r in log] == [0, 1, 2, 3]
+  assert log[:3] == logged  # The lines of the finished epochs are kept as written.
+  assert all(r.get("train_loss") != 123.0 for r in log)
+  assert log[3]["step"] == 3 * 4 and np.isfinite(log[3]["train_loss"])
 
 
 def test_restore_into_other_shape_names_the_leaf(tmp_path):
@@ -297,8 +363,11 @@ def test_resume_refuses_a_changed_config_unless_allowed(tmp_path):
     run(changed, 4)
   with train.config_changes_allowed():
     assert int(run(changed, 4).epoch) == 4
-  # A finished stage trains nothing, so its config is not compared.
-  assert int(run(config, 4).epoch) == 4
+  # A finished stage is compared too: refused, naming the fields, unless allowed (it is
+  # then kept as trained).
+  with pytest.raises(ValueError, match=r"(?s)Stage 'toy' is finished .*\n  seed: 2 -> 0"):
+    run(config, 4)
+  assert int(run(config, 4, allow_config_change=True).epoch) == 4
   # Fields that never change a stage's results may differ without the flag.
   changed["eval"]["num_points_l2"] = 7
   changed["pnet"]["checkpoint_every"] = 3
