@@ -15,6 +15,7 @@ computation (resume, the guard's loop run, the launcher's process) compile it on
 """
 
 import os
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -23,6 +24,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from experiments.configs import simple2d
@@ -184,30 +186,73 @@ def test_meta_train_lowers_validation_loss(workdir, run, request, key):
     restored
   )
   chex.assert_trees_all_equal_shapes(adapted, restored.pnet)
-  assert np.all(np.isfinite(np.asarray([before, after])))
+  # Against two steps of the method's inner optimiser written out, on its own L_adapt.
+  theta, tx, loss_params = problem.split(restored)
+  extra = () if loss_params is None else (loss_params,)
+  value_and_grad = jax.jit(jax.value_and_grad(lambda p: problem.adapt_loss(p, task, *extra)))
+  p, opt, losses = theta, tx.init(theta), []
+  for _ in range(2):
+    value, grads = value_and_grad(p)
+    updates, opt = tx.update(grads, opt, p)
+    p, losses = optax.apply_updates(p, updates), [*losses, float(value)]
+  losses.append(float(value_and_grad(p)[0]))
+  np.testing.assert_allclose([float(before), float(after)], [losses[0], losses[-1]], rtol=1e-4)
+  chex.assert_trees_all_close(adapted, p, rtol=1e-4, atol=1e-6)
+  assert float(after) < float(before), (key, losses)  # Adaptation lowers L_adapt.
   for plot in (f"{stage}_curve.png", "meta_val_curves.png"):
     assert os.path.exists(os.path.join(workdir, "plots", plot))
 
 
-def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path):
+def _snapshot(folder):
+  """`{relative path: (size, mtime_ns, bytes)}` of every file under `folder`."""
+  files = sorted(p for p in pathlib.Path(folder).rglob("*") if p.is_file())
+  assert files, folder
+  return {
+    str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+    for p in files
+  }
+
+
+def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path, monkeypatch):
   _, full, _ = run("fomaml", **CASES["fomaml"])
   wd = _linked_workdir(workdir, str(tmp_path / "resume"))
   first = meta_train.meta_train(_config(epochs=2), wd, progress=False)
   assert int(first.epoch) == 2 and int(first.step) == 24
+  ckpt_dir = os.path.join(wd, "checkpoints", "meta_fomaml")
+  step2, first_log = _snapshot(os.path.join(ckpt_dir, "2")), layout.read_log(wd, "meta_fomaml")
   # A run killed after logging epoch 3 but before its checkpoint left this line.
   with open(os.path.join(wd, "logs", "meta_fomaml.jsonl"), "a") as f:
     f.write('{"epoch": 3, "step": 36, "val_seen_loss": -1.0}\n')
+  # Count the meta-batches each run samples (one per meta-step it trains).
+  sample, sampled = tasks.sample_meta_batch, []
+
+  def counted(*args, **kwargs):
+    sampled.append(1)
+    return sample(*args, **kwargs)
+
+  monkeypatch.setattr(tasks, "sample_meta_batch", counted)
   resumed = meta_train.meta_train(_config(epochs=3), wd, progress=False)
+  # It resumed at epoch 2: one epoch of 12 meta-steps (not 36 from scratch) ...
+  assert len(sampled) == 12
+  saved = layout.checkpointer(wd, "meta_fomaml").restore_metadata(3)
+  assert saved["start_epoch"] == 2 and saved["epoch"] == 3
+  # ... leaving the finished step 2 and the finished epochs' log lines as they were.
+  assert _snapshot(os.path.join(ckpt_dir, "2")) == step2
   log = layout.read_log(wd, "meta_fomaml")
+  assert log[:3] == first_log
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
   assert all(r["val_seen_loss"] > 0 for r in log)
   # Batches depend only on (seed, step): resumed == uninterrupted.
   assert int(resumed.step) == int(full.step) == 36
   chex.assert_trees_all_equal(resumed.params, full.params)
-  # Nothing left to do at the same number of epochs.
+  # Nothing left to do at the same number of epochs: no step, no checkpoint written.
+  step3 = _snapshot(os.path.join(ckpt_dir, "3"))
   again = meta_train.meta_train(_config(epochs=3), wd, progress=False)
+  assert len(sampled) == 12
+  assert _snapshot(os.path.join(ckpt_dir, "3")) == step3
+  assert _snapshot(os.path.join(ckpt_dir, "2")) == step2
   chex.assert_trees_all_equal(again.params, full.params)
-  assert len(layout.read_log(wd, "meta_fomaml")) == 4
+  assert layout.read_log(wd, "meta_fomaml") == log
 
 
 def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
