@@ -57,6 +57,16 @@ def _launch(workdir, mode, *extra, wait=True, check=True):
   return proc
 
 
+def _dense_hits(path, centers, sizes, n=2000):
+  """Brute force: n samples per segment, inside any closed box."""
+  t = np.linspace(0.0, 1.0, n)[:, None]
+  for a, b in zip(path[:-1], path[1:], strict=True):
+    pts = a + t * (b - a)
+    if np.all(np.abs(pts[:, None] - centers[None]) <= sizes[None] / 2, axis=-1).any():
+      return True
+  return False
+
+
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
   wd = tmp_path_factory.mktemp("pipeline")
@@ -182,11 +192,29 @@ def test_meta_train_from_launcher(workdir):
   # Two FOMAML steps (the cheapest method): the launcher wires config.meta to the stage.
   short = ["--config.meta.epochs=1", "--config.meta.steps_per_epoch=2"]
   _launch(workdir, "meta_train", *short, "--config.meta.paths_per_task=4")
+  from experiments.configs import simple2d
+
   log = layout.read_log(str(workdir), "meta_fomaml")
   assert [r["epoch"] for r in log] == [0, 1] and log[-1]["step"] == 2
   for key in ("val_seen_loss", "val_unseen_loss", "train_loss"):
     assert np.isfinite(log[-1][key]), key
   assert (workdir / "checkpoints" / "meta_fomaml" / "1").is_dir()
+  # The flags reached the stage: its checkpoint holds the config it ran, from epoch 0.
+  saved = layout.checkpointer(str(workdir), "meta_fomaml").restore_metadata(1)
+  assert saved["start_epoch"] == 0 and saved["epoch"] == 1
+  meta = saved["config"]["meta"]
+  assert (meta["method"], meta["epochs"], meta["steps_per_epoch"]) == ("fomaml", 1, 2)
+  # The two outer steps moved PNet's pre-trained weights and lowered the validation loss.
+  config = simple2d.get_config("tiny")
+  learned = layout.restore_meta_params(config, str(workdir)).pnet
+  moved = jax.tree_util.tree_map(
+    lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
+    learned,
+    layout.restore_pnet(config, str(workdir)),
+  )
+  assert max(jax.tree_util.tree_leaves(moved)) > 0
+  for key in ("val_seen_loss", "val_unseen_loss"):  # About 3% and 2% lower.
+    assert log[1][key] < log[0][key], (key, log)
   assert (workdir / "plots" / "meta_val_curves.png").exists()
 
 
@@ -264,6 +292,21 @@ def test_benchmark_planners_records(workdir):
     "--config.planner.classical_time=0.3",
   )
   records = json.loads((workdir / "results" / "planners.json").read_text())
+  # The expert costs recomputed from the dataset (the first 2 test paths of each
+  # environment), each expert path re-checked against its boxes in float64 NumPy.
+  from mpnet_jax import data
+
+  ds = data.load_dataset(workdir / "dataset", load_enet=False)
+  expert_mean = {}
+  for split_name in ("seen", "unseen"):
+    split = ds.split("test", split_name)
+    costs = []
+    for e in range(split.paths.shape[0]):
+      for p in np.flatnonzero(split.mask[e])[:2]:
+        path = split.paths[e, p, : split.path_lengths[e, p]].astype(np.float64)
+        assert not _dense_hits(path, split.box_centers[e], split.box_sizes[e])
+        costs.append(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+    expert_mean[split_name] = float(np.mean(costs))
   keys = {
     "planner",
     "model",
@@ -279,6 +322,20 @@ def test_benchmark_planners_records(workdir):
     assert keys <= set(r), r
     assert r["planner"] in PLANNERS
     assert 0.0 <= r["success_rate"] <= 1.0
+    # The recorded numbers agree with each other and with the dataset.
+    solved = r["success_rate"] * r["num_queries"]
+    assert abs(solved - round(solved)) < 1e-9, r
+    np.testing.assert_allclose(r["expert_cost_mean"], expert_mean[r["split"]], rtol=1e-9)
+    stats = [r[k] for k in ("time_mean_s", "time_median_s", "time_p95_s", "cost_ratio")]
+    if r["success_rate"] > 0:
+      assert np.all(np.isfinite(stats)) and np.isfinite(r["cost_mean"]), r
+      assert 0 < r["time_median_s"] <= r["time_p95_s"] and r["time_mean_s"] > 0, r
+      # No valid path is shorter than the shortest (the visibility expert, up to its margin).
+      assert r["cost_ratio"] >= 0.99, r
+      if r["success_rate"] == 1.0:
+        assert r["cost_mean"] >= 0.99 * r["expert_cost_mean"], r
+    else:
+      assert np.all(np.isnan(stats)) and np.isnan(r["cost_mean"]), r
   assert {r["planner"] for r in records} == PLANNERS
   assert {r["split"] for r in records} == {"seen", "unseen"}
   first = [r for r in records if r["target"] == "first"]
@@ -300,6 +357,12 @@ def test_benchmark_planners_records(workdir):
     assert r["num_queries"] == r["num_with_target"] == (8 if r["split"] == "seen" else 4)
     if r["model"] == "1.05x expert cost" and r["success_rate"] > 0:
       assert r["cost_ratio"] <= 1.05 + 1e-9  # Each success met the threshold.
+      if r["success_rate"] == 1.0:
+        assert r["cost_mean"] <= 1.05 * r["expert_cost_mean"] + 1e-9, r
+  # The threshold checks above ran: some optimal planner met the expert's target.
+  met = [r for r in targets if r["model"] == "1.05x expert cost" and r["success_rate"] > 0]
+  assert met, [(r["planner"], r["split"], r["success_rate"]) for r in targets]
+  assert any(r["success_rate"] > 0 for r in first if r["planner"] == "mpnet_nr")
   nr = by["mpnet_nr", "PNet", "seen"]
   assert nr["throughput_qps"] > 0 and nr["compile_batch_s"] > 0
   md = (workdir / "results" / "planners.md").read_text()
