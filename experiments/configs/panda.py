@@ -14,11 +14,17 @@ with the training sub-configs of `experiments.configs.training`: ENet encodes
 the `[M, 3]` cloud (`workspace_dim` = 3, MPNet's 3D widths), PNet maps
 `[encoding, q, q_goal]` to the next of the 7 joints (`dim` = 7). The Panda
 has no ENet cloud set yet, so ENet trains on the seen scenes' clouds
-(`enet.train_clouds = 'seen'`). `--mode=benchmark_planners` runs OMPL's
-planners on MotionBenchMaker's problems, which are the test set and are never
-trained on; its records add a `family` field. `adapt_eval`, `meta_train`,
-`evaluate`, `plan` and `pretrain_cnet` are not yet available for the Panda
-(`--mode=all` skips them).
+(`enet.train_clouds = 'seen'`). `--mode=adapt_eval`, `meta_train` and
+`evaluate` run the seed's study in joint space: `L_adapt` sums the collision
+term over the arm's 59 spheres and adds `adapt.limit_weight` times the path's
+excursion past the joint limits; the exact collision rate re-checks the
+waypoints through the spheres against each scene's primitives at
+`data.resolution`. `--mode=benchmark_planners` runs OMPL's planners on
+MotionBenchMaker's problems, which are the test set and are never trained
+on, and MPNet NR and HR with each of `planner.models` on the same problems
+(each scene's cloud sampled as the training scenes' are); its records add a
+`family` field. `plan` and `pretrain_cnet` (so the CNet variants) are not yet
+available for the Panda.
 
 Variants (`--config=experiments/configs/panda.py:<variant>`):
 
@@ -107,6 +113,9 @@ def _with_training(config: ml_collections.ConfigDict, shrink) -> ml_collections.
   for field, value in panda_planner.items():
     config.planner[field] = value
   config.enet.train_clouds = "seen"
+  # The joint-limit term of L_adapt (rad of excursion past a limit, summed over the
+  # resampled path's states); the point worlds have none. A departure from the seed.
+  config.adapt.limit_weight = 1.0
   return config
 
 

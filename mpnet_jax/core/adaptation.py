@@ -139,10 +139,12 @@ def make_adapt_loss(
   temperature: float | None = None,
   collision_fn: CollisionFn | None = None,
   robot: Robot | None = None,
+  limit_weight: float = 0.0,
 ) -> Callable[..., jax.Array]:
   """Builds `L_adapt(params, task[, loss_params])`, the mean unsupervised loss over the paths.
 
-  Per path, the loss is `path_length + rho * collision_term`, plus
+  Per path, the loss is `path_length + rho * collision_term
+  + limit_weight * limit_violation`, plus
   `collision_fn(loss_params, task, path, goal)` when given: RNet's residual
   (`rho=1`), or CNet's whole learned term (`rho=0`, which skips the analytic
   term). `loss_params` are the learned term's parameters; they are not adapted
@@ -159,14 +161,22 @@ def make_adapt_loss(
     robot: the robot whose configurations PNet predicts; the analytic term is
       then summed over its body's spheres (`losses.body_collision_term`). None
       or a point robot: the path's points themselves (the seed's term).
+    limit_weight: weight of the joint-limit term `losses.limit_violation`
+      over the resampled path's states (needs `robot`; 0, the default, leaves
+      it out, as in the seed).
 
   Returns:
     A function `(params, task, loss_params=None) -> []`.
 
   Raises:
-    ValueError: for a negative or NaN `rho`, or a `temperature <= 0`.
+    ValueError: for a negative or NaN `rho` or `limit_weight`, a
+      `limit_weight > 0` without a robot, or a `temperature <= 0`.
   """
   _checks.check_nonnegative("rho", rho)
+  _checks.check_nonnegative("limit_weight", limit_weight)
+  limits = not (isinstance(limit_weight, (int, float)) and limit_weight == 0)
+  if limits and robot is None:
+    raise ValueError("`limit_weight` > 0 needs the `robot` whose joint limits it enforces.")
   if temperature is not None:
     _checks.check_nonnegative("temperature", temperature, strict=True)
   # A point robot's body is its configuration: the seed's term, computed as it always was.
@@ -192,6 +202,8 @@ def make_adapt_loss(
         else:
           term = losses.body_collision_term(body, path, task.cloud, temperature=temperature)
         value = value + rho * term
+      if limits:
+        value = value + limit_weight * losses.limit_violation(robot, path)
       if collision_fn is not None:
         value = value + collision_fn(loss_params, task, path, goal)
       return value
@@ -315,6 +327,7 @@ def adapt_pnet(
   collision_fn: CollisionFn | None = None,
   loss_params: Params | None = None,
   robot: Robot | None = None,
+  limit_weight: float = 0.0,
 ) -> AdaptResult:
   """Refines PNet on one environment with `steps` steps of `L_adapt`.
 
@@ -336,6 +349,7 @@ def adapt_pnet(
     loss_params: its parameters (held fixed).
     robot: the robot of the configurations (see `make_adapt_loss`); None: a
       point of the cloud's workspace.
+    limit_weight: weight of the joint-limit term (see `make_adapt_loss`).
 
   Returns:
     `AdaptResult(params, losses [steps + 1])`.
@@ -352,7 +366,13 @@ def adapt_pnet(
     raise ValueError(f"`starts` has shape {jnp.shape(starts)}; expected [P, {robot.dof}].")
   task = env._replace(starts=jnp.asarray(starts), goals=jnp.asarray(goals), expert=None)
   loss_fn = make_adapt_loss(
-    apply_fn, spec, rho=rho, temperature=temperature, collision_fn=collision_fn, robot=robot
+    apply_fn,
+    spec,
+    rho=rho,
+    temperature=temperature,
+    collision_fn=collision_fn,
+    robot=robot,
+    limit_weight=limit_weight,
   )
   adapted, step_losses = meta.inner_adapt(
     loss_fn, params, task, inner_tx=inner_tx, num_steps=steps, loss_params=loss_params

@@ -5,6 +5,10 @@ obstacle cloud `O`, is
 
     L_adapt(P, O) = sum_i ||p_i - p_{i+1}|| + rho * sum_n sigmoid(-min_m ||p_n - o_m||).
 
+For a robot with a body (the Panda), the collision term sums over the body's
+spheres (`body_collision_term`), and an optional joint-limit term
+(`limit_violation`) adds the path's excursion past the joint limits.
+
 Every distance is computed so that value and gradient stay finite at zero.
 """
 
@@ -152,6 +156,35 @@ def body_collision_term(
   n, b, w = centres.shape
   d = nearest_distance(centres.reshape(n * b, w), cloud, cloud_mask, temperature=temperature)
   return jnp.sum(jax.nn.sigmoid(-(d.reshape(n, b) - radii)))
+
+
+def limit_violation(
+  robot: Robot,
+  configurations: jax.typing.ArrayLike,
+) -> jax.Array:
+  """`sum_n sum_j relu(lower_j - q_nj) + relu(q_nj - upper_j)`: a path's excursion past the limits.
+
+  The joint-limit term of `L_adapt` (a path-level constraint, the seed's
+  future work): zero on a path within `[lower, upper]`, and growing linearly
+  (in radians, or workspace units for a point robot) with every state's
+  excursion past a limit, so its gradient pushes the states back inside.
+
+  Args:
+    robot: the robot whose `lower` and `upper` bound each joint.
+    configurations: `[N, n]` path states.
+
+  Returns:
+    `[]` summed violation.
+  """
+  _checks.check_rank("configurations", configurations, 2)
+  q = jnp.asarray(configurations)
+  if q.shape[-1] != robot.dof:
+    raise ValueError(
+      f"`configurations` has shape {q.shape}; expected [N, {robot.dof}] for {robot.name}."
+    )
+  lower = jnp.asarray(robot.lower, q.dtype)
+  upper = jnp.asarray(robot.upper, q.dtype)
+  return jnp.sum(jax.nn.relu(lower - q) + jax.nn.relu(q - upper))
 
 
 def unsupervised_loss(

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 import optax
 
 from mpnet_jax import robots
@@ -370,9 +371,18 @@ def make_meta_problem(
   spec = rollout_spec(config, remat=m.remat if remat is None else remat)
   apply_fn = pnet_apply_fn(config)
   temperature = (variant.option("t") if temperature is None else temperature) or None
+  # The Panda's L_adapt sums the collision term over its body's spheres and may add
+  # the joint-limit term; a point world's is the seed's (no robot, no limit term).
+  body = dict(robot=world_robot(config), limit_weight=limit_weight(config))
+  if not is_panda(config):
+    body = {}
   if variant.collision == "analytic":
     adapt_loss = adaptation.make_adapt_loss(
-      apply_fn, spec, rho=variant.option("rho") if rho is None else rho, temperature=temperature
+      apply_fn,
+      spec,
+      rho=variant.option("rho") if rho is None else rho,
+      temperature=temperature,
+      **body,
     )
   else:
     net = build_rnet(config) if variant.collision == "rnet" else build_cnet(config)
@@ -382,6 +392,7 @@ def make_meta_problem(
       rho=1.0 if variant.collision == "rnet" else 0.0,
       temperature=temperature,
       collision_fn=adaptation.point_net_collision_fn(net),
+      **body,
     )
   clip = a.clipnorm
 
@@ -400,6 +411,23 @@ def make_meta_problem(
     split=split,
     order={"maml": 2, "fomaml": 1, "reptile": 1}.get(variant.method, m.metasgd_order),
   )
+
+
+def limit_weight(config: ml_collections.ConfigDict) -> float:
+  """`config.adapt.limit_weight`, the joint-limit term's weight in `L_adapt` (0 when absent).
+
+  Only a robot config sets it (the Panda's); the point worlds leave it out,
+  and their `L_adapt` is the seed's.
+  """
+  value = float(config.adapt.get("limit_weight", 0.0))
+  if not (np.isfinite(value) and value >= 0):
+    raise ValueError(f"config.adapt.limit_weight must be finite and >= 0, got {value!r}.")
+  if value and not is_panda(config):
+    raise ValueError(
+      "config.adapt.limit_weight applies to a robot's joint limits (config.robot = 'panda'); "
+      "a point world's L_adapt has no limit term."
+    )
+  return value
 
 
 def pnet_problem(config: ml_collections.ConfigDict, rho: Any) -> MetaProblem:

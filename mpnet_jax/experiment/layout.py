@@ -186,7 +186,13 @@ def workdir_split(
     load_encodings(workdir, split.env_ids),
     as_numpy=as_numpy,
     grid_bounds=ds.bounds if grid else None,
+    worlds=split_worlds(ds, split),
   )
+
+
+def split_worlds(ds, split) -> list | None:
+  """The `World` of each environment of `split` (robot datasets), or None (box datasets)."""
+  return None if ds.worlds is None else [ds.worlds[r] for r in split.rows]
 
 
 def test_splits(ds, workdir: str):
@@ -195,7 +201,13 @@ def test_splits(ds, workdir: str):
     if group == "unseen" and not len(ds.unseen_envs):
       continue
     split = ds.split("test", group)
-    yield group, split, tasks.split_problems(split, load_encodings(workdir, split.env_ids))
+    yield (
+      group,
+      split,
+      tasks.split_problems(
+        split, load_encodings(workdir, split.env_ids), worlds=split_worlds(ds, split)
+      ),
+    )
 
 
 def read_log(workdir: str, stage: str) -> list[dict[str, Any]]:

@@ -7,6 +7,7 @@ batches of pre-training and meta-training. Nothing here touches the file system.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -14,8 +15,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from mpnet_jax import worlds as worlds_lib
 from mpnet_jax.core import adaptation, losses, metrics, nearest
 from mpnet_jax.runtime import seeds
+from mpnet_jax.worlds import World
 
 
 def pnet_samples(
@@ -132,6 +135,9 @@ class SplitProblems(NamedTuple):
     box_centers: `[E, K, D]` or None (MPNet-format data).
     box_sizes: `[E, K, D]` or None.
     env_ids: `[E]` dataset environment ids.
+    worlds: the environments' `World`s stacked with a leading `[E]` axis
+      (`worlds.stack_worlds`: padded to one shape) for robot datasets (the
+      Panda's), or None for box datasets.
   """
 
   task: adaptation.PathTask
@@ -142,6 +148,7 @@ class SplitProblems(NamedTuple):
   box_centers: np.ndarray | None  # [E, K, D]
   box_sizes: np.ndarray | None  # [E, K, D]
   env_ids: np.ndarray  # [E]
+  worlds: World | None = None  # [E, ...]
 
   @property
   def num_envs(self) -> int:
@@ -156,6 +163,12 @@ class SplitProblems(NamedTuple):
     if self.box_centers is None:
       return None, None
     return self.box_centers[e], self.box_sizes[e]
+
+  def env_world(self, e: int) -> World | None:
+    """The (padded) `World` of environment row `e`, or None for box datasets."""
+    if self.worlds is None:
+      return None
+    return jax.tree_util.tree_map(lambda a: a[e], self.worlds)
 
 
 def cloud_grids(clouds: np.ndarray, bounds: np.ndarray) -> nearest.CloudGrid:
@@ -178,15 +191,25 @@ def cloud_grids(clouds: np.ndarray, bounds: np.ndarray) -> nearest.CloudGrid:
 
 
 def split_problems(
-  split, encodings: np.ndarray, *, as_numpy: bool = False, grid_bounds: np.ndarray | None = None
+  split,
+  encodings: np.ndarray,
+  *,
+  as_numpy: bool = False,
+  grid_bounds: np.ndarray | None = None,
+  worlds: Sequence[World] | None = None,
 ) -> SplitProblems:
   """The `SplitProblems` of a dataset split and its environments' `[E, L]` encodings.
 
   With `as_numpy`, the task's arrays stay on the host (for host-side sampling).
   With `grid_bounds` (the `[D, 2]` workspace), `task.grid` holds each cloud's
   nearest-point grid (`cloud_grids`), which the hard-min collision term of
-  `L_adapt` then searches.
+  `L_adapt` then searches. `worlds` (one `World` per split environment, for
+  robot datasets) are stacked into `SplitProblems.worlds`.
   """
+  if worlds is not None and len(worlds) != len(split.env_ids):
+    raise ValueError(
+      f"{len(worlds)} worlds for a split of {len(split.env_ids)} environments; expected one each."
+    )
   lengths = split.path_lengths
   w = split.paths.shape[2]
   goal_idx = np.clip(lengths - 1, 0, w - 1)
@@ -213,6 +236,7 @@ def split_problems(
     box_centers=split.box_centers,
     box_sizes=split.box_sizes,
     env_ids=split.env_ids,
+    worlds=None if worlds is None else worlds_lib.stack_worlds(worlds),
   )
 
 

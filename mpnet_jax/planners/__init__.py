@@ -1,6 +1,7 @@
 """The planners: MPNet's neural planner (pure, jittable), its host-side hybrid, and OMPL's planners.
 
-- `neural`: `plan`, `plan_queries`, `batched_planner` and the segment checkers
+- `neural`: `plan`, `plan_queries`, `batched_planner`, `robot_planner` (joint space,
+  one world per query) and the segment checkers
   (`robot_checker`, `box_checker`, `cloud_checker`); pure and jittable.
 - `hybrid`: `plan_hybrid`, host side: `plan`, then OMPL on every segment left
   unconnected, then the float64 re-check.
@@ -20,6 +21,7 @@ from mpnet_jax.planners.neural import (
   plan,
   plan_queries,
   robot_checker,
+  robot_planner,
 )
 
 __all__ = (
@@ -32,4 +34,5 @@ __all__ = (
   "plan_hybrid",
   "plan_queries",
   "robot_checker",
+  "robot_planner",
 )

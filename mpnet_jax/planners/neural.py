@@ -573,6 +573,55 @@ def batched_planner(
   return jax.jit(many)
 
 
+def robot_planner(
+  apply_fn: ApplyFn,
+  robot: Robot,
+  *,
+  resolution: float,
+  stochastic: bool = True,
+  per_query_params: bool = False,
+  **options,
+) -> Callable:
+  """A jitted `(params, encodings [Q, E], starts [Q, n], goals [Q, n], worlds, keys [Q]) -> Plan`.
+
+  `plan` in the robot's joint space, for Q queries in one compiled program:
+  each query has its own world (`worlds`: one `World` with a leading `[Q]`
+  axis, from `mpnet_jax.worlds.stack_worlds`, so one padded shape serves
+  every scene), checked by `robot_checker(robot, world, resolution=...)`.
+  A state outside the joint limits, or non-finite, collides. A batch of one
+  is the single-query planner; its `Plan` is the query's row of any batch.
+
+  Args:
+    apply_fn: as in `plan`.
+    robot: the robot (static).
+    resolution: the joint-space step of the segment checks (max-norm).
+    stochastic: pass a fresh key to `apply_fn` (dropout on).
+    per_query_params: `params` has a leading `[Q]` axis (per-query Adapted
+      PNets); otherwise every query shares `params`.
+    **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
+
+  Returns:
+    The jitted function; its `Plan` has a leading `[Q]` axis.
+  """
+  worlds.num_segment_states(robot, resolution)  # Refuses a bad resolution now.
+  limits = np.stack([np.asarray(robot.lower), np.asarray(robot.upper)], axis=-1)
+
+  def one(params, encoding, start, goal, world, key):
+    return plan(
+      apply_fn,
+      params,
+      encoding,
+      start,
+      goal,
+      segment_collides=robot_checker(robot, world, resolution=resolution),
+      bounds=limits,
+      rng=key if stochastic else None,
+      **options,
+    )
+
+  return jax.jit(jax.vmap(one, in_axes=(0 if per_query_params else None, 0, 0, 0, 0, 0)))
+
+
 def plan_queries(
   apply_fn: ApplyFn,
   params: Any,

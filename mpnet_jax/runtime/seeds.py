@@ -35,6 +35,7 @@ ENV_STREAMS = {
   "compare_experts": 7,
   "cnet_lines": 11,
   "scene": 13,
+  "mbm_cloud": 17,
 }
 # `fold_in(PRNGKey(seed), PLANNER_STREAM)`: "PLAN" in ASCII.
 PLANNER_STREAM = 0x504C414E

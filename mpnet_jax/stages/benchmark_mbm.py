@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from mpnet_jax import worlds as worlds_lib
 from mpnet_jax.data import generation
 from mpnet_jax.planners import classical
 from mpnet_jax.robots import Robot
@@ -123,8 +124,14 @@ def _stats(values: Sequence[float], prefix: str) -> dict[str, float]:
 def summarise(rows: Sequence[dict[str, Any]], *, budget: float, resolution: float) -> list[dict]:
   """One record per planner and family, and per planner over all (`family='all'`)."""
   records = []
-  for planner in dict.fromkeys(r["planner"] for r in rows):
-    mine = [r for r in rows if r["planner"] == planner]
+  model_of = lambda r: (
+    r.get("model") or ("simplified" if r["planner"] == "rrt_connect" else "first solution")
+  )
+  mean_of = lambda rows, field: (
+    float(np.mean(v)) if (v := [r[field] for r in rows if r.get(field) is not None]) else math.nan
+  )
+  for planner, model in dict.fromkeys((r["planner"], model_of(r)) for r in rows):
+    mine = [r for r in rows if r["planner"] == planner and model_of(r) == model]
     families = sorted({r["family"] for r in mine})
     for family in [*families, "all"]:
       group = [r for r in mine if family in ("all", r["family"])]
@@ -133,7 +140,7 @@ def summarise(rows: Sequence[dict[str, Any]], *, budget: float, resolution: floa
       records.append(
         {
           "planner": planner,
-          "model": "simplified" if planner == "rrt_connect" else "first solution",
+          "model": model,
           "split": SPLIT,
           "family": family,
           "num_queries": len(group),
@@ -148,16 +155,15 @@ def summarise(rows: Sequence[dict[str, Any]], *, budget: float, resolution: floa
             else math.nan
           ),
           "cost_mean": float(np.mean([r["cost"] for r in solved])) if solved else math.nan,
-          "state_checks_mean": float(np.mean([r["state_checks"] for r in valid]))
-          if valid
-          else math.nan,
-          "motion_checks_mean": float(np.mean([r["motion_checks"] for r in valid]))
-          if valid
+          "state_checks_mean": mean_of(valid, "state_checks"),
+          "motion_checks_mean": mean_of(valid, "motion_checks"),
+          "adapt_median_s": float(np.median(a))
+          if (a := [r["adapt_s"] for r in valid if r.get("adapt_s") is not None])
           else math.nan,
           "invalid": [
             f"{r['family']} {r['index']}: {r['reason']}" for r in group if not r["valid"]
           ],
-          "checker": "panda spheres, float64",
+          "checker": group[0].get("checker", "panda spheres, float64"),
           "budget_s": budget,
           "resolution": resolution,
         }
@@ -245,6 +251,214 @@ def classical_baselines(
   return summarise(rows, budget=budget, resolution=resolution), curves
 
 
+def _recheck(robot: Robot, world, path: np.ndarray, start, goal, resolution: float) -> bool:
+  """A plan's claim re-checked in float64: exact ends, finite, every state and segment free."""
+  path = np.asarray(path, np.float64)
+  if len(path) < 2 or not np.all(np.isfinite(path)):
+    return False
+  if not (np.array_equal(path[0], start) and np.array_equal(path[-1], goal)):
+    return False
+  if worlds_lib.states_collide_f64(robot, world, path).any():
+    return False
+  return not worlds_lib.segments_collide_f64(
+    robot, world, path[:-1], path[1:], resolution=resolution
+  ).any()
+
+
+def _ends_reason(robot: Robot, world, start, goal) -> str:
+  """'' when start and goal are valid, else which is not (as OMPL's rows say)."""
+  bad = worlds_lib.states_collide_f64(robot, world, np.stack([start, goal]))
+  return {(True, False): "start invalid", (False, True): "goal invalid"}.get(
+    (bool(bad[0]), bool(bad[1])), "start and goal invalid" if bad.all() else ""
+  )
+
+
+def problem_clouds(config, problems: Sequence[Any]) -> np.ndarray:
+  """`[Q, M, 3]` clouds of MotionBenchMaker's scenes, sampled as the training scenes' are.
+
+  `data.cloud_size` points by `mbm.sample_cloud` (with `data.camera`), seeded by
+  the `'mbm_cloud'` stream of problem `1000 * family + index`.
+  """
+  from mpnet_jax.data import mbm
+  from mpnet_jax.runtime import seeds
+
+  d = config.data
+  out = []
+  for p in problems:
+    pid = 1000 * mbm.FAMILIES.index(p.family) + int(p.index)
+    seed = int(seeds.env_sequence(config.seed, pid, "mbm_cloud").generate_state(1)[0])
+    out.append(mbm.sample_cloud(p.world, int(d.cloud_size), seed=seed, camera=d.camera or None))
+  return np.stack(out).astype(np.float32)
+
+
+def mpnet_baselines(
+  config, workdir: str, problems: Sequence[Any], robot: Robot, *, progress: bool = True
+) -> tuple[list[dict[str, Any]], dict[str, tuple[np.ndarray, np.ndarray]]]:
+  """MPNet NR and HR with each model of `config.planner.models` on every problem.
+
+  Each scene's cloud (`problem_clouds`) is encoded by the workdir's ENet;
+  Adapted PNet and meta-learned models adapt on the problem's own start and
+  goal (unsupervised, `config.meta.inner_steps` steps; the time counts).
+  NR is `neural.robot_planner` on one problem at a time (the same compiled
+  program as the batch) and, as a whole batch, `MPNet NR (batched)` with the
+  batch's wall time shared out; HR hands the segments NR leaves colliding to
+  OMPL's `planner.fallback` (`plan_hybrid`, in 7D, the same checker). Every
+  success is re-checked in float64 against the scene's own primitives
+  (`_recheck`); a start or goal in collision or outside the limits is a
+  failure with its reason, never a success.
+
+  Returns:
+    `(rows, curves)` as `classical_baselines` (rows of `summarise`'s format).
+  """
+  import time
+
+  import jax
+  import jax.numpy as jnp
+
+  from mpnet_jax import planners
+  from mpnet_jax.core import adaptation
+  from mpnet_jax.experiment import builders
+  from mpnet_jax.runtime import seeds
+  from mpnet_jax.stages import benchmark_planners, train
+
+  p = config.planner
+  resolution = float(p.resolution)
+  clouds = problem_clouds(config, problems)
+  encodings = train.encode_clouds(config, workdir, clouds)
+  stacked = worlds_lib.stack_worlds([pr.world for pr in problems])
+  apply_fn = builders.pnet_apply_fn(config)
+  options = benchmark_planners.plan_options(config)
+  shared = planners.robot_planner(apply_fn, robot, resolution=resolution, **options)
+  own = planners.robot_planner(
+    apply_fn, robot, resolution=resolution, per_query_params=True, **options
+  )
+  keys = jax.random.split(seeds.planner_key(config.seed), len(problems))
+  starts = jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32)
+  goals = jnp.asarray(np.stack([pr.goal for pr in problems]), jnp.float32)
+  models = benchmark_planners.load_models(config, workdir, p.models)
+  rows, curves = [], {}
+  total = len(models) * len(problems)
+  bar = tqdm(total=total, desc="MPNet on MotionBenchMaker", disable=not progress, unit="query")
+  for model in models:
+    per_problem, adapt_s = [], []
+    task_of = lambda i: adaptation.PathTask(
+      jnp.asarray(encodings[i]),
+      jnp.asarray(clouds[i]),
+      jnp.asarray(problems[i].start[None], jnp.float32),
+      jnp.asarray(problems[i].goal[None], jnp.float32),
+    )
+    if model.env_params is not None:
+      jax.block_until_ready(model.env_params(task_of(0)))  # Compiles; not timed.
+    for i in range(len(problems)):
+      if model.env_params is None:
+        per_problem.append(model.params)
+        adapt_s.append(0.0)
+        continue
+      t0 = time.perf_counter()
+      per_problem.append(jax.block_until_ready(model.env_params(task_of(i))))
+      adapt_s.append(time.perf_counter() - t0)
+    fn = shared if model.env_params is None else own
+    shared_params = model.env_params is None
+    params_q = (
+      model.params
+      if shared_params
+      else jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per_problem)
+    )
+
+    def args(sl, params_q=params_q, shared_params=shared_params):
+      """The planner's arguments for the problems `sl` (a slice)."""
+      return (
+        params_q if shared_params else jax.tree_util.tree_map(lambda a: a[sl], params_q),
+        jnp.asarray(encodings[sl]),
+        starts[sl],
+        goals[sl],
+        jax.tree_util.tree_map(lambda a: a[sl], stacked),
+        keys[sl],
+      )
+
+    # Compiled once per kind of model (shared or per-problem parameters) and batch size,
+    # before the timing; the jit cache serves the other models.
+    one, many = fn, fn
+    jax.block_until_ready(fn(*args(slice(0, 1))))
+    jax.block_until_ready(fn(*args(slice(None))))
+    t0 = time.perf_counter()
+    batch = jax.device_get(jax.block_until_ready(many(*args(slice(None)))))
+    batch_s = (time.perf_counter() - t0) / len(problems)
+    for i, pr in enumerate(problems):
+      world = pr.world
+      reason = _ends_reason(robot, world, pr.start, pr.goal)
+      base = dict(
+        family=pr.family,
+        index=int(pr.index),
+        model=model.label,
+        valid=not reason,
+        simplify_s=0.0,
+        state_checks=None,
+        motion_checks=None,
+        adapt_s=adapt_s[i],
+        checker="panda spheres, float32 (re-checked in float64)",
+      )
+      t0 = time.perf_counter()
+      nr = jax.device_get(jax.block_until_ready(one(*args(slice(i, i + 1)))))
+      nr_s = time.perf_counter() - t0
+      nr = jax.tree_util.tree_map(lambda a: a[0], nr)
+      b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)
+      t0 = time.perf_counter()
+      hr = planners.plan_hybrid(
+        apply_fn,
+        per_problem[i],
+        encodings[i],
+        pr.start,
+        pr.goal,
+        robot=robot,
+        world=world,
+        resolution=resolution,
+        rng=None,
+        fallback=p.fallback,
+        fallback_time=float(p.fallback_time),
+        neural=nr,
+        seed=seeds.hybrid_seed(config.seed, i),
+        **options,
+      )
+      hr_s = nr_s + time.perf_counter() - t0
+      for name, out, seconds in (
+        ("MPNet NR", nr, nr_s),
+        ("MPNet NR (batched)", b_i, batch_s),
+        ("MPNet HR", hr, hr_s),
+      ):
+        path = np.asarray(out.points, np.float64)[np.asarray(out.mask, bool)]
+        ok = (
+          bool(out.success)
+          and not reason
+          and _recheck(robot, world, path, pr.start, pr.goal, resolution)
+        )
+        why = reason or ("" if ok else "no plan" if not bool(out.success) else "re-check failed")
+        rows.append(
+          {
+            **base,
+            "key": f"{name}/{model.key}/{pr.family}/{pr.index}",
+            "planner": name,
+            "ok": ok,
+            "reason": why,
+            "time_s": seconds + adapt_s[i],
+            "cost": float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=-1))) if ok else None,
+            "waypoints": int(len(path)),
+            "replans": int(out.num_replans),
+            "fallbacks": int(out.num_fallbacks),
+          }
+        )
+      bar.update(1)
+      watchdog.kick(f"MPNet ({model.label}): {i + 1} of {len(problems)} problems")
+    for name in ("MPNet NR", "MPNet NR (batched)", "MPNet HR"):
+      mine = [r for r in rows if r["planner"] == name and r["model"] == model.label and r["valid"]]
+      curves[f"{name}, {model.label}"] = (
+        np.array([r["time_s"] for r in mine]),
+        np.array([r["ok"] for r in mine]),
+      )
+  bar.close()
+  return rows, curves
+
+
 def panda_robot(config) -> Robot:
   """The Panda of `config.data.mbm_dir` (its `panda_spherized.urdf` and `panda.srdf`)."""
   from mpnet_jax.robots.panda import panda
@@ -280,8 +494,20 @@ def test_problems(config) -> list[Any]:
   return problems
 
 
+def _has_mpnet(workdir: str) -> bool:
+  """Whether `workdir` has a pre-trained ENet and PNet (else only OMPL's rows are made)."""
+  from mpnet_jax.experiment import layout
+
+  return all(layout.latest_step(workdir, s) is not None for s in ("enet", "pnet"))
+
+
 def run(config, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
-  """`--mode=benchmark_planners` on a Panda config: writes `results/planners.*` with `family`."""
+  """`--mode=benchmark_planners` on a Panda config: writes `results/planners.*` with `family`.
+
+  OMPL's baselines (`classical_baselines`), and, when the workdir has trained
+  MPNet models, MPNet NR and HR with each of `config.planner.models`
+  (`mpnet_baselines`) on the same problems and checker.
+  """
   from mpnet_jax.experiment import layout
   from mpnet_jax.viz import reporting
 
@@ -299,6 +525,12 @@ def run(config, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
     num_workers=int(p.get("num_workers", 1)),
     progress=progress,
   )
+  if _has_mpnet(workdir):
+    rows, mpnet_curves = mpnet_baselines(config, workdir, problems, robot, progress=progress)
+    records = summarise(rows, budget=float(p.classical_time), resolution=float(p.resolution)) + (
+      records
+    )
+    curves = {**mpnet_curves, **curves}
   reporting.write_planner_results(workdir, records, {SPLIT: curves}, budget=float(p.classical_time))
   layout.write_json(
     layout.results_path(workdir, "planners_meta.json"), {"config": config.to_dict()}

@@ -18,6 +18,7 @@ exact_collision_rate, reached_rate, ...}`), `adapt_eval.csv` and
 
 from __future__ import annotations
 
+import collections
 import functools
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, NamedTuple
@@ -64,27 +65,16 @@ def make_env_evaluator(
   """
   apply_fn = builders.pnet_apply_fn(config)
   spec = builders.rollout_spec(config)
+  measure = path_measure(config)
 
   @functools.partial(jax.jit, static_argnames=("steps",))
-  def run(meta_params, task, rho, expert, expert_mask, eps, centers, sizes, *, steps):
+  def run(meta_params, task, rho, expert, expert_mask, eps, centers, sizes, world=None, *, steps):
     pnet_params, before, after = builders.adapt_to_task(
       problem_fn(rho), meta_params, task, steps=steps
     )
     out = adaptation.rollout_batch(apply_fn, pnet_params, task, spec)
-    measured = metrics.evaluate_paths(
-      out.points,
-      out.mask,
-      out.reached,
-      expert,
-      expert_mask,
-      task.cloud,
-      eps,
-      centers,
-      sizes,
-      num_points_l2=config.eval.num_points_l2,
-      num_points_collision=config.eval.num_points_collision,
-      order=spec.order,
-      merge_fraction=spec.merge_fraction,
+    measured = measure(
+      out.points, out.mask, out.reached, expert, expert_mask, task.cloud, eps, centers, sizes, world
     )
     resampled = adaptation.resample_rollouts(
       out, config.eval.num_points_l2, spec.order, spec.merge_fraction
@@ -94,9 +84,65 @@ def make_env_evaluator(
   return run
 
 
+def path_measure(config: ml_collections.ConfigDict) -> Callable[..., metrics.PathMetrics]:
+  """`metrics.evaluate_paths` with the config's sizes, robot and exact check.
+
+  Returns `(points, mask, reached, expert, expert_mask, cloud, eps, centers,
+  sizes, world) -> PathMetrics`. A point world's exact check is against the
+  boxes (`centers`, `sizes`); a Panda config's against the environment's
+  `world`, through the arm's spheres at `config.data.resolution`, and its
+  collision fraction counts states whose body is within `eps` of the cloud.
+  """
+  robot = builders.world_robot(config) if builders.is_panda(config) else None
+  resolution = float(config.data.resolution) if robot is not None else None
+  r = config.rollout
+
+  def measure(points, mask, reached, expert, expert_mask, cloud, eps, centers, sizes, world):
+    if robot is not None and world is None:
+      raise ValueError("A Panda evaluation needs each environment's `world` for the exact check.")
+    return metrics.evaluate_paths(
+      points,
+      mask,
+      reached,
+      expert,
+      expert_mask,
+      cloud,
+      eps,
+      None if robot is not None else centers,
+      None if robot is not None else sizes,
+      num_points_l2=config.eval.num_points_l2,
+      num_points_collision=config.eval.num_points_collision,
+      order=r.order,
+      merge_fraction=r.merge_fraction,
+      robot=robot,
+      world=world,
+      resolution=resolution,
+    )
+
+  return measure
+
+
+# PNet's evaluators by config (JSON), most recent last: `adapt_eval` and `evaluate` in one
+# process (`--mode=all`, a notebook) share one compiled program per shape and A.
+_PNET_EVALUATORS: collections.OrderedDict[str, Callable[..., Any]] = collections.OrderedDict()
+
+
 def pnet_evaluator(config: ml_collections.ConfigDict):
-  """The evaluator of PNet and Adapted PNet (`rho` is traced: one compilation per A)."""
-  return make_env_evaluator(config, lambda rho: builders.pnet_problem(config, rho))
+  """The evaluator of PNet and Adapted PNet (`rho` is traced: one compilation per A).
+
+  The same config (by value) gets the same jitted function, so its
+  compilations are reused.
+  """
+  key = config.to_json_best_effort(sort_keys=True)
+  if key not in _PNET_EVALUATORS:
+    frozen = config.copy_and_resolve_references()
+    _PNET_EVALUATORS[key] = make_env_evaluator(
+      frozen, lambda rho: builders.pnet_problem(frozen, rho)
+    )
+    while len(_PNET_EVALUATORS) > 4:
+      _PNET_EVALUATORS.popitem(last=False)
+  _PNET_EVALUATORS.move_to_end(key)
+  return _PNET_EVALUATORS[key]
 
 
 def summarize(
@@ -189,6 +235,7 @@ def evaluate_method(
       split.expert_mask[e],
       split.epsilon[e],
       *split.env_boxes(e),
+      split.env_world(e),
       steps=steps,
     )
     per_path.append(jax.device_get(m))
@@ -256,7 +303,6 @@ def adapt_eval(
   Returns:
     The list of records written to `adapt_eval.json`.
   """
-  builders.check_point_world(config, "adapt_eval")
   with watchdog.watch(config.get("watchdog_seconds", 0), "adapt_eval"):
     return _adapt_eval(config, workdir, progress=progress)
 
@@ -274,15 +320,7 @@ def _adapt_eval(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]
 
 def expert_record(split: SplitProblems, config, *, group: str, label: str) -> dict[str, Any]:
   """The reference row: the expert paths themselves, measured like a prediction."""
-  measure = jax.jit(
-    functools.partial(
-      metrics.evaluate_paths,
-      num_points_l2=config.eval.num_points_l2,
-      num_points_collision=config.eval.num_points_collision,
-      order=config.rollout.order,
-      merge_fraction=config.rollout.merge_fraction,
-    )
-  )
+  measure = jax.jit(path_measure(config))
   per_path = []
   for e in range(split.expert.shape[0]):
     expert, mask = split.expert[e], split.expert_mask[e]
@@ -295,6 +333,7 @@ def expert_record(split: SplitProblems, config, *, group: str, label: str) -> di
       split.task.cloud[e],
       split.epsilon[e],
       *split.env_boxes(e),
+      split.env_world(e),
     )
     per_path.append(jax.device_get(m))
   row = summarize(per_path, list(split.path_mask), config.eval.gammas)
@@ -341,7 +380,6 @@ def evaluate(
   Returns:
     `{"config": ..., "records": [...], "figures": [paths]}`.
   """
-  builders.check_point_world(config, "evaluate")
   with watchdog.watch(config.get("watchdog_seconds", 0), "evaluate"):
     return _evaluate(config, workdir, progress=progress)
 

@@ -236,7 +236,6 @@ def meta_train(
   Returns:
     The final `MetaState`.
   """
-  builders.check_point_world(config, "meta_train")
   stage = variants.check_meta_config(config).stage_name
   m = config.meta
   ds = layout.workdir_dataset(config, workdir)

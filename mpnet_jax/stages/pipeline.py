@@ -19,10 +19,10 @@ upstream stage given more epochs, or deleted) is refused before anything
 trains: its model would be kept, trained from the old one; it is not
 retrained by itself.
 
-On a Panda config (`config.robot == 'panda'`) it runs generate -> pretrain
-ENet -> pretrain PNet -> benchmark_planners (OMPL's baselines on
-MotionBenchMaker); the stages the Panda does not have yet (`PANDA_PENDING`:
-pretrain_cnet, adapt_eval, meta_train, evaluate) are skipped with a log line.
+On a Panda config (`config.robot == 'panda'`) the same stages run in joint
+space, except what the Panda does not have yet (`PANDA_PENDING`: pretrain_cnet,
+and so the CNet meta variants), which is skipped with a log line;
+benchmark_planners runs OMPL's baselines on MotionBenchMaker.
 """
 
 from __future__ import annotations
@@ -37,9 +37,10 @@ from absl import logging
 from mpnet_jax.experiment import builders, layout, variants
 from mpnet_jax.stages import benchmark_planners, evaluate, meta_train, train
 
-# The stages a Panda config skips: not yet available for the Panda (the adaptation loss
-# with the body-sphere term and the neural planner on the Panda are later work).
-PANDA_PENDING = ("pretrain_cnet", "adapt_eval", "meta_train", "evaluate")
+# The stages a Panda config skips: CNet's pre-training samples the point worlds' free
+# space, and with it the CNet meta variants.
+PANDA_PENDING = ("pretrain_cnet",)
+PANDA_PENDING_REASON = "not yet available for the Panda (config.robot = 'panda')"
 
 # Config fields that change neither `evaluate`'s nor the planner benchmark's results.
 _RESULT_NEUTRAL_FIELDS = (
@@ -124,8 +125,8 @@ def run_all(
 ):
   """Runs every stage of the study in `workdir`; returns `evaluate`'s result.
 
-  On a Panda config the `PANDA_PENDING` stages are logged as skipped and the
-  result is None.
+  On a Panda config the `PANDA_PENDING` stages (and CNet variants) are
+  logged as skipped.
   """
   from mpnet_jax import data
 
@@ -164,18 +165,21 @@ def run_all(
       )
     )
   if panda:
-    meta_variants = []
-  else:
-    stages.append(
-      (
-        "adapt_eval",
-        lambda: (
-          os.path.exists(layout.results_path(workdir, "adapt_eval.json"))
-          and _same_config(layout.results_path(workdir, "adapt_eval_meta.json"), config, log)
-        ),
-        lambda: evaluate.adapt_eval(config, workdir),
-      )
+    # CNet is pre-trained on the point worlds' free-space lines only.
+    for v in meta_variants:
+      if v.collision == "cnet":
+        log(f"[all] meta_train ({v.stage_name}): {PANDA_PENDING_REASON}, skipped")
+    meta_variants = [v for v in meta_variants if v.collision != "cnet"]
+  stages.append(
+    (
+      "adapt_eval",
+      lambda: (
+        os.path.exists(layout.results_path(workdir, "adapt_eval.json"))
+        and _same_config(layout.results_path(workdir, "adapt_eval_meta.json"), config, log)
+      ),
+      lambda: evaluate.adapt_eval(config, workdir),
     )
+  )
   for variant in meta_variants:
     cfg = variant.configure(config)
     starts_from = ("enet", "pnet") + (("cnet",) if variant.collision == "cnet" else ())
@@ -196,18 +200,16 @@ def run_all(
       continue
     log(f"[all] {name} ...")
     run()
-  result = None
   if panda:
     for name in PANDA_PENDING:
-      log(f"[all] {name}: not yet available for the Panda (config.robot = 'panda'), skipped")
+      log(f"[all] {name}: {PANDA_PENDING_REASON}, skipped")
+  results = layout.results_path(workdir, "results.json")
+  if _up_to_date(results, results, config, workdir, log, "evaluate"):
+    with open(results) as f:
+      result = json.load(f)
   else:
-    results = layout.results_path(workdir, "results.json")
-    if _up_to_date(results, results, config, workdir, log, "evaluate"):
-      with open(results) as f:
-        result = json.load(f)
-    else:
-      log("[all] evaluate ...")
-      result = evaluate.evaluate(config, workdir)
+    log("[all] evaluate ...")
+    result = evaluate.evaluate(config, workdir)
   planners = layout.results_path(workdir, "planners.json")
   planners_meta = layout.results_path(workdir, "planners_meta.json")
   if not _up_to_date(planners, planners_meta, config, workdir, log, "benchmark_planners"):

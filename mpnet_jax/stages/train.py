@@ -598,6 +598,30 @@ def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
   )
 
 
+def encode_clouds(
+  config: ml_collections.ConfigDict, workdir: str, clouds: np.ndarray
+) -> np.ndarray:
+  """`[N, latent]` float32 encodings of `[N, M, W]` clouds by the workdir's trained ENet.
+
+  For clouds that are not the dataset's (CNet's environments, MotionBenchMaker's
+  test scenes); M must be the cloud size ENet was trained on.
+  """
+  clouds = np.asarray(clouds)
+  if clouds.ndim != 3 or clouds.shape[-1] != builders.workspace_dim(config):
+    raise ValueError(
+      f"`clouds` has shape {clouds.shape}; expected [N, M, {builders.workspace_dim(config)}]."
+    )
+  enet = builders.build_enet(config)
+  enet_state = jax.eval_shape(lambda: builders.enet_template(config, clouds.shape[1]))
+  enet_params = layout.restore_params(workdir, "enet", enet_state)
+  encode = jax.jit(
+    lambda x: jax.lax.map(
+      lambda c: enet.apply({"params": enet_params}, c, method=enet.encode), x, batch_size=256
+    )
+  )
+  return np.asarray(encode(jnp.asarray(_flat(clouds))), np.float32)
+
+
 def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
   """Pre-trains CNet offline to regress the analytic collision cost.
 
@@ -618,18 +642,10 @@ def pretrain_cnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
       f"The dataset in {layout.dataset_dir(workdir)} was not generated from environments "
       "(MPNet-format data); CNet pre-training needs `--mode=generate` data."
     )
-  enet = builders.build_enet(config)
-  enet_state = jax.eval_shape(lambda: builders.enet_template(config, ds.clouds.shape[1]))
-  enet_params = layout.restore_params(workdir, "enet", enet_state)
-  encode = jax.jit(
-    lambda x: jax.lax.map(
-      lambda c: enet.apply({"params": enet_params}, c, method=enet.encode), x, batch_size=256
-    )
-  )
   ids = tasks.cnet_env_ids(config, ds)
   envs = [generation.spec_environment(ds.config, int(i)) for i in ids]
   clouds = np.stack([generation.environment_cloud(ds.config, int(i)) for i in ids])
-  codes = encode(jnp.asarray(_flat(clouds)))
+  codes = jnp.asarray(encode_clouds(config, workdir, clouds))
   c = config.cnet
   kw = dict(lines_per_env=c.lines_per_env, points_per_line=c.points_per_line)
   train_data = tasks.cnet_samples(

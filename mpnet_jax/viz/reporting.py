@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from mpnet_jax import worlds
 from mpnet_jax.experiment import builders, layout
 from mpnet_jax.viz import figures
 
@@ -272,6 +273,8 @@ def write_evaluation_figures(config, workdir: str, records, examples, models, bo
     fig = figures.collision_vs_gamma([r for r in records if keep(r)], split=group, rho=rho)
     written += figures.save(fig, layout.figure_stem(workdir, f"collision_vs_gamma_{group}"))
   written += write_study_learning_curves(workdir, list(examples))
+  if builders.is_panda(config):
+    return written + _panda_examples(config, workdir, examples)
   for group, (split, _, paths) in examples.items():
     n = min(4, paths["expert"].shape[0])
     fig = figures.example_paths(
@@ -285,6 +288,34 @@ def write_evaluation_figures(config, workdir: str, records, examples, models, bo
     written += figures.save(fig, layout.figure_stem(workdir, f"example_paths_{group}"))
   split, split_problems, _ = examples["seen"]
   written += _heatmaps(config, workdir, split, split_problems, models, bounds)
+  return written
+
+
+def _panda_examples(config, workdir: str, examples) -> list[str]:
+  """`example_joints_<group>`: the first test path's joint angles, one panel per method; and
+  `example_arm_<group>`: that path of the last method (the meta-learned or adapted
+  model) as frames of the arm in its scene."""
+  from matplotlib.figure import Figure
+
+  from mpnet_jax.viz import robot_figures
+
+  robot = builders.world_robot(config)
+  written = []
+  for group, (split, problems, paths) in examples.items():
+    labels = list(paths)
+    fig = Figure(figsize=(4.2 * len(labels), 3.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(labels), sharey=True))
+    for ax, label in zip(axes, labels, strict=True):
+      robot_figures.plot_joint_angles(robot, np.asarray(paths[label][0]), ax=ax)
+      ax.set_title(label, fontsize=9)
+    fig.suptitle(f"{group} environment {int(split.env_ids[0])}: first test path", fontsize=10)
+    written += figures.save(fig, layout.figure_stem(workdir, f"example_joints_{group}"))
+    world = problems.env_world(0)
+    if world is not None:
+      world = worlds.unpad_world(world)
+      fig = robot_figures.plot_arm_path(robot, world, np.asarray(paths[labels[-1]][0]))
+      fig.suptitle(f"{labels[-1]}, {group} environment {int(split.env_ids[0])}", fontsize=10)
+      written += figures.save(fig, layout.figure_stem(workdir, f"example_arm_{group}"))
   return written
 
 

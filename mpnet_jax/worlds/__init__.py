@@ -1,6 +1,7 @@
 """What robots move among: the `World` record, its one geometry module, and collision checks.
 
-- `World`, `make_world`, `box_world(bounds, centers, sizes, *, cloud=None)`;
+- `World`, `make_world`, `box_world(bounds, centers, sizes, *, cloud=None)`,
+  `pad_world`, `stack_worlds` (one shape for many worlds) and `unpad_world`;
 - `state_collides(robot, world, q)` and
   `segment_collides(robot, world, a, b, *, resolution)` in JAX;
 - `states_collide_f64` / `segments_collide_f64`: the same tests in float64
@@ -17,7 +18,14 @@ from mpnet_jax.worlds.collision import (
   state_collides,
   states_collide_f64,
 )
-from mpnet_jax.worlds.world import World, box_world, make_world, pad_world
+from mpnet_jax.worlds.world import (
+  World,
+  box_world,
+  make_world,
+  pad_world,
+  stack_worlds,
+  unpad_world,
+)
 
 __all__ = (
   "World",
@@ -29,6 +37,8 @@ __all__ = (
   "num_segment_states",
   "segment_collides",
   "segments_collide_f64",
+  "stack_worlds",
   "state_collides",
   "states_collide_f64",
+  "unpad_world",
 )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import numpy as np
 from flax import struct
 
@@ -209,3 +210,68 @@ def pad_world(world: World, *, boxes: int = 0, spheres: int = 0, cylinders: int 
     cylinder_radii=np.concatenate([world.cylinder_radii, np.zeros(nc)]),
     cylinder_heights=np.concatenate([world.cylinder_heights, np.zeros(nc)]),
   )
+
+
+def unpad_world(world: World) -> World:
+  """`world` without `pad_world`'s empty obstacles (size 0, `PAD_DISTANCE` away), for drawing."""
+  far = lambda c: np.all(np.abs(np.asarray(c)) >= PAD_DISTANCE / 2, axis=-1)
+  box = ~(far(world.box_centers) & np.all(np.asarray(world.box_sizes) == 0, axis=-1))
+  sph = ~(far(world.sphere_centers) & (np.asarray(world.sphere_radii) == 0))
+  cyl = ~(far(world.cylinder_centers) & (np.asarray(world.cylinder_radii) == 0))
+  rot = world.box_rotations
+  return world.replace(
+    box_centers=np.asarray(world.box_centers)[box],
+    box_sizes=np.asarray(world.box_sizes)[box],
+    box_rotations=None if rot is None else np.asarray(rot)[box],
+    sphere_centers=np.asarray(world.sphere_centers)[sph],
+    sphere_radii=np.asarray(world.sphere_radii)[sph],
+    cylinder_centers=np.asarray(world.cylinder_centers)[cyl],
+    cylinder_rotations=np.asarray(world.cylinder_rotations)[cyl],
+    cylinder_radii=np.asarray(world.cylinder_radii)[cyl],
+    cylinder_heights=np.asarray(world.cylinder_heights)[cyl],
+  )
+
+
+def stack_worlds(worlds: Any) -> World:
+  """One `World` with a leading `[E]` axis on every array, from E worlds of one dimension.
+
+  Each world is first padded (`pad_world`) to the most boxes, spheres and
+  cylinders of any of them, so that one compiled check serves every row
+  (`jax.tree_util.tree_map(lambda a: a[e], stacked)` is world `e`, padded).
+  Axis-aligned boxes get identity rotations when another world's are rotated.
+  Clouds are stacked when every world has one of the same size, else dropped.
+
+  Raises:
+    ValueError: for no worlds, or worlds of different dimensions or margins.
+  """
+  worlds = list(worlds)
+  if not worlds:
+    raise ValueError("`stack_worlds` needs at least one world.")
+  dims = {w.dim for w in worlds}
+  margins = {w.margin for w in worlds}
+  if len(dims) != 1 or len(margins) != 1:
+    raise ValueError(
+      f"The worlds must share one dimension and margin; got dimensions {sorted(dims)} and "
+      f"margins {sorted(margins)}."
+    )
+  counts = {
+    kind: max(np.shape(getattr(w, field))[0] for w in worlds)
+    for kind, field in (
+      ("boxes", "box_sizes"),
+      ("spheres", "sphere_radii"),
+      ("cylinders", "cylinder_radii"),
+    )
+  }
+  rotated = any(w.box_rotations is not None for w in worlds)
+  dim = dims.pop()
+  eye = lambda w: np.tile(np.eye(dim), (np.shape(w.box_sizes)[0], 1, 1))
+  clouds = {None if w.cloud is None else np.shape(w.cloud) for w in worlds}
+  keep_cloud = len(clouds) == 1 and None not in clouds
+  padded = []
+  for w in worlds:
+    if rotated and w.box_rotations is None:
+      w = w.replace(box_rotations=eye(w))
+    if not keep_cloud:
+      w = w.replace(cloud=None)
+    padded.append(pad_world(w, **counts))
+  return jax.tree_util.tree_map(lambda *a: np.stack(a), *padded)

@@ -183,3 +183,76 @@ def test_evaluate_paths_with_a_world_equals_the_box_check_and_the_arm_float64_ch
   assert out.collision_fraction.shape == (4,) and np.all(
     (out.collision_fraction >= 0) & (out.collision_fraction <= 1)
   )
+
+
+def test_limit_violation_equals_float64_brute_force_and_its_gradient_finite_differences(x64):
+  rng = np.random.default_rng(7)
+  arm = planar_arm.arm()
+  q = rng.uniform(-4.5, 4.5, (30, 3))  # Some joints beyond +-pi, some inside.
+  want = sum(max(-np.pi - x, 0.0) + max(x - np.pi, 0.0) for state in q for x in state)
+  assert want > 0 and np.any(np.abs(q) < np.pi)
+  got = losses.limit_violation(arm, jnp.asarray(q))
+  np.testing.assert_allclose(float(got), want, rtol=1e-12)
+  got32 = jax.jit(lambda q: losses.limit_violation(arm, q))(jnp.asarray(q, jnp.float32))
+  np.testing.assert_allclose(float(got32), want, rtol=1e-5)
+  assert float(losses.limit_violation(arm, jnp.asarray(np.clip(q, -3.0, 3.0)))) == 0.0
+  # Away from the kinks, the gradient is +-1 outside and 0 inside: finite differences.
+  fn = lambda q: losses.limit_violation(arm, q)
+  grad = np.asarray(jax.grad(fn)(jnp.asarray(q)))
+  eps = 1e-6
+  for idx in np.ndindex(*q.shape):
+    e = np.zeros(q.shape)
+    e[idx] = eps
+    fd = (fn(jnp.asarray(q + e)) - fn(jnp.asarray(q - e))) / (2 * eps)
+    np.testing.assert_allclose(grad[idx], fd, atol=1e-6)
+  np.testing.assert_array_equal(grad, np.sign(q) * (np.abs(q) > np.pi))
+  with pytest.raises(ValueError, match=r"expected \[N, 3\]"):
+    losses.limit_violation(arm, jnp.zeros((4, 2)))
+
+
+def test_adapt_loss_limit_term_adds_the_weighted_violation_of_the_resampled_path(x64):
+  rng = np.random.default_rng(8)
+  arm = planar_arm.arm()
+  cloud = jnp.asarray(_cloud(rng))
+  pnet = models.PNet(out_dim=3, hidden=(16, 8), num_dropout_layers=0)
+  params = pnet.init(jax.random.PRNGKey(1), jnp.zeros(4 + 3 + 3))["params"]
+  # A large output bias drives the rollouts past the +-pi limits.
+  params["output"]["bias"] = jnp.full((3,), 4.5)
+  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  starts = jnp.asarray(rng.uniform(2.0, 3.0, (3, 3)))
+  goals = jnp.asarray(rng.uniform(-3.0, -2.0, (3, 3)))
+  spec = adaptation.RolloutSpec(num_steps=4, num_points=12)
+  task = adaptation.PathTask(jnp.zeros(4), cloud, starts, goals)
+  base = adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, robot=arm)
+  with_limits = adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, robot=arm, limit_weight=0.7)
+  paths = adaptation.resample_rollouts(
+    adaptation.rollout_batch(apply_fn, params, task, spec), spec.num_points, spec.order
+  )
+  violation = np.mean(
+    [np.sum(np.maximum(-np.pi - p, 0) + np.maximum(p - np.pi, 0)) for p in np.asarray(paths)]
+  )
+  assert violation > 0
+  np.testing.assert_allclose(
+    float(with_limits(params, task)) - float(base(params, task)), 0.7 * violation, rtol=1e-10
+  )
+  # Adapting with the term lowers the violation; gradients flow through it under jit.
+  out = jax.jit(
+    lambda p: adaptation.adapt_pnet(
+      p,
+      task,
+      starts,
+      goals,
+      steps=5,
+      rho=1.0,
+      apply_fn=apply_fn,
+      spec=spec,
+      robot=arm,
+      limit_weight=10.0,
+      inner_tx=adaptation.inner_optimizer(1e-2, 25.0),
+    )
+  )(params)
+  assert float(out.losses[-1]) < float(out.losses[0])
+  with pytest.raises(ValueError, match="needs the `robot`"):
+    adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, limit_weight=1.0)
+  with pytest.raises(ValueError, match="limit_weight"):
+    adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, robot=arm, limit_weight=-1.0)

@@ -140,3 +140,91 @@ def test_ompl_and_the_hybrid_planner_plan_the_arm_in_joint_space():
     arm, world, path[:-1], path[1:], resolution=RESOLUTION
   ).any()
   assert dense(path[:-1], path[1:]).sum() <= 1  # Ten times denser: at most a graze.
+
+
+def test_robot_planner_gives_each_query_its_world_and_a_batch_row_equals_the_query_alone():
+  arm = planar_arm.arm()
+  bounds = np.array([[-4.0, 4.0], [-4.0, 4.0]])
+  # Query 0 among the bar (the via configuration clears it); query 1 in an empty world
+  # padded to the bar's shape; query 2's via configuration runs through the bar.
+  bar, empty = _world(), worlds.box_world(bounds, np.zeros((0, 2)), np.zeros((0, 2)))
+  stacked = worlds.stack_worlds([bar, empty, bar])
+  assert stacked.box_centers.shape == (3, 1, 2)
+  apply_fn, _ = _via_policy(np.zeros(3))
+  run = planners.robot_planner(
+    apply_fn,
+    arm,
+    resolution=RESOLUTION,
+    stochastic=False,
+    per_query_params=True,
+    max_steps=6,
+    num_replans=2,
+  )
+  bad_via = np.array([np.pi / 2, 0.0, 0.0])
+  vias = jnp.asarray(np.stack([VIA, bad_via, bad_via]), jnp.float32)
+  starts = jnp.asarray(np.stack([START] * 3), jnp.float32)
+  goals = jnp.asarray(np.stack([GOAL] * 3), jnp.float32)
+  keys = jax.random.split(jax.random.PRNGKey(0), 3)
+  out = jax.device_get(run(vias, jnp.zeros((3, 4)), starts, goals, stacked, keys))
+  assert out.success.tolist() == [True, True, False]
+  # In the empty world the direct motion is free: no via state is kept.
+  assert int(out.mask[1].sum()) == 2
+  for q, world in ((0, bar), (1, empty)):
+    path = out.points[q][out.mask[q]].astype(np.float64)
+    assert not worlds.segments_collide_f64(
+      arm, world, path[:-1], path[1:], resolution=RESOLUTION / 10
+    ).any()
+  for q in range(3):
+    alone = run(
+      vias[q : q + 1],
+      jnp.zeros((1, 4)),
+      starts[q : q + 1],
+      goals[q : q + 1],
+      jax.tree_util.tree_map(lambda a, q=q: a[q : q + 1], stacked),
+      keys[q : q + 1],
+    )
+    for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(out), strict=True):
+      np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b)[q])
+
+
+@pytest.mark.parametrize("via", [[3.2, -0.81, -2.53], [np.nan, 2.6, -2.4]])
+def test_robot_planner_treats_an_output_outside_the_limits_or_non_finite_as_colliding(via):
+  arm = planar_arm.arm()
+  world = worlds.stack_worlds([_world()])
+  apply_fn, _ = _via_policy(np.zeros(3))
+  run = planners.robot_planner(
+    apply_fn,
+    arm,
+    resolution=RESOLUTION,
+    stochastic=False,
+    per_query_params=True,
+    max_steps=6,
+    num_replans=2,
+  )
+  if np.isfinite(via).all():
+    # The premise: joint 1 at 3.2 rad is past the arm's pi limit, yet with wider limits the
+    # motions through it clear the bar, so only the limits make it fail.
+    wide = robots.make_robot(
+      -2 * np.pi * np.ones(3),
+      2 * np.pi * np.ones(3),
+      planar_arm.fk,
+      np.asarray(arm.radii),
+      arm.pairs,
+    )
+    v = np.asarray(via)
+    assert not worlds.segments_collide_f64(
+      wide, _world(), np.stack([START, v]), np.stack([v, GOAL]), resolution=RESOLUTION
+    ).any()
+  out = jax.device_get(
+    run(
+      jnp.asarray([via], jnp.float32),
+      jnp.zeros((1, 4)),
+      jnp.asarray([START], jnp.float32),
+      jnp.asarray([GOAL], jnp.float32),
+      world,
+      jax.random.split(jax.random.PRNGKey(0), 1),
+    )
+  )
+  assert not bool(out.success[0])
+  path = out.points[0][out.mask[0]]
+  assert np.all(np.isfinite(path)) and robots.within_limits(arm, path.astype(np.float64)).all()

@@ -2,6 +2,7 @@
 the 7-joint space, the joint limits' encoding scale, the stages the Panda does not have yet, and
 `run_all` on a tiny Panda config."""
 
+import json
 import os
 
 import jax
@@ -130,9 +131,6 @@ def test_encoding_scale_is_the_panda_limits():
 @pytest.mark.parametrize(
   "stage, run",
   [
-    ("adapt_eval", evaluate.adapt_eval),
-    ("evaluate", evaluate.evaluate),
-    ("meta_train", meta_train.meta_train),
     ("plan", benchmark_planners.plan_query),
     ("pretrain_cnet", train.pretrain_cnet),
   ],
@@ -150,18 +148,102 @@ def test_dataset_workspace_must_match(trained):
     layout.workdir_dataset(config, workdir)
 
 
-def test_run_all_skips_the_stages_the_panda_lacks(trained):
+def _study_config(config):
+  """The trained config with one rho, one A and one short FOMAML run (a quick study)."""
+  config = config.copy_and_resolve_references()
+  config.adapt.rhos = (1.0,)
+  config.adapt.steps = (2,)
+  config.adapt.limit_weight = 1.0
+  config.meta.update(epochs=1, steps_per_epoch=2, inner_steps=1, val_steps=1, tasks_per_step=2)
+  config.meta.rho = 1.0
+  config.planner.models = ("pnet",)
+  return config
+
+
+def test_adapt_eval_meta_train_and_evaluate_on_the_panda(trained):
+  from mpnet_jax import worlds
+  from mpnet_jax.core import adaptation
+
   config, workdir = trained
-  lines = []
-  assert pipeline.run_all(config, workdir, log=lines.append) is None
-  for stage in ("generate", "pretrain_enet", "pretrain_pnet"):
-    assert f"[all] {stage}: outputs exist, skipped" in lines
-  for stage in pipeline.PANDA_PENDING:
-    assert f"[all] {stage}: not yet available for the Panda (config.robot = 'panda'), skipped" in (
-      lines
+  config = _study_config(config)
+  records = evaluate.adapt_eval(config, workdir, progress=False)
+  assert {(r["method"], r["split"]) for r in records} == {
+    (m, g) for m in ("PNet", "Adapted PNet") for g in ("seen", "unseen")
+  }
+  # The exact collision rate is the float64 re-check of the rollouts' waypoints in the
+  # environments' own (unpadded) worlds, through the arm's spheres.
+  ds = layout.workdir_dataset(config, workdir)
+  robot = builders.world_robot(config)
+  params = layout.restore_pnet(config, workdir)
+  spec = builders.rollout_spec(config)
+  for group in ("seen", "unseen"):
+    split = ds.split("test", group)
+    problems = tasks.split_problems(
+      split, layout.load_encodings(workdir, split.env_ids), worlds=layout.split_worlds(ds, split)
     )
+    hits = []
+    for e in range(problems.num_envs):
+      out = adaptation.rollout_batch(
+        builders.pnet_apply_fn(config), params, problems.env_task(e), spec
+      )
+      world = ds.worlds[split.rows[e]]
+      for p in range(int(problems.path_mask[e].sum())):
+        q = np.asarray(out.points[p], np.float64)[np.asarray(out.mask[p])]
+        hits.append(
+          worlds.segments_collide_f64(
+            robot, world, q[:-1], q[1:], resolution=config.data.resolution
+          ).any()
+        )
+    row = next(r for r in records if r["method"] == "PNet" and r["split"] == group)
+    assert row["exact_collision_rate"] == pytest.approx(np.mean(hits))
+    assert row["num_paths"] == len(hits) and np.isfinite(row["l2"])
+  adapted = next(r for r in records if r["method"] == "Adapted PNet" and r["split"] == "seen")
+  assert adapted["adapt_loss_after"] < adapted["adapt_loss_before"]
+
+  state = meta_train.meta_train(config, workdir, progress=False)
+  assert int(state.step) == 2
+  rows = layout.read_log(workdir, "meta_fomaml")
+  assert [r["epoch"] for r in rows] == [0, 1]
+  assert all(np.isfinite(r["val_seen_loss"]) for r in rows)
+
+  result = evaluate.evaluate(config, workdir, progress=False)
+  methods = {r["method"] for r in result["records"]}
+  assert {"PNet", "Adapted PNet", "FOMAML"} <= methods and any(
+    m.startswith("Expert") for m in methods
+  )
+  expert = [r for r in result["records"] if r["method"].startswith("Expert")]
+  assert all(r["exact_collision_rate"] == 0.0 for r in expert)  # The experts are collision-free.
+  names = {os.path.basename(f) for f in result["figures"]}
+  assert {"example_arm_seen.png", "example_joints_unseen.png"} <= names
+
+
+def test_run_all_on_the_panda_skips_what_is_done_and_what_it_lacks(trained):
+  config, workdir = trained
+  config = _study_config(config)
+  config.pipeline.meta_variants = ("fomaml", "fomaml:cnet")
+  lines = []
+  result = pipeline.run_all(config, workdir, log=lines.append)
+  assert {r["method"] for r in result["records"]} >= {"PNet", "Adapted PNet", "FOMAML"}
+  for stage in (
+    "generate",
+    "pretrain_enet",
+    "pretrain_pnet",
+    "adapt_eval",
+    "meta_train (meta_fomaml)",
+  ):
+    assert f"[all] {stage}: outputs exist, skipped" in lines, lines
+  reason = "not yet available for the Panda (config.robot = 'panda'), skipped"
+  assert f"[all] pretrain_cnet: {reason}" in lines
+  assert any(
+    line.startswith("[all] meta_train (meta_fomaml_cnet") and reason in line for line in lines
+  )
   assert "[all] benchmark_planners ..." in lines
-  assert os.path.isfile(layout.results_path(workdir, "planners.json"))
+  with open(layout.results_path(workdir, "planners.json")) as f:
+    records = {(r["planner"], r["model"], r["family"]): r for r in json.load(f)}
+  nr, hr = records["MPNet NR", "PNet", "all"], records["MPNet HR", "PNet", "all"]
+  assert records["MPNet NR (batched)", "PNet", "all"]["num_valid"] == nr["num_valid"] == 1
+  assert nr["num_solved"] <= hr["num_solved"] <= hr["num_valid"]
+  assert ("rrt_connect", "simplified", "all") in records
   again = []
   pipeline.run_all(config, workdir, log=again.append)
-  assert "[all] benchmark_planners ..." not in again
+  assert "[all] benchmark_planners ..." not in again and "[all] evaluate ..." not in again
