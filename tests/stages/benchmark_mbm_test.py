@@ -365,3 +365,47 @@ def _cmdline(pid):
       return f.read().replace(b"\0", b" ").decode()
   except OSError:
     return ""
+
+
+def test_mpnet_rows_name_invalid_ends_and_recheck_every_claimed_path(problems, robot):
+  by_index = {p.index: p for p in problems}
+  good, bad = by_index[1], by_index[41]
+  assert benchmark_mbm._ends_reason(robot, good.world, good.start, good.goal) == ""
+  assert benchmark_mbm._ends_reason(robot, bad.world, bad.start, bad.goal) == "goal invalid"
+  assert benchmark_mbm._ends_reason(robot, bad.world, bad.goal, bad.start) == "start invalid"
+  assert (
+    benchmark_mbm._ends_reason(robot, bad.world, bad.goal, bad.goal) == "start and goal invalid"
+  )
+  over = good.start.copy()
+  over[0] = robot.upper[0] + 0.1  # Outside the limits counts as invalid.
+  assert benchmark_mbm._ends_reason(robot, good.world, over, good.goal) == "start invalid"
+  # The float64 re-check: OMPL's solved path passes; its ends must be exactly the
+  # query's, every state and segment free.
+  found = classical.plan_classical(
+    "rrt_connect",
+    good.start,
+    good.goal,
+    robot=robot,
+    world=good.world,
+    resolution=RESOLUTION,
+    time_limit=BUDGET,
+    seed=SEED,
+    simplify=True,
+  )
+  assert found.path is not None
+  path = np.asarray(found.path, np.float64)
+  recheck = lambda p: benchmark_mbm._recheck(
+    robot, good.world, p, good.start, good.goal, RESOLUTION
+  )
+  assert recheck(path)
+  shifted = path.copy()
+  shifted[-1] += 1e-6
+  assert not recheck(shifted)
+  nan = path.copy()
+  nan[len(path) // 2] = np.nan
+  assert not recheck(nan)
+  # Through a state in collision (the first of a seeded draw within the limits that is).
+  rng = np.random.default_rng(0)
+  draws = rng.uniform(robot.lower, robot.upper, (64, 7))
+  hit = draws[worlds.states_collide_f64(robot, good.world, draws)][0]
+  assert not recheck(np.stack([good.start, hit, good.goal]))
