@@ -14,11 +14,13 @@ JAX persistent compilation cache (conftest.py) lets runs that compile the same
 computation (resume, the guard's loop run, the launcher's process) compile it once.
 """
 
+import json
 import os
 import pathlib
 import shutil
 import subprocess
 import sys
+import textwrap
 
 import chex
 import jax
@@ -255,43 +257,140 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path, monkeyp
   assert layout.read_log(wd, "meta_fomaml") == log
 
 
+# Run by `python -c` with the forced two devices. Each records the SHA-256 of every
+# meta-batch handed to the training loop's step (the host's global batch, before it is
+# split over the devices) and prints the list as its last line. Like the launcher, they
+# apply the XLA:CPU workaround first.
+_RECORD_BATCHES = """
+import hashlib, json, os, sys
+import mpnet_jax
+mpnet_jax.apply_cpu_workarounds()
+import jax
+import numpy as np
+from mpnet_jax.stages import train
+
+digests, fit = [], train.fit
+
+def recording_fit(step_fn, batches, *args, **kwargs):
+  def recorded(epoch):
+    for batch in batches(epoch):
+      h = hashlib.sha256()
+      for leaf in jax.tree_util.tree_leaves(batch):
+        h.update(np.ascontiguousarray(leaf).tobytes())
+      digests.append(h.hexdigest())
+      yield batch
+  return fit(step_fn, recorded, *args, **kwargs)
+
+train.fit = recording_fit
+"""
+# `experiments.main` with the arguments given.
+_LAUNCHER = _RECORD_BATCHES + textwrap.dedent(
+  """
+  import runpy
+  sys.argv = ["experiments.main", *sys.argv[1:]]
+  try:
+    runpy.run_module("experiments.main", run_name="__main__", alter_sys=True)
+  except SystemExit as e:
+    if e.code:
+      raise
+  print(json.dumps(digests))
+  """
+)
+# `meta_train.meta_train` in float64 (on from the start), the pre-trained PNet and the
+# dataset's arrays cast to it, for each `[config overrides, workdir]` of the JSON argument.
+_META_TRAIN_F64 = textwrap.dedent(
+  """
+  jax.config.update("jax_enable_x64", True)
+  from experiments.configs import simple2d
+  from mpnet_jax.experiment import layout
+  from mpnet_jax.stages import meta_train
+
+  to64 = lambda tree: jax.tree_util.tree_map(
+    lambda x: np.asarray(x, np.float64) if np.issubdtype(np.asarray(x).dtype, np.floating) else x,
+    tree,
+  )
+  init, split = meta_train.init_meta_state, layout.workdir_split
+  meta_train.init_meta_state = lambda *a, **k: to64(init(*a, **k))
+  layout.workdir_split = lambda *a, **k: to64(split(*a, **k))
+  for overrides, workdir in json.loads(sys.argv[1]):
+    config = simple2d.get_config("tiny")
+    config.update_from_flattened_dict(overrides)
+    state = meta_train.meta_train(config, workdir, progress=False)
+    assert all(x.dtype == np.float64 for x in jax.tree_util.tree_leaves(state.params))
+  print(json.dumps(digests))
+  """
+)
+
+
 def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
-  # One meta-step through the launcher on two (forced host) devices, against
-  # the same run on one of them (`--config.num_devices=1` in the same XLA setup:
-  # a process with a single CPU device splits its matmuls over other threads,
-  # and the tiny rollouts amplify such rounding ~1e3-fold). sharding_test.py
-  # checks the sharded steps in float64, to 1e-10.
+  # One meta-step through the launcher on two (forced host) devices, against the same
+  # run on one of them (`--config.num_devices=1` in the same XLA setup: a process with
+  # a single CPU device splits its matmuls over other threads), and the same two runs
+  # of `meta_train` in float64. Every run is handed the same meta-batches (digests). In
+  # float64 the two agree to 1e-9 (measured: 2e-14): what is computed is the same. In
+  # float32 they differ by rounding, which this objective amplifies (README, "Scale";
+  # measured at commit 02a705d; at 54e3078, with other encodings, 1.7e-6, 1.2e-4, 6.8e-5):
+  # * epoch 0 (the starting model, no meta-step; the two-device run validates with
+  #   the parameters replicated over both devices): 6e-7 apart; a 1e-7 relative
+  #   perturbation of the starting PNet moves these losses by up to 1.3e-5.
+  # * the step's own loss, computed in the sharded program from the same parameters:
+  #   1.1e-5 apart; 1e-7 and 2e-8 perturbations move it by up to 3.6e-4 and 5.6e-4.
+  # * epoch 1, after the step: the two runs' parameters differ by 2e-8 (relative norm,
+  #   each weight by at most 3e-8), and the adaptation of the validation moves
+  #   val_seen_loss by 8.5e-4; the perturbations above move it by up to 1.1e-3.
+  # The float32 tolerances are about twice those moves. Both devices given the first
+  # device's tasks (a bug tried) change the step's loss by 31% and the float64 losses
+  # after it by up to 8e-3.
   root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  overrides = [f"--config.meta.{k}={v}" for k, v in dict(META, epochs=1, steps_per_epoch=1).items()]
+  meta = dict(META, epochs=1, steps_per_epoch=1)
+  overrides = dict(
+    {f"meta.{k}": v for k, v in meta.items()},
+    **{"data.mpnet_layouts": MPNET_SIMPLE2D, "data.num_workers": 1},
+  )
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-  rows = {}
+
+  def python(*argv):
+    proc = subprocess.run(
+      [sys.executable, "-c", *argv], cwd=root, env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+  rows, rows64, digests, runs64 = {}, {}, {}, []
   for num_devices in (1, 2):
     wd = _linked_workdir(workdir, str(tmp_path / str(num_devices)))
-    argv = [
-      sys.executable,
-      "-m",
-      "experiments.main",
+    flags = [f"--config.{k}={v}" for k, v in overrides.items()]
+    digests[num_devices] = python(
+      _LAUNCHER,
       "--mode=meta_train",
       "--config=experiments/configs/simple2d.py:tiny",
-      f"--config.data.mpnet_layouts={MPNET_SIMPLE2D}",
       f"--workdir={wd}",
-      "--config.data.num_workers=1",
       f"--config.num_devices={0 if num_devices == 2 else 1}",  # 0: every device.
-      *overrides,
-    ]
-    proc = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-4000:]
+      *flags,
+    )
     rows[num_devices] = layout.read_log(wd, "meta_fomaml")
-    assert [r["num_devices"] for r in rows[num_devices]] == [num_devices] * 2
-  for r1, r2 in zip(rows[1], rows[2], strict=True):
-    keys = [k for k in r1 if k.startswith("val_")]
-    assert len(keys) == 4
-    np.testing.assert_allclose([r2[k] for k in keys], [r1[k] for k in keys], rtol=1e-4)
-  # The step's own loss is computed inside the sharded program, compiled apart from
-  # the one-device program; in float32 that rounding moves this objective by up to
-  # ~3e-4 (a 1e-7 relative change of PNet's weights does: README, "Scale").
-  train = rows[1][1]["train_loss"], rows[2][1]["train_loss"]
-  np.testing.assert_allclose(train[1], train[0], rtol=5e-4)
+    wd64 = _linked_workdir(workdir, str(tmp_path / f"{num_devices}_f64"))
+    runs64.append([dict(overrides, num_devices=0 if num_devices == 2 else 1), wd64])
+  digests64 = python(_RECORD_BATCHES + _META_TRAIN_F64, json.dumps(runs64))
+  for num_devices, (_, wd64) in zip((1, 2), runs64, strict=True):
+    rows64[num_devices] = layout.read_log(wd64, "meta_fomaml")
+    for log in (rows[num_devices], rows64[num_devices]):
+      assert [r["num_devices"] for r in log] == [num_devices] * 2
+  # The same one meta-batch in every run (the float64 ones: the float32 one, cast).
+  assert len(digests[1]) == 1 and digests[2] == digests[1]
+  assert len(digests64) == 2 and digests64[1] == digests64[0]
+  keys = [k for k in rows[1][0] if k.startswith("val_")]
+  assert len(keys) == 4
+  for one, two in zip(rows64[1], rows64[2], strict=True):
+    np.testing.assert_allclose(
+      [two[k] for k in (*keys, "train_loss") if k in two],
+      [one[k] for k in (*keys, "train_loss") if k in one],
+      rtol=1e-9,
+    )
+  (start1, step1), (start2, step2) = rows[1], rows[2]
+  np.testing.assert_allclose([start2[k] for k in keys], [start1[k] for k in keys], rtol=3e-5)
+  np.testing.assert_allclose(step2["train_loss"], step1["train_loss"], rtol=1e-3)
+  np.testing.assert_allclose([step2[k] for k in keys], [step1[k] for k in keys], rtol=2e-3)
 
 
 # ---------------------------------------------------------------------------
