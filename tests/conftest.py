@@ -25,6 +25,15 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
   # A size limit turns on the cache's file lock: processes never read a half-written entry.
   os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 * 2**30))
 
+# The suite compiles hundreds of tiny programs and runs each for milliseconds: XLA:CPU's
+# LLVM optimisation costs more than it saves there (body_collision_test and
+# robot_checker_test: 162 s at the default level, 95 s at 0, under a load of 4). Results
+# agree within the tests' tolerances; benchmarks and programs keep the default.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+  ).strip()
+
 # The test session is a program that runs the library's loops: like
 # `experiments/main.py`, it applies the XLA:CPU workaround before any JAX computation.
 import mpnet_jax  # noqa: E402

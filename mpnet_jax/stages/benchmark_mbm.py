@@ -251,13 +251,24 @@ def classical_baselines(
   return summarise(rows, budget=budget, resolution=resolution), curves
 
 
+# How far (rad) a plan's float32 ends may lie from the query's float64 start and goal.
+END_TOLERANCE = 1e-5
+
+
 def _recheck(robot: Robot, world, path: np.ndarray, start, goal, resolution: float) -> bool:
-  """A plan's claim re-checked in float64: exact ends, finite, every state and segment free."""
-  path = np.asarray(path, np.float64)
+  """A plan's claim re-checked in float64, from the query's exact start to its exact goal.
+
+  The plan's ends must be the query's (to `END_TOLERANCE`: a float32 plan
+  holds them rounded); they are replaced by the exact ones, and then every
+  waypoint must be finite and every state and segment free.
+  """
+  path = np.array(path, np.float64)
   if len(path) < 2 or not np.all(np.isfinite(path)):
     return False
-  if not (np.array_equal(path[0], start) and np.array_equal(path[-1], goal)):
+  start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+  if np.abs(path[0] - start).max() > END_TOLERANCE or np.abs(path[-1] - goal).max() > END_TOLERANCE:
     return False
+  path[0], path[-1] = start, goal
   if worlds_lib.states_collide_f64(robot, world, path).any():
     return False
   return not worlds_lib.segments_collide_f64(

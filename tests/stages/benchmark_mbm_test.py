@@ -398,8 +398,10 @@ def test_mpnet_rows_name_invalid_ends_and_recheck_every_claimed_path(problems, r
     robot, good.world, p, good.start, good.goal, RESOLUTION
   )
   assert recheck(path)
+  # Ends rounded to float32 are the query's; ends elsewhere are not.
+  assert recheck(path.astype(np.float32))
   shifted = path.copy()
-  shifted[-1] += 1e-6
+  shifted[-1] += 1e-3
   assert not recheck(shifted)
   nan = path.copy()
   nan[len(path) // 2] = np.nan

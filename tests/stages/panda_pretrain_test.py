@@ -24,10 +24,14 @@ from mpnet_jax.stages import (
 )
 from tests.shared_data import PANDA_MBM
 
-pytestmark = pytest.mark.skipif(
-  not os.path.isfile(os.path.join(PANDA_MBM, "problems.tar.bz2")),
-  reason=f"MotionBenchMaker's problems are not in {PANDA_MBM}",
-)
+pytestmark = [
+  pytest.mark.skipif(
+    not os.path.isfile(os.path.join(PANDA_MBM, "problems.tar.bz2")),
+    reason=f"MotionBenchMaker's problems are not in {PANDA_MBM}",
+  ),
+  # One worker builds the trained workdir once (a module fixture is per worker).
+  pytest.mark.xdist_group("panda_pretrain"),
+]
 
 CLOUD_SIZE = 128
 ENET_EPOCHS, PNET_EPOCHS = 2, 8
