@@ -7,6 +7,8 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
+from tests.shared_data import PANDA_MBM
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOKS = sorted(glob.glob(os.path.join(ROOT, "notebooks", "*.ipynb")))
 
@@ -38,3 +40,11 @@ def test_notebook_runs(path, monkeypatch):
     if o.output_type == "error"
   ]
   assert not errors
+  if os.path.basename(path) == "quickstart.ipynb" and os.path.isfile(
+    os.path.join(PANDA_MBM, "problems.tar.bz2")
+  ):
+    # The Panda section found the files (../shared/panda_mbm) and planned, re-checked.
+    text = "".join(
+      o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+    )
+    assert "solved: True" in text and "float64 re-check free: True" in text, text[-2000:]
