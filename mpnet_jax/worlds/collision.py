@@ -26,7 +26,7 @@ import numpy as np
 
 from mpnet_jax.robots import Robot, body_spheres, within_limits
 from mpnet_jax.worlds import geometry
-from mpnet_jax.worlds.world import World
+from mpnet_jax.worlds.world import World, select_obstacles
 
 # NumPy re-checks go through segments in chunks of this many, to bound memory.
 _HOST_CHUNK = 512
@@ -119,18 +119,8 @@ _BOUND_SLACK = 1e-9
 
 def _subset(world: World, keep: dict[str, np.ndarray]) -> World:
   """The world with only the obstacles marked in `keep` (per primitive kind)."""
-  box, sph, cyl = keep["box"], keep["sphere"], keep["cylinder"]
-  rot = world.box_rotations
-  return world.replace(
-    box_centers=np.asarray(world.box_centers)[box],
-    box_sizes=np.asarray(world.box_sizes)[box],
-    box_rotations=None if rot is None else np.asarray(rot)[box],
-    sphere_centers=np.asarray(world.sphere_centers)[sph],
-    sphere_radii=np.asarray(world.sphere_radii)[sph],
-    cylinder_centers=np.asarray(world.cylinder_centers)[cyl],
-    cylinder_rotations=np.asarray(world.cylinder_rotations)[cyl],
-    cylinder_radii=np.asarray(world.cylinder_radii)[cyl],
-    cylinder_heights=np.asarray(world.cylinder_heights)[cyl],
+  return select_obstacles(
+    world, boxes=keep["box"], spheres=keep["sphere"], cylinders=keep["cylinder"]
   )
 
 

@@ -212,23 +212,30 @@ def pad_world(world: World, *, boxes: int = 0, spheres: int = 0, cylinders: int 
   )
 
 
+def select_obstacles(world: World, *, boxes: Any, spheres: Any, cylinders: Any) -> World:
+  """`world` with only the obstacles each `[K]` bool mask (per primitive kind) keeps."""
+  rot = world.box_rotations
+  return world.replace(
+    box_centers=np.asarray(world.box_centers)[boxes],
+    box_sizes=np.asarray(world.box_sizes)[boxes],
+    box_rotations=None if rot is None else np.asarray(rot)[boxes],
+    sphere_centers=np.asarray(world.sphere_centers)[spheres],
+    sphere_radii=np.asarray(world.sphere_radii)[spheres],
+    cylinder_centers=np.asarray(world.cylinder_centers)[cylinders],
+    cylinder_rotations=np.asarray(world.cylinder_rotations)[cylinders],
+    cylinder_radii=np.asarray(world.cylinder_radii)[cylinders],
+    cylinder_heights=np.asarray(world.cylinder_heights)[cylinders],
+  )
+
+
 def unpad_world(world: World) -> World:
   """`world` without `pad_world`'s empty obstacles (size 0, `PAD_DISTANCE` away), for drawing."""
   far = lambda c: np.all(np.abs(np.asarray(c)) >= PAD_DISTANCE / 2, axis=-1)
-  box = ~(far(world.box_centers) & np.all(np.asarray(world.box_sizes) == 0, axis=-1))
-  sph = ~(far(world.sphere_centers) & (np.asarray(world.sphere_radii) == 0))
-  cyl = ~(far(world.cylinder_centers) & (np.asarray(world.cylinder_radii) == 0))
-  rot = world.box_rotations
-  return world.replace(
-    box_centers=np.asarray(world.box_centers)[box],
-    box_sizes=np.asarray(world.box_sizes)[box],
-    box_rotations=None if rot is None else np.asarray(rot)[box],
-    sphere_centers=np.asarray(world.sphere_centers)[sph],
-    sphere_radii=np.asarray(world.sphere_radii)[sph],
-    cylinder_centers=np.asarray(world.cylinder_centers)[cyl],
-    cylinder_rotations=np.asarray(world.cylinder_rotations)[cyl],
-    cylinder_radii=np.asarray(world.cylinder_radii)[cyl],
-    cylinder_heights=np.asarray(world.cylinder_heights)[cyl],
+  return select_obstacles(
+    world,
+    boxes=~(far(world.box_centers) & np.all(np.asarray(world.box_sizes) == 0, axis=-1)),
+    spheres=~(far(world.sphere_centers) & (np.asarray(world.sphere_radii) == 0)),
+    cylinders=~(far(world.cylinder_centers) & (np.asarray(world.cylinder_radii) == 0)),
   )
 
 

@@ -142,6 +142,21 @@ def test_ompl_and_the_hybrid_planner_plan_the_arm_in_joint_space():
   assert dense(path[:-1], path[1:]).sum() <= 1  # Ten times denser: at most a graze.
 
 
+@functools.cache
+def _robot_planner():
+  """`robot_planner` for the arm, one world per query; each query's via state is its params."""
+  apply_fn, _ = _via_policy(np.zeros(3))
+  return planners.robot_planner(
+    apply_fn,
+    planar_arm.arm(),
+    resolution=RESOLUTION,
+    stochastic=False,
+    per_query_params=True,
+    max_steps=6,
+    num_replans=2,
+  )
+
+
 def test_robot_planner_gives_each_query_its_world_and_a_batch_row_equals_the_query_alone():
   arm = planar_arm.arm()
   bounds = np.array([[-4.0, 4.0], [-4.0, 4.0]])
@@ -150,16 +165,7 @@ def test_robot_planner_gives_each_query_its_world_and_a_batch_row_equals_the_que
   bar, empty = _world(), worlds.box_world(bounds, np.zeros((0, 2)), np.zeros((0, 2)))
   stacked = worlds.stack_worlds([bar, empty, bar])
   assert stacked.box_centers.shape == (3, 1, 2)
-  apply_fn, _ = _via_policy(np.zeros(3))
-  run = planners.robot_planner(
-    apply_fn,
-    arm,
-    resolution=RESOLUTION,
-    stochastic=False,
-    per_query_params=True,
-    max_steps=6,
-    num_replans=2,
-  )
+  run = _robot_planner()
   bad_via = np.array([np.pi / 2, 0.0, 0.0])
   vias = jnp.asarray(np.stack([VIA, bad_via, bad_via]), jnp.float32)
   starts = jnp.asarray(np.stack([START] * 3), jnp.float32)
@@ -191,16 +197,7 @@ def test_robot_planner_gives_each_query_its_world_and_a_batch_row_equals_the_que
 def test_robot_planner_treats_an_output_outside_the_limits_or_non_finite_as_colliding(via):
   arm = planar_arm.arm()
   world = worlds.stack_worlds([_world()])
-  apply_fn, _ = _via_policy(np.zeros(3))
-  run = planners.robot_planner(
-    apply_fn,
-    arm,
-    resolution=RESOLUTION,
-    stochastic=False,
-    per_query_params=True,
-    max_steps=6,
-    num_replans=2,
-  )
+  run = _robot_planner()
   if np.isfinite(via).all():
     # The premise: joint 1 at 3.2 rad is past the arm's pi limit, yet with wider limits the
     # motions through it clear the bar, so only the limits make it fail.
