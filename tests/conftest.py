@@ -24,9 +24,6 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
   os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
   # A size limit turns on the cache's file lock: processes never read a half-written entry.
   os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(16 * 2**30))
-  # Every program, not only those compiling for over a second (the default): at
-  # optimisation level 0 (below) most of the suite's compile in less.
-  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 # The suite compiles hundreds of tiny programs and runs each for milliseconds: XLA:CPU's
 # LLVM optimisation costs more than it saves there (body_collision_test and
