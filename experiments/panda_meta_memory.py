@@ -31,11 +31,16 @@ from absl import app, flags
 
 import mpnet_jax
 
-_METHOD = flags.DEFINE_enum("method", "maml", ["maml", "fomaml", "metasgd"], "Meta-method.")
-_VARIANT = flags.DEFINE_string("variant", "small", "panda.py variant ('small' or 'tiny').")
-_MBM_DIR = flags.DEFINE_string("mbm_dir", "", "Folder of the Panda files (default: the config's).")
-_REPEATS = flags.DEFINE_integer("repeats", 2, "Timed meta-steps after the first.")
-_JSON_OUT = flags.DEFINE_string("json_out", "", "Where to write the record as JSON.")
+FLAGS = flags.FLAGS
+
+
+def define_flags() -> None:
+  """The program's flags (defined when it runs, so that tests may import `build`)."""
+  flags.DEFINE_enum("method", "maml", ["maml", "fomaml", "metasgd"], "Meta-method.")
+  flags.DEFINE_string("variant", "small", "panda.py variant ('small' or 'tiny').")
+  flags.DEFINE_string("mbm_dir", "", "Folder of the Panda files (default: the config's).")
+  flags.DEFINE_integer("repeats", 2, "Timed meta-steps after the first.")
+  flags.DEFINE_string("json_out", "", "Where to write the record as JSON.")
 
 
 def build(method: str, variant: str, mbm_dir: str = ""):
@@ -108,7 +113,7 @@ def main(argv):
 
   from experiments import timers
 
-  step, params, batch, config = build(_METHOD.value, _VARIANT.value, _MBM_DIR.value)
+  step, params, batch, config = build(FLAGS.method, FLAGS.variant, FLAGS.mbm_dir)
   t0 = time.perf_counter()
   compiled = jax.jit(step).lower(params, batch).compile()
   compile_s = time.perf_counter() - t0
@@ -116,15 +121,15 @@ def main(argv):
   temp_gb = stats.temp_size_in_bytes / 1e9 if stats is not None else float("nan")
   times, loads = [], []
   loss = None
-  for _ in range(_REPEATS.value + 1):
+  for _ in range(FLAGS.repeats + 1):
     loads.append(os.getloadavg()[0])
     t0 = time.perf_counter()
     loss, _ = jax.block_until_ready(compiled(params, batch))
     times.append(time.perf_counter() - t0)
   m, r = config.meta, config.rollout
   record = {
-    "method": _METHOD.value,
-    "variant": _VARIANT.value,
+    "method": FLAGS.method,
+    "variant": FLAGS.variant,
     "tasks": m.tasks_per_step,
     "paths": m.paths_per_task,
     "rollout_steps": r.num_steps,
@@ -142,10 +147,11 @@ def main(argv):
     "load_avg_1min": loads,
   }
   print(json.dumps(record, indent=1))
-  if _JSON_OUT.value:
-    with open(_JSON_OUT.value, "w") as f:
+  if FLAGS.json_out:
+    with open(FLAGS.json_out, "w") as f:
       json.dump(record, f, indent=1)
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)
