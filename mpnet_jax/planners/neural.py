@@ -19,9 +19,11 @@
 
 Everything runs on fixed-size buffers: a path is `points [W, D]` whose first
 `n` rows are the real waypoints (start first, goal last) and whose remaining
-rows repeat the goal; `mask [W]` marks the real ones. All loops are
-`lax.while_loop`s with masks, so `jax.vmap` over queries batches planning and
-`jax.jit` compiles it once.
+rows repeat the goal; `mask [W]` marks the real ones. The algorithm is one
+step function of a state machine (`mpnet_jax.planners.lanes`) in one
+`lax.while_loop`: `plan` runs it on one lane, `batched_planner` and
+`robot_planner` on many lanes over a pool of queries, where a lane whose query
+is done loads the next one. `jax.jit` compiles each once.
 
 Collision checkers are any jittable `segment_collides(a [D], b [D]) -> [] bool`:
 `box_checker` (exact, slab method) and `cloud_checker` (a segment collides when
@@ -39,7 +41,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -47,37 +49,13 @@ import numpy as np
 
 from mpnet_jax import robots, worlds
 from mpnet_jax.core import _checks
+from mpnet_jax.planners import lanes as lanes_lib
+from mpnet_jax.planners.lanes import Plan
 from mpnet_jax.robots import Robot
 from mpnet_jax.worlds import World
 
 ApplyFn = Callable[..., jax.Array]
 SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
-
-
-class Plan(NamedTuple):
-  """A planned path in a fixed-size buffer.
-
-  Attributes:
-    points: `[W, D]` waypoints; the first `sum(mask)` rows run from exactly
-      `start` to exactly `goal`, the remaining rows repeat the goal.
-    mask: `[W]` bool, True for the real waypoints (a prefix).
-    success: `[]` bool, every segment between real waypoints is free.
-    free: `[W]` bool, `free[k]` is True when the segment from real waypoint
-      `k` to real waypoint `k + 1` is free (False from the last real one on).
-    num_replans: `[]` int32 replanning rounds used (0 when the first plan was
-      feasible).
-    num_calls: `[]` int32 network calls made.
-    num_fallbacks: `[]` int32 segments handed to a classical planner
-      (`plan_hybrid` only; 0 for `plan`).
-  """
-
-  points: Any  # [W, D]
-  mask: Any  # [W]
-  success: Any  # []
-  free: Any  # [W]
-  num_replans: Any  # []
-  num_calls: Any  # []
-  num_fallbacks: Any = 0  # []
 
 
 # ---------------------------------------------------------------------------
@@ -216,151 +194,67 @@ def _check_dim(point: jax.Array, dim: int) -> None:
 
 
 # ---------------------------------------------------------------------------
-# Building blocks on fixed-size buffers.
+# The planner: the state machine of `mpnet_jax.planners.lanes`.
+
+# Lanes of the batched planners when the caller does not say (`config.planner.lanes`).
+DEFAULT_LANES = 64
+
+_OPTIONS = ("max_steps", "num_replans", "goal_tolerance", "replan_steps", "replan_segments",
+            "max_waypoints")  # fmt: skip
 
 
-def _free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
-  """`free(a, b)`: finite, not colliding, and (with a finite reach) short enough."""
-
-  def free(a, b):
-    ok = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(b))
-    safe_a, safe_b = jnp.where(ok, a, 0.0), jnp.where(ok, b, 0.0)
-    ok = ok & ~segment_collides(safe_a, safe_b)
-    if math.isfinite(reach):
-      ok = ok & (jnp.sum(jnp.square(b - a)) <= reach * reach)
-    return ok
-
-  return free
-
-
-class _March(NamedTuple):
-  points: jax.Array  # [S + 2, D] a, tree A, reversed tree B, b; then b repeated
-  count: jax.Array  # [] real rows (>= 2)
-  connected: jax.Array  # [] bool
-  calls: jax.Array  # [] int32 network calls
-
-
-def _march(policy, free, a, b, key, num_steps: int) -> _March:
-  """MPNet's bidirectional march between `a` and `b` (at most `num_steps` calls)."""
-  s, dim = num_steps, a.shape[0]
-  tree_a = jnp.zeros((s + 1, dim), a.dtype).at[0].set(a)
-  tree_b = jnp.zeros((s + 1, dim), a.dtype).at[0].set(b)
-  one = jnp.ones((), jnp.int32)
-  init = (tree_a, tree_b, one, one, a, b, free(a, b), jnp.zeros((), jnp.int32), jnp.array(False))
-
-  def cond(c):
-    *_, connected, step, broken = c
-    return ~connected & ~broken & (step < s)
-
-  def body(c):
-    tree_a, tree_b, na, nb, end_a, end_b, _, step, _ = c
-    turn_a = step % 2 == 0
-    current = jnp.where(turn_a, end_a, end_b)
-    target = jnp.where(turn_a, end_b, end_a)
-    nxt = policy(current, target, jax.random.fold_in(key, step)).astype(a.dtype)
-    broken = ~jnp.all(jnp.isfinite(nxt))
-    end_a = jnp.where(turn_a, nxt, end_a)
-    end_b = jnp.where(turn_a, end_b, nxt)
-    tree_a = jnp.where(turn_a, tree_a.at[jnp.minimum(na, s)].set(nxt), tree_a)
-    tree_b = jnp.where(turn_a, tree_b, tree_b.at[jnp.minimum(nb, s)].set(nxt))
-    na = na + turn_a.astype(jnp.int32)
-    nb = nb + (~turn_a).astype(jnp.int32)
-    return (tree_a, tree_b, na, nb, end_a, end_b, free(end_a, end_b), step + 1, broken)
-
-  tree_a, tree_b, na, nb, _, _, connected, steps, broken = jax.lax.while_loop(cond, body, init)
-  k = jnp.arange(s + 2)
-  count = na + nb
-  from_b = tree_b[jnp.clip(count - 1 - k, 0, s)]
-  pts = jnp.where((k < na)[:, None], tree_a[jnp.clip(k, 0, s)], from_b)
-  pts = jnp.where((k < count)[:, None], pts, b)
-  return _March(pts, count, connected & ~broken, steps)
+def _options(
+  max_steps: int = 80,
+  num_replans: int = 10,
+  goal_tolerance: float = math.inf,
+  replan_steps: int = 50,
+  replan_segments: int = 2,
+  max_waypoints: int | None = None,
+) -> lanes_lib.Options:
+  """`plan`'s budgets, checked."""
+  for name, value, low in (
+    ("max_steps", max_steps, 1),
+    ("num_replans", num_replans, 0),
+    ("replan_steps", replan_steps, 1),
+    ("replan_segments", replan_segments, 1),
+  ):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+      raise ValueError(f"`{name}` must be an int >= {low}, got {value!r}.")
+  width = max_steps + 2 if max_waypoints is None else max_waypoints
+  if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < max_steps + 2:
+    raise ValueError(
+      f"`max_waypoints` must be an int >= max_steps + 2 = {max_steps + 2}, got {max_waypoints!r}."
+    )
+  if not goal_tolerance > 0:
+    raise ValueError(f"`goal_tolerance` must be > 0, got {goal_tolerance!r}.")
+  return lanes_lib.Options(
+    int(max_steps), int(num_replans), int(replan_steps), int(replan_segments), int(width),
+    float(goal_tolerance),
+  )  # fmt: skip
 
 
-def _compact(points: jax.Array, keep: jax.Array, fill: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Moves the kept rows to the front (order kept); the rest become `fill`."""
-  order = jnp.argsort(~keep, stable=True)
-  n = jnp.sum(keep).astype(jnp.int32)
-  out = jnp.where((jnp.arange(points.shape[0]) < n)[:, None], points[order], fill)
-  return out, n
+def _lanes(lanes: int | None, num_queries: int) -> int:
+  if lanes is None:
+    lanes = DEFAULT_LANES
+  if isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes < 1:
+    raise ValueError(f"`lanes` must be an int >= 1, got {lanes!r}.")
+  return int(min(lanes, num_queries))
 
 
-def _drop_colliding(points, n, state_free, goal):
-  """Drops interior states that are in collision (or not finite)."""
-  w = points.shape[0]
-  k = jnp.arange(w)
-  ok = jax.vmap(state_free)(points)
-  keep = (k < n) & ((k == 0) | (k == n - 1) | ok)
-  return _compact(points, keep, goal)
+def _policy(apply_fn: ApplyFn, stochastic: bool, shared_params: Any = None) -> Callable:
+  """`(params, encoding, current, target, key) -> next state`, from `apply_fn`."""
 
+  def policy(params, encoding, current, target, key):
+    params = shared_params if params is None else params
+    x = jnp.concatenate([encoding, current, target])
+    out = apply_fn(params, x, key) if stochastic else apply_fn(params, x)
+    if jnp.shape(out) != current.shape:
+      raise ValueError(
+        f"`apply_fn` returned shape {jnp.shape(out)}; the next waypoint must be {current.shape}."
+      )
+    return out
 
-def _contract(points, n, free, goal):
-  """Lazy states contraction: from each kept state, jump to the furthest state it sees."""
-  w = points.shape[0]
-  k = jnp.arange(w)
-  out = jnp.broadcast_to(goal, points.shape).at[0].set(points[0])
-
-  def cond(c):
-    i, _, _ = c
-    return i < n - 1
-
-  def body(c):
-    i, out, m = c
-    sees = jax.vmap(lambda q: free(points[i], q))(points)
-    ok = ((k > i + 1) & (k < n) & sees) | (k == i + 1)
-    j = jnp.max(jnp.where(ok, k, -1))
-    return j, out.at[m].set(points[j]), m + 1
-
-  _, out, m = jax.lax.while_loop(
-    cond, body, (jnp.zeros((), jnp.int32), out, jnp.ones((), jnp.int32))
-  )
-  return out, m
-
-
-def _segment_flags(points, n, free):
-  """`[W]` bool: the segment from real waypoint k to k + 1 is free."""
-  nxt = jnp.concatenate([points[1:], points[-1:]], axis=0)
-  ok = jax.vmap(free)(points, nxt)
-  return ok & (jnp.arange(points.shape[0]) < n - 1)
-
-
-def _splice(points, n, flags, policy, free, key, *, num_steps: int, num_segments: int, goal):
-  """One replanning round: a march on each of the first colliding segments, spliced in."""
-  w = points.shape[0]
-  k = jnp.arange(w)
-  bad = ~flags & (k < n - 1)
-  (sel,) = jnp.nonzero(bad, size=num_segments, fill_value=w - 1)
-  valid = jnp.arange(num_segments) < jnp.sum(bad)
-  a, b = points[sel], points[jnp.minimum(sel + 1, w - 1)]
-  keys = jax.random.split(key, num_segments)
-  march = jax.vmap(lambda a, b, key: _march(policy, free, a, b, key, num_steps))(a, b, keys)
-  calls = jnp.sum(jnp.where(valid, march.calls, 0))
-  # Each connecting march is contracted on its own first, so it needs as few
-  # slots as it can; the path's LSC after the splice can only shorten it more.
-  # Marches that did not connect are not spliced: give them two states, so
-  # that their contraction stops at once instead of walking every state.
-  use = valid & march.connected
-  rows, count = jax.vmap(lambda p, c, b: _contract(p, c, free, b))(
-    march.points, jnp.where(use, march.count, 2), b
-  )
-  inserted = jnp.where(use, count - 2, 0)
-
-  # Splice in order while the buffer has room; a march that does not fit stays
-  # unconnected for the next round (after LSC has freed space), and a later
-  # one that fits still goes in.
-  def fit(room, size):
-    take = size <= room
-    return room - jnp.where(take, size, 0), jnp.where(take, size, 0)
-
-  _, inserted = jax.lax.scan(fit, w - n, inserted)
-  added = jnp.zeros((w,), jnp.int32).at[sel].add(inserted)
-  dest = k + jnp.cumsum(added) - added
-  out = jnp.broadcast_to(goal, points.shape)
-  out = out.at[jnp.where(k < n, dest, w)].set(points, mode="drop")
-  j = jnp.arange(num_steps)
-  dest_new = dest[sel][:, None] + 1 + j[None, :]
-  dest_new = jnp.where(j[None, :] < inserted[:, None], dest_new, w)
-  out = out.at[dest_new].set(rows[:, 1 : num_steps + 1], mode="drop")
-  return out, n + jnp.sum(inserted), calls
+  return policy
 
 
 def plan(
@@ -381,6 +275,10 @@ def plan(
   bounds: jax.typing.ArrayLike | None = None,
 ) -> Plan:
   """Plans a path from `start` to `goal` with MPNet's neural planner.
+
+  The one-lane case of `mpnet_jax.planners.lanes.plan_pool`, the state machine
+  that the batched planners run on many lanes: a query's `Plan` is the same
+  here and in any batch.
 
   Args:
     apply_fn: `apply_fn(params, x[, key]) -> [D]` with
@@ -415,96 +313,67 @@ def plan(
   Raises:
     ValueError: for non-finite or wrong-shaped inputs, or bad options.
   """
-  for name, value, low in (
-    ("max_steps", max_steps, 1),
-    ("num_replans", num_replans, 0),
-    ("replan_steps", replan_steps, 1),
-    ("replan_segments", replan_segments, 1),
-  ):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-      raise ValueError(f"`{name}` must be an int >= {low}, got {value!r}.")
-  width = max_steps + 2 if max_waypoints is None else max_waypoints
-  if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < max_steps + 2:
-    raise ValueError(
-      f"`max_waypoints` must be an int >= max_steps + 2 = {max_steps + 2}, got {max_waypoints!r}."
-    )
-  if not goal_tolerance > 0:
-    raise ValueError(f"`goal_tolerance` must be > 0, got {goal_tolerance!r}.")
+  opts = _options(
+    max_steps, num_replans, goal_tolerance, replan_steps, replan_segments, max_waypoints
+  )
   encoding, start, goal = _checks.check_query(encoding, start, goal)
-  stochastic = rng is not None
-  rng = jax.random.PRNGKey(0) if rng is None else rng
-
-  def policy(current, target, key):
-    x = jnp.concatenate([encoding, current, target])
-    out = apply_fn(params, x, key) if stochastic else apply_fn(params, x)
-    if jnp.shape(out) != start.shape:
-      raise ValueError(
-        f"`apply_fn` returned shape {jnp.shape(out)}; the next waypoint must be {start.shape}."
-      )
-    return out
-
-  free = _free_fn(segment_collides, float(goal_tolerance))
-  if bounds is None:
-    state_free = lambda p: free(p, p)
-  else:
+  if bounds is not None:
     if np.shape(bounds) != (start.shape[0], 2):
       raise ValueError(f"`bounds` has shape {np.shape(bounds)}, expected ({start.shape[0]}, 2).")
     _checks.check_finite("bounds", bounds)
-    lo, hi = jnp.asarray(bounds, start.dtype)[:, 0], jnp.asarray(bounds, start.dtype)[:, 1]
-    state_free = lambda p: free(p, p) & jnp.all((p >= lo) & (p <= hi))
-  width = int(width)
-
-  def finish(points, n):
-    points, n = _drop_colliding(points, n, state_free, goal)
-    points, n = _contract(points, n, free, goal)
-    flags = _segment_flags(points, n, free)
-    return points, n, flags, jnp.all(flags | (jnp.arange(width) >= n - 1))
-
-  key0, key_rounds = jax.random.split(rng)
-  first = _march(policy, free, start, goal, key0, max_steps)
-  pad = jnp.broadcast_to(goal, (width - max_steps - 2, start.shape[0]))
-  direct = jnp.concatenate([start[None], jnp.broadcast_to(goal, (width - 1, start.shape[0]))])
-  points = jnp.where(first.connected, jnp.concatenate([first.points, pad]), direct)
-  n = jnp.where(first.connected, first.count, 2).astype(jnp.int32)
-  points, n, flags, feasible = finish(points, n)
-  ends_free = state_free(start) & state_free(goal)
-
-  def cond(c):
-    *_, feasible, t, _ = c
-    return ~feasible & ends_free & (t < num_replans)
-
-  def body(c):
-    points, n, flags, _, t, calls = c
-    points, n, more = _splice(
-      points,
-      n,
-      flags,
-      policy,
-      free,
-      jax.random.fold_in(key_rounds, t),
-      num_steps=replan_steps,
-      num_segments=replan_segments,
-      goal=goal,
-    )
-    points, n, flags, feasible = finish(points, n)
-    return points, n, flags, feasible, t + 1, calls + more
-
-  init = (points, n, flags, feasible, jnp.zeros((), jnp.int32), first.calls)
-  points, n, flags, feasible, rounds, calls = jax.lax.while_loop(cond, body, init)
-  mask = jnp.arange(width) < n
-  return Plan(
-    points=points,
-    mask=mask,
-    success=feasible & ends_free & (n >= 2),
-    free=flags,
-    num_replans=rounds,
-    num_calls=calls,
-    num_fallbacks=jnp.zeros((), jnp.int32),
+    bounds = jnp.asarray(bounds, start.dtype)
+  stochastic = rng is not None
+  rng = jax.random.PRNGKey(0) if rng is None else rng
+  queries = (None, encoding[None], start[None], goal[None], (), rng[None])
+  out = lanes_lib.plan_pool(
+    _policy(apply_fn, stochastic, params),
+    lambda geometry: (segment_collides, bounds),
+    queries,
+    num_queries=1,
+    lanes=1,
+    opts=opts,
   )
+  return jax.tree_util.tree_map(lambda x: x[0], out)
 
 
-# ---------------------------------------------------------------------------
-# Batched planning with boxes as arguments (one compilation for every environment).
+def _pool_planner(
+  apply_fn: ApplyFn, make_checks: Callable, *, stochastic: bool, params_axis, lanes, options
+) -> Callable:
+  """The jitted `(params, encodings, starts, goals, geometry, keys) -> Plan` of a pool."""
+  unknown = sorted(set(options) - set(_OPTIONS))
+  if unknown:
+    raise TypeError(f"Unknown planner options {unknown}; expected some of {_OPTIONS}.")
+  opts = _options(**options)
+  if params_axis not in (None, 0, "env"):
+    raise ValueError(f"`params_axis` must be None, 0 or 'env', got {params_axis!r}.")
+  _lanes(lanes, 1)  # Refuses a bad value now.
+
+  def run(params, encodings, starts, goals, geometry, keys):
+    lead = jnp.shape(starts)[: 2 if params_axis == "env" else 1]
+    size = math.prod(lead)
+    flat = lambda tree: jax.tree_util.tree_map(
+      lambda x: x.reshape(size, *x.shape[len(lead) :]), tree
+    )
+    encodings, starts, goals, geometry, keys = flat((encodings, starts, goals, geometry, keys))
+    q = starts.shape[0]
+    if params_axis is None:
+      index, table, shared = None, None, params
+    elif params_axis == 0:
+      index, table, shared = jnp.arange(q), params, None
+    else:  # [E, P] blocks: the P queries of an environment share its parameters.
+      index, table, shared = jnp.repeat(jnp.arange(lead[0]), lead[1]), params, None
+    out = lanes_lib.plan_pool(
+      _policy(apply_fn, stochastic, shared),
+      make_checks,
+      (index, encodings, starts, goals, geometry, keys),
+      num_queries=q,
+      lanes=_lanes(lanes, q),
+      opts=opts,
+      params_table=table,
+    )
+    return jax.tree_util.tree_map(lambda x: x.reshape(*lead, *x.shape[1:]), out)
+
+  return jax.jit(run)
 
 
 # The batched planner's checkers by name: `geometry -> segment_collides` factories.
@@ -518,13 +387,17 @@ def batched_planner(
   checker: str = "box",
   stochastic: bool = True,
   params_axis: int | str | None = None,
+  lanes: int | None = None,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], geometry, keys [Q]) -> Plan`.
 
   Every query has its own encoding, obstacles and PRNG key, so one compiled
-  program plans queries from many environments at once, and a batch of one
-  reproduces the query's row of a larger batch.
+  program plans queries from many environments at once. The Q queries form a
+  pool that `lanes` lanes work through (`mpnet_jax.planners.lanes`): a lane
+  whose query is done loads the next one, and all lanes' network calls are
+  one matmul per step. A query's `Plan` is the same alone, in any batch and
+  with any number of lanes.
 
   Args:
     apply_fn: as in `plan` (keep the same object to reuse the compilation).
@@ -537,9 +410,9 @@ def batched_planner(
     params_axis: None when every query shares `params`; 0 when `params`
       has a leading `[Q]` axis; `'env'` when the queries come in `[E, P]`
       blocks (every query input gets a leading `[E, P]` instead of `[Q]`) and
-      `params` has a leading `[E]` axis, so that the `P` queries of an
-      environment share its parameters and batch their matmuls (for example
+      `params` has a leading `[E]` axis, one set per environment (for example
       per-environment Adapted PNets). The `Plan` then has a leading `[E, P]`.
+    lanes: the number of lanes (`DEFAULT_LANES` when None; at most Q).
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -549,28 +422,15 @@ def batched_planner(
     raise ValueError(f"Unknown checker {checker!r}; expected one of {tuple(CHECKERS)}.")
   make_checker = CHECKERS[checker]
 
-  def one(params, encoding, start, goal, geometry, key):
+  def make_checks(geometry):
     # A third box geometry entry is the workspace bounds, checked per state.
-    extra = {"bounds": geometry[2]} if checker == "box" and len(geometry) == 3 else {}
-    return plan(
-      apply_fn,
-      params,
-      encoding,
-      start,
-      goal,
-      segment_collides=make_checker(*geometry[:2]),
-      **extra,
-      rng=key if stochastic else None,
-      **options,
-    )
+    bounds = geometry[2] if checker == "box" and len(geometry) == 3 else None
+    return make_checker(*geometry[:2]), bounds
 
-  if params_axis == "env":
-    many = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, 0, 0))
-  elif params_axis in (None, 0):
-    many = jax.vmap(one, in_axes=(params_axis, 0, 0, 0, 0, 0))
-  else:
-    raise ValueError(f"`params_axis` must be None, 0 or 'env', got {params_axis!r}.")
-  return jax.jit(many)
+  return _pool_planner(
+    apply_fn, make_checks, stochastic=stochastic, params_axis=params_axis, lanes=lanes,
+    options=options,
+  )  # fmt: skip
 
 
 def robot_planner(
@@ -580,16 +440,18 @@ def robot_planner(
   resolution: float,
   stochastic: bool = True,
   per_query_params: bool = False,
+  lanes: int | None = None,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, n], goals [Q, n], worlds, keys [Q]) -> Plan`.
 
-  `plan` in the robot's joint space, for Q queries in one compiled program:
-  each query has its own world (`worlds`: one `World` with a leading `[Q]`
-  axis, from `mpnet_jax.worlds.stack_worlds`, so one padded shape serves
-  every scene), checked by `robot_checker(robot, world, resolution=...)`.
-  A state outside the joint limits, or non-finite, collides. A batch of one
-  is the single-query planner; its `Plan` is the query's row of any batch.
+  `plan` in the robot's joint space, for Q queries in one compiled program
+  (a pool on `lanes` lanes, as in `batched_planner`): each query has its own
+  world (`worlds`: one `World` with a leading `[Q]` axis, from
+  `mpnet_jax.worlds.stack_worlds`, so one padded shape serves every scene),
+  checked by `robot_checker(robot, world, resolution=...)`. A state outside
+  the joint limits, or non-finite, collides. A batch of one is the
+  single-query planner; its `Plan` is the query's row of any batch.
 
   Args:
     apply_fn: as in `plan`.
@@ -598,6 +460,7 @@ def robot_planner(
     stochastic: pass a fresh key to `apply_fn` (dropout on).
     per_query_params: `params` has a leading `[Q]` axis (per-query Adapted
       PNets); otherwise every query shares `params`.
+    lanes: the number of lanes (`DEFAULT_LANES` when None; at most Q).
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -606,20 +469,14 @@ def robot_planner(
   worlds.num_segment_states(robot, resolution)  # Refuses a bad resolution now.
   limits = np.stack([np.asarray(robot.lower), np.asarray(robot.upper)], axis=-1)
 
-  def one(params, encoding, start, goal, world, key):
-    return plan(
-      apply_fn,
-      params,
-      encoding,
-      start,
-      goal,
-      segment_collides=robot_checker(robot, world, resolution=resolution),
-      bounds=limits,
-      rng=key if stochastic else None,
-      **options,
-    )
+  def make_checks(world):
+    checker = robot_checker(robot, world, resolution=resolution)
+    return checker, jnp.asarray(limits, jnp.float32)
 
-  return jax.jit(jax.vmap(one, in_axes=(0 if per_query_params else None, 0, 0, 0, 0, 0)))
+  return _pool_planner(
+    apply_fn, make_checks, stochastic=stochastic, params_axis=0 if per_query_params else None,
+    lanes=lanes, options=options,
+  )  # fmt: skip
 
 
 def plan_queries(

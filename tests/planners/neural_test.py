@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mpnet_jax import planners
-from mpnet_jax.planners import classical, neural
+from mpnet_jax.planners import classical, lanes
 
 BOUNDS_2D = np.array([[-20.0, 20.0], [-20.0, 20.0]])
 BOX_C = np.array([[0.0, 0.0]])
@@ -132,10 +132,12 @@ def test_march_then_lsc_of_a_greedy_policy_in_free_space_is_two_points():
   policy = lambda cur, tgt, key: fn(None, jnp.concatenate([jnp.zeros(3), cur, tgt]))
   chk = planners.box_checker(BOX_C, BOX_S)
   a, b = jnp.array([-5.0, 5.0]), jnp.array([5.0, 5.0])
-  march = neural._march(policy, neural._free_fn(chk, 1.5), a, b, jax.random.PRNGKey(0), 80)
+  points, count, connected, calls = lanes.march(
+    policy, lanes.free_fn(chk, 1.5), a, b, jax.random.PRNGKey(0), 80
+  )
   # The gap of 10 shrinks by 1 a call: free (at most 1.5) after 9 calls, 11 states.
-  assert bool(march.connected) and int(march.calls) == 9 and int(march.count) == 11
-  pts, n = neural._contract(march.points, march.count, neural._free_fn(chk, np.inf), b)
+  assert bool(connected) and int(calls) == 9 and int(count) == 11
+  pts, n = lanes.contract(points, count, lanes.free_fn(chk, np.inf), b)
   assert int(n) == 2
   np.testing.assert_array_equal(np.asarray(pts[:2]), [[-5.0, 5.0], [5.0, 5.0]])
 
@@ -377,8 +379,8 @@ def test_contract_matches_the_pure_planners_lsc():
   np.testing.assert_array_equal(out, [[-5.0, 0.0], [-1.0, -3.0], [4.0, -3.0], [5.0, 0.0]])
   w = 8
   pts = jnp.asarray(np.concatenate([path, np.repeat(path[-1:], w - len(path), 0)]), jnp.float32)
-  free = neural._free_fn(planners.box_checker(BOX_C, BOX_S), np.inf)
-  got, m = neural._contract(pts, jnp.int32(len(path)), free, pts[-1])
+  free = lanes.free_fn(planners.box_checker(BOX_C, BOX_S), np.inf)
+  got, m = lanes.contract(pts, jnp.int32(len(path)), free, pts[-1])
   np.testing.assert_allclose(np.asarray(got[: int(m)]), out)
 
 

@@ -1,0 +1,580 @@
+"""MPNet's planner as a state machine over lanes: one `lax.while_loop` for a pool of queries.
+
+`mpnet_jax.planners.neural.plan` is MPNet's planner written as nested loops:
+a bidirectional march, lazy states contraction (LSC), and replanning rounds of
+marches and LSC. Under `vmap` every such loop runs until its slowest query is
+done, so one query that needs ten replanning rounds makes a whole batch do ten.
+Here the same algorithm is one step function. Each lane holds one query and a
+`phase`; one step advances every lane by one unit of its phase:
+
+- `MARCH`: one network call on each of the lane's marches, and the check of
+  the segment between the march's two ends (the first march has one march, a
+  replanning round `replan_segments`);
+- `SUB_LSC`: one LSC step on each connected replanning march;
+- `DROP`: states in collision are dropped;
+- `LSC`: one LSC step on the path;
+- `FLAGS`: the path's segments are checked; the lane then starts a replanning
+  round, or stores its `Plan` and loads the next query of the pool (`IDLE`
+  once the pool is empty).
+
+A fixed number of lanes works through the pool; no lane waits for another. Each
+kind of work runs (`lax.cond`) only when some lane needs it, and all lanes'
+network calls are one batched matmul per step. Each query keeps its own PRNG
+key and budgets, and every decision depends only on its own state, so its
+`Plan` is the same alone, in any batch, in any lane: it is also the `Plan` of
+the nested-loop algorithm (same keys, same order of operations).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+# The phases of a lane.
+MARCH, SUB_LSC, DROP, LSC, FLAGS, IDLE = range(6)
+
+SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+class Plan(NamedTuple):
+  """A planned path in a fixed-size buffer.
+
+  Attributes:
+    points: `[W, D]` waypoints; the first `sum(mask)` rows run from exactly
+      `start` to exactly `goal`, the remaining rows repeat the goal.
+    mask: `[W]` bool, True for the real waypoints (a prefix).
+    success: `[]` bool, every segment between real waypoints is free.
+    free: `[W]` bool, `free[k]` is True when the segment from real waypoint
+      `k` to real waypoint `k + 1` is free (False from the last real one on).
+    num_replans: `[]` int32 replanning rounds used (0 when the first plan was
+      feasible).
+    num_calls: `[]` int32 network calls made.
+    num_fallbacks: `[]` int32 segments handed to a classical planner
+      (`plan_hybrid` only; 0 for `plan`).
+  """
+
+  points: Any  # [W, D]
+  mask: Any  # [W]
+  success: Any  # []
+  free: Any  # [W]
+  num_replans: Any  # []
+  num_calls: Any  # []
+  num_fallbacks: Any = 0  # []
+
+
+class Options(NamedTuple):
+  """The planner's static budgets (see `mpnet_jax.planners.neural.plan`)."""
+
+  max_steps: int
+  num_replans: int
+  replan_steps: int
+  replan_segments: int
+  width: int
+  goal_tolerance: float
+
+
+# ---------------------------------------------------------------------------
+# Checks.
+
+
+def free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
+  """`free(a, b)`: finite, not colliding, and (with a finite reach) short enough."""
+
+  def free(a, b):
+    ok = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(b))
+    safe_a, safe_b = jnp.where(ok, a, 0.0), jnp.where(ok, b, 0.0)
+    ok = ok & ~segment_collides(safe_a, safe_b)
+    if math.isfinite(reach):
+      ok = ok & (jnp.sum(jnp.square(b - a)) <= reach * reach)
+    return ok
+
+  return free
+
+
+def state_free_fn(free: SegmentFn, bounds: jax.Array | None) -> Callable[[jax.Array], jax.Array]:
+  """`state_free(p)`: the zero-length segment at `p` is free, and `p` is within `bounds`."""
+  if bounds is None:
+    return lambda p: free(p, p)
+  lo, hi = bounds[:, 0], bounds[:, 1]
+  return lambda p: free(p, p) & jnp.all((p >= lo) & (p <= hi))
+
+
+# ---------------------------------------------------------------------------
+# The bidirectional march, one network call at a time.
+
+
+class March(NamedTuple):
+  """One bidirectional march between `a` and `b` (buffers for at most `S` calls)."""
+
+  a: jax.Array  # [D]
+  b: jax.Array  # [D]
+  tree_a: jax.Array  # [S + 1, D] states grown from a (a first)
+  tree_b: jax.Array  # [S + 1, D] states grown from b (b first)
+  na: jax.Array  # [] int32 rows of tree_a
+  nb: jax.Array  # [] int32 rows of tree_b
+  end_a: jax.Array  # [D]
+  end_b: jax.Array  # [D]
+  connected: jax.Array  # [] bool: the segment between the two ends is free
+  step: jax.Array  # [] int32 network calls made
+  broken: jax.Array  # [] bool: the network returned a non-finite state
+  key: jax.Array  # PRNG key
+  limit: jax.Array  # [] int32 call budget
+  valid: jax.Array  # [] bool: the march is in use
+
+
+def march_init(a, b, key, limit, valid, free, size: int) -> March:
+  """A march with buffers for `size` calls, connected at once when `a` sees `b`."""
+  dim = a.shape[0]
+  one = jnp.ones((), jnp.int32)
+  return March(
+    a=a,
+    b=b,
+    tree_a=jnp.zeros((size + 1, dim), a.dtype).at[0].set(a),
+    tree_b=jnp.zeros((size + 1, dim), a.dtype).at[0].set(b),
+    na=one,
+    nb=one,
+    end_a=a,
+    end_b=b,
+    connected=free(a, b),
+    step=jnp.zeros((), jnp.int32),
+    broken=jnp.array(False),
+    key=key,
+    limit=jnp.asarray(limit, jnp.int32),
+    valid=jnp.asarray(valid, bool),
+  )
+
+
+def march_active(m: March) -> jax.Array:
+  return m.valid & ~m.connected & ~m.broken & (m.step < m.limit)
+
+
+def march_step(m: March, policy, free) -> March:
+  """One network call: the end whose turn it is moves; then the two ends are checked."""
+  size = m.tree_a.shape[0] - 1
+  turn_a = m.step % 2 == 0
+  current = jnp.where(turn_a, m.end_a, m.end_b)
+  target = jnp.where(turn_a, m.end_b, m.end_a)
+  nxt = policy(current, target, jax.random.fold_in(m.key, m.step)).astype(m.a.dtype)
+  broken = ~jnp.all(jnp.isfinite(nxt))
+  end_a = jnp.where(turn_a, nxt, m.end_a)
+  end_b = jnp.where(turn_a, m.end_b, nxt)
+  tree_a = jnp.where(turn_a, m.tree_a.at[jnp.minimum(m.na, size)].set(nxt), m.tree_a)
+  tree_b = jnp.where(turn_a, m.tree_b, m.tree_b.at[jnp.minimum(m.nb, size)].set(nxt))
+  new = m._replace(
+    tree_a=tree_a,
+    tree_b=tree_b,
+    na=m.na + turn_a.astype(jnp.int32),
+    nb=m.nb + (~turn_a).astype(jnp.int32),
+    end_a=end_a,
+    end_b=end_b,
+    connected=free(end_a, end_b),
+    step=m.step + 1,
+    broken=broken,
+  )
+  active = march_active(m)
+  return jax.tree_util.tree_map(lambda x, y: jnp.where(active, x, y), new, m)
+
+
+def march_points(m: March) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """`(points [S + 2, D], count, connected)`: a, tree A, reversed tree B, b; then b repeated."""
+  size = m.tree_a.shape[0] - 1
+  k = jnp.arange(size + 2)
+  count = m.na + m.nb
+  from_b = m.tree_b[jnp.clip(count - 1 - k, 0, size)]
+  pts = jnp.where((k < m.na)[:, None], m.tree_a[jnp.clip(k, 0, size)], from_b)
+  pts = jnp.where((k < count)[:, None], pts, m.b)
+  return pts, count, m.connected & ~m.broken
+
+
+# ---------------------------------------------------------------------------
+# Buffers: dropping states and lazy states contraction, one jump at a time.
+
+
+def compact(points: jax.Array, keep: jax.Array, fill: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Moves the kept rows to the front (order kept); the rest become `fill`."""
+  order = jnp.argsort(~keep, stable=True)
+  n = jnp.sum(keep).astype(jnp.int32)
+  out = jnp.where((jnp.arange(points.shape[0]) < n)[:, None], points[order], fill)
+  return out, n
+
+
+def drop_colliding(points, n, state_free, goal):
+  """Drops interior states that are in collision (or not finite)."""
+  k = jnp.arange(points.shape[0])
+  ok = jax.vmap(state_free)(points)
+  keep = (k < n) & ((k == 0) | (k == n - 1) | ok)
+  return compact(points, keep, goal)
+
+
+class Contraction(NamedTuple):
+  """LSC of `points[:n]` under way: `out[:m]` holds the kept states, the last at `i`."""
+
+  i: jax.Array  # [] int32
+  out: jax.Array  # [W, D]
+  m: jax.Array  # [] int32
+
+
+def contract_init(points, goal) -> Contraction:
+  out = jnp.broadcast_to(goal, points.shape).at[0].set(points[0])
+  return Contraction(jnp.zeros((), jnp.int32), out, jnp.ones((), jnp.int32))
+
+
+def contract_step(c: Contraction, points, n, free) -> Contraction:
+  """From state `i`, jump to the furthest later state that `i` sees (at least `i + 1`)."""
+  k = jnp.arange(points.shape[0])
+  sees = jax.vmap(lambda q: free(points[c.i], q))(points)
+  ok = ((k > c.i + 1) & (k < n) & sees) | (k == c.i + 1)
+  j = jnp.max(jnp.where(ok, k, -1))
+  new = Contraction(j, c.out.at[c.m].set(points[j]), c.m + 1)
+  return jax.tree_util.tree_map(lambda x, y: jnp.where(c.i < n - 1, x, y), new, c)
+
+
+def contract(points, n, free, goal):
+  """Lazy states contraction of `points[:n]`, to its end: `(points, n)`."""
+  c = jax.lax.while_loop(
+    lambda c: c.i < n - 1, lambda c: contract_step(c, points, n, free), contract_init(points, goal)
+  )
+  return c.out, c.m
+
+
+def march(policy, free, a, b, key, num_steps: int):
+  """A whole bidirectional march of at most `num_steps` calls.
+
+  Returns:
+    `(points, count, connected, calls)`.
+  """
+  m = march_init(a, b, key, num_steps, True, free, num_steps)
+  m = jax.lax.while_loop(march_active, lambda m: march_step(m, policy, free), m)
+  pts, count, connected = march_points(m)
+  return pts, count, connected, m.step
+
+
+def segment_flags(points, n, free):
+  """`[W]` bool: the segment from real waypoint k to k + 1 is free."""
+  nxt = jnp.concatenate([points[1:], points[-1:]], axis=0)
+  ok = jax.vmap(free)(points, nxt)
+  return ok & (jnp.arange(points.shape[0]) < n - 1)
+
+
+def _rows(points: jax.Array, width: int, fill: jax.Array) -> jax.Array:
+  """The first `width` rows of `points`, padded with `fill`."""
+  if points.shape[0] >= width:
+    return points[:width]
+  return jnp.concatenate([points, jnp.broadcast_to(fill, (width - points.shape[0], fill.shape[0]))])
+
+
+# ---------------------------------------------------------------------------
+# One lane.
+
+
+class Lane(NamedTuple):
+  """One lane's query and where its plan stands (leading `[L]` axis in the pool)."""
+
+  qid: jax.Array  # [] int32 the query's index in the pool (the pool size when idle)
+  phase: jax.Array  # [] int32
+  params: Any  # the query's network parameters (None when every query shares them)
+  encoding: jax.Array  # [E]
+  start: jax.Array  # [D]
+  goal: jax.Array  # [D]
+  geometry: Any  # the query's obstacles (a pytree)
+  key_rounds: jax.Array  # PRNG key of the replanning rounds
+  ends_free: jax.Array  # [] bool
+  first: jax.Array  # [] bool: the first march (not a replanning round)
+  rounds: jax.Array  # [] int32 replanning rounds started
+  calls: jax.Array  # [] int32 network calls made
+  points: jax.Array  # [W, D]
+  n: jax.Array  # [] int32
+  flags: jax.Array  # [W] bool
+  feasible: jax.Array  # [] bool
+  marches: March  # leading [R]
+  sel: jax.Array  # [R] int32 the segments the marches replan
+  sub_n: jax.Array  # [R] int32 rows of each march to contract (2: not spliced)
+  sub_points: jax.Array  # [R, S + 2, D]
+  sub: Contraction  # leading [R]
+  lsc: Contraction
+
+
+def _where(mask, new, old):
+  return jax.tree_util.tree_map(lambda x, y: jnp.where(mask, x, y), new, old)
+
+
+class _Machine:
+  """The step functions of one lane, given its checks and the policy."""
+
+  def __init__(self, policy, make_checks, opts: Options):
+    self.policy = policy  # (params, encoding, current, target, key) -> [D]
+    self.make_checks = make_checks  # geometry -> (free, state_free)
+    self.opts = opts
+    self.size = max(opts.max_steps, opts.replan_steps)
+
+  def checks(self, lane: Lane):
+    segment_collides, bounds = self.make_checks(lane.geometry)
+    free = free_fn(segment_collides, self.opts.goal_tolerance)
+    return free, state_free_fn(free, bounds)
+
+  def lane_policy(self, lane: Lane):
+    return lambda current, target, key: self.policy(
+      lane.params, lane.encoding, current, target, key
+    )
+
+  def load(self, lane: Lane, qid, phase, query) -> Lane:
+    """The lane with `query` loaded: its first march set up, its ends checked."""
+    params, encoding, start, goal, geometry, key = query
+    lane = lane._replace(
+      qid=qid, phase=phase, params=params, encoding=encoding, start=start, goal=goal,
+      geometry=geometry,
+    )  # fmt: skip
+    free, state_free = self.checks(lane)
+    key0, key_rounds = jax.random.split(key)
+    r = self.opts.replan_segments
+    marches = jax.vmap(
+      lambda valid: march_init(start, goal, key0, self.opts.max_steps, valid, free, self.size)
+    )(jnp.arange(r) == 0)
+    return lane._replace(
+      key_rounds=key_rounds,
+      ends_free=state_free(start) & state_free(goal),
+      first=jnp.array(True),
+      rounds=jnp.zeros((), jnp.int32),
+      calls=jnp.zeros((), jnp.int32),
+      marches=marches,
+    )
+
+  def march(self, lane: Lane) -> Lane:
+    free, _ = self.checks(lane)
+    policy = self.lane_policy(lane)
+    marches = jax.vmap(lambda m: march_step(m, policy, free))(lane.marches)
+    return lane._replace(marches=marches)
+
+  def march_done(self, lane: Lane) -> Lane:
+    """After the lane's marches: the first plan's path, or the replanning marches' LSC."""
+    w, goal = self.opts.width, lane.goal
+    pts, count, connected = jax.vmap(march_points)(lane.marches)
+    m = lane.marches
+    # The first march: its path when it connected, else the straight start-goal segment.
+    direct = jnp.concatenate([lane.start[None], jnp.broadcast_to(goal, (w - 1, goal.shape[0]))])
+    first_points = jnp.where(connected[0], _rows(pts[0], w, goal), direct)
+    first_n = jnp.where(connected[0], count[0], 2).astype(jnp.int32)
+    first = lane._replace(
+      phase=jnp.int32(DROP), points=first_points, n=first_n, calls=lane.calls + m.step[0]
+    )
+    # A replanning round: each connecting march is contracted on its own first, so it
+    # needs as few slots as it can; one that did not connect is not spliced.
+    use = m.valid & connected
+    sub_n = jnp.where(use, count, 2).astype(jnp.int32)
+    sub = jax.vmap(contract_init)(pts, m.b)
+    sub = sub._replace(i=jnp.where(use, 0, 1).astype(jnp.int32))
+    again = lane._replace(
+      phase=jnp.int32(SUB_LSC),
+      calls=lane.calls + jnp.sum(jnp.where(m.valid, m.step, 0)),
+      sub_n=sub_n,
+      sub_points=pts,
+      sub=sub,
+    )
+    return _where(lane.first, first, again)
+
+  def sub_lsc(self, lane: Lane) -> Lane:
+    free, _ = self.checks(lane)
+    sub = jax.vmap(lambda c, p, n: contract_step(c, p, n, free))(
+      lane.sub, lane.sub_points, lane.sub_n
+    )
+    return lane._replace(sub=sub)
+
+  def splice(self, lane: Lane) -> Lane:
+    """The contracted marches spliced into the path in order, while the buffer has room."""
+    w, steps, goal = self.opts.width, self.opts.replan_steps, lane.goal
+    k = jnp.arange(w)
+    m = lane.marches
+    use = m.valid & m.connected & ~m.broken
+    inserted = jnp.where(use, lane.sub.m - 2, 0)
+
+    # A march that does not fit stays unconnected for the next round (after LSC has
+    # freed space), and a later one that fits still goes in.
+    def fit(room, size):
+      take = size <= room
+      return room - jnp.where(take, size, 0), jnp.where(take, size, 0)
+
+    _, inserted = jax.lax.scan(fit, w - lane.n, inserted)
+    added = jnp.zeros((w,), jnp.int32).at[lane.sel].add(inserted)
+    dest = k + jnp.cumsum(added) - added
+    out = jnp.broadcast_to(goal, lane.points.shape)
+    out = out.at[jnp.where(k < lane.n, dest, w)].set(lane.points, mode="drop")
+    j = jnp.arange(steps)
+    dest_new = dest[lane.sel][:, None] + 1 + j[None, :]
+    dest_new = jnp.where(j[None, :] < inserted[:, None], dest_new, w)
+    out = out.at[dest_new].set(lane.sub.out[:, 1 : steps + 1], mode="drop")
+    return lane._replace(phase=jnp.int32(DROP), points=out, n=lane.n + jnp.sum(inserted))
+
+  def drop(self, lane: Lane) -> Lane:
+    _, state_free = self.checks(lane)
+    points, n = drop_colliding(lane.points, lane.n, state_free, lane.goal)
+    return lane._replace(
+      phase=jnp.int32(LSC), points=points, n=n, lsc=contract_init(points, lane.goal)
+    )
+
+  def lsc(self, lane: Lane) -> Lane:
+    free, _ = self.checks(lane)
+    c = contract_step(lane.lsc, lane.points, lane.n, free)
+    done = c.i >= lane.n - 1
+    finished = lane._replace(phase=jnp.int32(FLAGS), points=c.out, n=c.m, lsc=c)
+    return _where(done, finished, lane._replace(lsc=c))
+
+  def flags(self, lane: Lane) -> Lane:
+    """The path's segment flags; then the next replanning round's marches (phase MARCH)."""
+    free, _ = self.checks(lane)
+    w, r = self.opts.width, self.opts.replan_segments
+    k = jnp.arange(w)
+    flags = segment_flags(lane.points, lane.n, free)
+    feasible = jnp.all(flags | (k >= lane.n - 1))
+    bad = ~flags & (k < lane.n - 1)
+    (sel,) = jnp.nonzero(bad, size=r, fill_value=w - 1)
+    valid = jnp.arange(r) < jnp.sum(bad)
+    a, b = lane.points[sel], lane.points[jnp.minimum(sel + 1, w - 1)]
+    keys = jax.random.split(jax.random.fold_in(lane.key_rounds, lane.rounds), r)
+    limit = self.opts.replan_steps
+    marches = jax.vmap(lambda a, b, key, v: march_init(a, b, key, limit, v, free, self.size))(
+      a, b, keys, valid
+    )
+    replan = ~feasible & lane.ends_free & (lane.rounds < self.opts.num_replans)
+    return lane._replace(
+      phase=jnp.where(replan, MARCH, IDLE).astype(jnp.int32),  # IDLE: done, to be stored.
+      flags=flags,
+      feasible=feasible,
+      first=jnp.array(False),
+      rounds=lane.rounds + replan.astype(jnp.int32),
+      marches=_where(replan, marches, lane.marches),
+      sel=sel,
+    )
+
+  def result(self, lane: Lane) -> Plan:
+    k = jnp.arange(self.opts.width)
+    return Plan(
+      points=lane.points,
+      mask=k < lane.n,
+      success=lane.feasible & lane.ends_free & (lane.n >= 2),
+      free=lane.flags,
+      num_replans=lane.rounds,
+      num_calls=lane.calls,
+      num_fallbacks=jnp.zeros((), jnp.int32),
+    )
+
+
+def _gated(mask: jax.Array, fn, lanes: Lane) -> Lane:
+  """`fn` on every lane, kept where `mask`; skipped when no lane needs it."""
+
+  def run(lanes):
+    return _where_lanes(mask, jax.vmap(fn)(lanes), lanes)
+
+  return jax.lax.cond(jnp.any(mask), run, lambda lanes: lanes, lanes)
+
+
+def _where_lanes(mask: jax.Array, new, old):
+  def pick(x, y):
+    m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+    return jnp.where(m, x, y)
+
+  return jax.tree_util.tree_map(pick, new, old)
+
+
+def plan_pool(
+  policy: Callable,
+  make_checks: Callable,
+  queries: tuple,
+  *,
+  num_queries: int,
+  lanes: int,
+  opts: Options,
+  params_table: Any = None,
+) -> Plan:
+  """Plans a pool of queries on `lanes` lanes in one `lax.while_loop`.
+
+  Args:
+    policy: `(params, encoding [E], current [D], target [D], key) -> [D]`;
+      `params` is the query's row of `params_table` (None when shared).
+    make_checks: `geometry -> (segment_collides, bounds [D, 2] or None)`, for
+      one query's geometry.
+    queries: `(params_index [Q] int or None, encodings [Q, E], starts [Q, D],
+      goals [Q, D], geometry (leading [Q]), keys [Q])`.
+    num_queries: Q (static).
+    lanes: the number of lanes (static, at most Q).
+    opts: the budgets.
+    params_table: a pytree with a leading axis that `params_index` indexes,
+      or None.
+
+  Returns:
+    The `Plan`s, with a leading `[Q]` axis, in the pool's order.
+  """
+  machine = _Machine(policy, make_checks, opts)
+  index, encodings, starts, goals, geometry, keys = queries
+  q = num_queries
+
+  def query(i):
+    i = jnp.minimum(i, q - 1)
+    take = lambda tree: jax.tree_util.tree_map(lambda x: x[i], tree)
+    params = (
+      None if params_table is None else jax.tree_util.tree_map(lambda x: x[index[i]], params_table)
+    )
+    return params, encodings[i], starts[i], goals[i], take(geometry), keys[i]
+
+  def fresh(qid):
+    """A lane with query `qid` loaded (IDLE with no query when `qid >= Q`)."""
+    params, encoding, start, goal, geom, key = query(qid)
+    w, d, r, s = opts.width, start.shape[0], opts.replan_segments, machine.size
+    blank_march = jax.vmap(
+      lambda v: march_init(start, goal, key, 0, v, lambda a, b: jnp.array(False), s)
+    )(jnp.zeros((r,), bool))
+    blank = Lane(
+      qid=qid, phase=jnp.int32(IDLE), params=params, encoding=encoding, start=start, goal=goal,
+      geometry=geom, key_rounds=key, ends_free=jnp.array(False), first=jnp.array(True),
+      rounds=jnp.zeros((), jnp.int32), calls=jnp.zeros((), jnp.int32),
+      points=jnp.broadcast_to(goal, (w, d)), n=jnp.int32(2), flags=jnp.zeros((w,), bool),
+      feasible=jnp.array(False), marches=blank_march, sel=jnp.zeros((r,), jnp.int32),
+      sub_n=jnp.full((r,), 2, jnp.int32), sub_points=jnp.broadcast_to(goal, (r, s + 2, d)),
+      sub=jax.vmap(contract_init)(
+        jnp.broadcast_to(goal, (r, s + 2, d)), jnp.broadcast_to(goal, (r, d))),
+      lsc=contract_init(jnp.broadcast_to(goal, (w, d)), goal),
+    )  # fmt: skip
+    return machine.load(blank, qid, jnp.where(qid < q, MARCH, IDLE).astype(jnp.int32), query(qid))
+
+  lane_ids = jnp.arange(lanes, dtype=jnp.int32)
+  state = jax.vmap(fresh)(lane_ids)
+  template = jax.eval_shape(machine.result, jax.tree_util.tree_map(lambda x: x[0], state))
+  results = jax.tree_util.tree_map(lambda s: jnp.zeros((q, *s.shape), s.dtype), template)
+  init = (state, jnp.int32(lanes), results)
+
+  def step(carry):
+    state, next_id, results = carry
+    state = _gated(state.phase == MARCH, machine.march, state)
+    marched = (state.phase == MARCH) & ~jnp.any(jax.vmap(march_active)(state.marches), axis=-1)
+    state = _gated(marched, machine.march_done, state)
+    state = _gated(state.phase == SUB_LSC, machine.sub_lsc, state)
+    contracted = (state.phase == SUB_LSC) & jnp.all(state.sub.i >= state.sub_n - 1, axis=-1)
+    state = _gated(contracted, machine.splice, state)
+    state = _gated(state.phase == DROP, machine.drop, state)
+    state = _gated(state.phase == LSC, machine.lsc, state)
+    checking = state.phase == FLAGS
+    state = _gated(checking, machine.flags, state)
+    # Lanes whose query is done store its plan and load the next query of the pool.
+    done = checking & (state.phase == IDLE) & (state.qid < q)
+
+    def store_and_load(args):
+      state, next_id, results = args
+      plans = jax.vmap(machine.result)(state)
+      slot = jnp.where(done, state.qid, q)
+      results = jax.tree_util.tree_map(lambda r, p: r.at[slot].set(p, mode="drop"), results, plans)
+      qid = next_id + jnp.cumsum(done.astype(jnp.int32)) - 1
+      qid = jnp.where(done & (qid < q), qid, q).astype(jnp.int32)
+      loaded = jax.vmap(fresh)(qid)
+      state = _where_lanes(done, loaded, state)
+      return state, next_id + jnp.sum(done).astype(jnp.int32), results
+
+    return jax.lax.cond(jnp.any(done), store_and_load, lambda args: args, (state, next_id, results))
+
+  def busy(carry):
+    return jnp.any(carry[0].phase != IDLE)
+
+  _, _, results = jax.lax.while_loop(busy, step, init)
+  return results
