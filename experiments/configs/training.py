@@ -174,6 +174,12 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   # 3.4x the batched throughput (README).
   config.planner.replan_segments = 2
   config.planner.max_waypoints = 0  # Path buffer W; 0: max_steps + 2.
+  # Lanes of the batched planner: a pool of queries, each lane loads the next query when
+  # its own is done (`mpnet_jax.planners.lanes`). Not in the seed (it plans one at a time).
+  config.planner.lanes = 64
+  # `--mode=benchmark_planners`: PNet NR's batched throughput also at these lane counts
+  # (`results/planner_lanes.*`); () for none.
+  config.planner.lanes_sweep = ()
   config.planner.fallback = "rrt_connect"  # HR's classical planner for unconnected segments.
   config.planner.fallback_time = 1.0  # Seconds per fallback segment.
   # 'pnet', 'adapted', 'best_meta' (lowest final seen validation L_meta) or meta stage names.
@@ -229,6 +235,7 @@ def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     learning_rate=1e-3,
   )
   config.rollout.update(num_steps=30, num_points=128)
+  config.planner.lanes_sweep = (1, 4, 16, 64, 256)
   config.meta.update(epochs=10, steps_per_epoch=20, paths_per_task=20, metasgd_order=1)
   config.rnet.hidden = (128,) * 3
   config.cnet.update(hidden=(128,) * 3, num_envs=1000, epochs=20)

@@ -3,6 +3,8 @@
 - `neural`: `plan`, `plan_queries`, `batched_planner`, `robot_planner` (joint space,
   one world per query) and the segment checkers
   (`robot_checker`, `box_checker`, `cloud_checker`); pure and jittable.
+- `lanes`: the planner's state machine, whose one `lax.while_loop` runs a pool of
+  queries on a fixed number of lanes (`plan` is its one-lane case).
 - `hybrid`: `plan_hybrid`, host side: `plan`, then OMPL on every segment left
   unconnected, then the float64 re-check.
 - `classical`: OMPL's RRT-Connect, RRT*, Informed-RRT* and BIT* (host side).
@@ -14,6 +16,7 @@
 from mpnet_jax.planners.hybrid import plan_hybrid
 from mpnet_jax.planners.neural import (
   CHECKERS,
+  DEFAULT_LANES,
   Plan,
   batched_planner,
   box_checker,
@@ -26,6 +29,7 @@ from mpnet_jax.planners.neural import (
 
 __all__ = (
   "CHECKERS",
+  "DEFAULT_LANES",
   "Plan",
   "batched_planner",
   "box_checker",

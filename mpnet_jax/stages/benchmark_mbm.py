@@ -339,9 +339,10 @@ def mpnet_baselines(
   stacked = worlds_lib.stack_worlds([pr.world for pr in problems])
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
-  shared = planners.robot_planner(apply_fn, robot, resolution=resolution, **options)
+  lanes = int(p.get("lanes", planners.DEFAULT_LANES))
+  shared = planners.robot_planner(apply_fn, robot, resolution=resolution, lanes=lanes, **options)
   own = planners.robot_planner(
-    apply_fn, robot, resolution=resolution, per_query_params=True, **options
+    apply_fn, robot, resolution=resolution, per_query_params=True, lanes=lanes, **options
   )
   keys = jax.random.split(seeds.planner_key(config.seed), len(problems))
   starts = jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32)
@@ -387,13 +388,12 @@ def mpnet_baselines(
         keys[sl],
       )
 
-    # Compiled once per kind of model (shared or per-problem parameters) and batch size,
-    # before the timing; the jit cache serves the other models.
-    one, many = fn, fn
+    # Compiled once per kind of model (shared or per-problem parameters) and batch size
+    # (one problem: one lane), before the timing; the jit cache serves the other models.
     jax.block_until_ready(fn(*args(slice(0, 1))))
     jax.block_until_ready(fn(*args(slice(None))))
     t0 = time.perf_counter()
-    batch = jax.device_get(jax.block_until_ready(many(*args(slice(None)))))
+    batch = jax.device_get(jax.block_until_ready(fn(*args(slice(None)))))
     batch_s = (time.perf_counter() - t0) / len(problems)
     for i, pr in enumerate(problems):
       world = pr.world
@@ -410,7 +410,7 @@ def mpnet_baselines(
         checker="panda spheres, float32 (re-checked in float64)",
       )
       t0 = time.perf_counter()
-      nr = jax.device_get(jax.block_until_ready(one(*args(slice(i, i + 1)))))
+      nr = jax.device_get(jax.block_until_ready(fn(*args(slice(i, i + 1)))))
       nr_s = time.perf_counter() - t0
       nr = jax.tree_util.tree_map(lambda a: a[0], nr)
       b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)

@@ -77,6 +77,7 @@ def check_planner_config(config: ml_collections.ConfigDict) -> None:
     ("replan_segments", 1),
     ("max_waypoints", 0),
     ("queries_per_env", 0),
+    ("lanes", 1),
   ):
     v = p[field]
     if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -96,6 +97,9 @@ def check_planner_config(config: ml_collections.ConfigDict) -> None:
   bad = [c for c in p.classical if c not in classical.PLANNERS]
   if bad:
     raise ValueError(f"config.planner.classical has {bad}; expected some of {classical.PLANNERS}.")
+  sweep = tuple(p.get("lanes_sweep", ()))
+  if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sweep):
+    raise ValueError(f"config.planner.lanes_sweep must hold ints >= 1, got {sweep!r}.")
   if not p.cloud_radius >= 0:
     raise ValueError(f"config.planner.cloud_radius must be >= 0, got {p.cloud_radius!r}.")
 
@@ -338,6 +342,7 @@ def _hybrid(apply_fn, neural, queries: Queries, i: int, config, bounds) -> plann
 def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, bounds, bar):
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
+  lanes = config.planner.lanes
   mp = _model_params(model, split_problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
@@ -356,12 +361,17 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   if block:  # Each environment's queries share its parameters: a nested vmap.
     blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(-1, block, *x.shape[1:]), tree)
     batch_fn = planners.batched_planner(
-      apply_fn, checker="box", stochastic=True, params_axis="env", **opts
+      apply_fn, checker="box", stochastic=True, params_axis="env", lanes=lanes, **opts
     )
     batch_args = (mp.params, *blocks(args), blocks(geometry), blocks(keys))
   else:
     batch_fn = planners.batched_planner(
-      apply_fn, checker="box", stochastic=True, params_axis=0 if per_query else None, **opts
+      apply_fn,
+      checker="box",
+      stochastic=True,
+      params_axis=0 if per_query else None,
+      lanes=lanes,
+      **opts,
     )
     params_q = (
       jax.tree_util.tree_map(lambda x: x[mp.env_pos], mp.params) if per_query else mp.params
@@ -410,6 +420,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   common = dict(
     checker="box",
     target="first",
+    lanes=min(lanes, num),
     compile_single_s=compile_single,
     compile_batch_s=compile_batch,
     adapt_time_per_env_s=mp.adapt_s,
@@ -453,8 +464,14 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
 
 def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
   """MPNet NR with the cloud checker (batched), judged by the exact box check."""
+  lanes = config.planner.lanes
   fn = planners.batched_planner(
-    apply_fn, checker="cloud", stochastic=True, params_axis=None, **plan_options(config)
+    apply_fn,
+    checker="cloud",
+    stochastic=True,
+    params_axis=None,
+    lanes=lanes,
+    **plan_options(config),
   )
   num = len(queries.starts)
   keys = jax.random.split(key, num)
@@ -489,11 +506,63 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
     checker="cloud",
     target="first",
     throughput_qps=num / batch_s,
+    lanes=min(lanes, num),
     batch_time_s=batch_s,
     compile_batch_s=compile_s,
     claimed_success_rate=float(np.mean(claimed)),
     mean_cloud_radius=float(np.mean(queries.radius)),
   )
+
+
+def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[dict[str, Any]]:
+  """PNet NR's batched throughput at each of `config.planner.lanes_sweep` lanes.
+
+  Every lane count plans the same queries with the same keys, so the plans must
+  be equal: `same_plans` records whether they are (the first count is the
+  reference).
+  """
+  num = len(queries.starts)
+  bounds_q = np.broadcast_to(np.asarray(bounds, np.float32), (num, *np.shape(bounds)))
+  args = (
+    model.params,
+    jnp.asarray(queries.encodings, jnp.float32),
+    jnp.asarray(queries.starts, jnp.float32),
+    jnp.asarray(queries.goals, jnp.float32),
+    tuple(jnp.asarray(g, jnp.float32) for g in (queries.box_centers, queries.box_sizes, bounds_q)),
+    jax.random.split(key, num),
+  )
+  rows, first = [], None
+  for lanes in config.planner.lanes_sweep:
+    fn = planners.batched_planner(
+      apply_fn, checker="box", stochastic=True, lanes=lanes, **plan_options(config)
+    )
+    fn, compile_s = _compiled(fn, *args)
+    out, batch_s = _timed(fn, *args)
+    out = jax.device_get(out)
+    first = out if first is None else first
+    same = all(
+      np.array_equal(a, b)
+      for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(first), strict=True)
+    )
+    ok = [
+      _exact_ok(out.points[i], out.mask[i], out.success[i], queries, i, bounds) for i in range(num)
+    ]
+    rows.append(
+      dict(
+        planner="mpnet_nr",
+        model=model.label,
+        split=group,
+        num_queries=num,
+        lanes=min(int(lanes), num),
+        throughput_qps=num / batch_s,
+        batch_time_s=batch_s,
+        compile_batch_s=compile_s,
+        success_rate=float(np.mean(ok)),
+        same_plans=bool(same),
+      )
+    )
+    watchdog.kick(f"{group}: lanes sweep at {lanes} lanes")
+  return rows
 
 
 def _classical_rows(name, queries, group, config, bounds, mpnet_cost, bar):
@@ -600,7 +669,7 @@ def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[st
   apply_fn = builders.pnet_apply_fn(config)
   bounds = np.asarray(ds.bounds, np.float64)
   key = seeds.planner_key(config.seed)
-  records, curves = [], {}
+  records, curves, sweep = [], {}, []
   for g, (group, split, split_problems) in enumerate(layout.test_splits(ds, workdir)):
     queries = split_queries(split, split_problems, config)
     num = len(queries.starts)
@@ -626,6 +695,10 @@ def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[st
       group_curves += cv
       if model.key == "pnet" or (mpnet_cost is None and m == len(models) - 1):
         mpnet_cost = hr_cost  # The cost target: MPNet HR with PNet (or the last model).
+      if model.key == "pnet" and config.planner.get("lanes_sweep", ()):
+        sweep += lanes_sweep(
+          apply_fn, model, queries, group, config, jax.random.fold_in(key, 1000 * g + m), bounds
+        )
       if model.key == "pnet":
         records.append(
           _cloud_row(
@@ -647,6 +720,8 @@ def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[st
     curves[group] = {c.label: (c.times, c.ok) for c in group_curves}
   budget = float(config.planner.classical_time)
   reporting.write_planner_results(workdir, records, curves, budget=budget)
+  if sweep:
+    reporting.write_lanes_results(workdir, sweep)
   # The config the records came from (`--mode=all` reruns the benchmark when it changes).
   layout.write_json(
     layout.results_path(workdir, "planners_meta.json"), {"config": config.to_dict()}

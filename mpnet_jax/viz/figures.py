@@ -289,6 +289,31 @@ def success_vs_time(
   return fig
 
 
+def throughput_vs_lanes(rows: Sequence[Mapping[str, Any]]) -> Figure:
+  """Batched queries per second against the number of lanes, one line per split (log-log).
+
+  Args:
+    rows: records with `split`, `lanes` and `throughput_qps`.
+
+  Returns:
+    A Figure.
+  """
+  fig = Figure(figsize=(5.2, 3.6))
+  ax = fig.add_subplot()
+  splits = list(dict.fromkeys(r["split"] for r in rows))
+  for split, (color, ls, lw) in zip(splits, _path_styles(len(splits) + 1)[1:], strict=True):
+    pts = sorted((r["lanes"], r["throughput_qps"]) for r in rows if r["split"] == split)
+    ax.plot(*zip(*pts, strict=True), color=color, ls=ls, lw=lw, marker="o", label=split)
+  ax.set_xscale("log", base=2)
+  ax.set_yscale("log")
+  ax.set_xlabel("lanes")
+  ax.set_ylabel("batched queries / s")
+  ax.grid(alpha=0.3, which="both")
+  ax.legend(fontsize=8)
+  ax.set_title("MPNet NR (PNet), one compiled pool")
+  return fig
+
+
 def planned_path(
   path: np.ndarray,
   *,

@@ -220,6 +220,32 @@ def write_planner_results(
   return written
 
 
+LANES_COLUMNS = (
+  ("split", "split"),
+  ("lanes", "lanes"),
+  ("num_queries", "queries"),
+  ("throughput_qps", "queries/s"),
+  ("batch_time_s", "batch s"),
+  ("compile_batch_s", "compile s"),
+  ("success_rate", "success"),
+  ("same_plans", "plans equal to the first count's"),
+)
+
+
+def write_lanes_results(workdir: str, rows: Sequence[dict[str, Any]]) -> list[str]:
+  """Writes `results/planner_lanes.{json,md}` and the throughput-vs-lanes figure."""
+  path = lambda name: layout.results_path(workdir, name)
+  layout.write_json(path("planner_lanes.json"), list(rows))
+  lines = ["| " + " | ".join(t for _, t in LANES_COLUMNS) + " |", "|" + "---|" * len(LANES_COLUMNS)]
+  fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)
+  for r in rows:
+    lines.append("| " + " | ".join(fmt(r[k]) for k, _ in LANES_COLUMNS) + " |")
+  layout.atomic_text(path("planner_lanes.md"), "\n".join(lines) + "\n")
+  return figures.save(
+    figures.throughput_vs_lanes(rows), layout.figure_stem(workdir, "planner_lanes")
+  )
+
+
 def write_learning_curves(workdir: str, stage: str, keys: Sequence[str]) -> str:
   """Writes `DIR/plots/<stage>_curve.png` (`keys` of the stage's log, log scale)."""
   fig = figures.learning_curves(

@@ -1,0 +1,167 @@
+"""Tests for mpnet_jax.planners.lanes: a query's Plan does not depend on its batch or lane.
+
+The policy is a real PNet (flax MLP with dropout, so every call draws from the
+query's own key) steering toward the goal, in random box worlds: its plans
+march, contract, replan, splice and fail, so every phase of the state machine
+runs in the pool.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnet_jax import planners
+from mpnet_jax.core import models
+from mpnet_jax.planners import lanes
+
+OPTS = dict(max_steps=24, num_replans=4, replan_steps=12, replan_segments=2)
+
+
+@functools.cache
+def _policy():
+  pnet = models.PNet(out_dim=2, hidden=(32, 32), num_dropout_layers=1, dropout_rate=0.3)
+  params = pnet.init(jax.random.PRNGKey(0), jnp.zeros(8))["params"]
+
+  def apply_fn(params, x, key=None):
+    cur, tgt = x[-4:-2], x[-2:]
+    if key is None:
+      h = pnet.apply({"params": params}, x)
+    else:
+      h = pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
+    d = tgt - cur + 8.0 * h
+    return cur + 3.0 * d / jnp.maximum(jnp.linalg.norm(d), 1e-6)
+
+  return apply_fn, params
+
+
+def _queries(num: int, seed: int = 0):
+  """`num` free queries, 10 per random world of 8 boxes in [-20, 20]^2."""
+  rng = np.random.default_rng(seed)
+  centers, sizes, starts, goals = [], [], [], []
+  while len(starts) < num:
+    c, s = rng.uniform(-15, 15, (8, 2)), rng.uniform(2, 8, (8, 2))
+    for _ in range(10):
+      while True:
+        p = rng.uniform(-19, 19, (2, 2))
+        if not np.any(np.all(np.abs(p[:, None] - c[None]) <= s[None] / 2, -1)):
+          break
+      centers.append(c), sizes.append(s), starts.append(p[0]), goals.append(p[1])
+  f32 = lambda x: jnp.asarray(np.stack(x[:num]), jnp.float32)
+  bounds = jnp.asarray(np.tile([[-20.0, 20.0]], (num, 2, 1)), jnp.float32)
+  encodings = jnp.asarray(rng.normal(size=(num, 4)), jnp.float32)
+  keys = jax.random.split(jax.random.PRNGKey(seed + 1), num)
+  return encodings, f32(starts), f32(goals), (f32(centers), f32(sizes), bounds), keys
+
+
+def _rows(tree, sl):
+  return jax.tree_util.tree_map(lambda x: x[sl], tree)
+
+
+def _assert_plans_equal(a: planners.Plan, b: planners.Plan, what: str) -> None:
+  for field in planners.Plan._fields:
+    np.testing.assert_array_equal(
+      np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), err_msg=f"{what}: {field}"
+    )
+
+
+def test_a_query_plans_the_same_alone_in_a_batch_of_7_and_in_a_pool_of_200_on_16_lanes():
+  apply_fn, params = _policy()
+  encodings, starts, goals, geometry, keys = _queries(200)
+  pool = jax.device_get(
+    planners.batched_planner(apply_fn, lanes=16, **OPTS)(
+      params, encodings, starts, goals, geometry, keys
+    )
+  )
+  # Every phase ran: first plans, replanning rounds (some queries use all of them), failures.
+  replans = np.asarray(pool.num_replans)
+  assert 0.5 < pool.success.mean() < 1.0, pool.success.mean()
+  assert (replans > 0).sum() >= 10 and (replans == OPTS["num_replans"]).any()
+  batch = jax.device_get(
+    planners.batched_planner(apply_fn, **OPTS)(
+      params, *_rows((encodings, starts, goals, geometry, keys), slice(0, 7))
+    )
+  )
+  _assert_plans_equal(batch, _rows(pool, slice(0, 7)), "batch of 7 vs pool")
+  chk = jax.jit(
+    lambda e, s, g, c, z, b, k: planners.plan(
+      apply_fn, params, e, s, g, segment_collides=planners.box_checker(c, z), bounds=b, rng=k,
+      **OPTS,
+    )
+  )  # fmt: skip
+  # Alone: the 7 queries of the batch, and the pool's replanned queries up to 12.
+  replanned = [int(i) for i in np.flatnonzero(replans > 0) if i >= 7][:5]
+  for i in list(range(7)) + replanned:
+    alone = chk(encodings[i], starts[i], goals[i], *_rows(geometry, i), keys[i])
+    _assert_plans_equal(alone, _rows(pool, i), f"query {i} alone vs pool")
+
+
+def test_lane_count_changes_nothing_and_grouped_parameters_match_per_query_ones():
+  apply_fn, params = _policy()
+  encodings, starts, goals, geometry, keys = _queries(12, seed=3)
+  args = (encodings, starts, goals, geometry, keys)
+  # Two "environments" of six queries, each with its own (scaled) parameters.
+  scale = jnp.array([1.0, 0.5])
+  per_env = jax.tree_util.tree_map(lambda x: x[None] * scale.reshape(2, *[1] * x.ndim), params)
+  per_query = jax.tree_util.tree_map(lambda x: jnp.repeat(x, 6, axis=0), per_env)
+  reference = None
+  for lanes_ in (1, 5):
+    out = planners.batched_planner(apply_fn, params_axis=0, lanes=lanes_, **OPTS)(per_query, *args)
+    reference = out if reference is None else reference
+    _assert_plans_equal(out, reference, f"{lanes_} lanes")
+  blocks = jax.tree_util.tree_map(lambda x: x.reshape(2, 6, *x.shape[1:]), args)
+  grouped = planners.batched_planner(apply_fn, params_axis="env", lanes=4, **OPTS)(per_env, *blocks)
+  _assert_plans_equal(
+    jax.tree_util.tree_map(lambda x: x.reshape(12, *x.shape[2:]), grouped), reference, "grouped"
+  )
+  # The two parameter sets plan differently, so the grouping is not vacuous.
+  shared = planners.batched_planner(apply_fn, lanes=4, **OPTS)(params, *args)
+  assert not np.array_equal(np.asarray(shared.points[6:]), np.asarray(reference.points[6:]))
+  np.testing.assert_array_equal(np.asarray(shared.points[:6]), np.asarray(reference.points[:6]))
+
+
+def test_march_and_contraction_steps_match_their_whole_loops():
+  apply_fn, params = _policy()
+  chk = planners.box_checker(np.array([[0.0, 0.0]]), np.array([[6.0, 6.0]]))
+  free = lanes.free_fn(chk, np.inf)
+  policy = lambda cur, tgt, key: apply_fn(params, jnp.concatenate([jnp.zeros(4), cur, tgt]), key)
+  a, b = jnp.array([-8.0, 0.5]), jnp.array([8.0, -0.5])
+  points, count, connected, calls = lanes.march(policy, free, a, b, jax.random.PRNGKey(2), 30)
+  assert bool(connected) and 2 < int(count) <= 32 and int(calls) == int(count) - 2
+  # By hand, one step at a time (eagerly), with a larger buffer: the same march.
+  m = lanes.march_init(a, b, jax.random.PRNGKey(2), 30, True, free, 40)
+  steps = 0
+  while bool(lanes.march_active(m)):
+    m = lanes.march_step(m, policy, free)
+    steps += 1
+  pts2, count2, _ = lanes.march_points(m)
+  assert steps == int(calls) and int(count2) == int(count)
+  # Op by op here, fused in the compiled loop: equal to float32 rounding.
+  np.testing.assert_allclose(
+    np.asarray(pts2[: int(count)]), np.asarray(points[: int(count)]), atol=1e-5
+  )
+  # A step past the end changes nothing.
+  same = lanes.march_step(m, policy, free)
+  for x, y in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(m), strict=True):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  out, n = lanes.contract(points, count, free, b)
+  assert 2 <= int(n) < int(count)
+  for k in range(int(n) - 1):  # Every kept segment is free; the path still runs a -> b.
+    assert bool(free(out[k], out[k + 1]))
+  np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(a))
+  np.testing.assert_array_equal(np.asarray(out[int(n) - 1]), np.asarray(b))
+
+
+@pytest.mark.parametrize("value", [0, -3, 2.5, True])
+def test_bad_lane_counts_are_refused(value):
+  apply_fn, _ = _policy()
+  with pytest.raises(ValueError, match="lanes"):
+    planners.batched_planner(apply_fn, lanes=value, **OPTS)
+
+
+def test_unknown_planner_options_are_refused():
+  apply_fn, _ = _policy()
+  with pytest.raises(TypeError, match="max_step"):
+    planners.batched_planner(apply_fn, max_step=3)
