@@ -102,3 +102,43 @@ def test_common_cost_ratio_is_over_the_queries_every_planner_solved():
   np.testing.assert_allclose(records[0]["cost_ratio_common"], 1.3)  # Queries 0 and 2 only.
   np.testing.assert_allclose(records[1]["cost_ratio_common"], 1.1)
   assert records[0]["num_common"] == 2 and "cost_ratio_common" not in records[2]
+
+
+def test_lanes_sweep_records_throughput_and_equal_plans_at_every_lane_count(tmp_path):
+  """`lanes_sweep` on a greedy policy around one box: rows, table and figure."""
+  import jax
+  import jax.numpy as jnp
+
+  def apply_fn(params, x, key=None):
+    cur, tgt = x[-4:-2], x[-2:]
+    step = tgt - cur + (0.0 if key is None else 8.0 * jax.random.normal(key, (2,)))
+    return cur + 2.0 * step / jnp.maximum(jnp.linalg.norm(step), 1e-6)
+
+  rng = np.random.default_rng(0)
+  num = 9
+  starts = np.column_stack([rng.uniform(-18, -6, num), rng.uniform(-10, 10, num)])
+  goals = np.column_stack([rng.uniform(6, 18, num), rng.uniform(-10, 10, num)])
+  box = lambda v: np.broadcast_to(np.asarray(v, float), (num, 1, 2))
+  queries = benchmark_planners.Queries(
+    env_row=np.zeros(num, int), env_ids=np.zeros(num, int), starts=starts, goals=goals,
+    expert=[np.stack([s, g]) for s, g in zip(starts, goals, strict=True)],
+    expert_cost=np.linalg.norm(goals - starts, axis=1), encodings=np.zeros((num, 3)),
+    box_centers=box([[0.0, 0.0]]), box_sizes=box([[6.0, 10.0]]),
+    clouds=np.zeros((num, 1, 2)), radius=np.zeros(num),
+  )  # fmt: skip
+  config = simple2d.get_config("tiny")
+  config.planner.update(lanes_sweep=(1, 4, 16), max_steps=20, num_replans=3, replan_steps=10)
+  model = benchmark_planners.PlanningModel("pnet", "PNet", None, None)
+  bounds = np.array([[-20.0, 20.0], [-20.0, 20.0]])
+  rows = benchmark_planners.lanes_sweep(
+    apply_fn, model, queries, "seen", config, jax.random.PRNGKey(0), bounds
+  )
+  assert [r["lanes"] for r in rows] == [1, 4, 9]  # At most one lane per query.
+  assert all(r["same_plans"] and r["throughput_qps"] > 0 for r in rows)
+  # The wall (x in [-3, 3], |y| <= 5) needs replanning: some queries solve it, and
+  # every success passed the float64 re-check against the box.
+  assert 0 < rows[0]["success_rate"] <= 1 and len({r["success_rate"] for r in rows}) == 1
+  written = reporting.write_lanes_results(str(tmp_path), rows)
+  table = (tmp_path / "results" / "planner_lanes.md").read_text()
+  assert table.count("\n") == 2 + len(rows) and "| seen | 16 |" not in table
+  assert any(w.endswith(".png") for w in written)
