@@ -17,12 +17,23 @@ Here the same algorithm is one step function. Each lane holds one query and a
   round, or stores its `Plan` and loads the next query of the pool (`IDLE`
   once the pool is empty).
 
-A fixed number of lanes works through the pool; no lane waits for another. Each
-kind of work runs (`lax.cond`) only when some lane needs it, and all lanes'
-network calls are one batched matmul per step. Each query keeps its own PRNG
-key and budgets, and every decision depends only on its own state, so its
-`Plan` is the same alone, in any batch, in any lane: it is also the `Plan` of
-the nested-loop algorithm (same keys, same order of operations).
+A fixed number of lanes works through the pool; no lane waits for another
+query to finish. Each step makes one network call for each active march (up
+to one per lane, all in one batched matmul), then runs the other kind of work
+that the most lanes wait for, on all of them (`lax.switch`: the other kinds
+cost nothing that step). Each query keeps its own PRNG key and budgets, and
+every decision depends only on its own state, so its `Plan` is the same alone,
+in any batch and in any lane, and the same as the nested-loop algorithm's
+(same keys, same order of operations). One caveat, of float32 and not of the
+algorithm: XLA:CPU's matmul can round a row differently depending on how many
+rows it multiplies at once, so the network's outputs, and so the waypoints,
+may differ in their last bits between batch sizes (2.4e-5 at most on 200
+queries of a 256-wide PNet, every decision the same).
+
+On a CPU the batch buys less than on an accelerator: a step's cost grows about
+linearly with the lanes there (the network with dropout, the segment checks),
+so a few lanes plan the most queries per second; `config.planner.lanes_sweep`
+measures it.
 """
 
 from __future__ import annotations
@@ -35,7 +46,8 @@ import jax
 import jax.numpy as jnp
 
 # The phases of a lane.
-MARCH, SUB_LSC, DROP, LSC, FLAGS, IDLE = range(6)
+MARCH, SUB_LSC, DROP, LSC, FLAGS, LOAD, IDLE = range(7)
+
 
 SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -343,11 +355,10 @@ class _Machine:
       marches=marches,
     )
 
-  def march(self, lane: Lane) -> Lane:
+  def march(self, m: March, lane: Lane) -> March:
+    """One network call of march `m` of `lane` (a march's lane is read, not changed)."""
     free, _ = self.checks(lane)
-    policy = self.lane_policy(lane)
-    marches = jax.vmap(lambda m: march_step(m, policy, free))(lane.marches)
-    return lane._replace(marches=marches)
+    return march_step(m, self.lane_policy(lane), free)
 
   def march_done(self, lane: Lane) -> Lane:
     """After the lane's marches: the first plan's path, or the replanning marches' LSC."""
@@ -440,7 +451,7 @@ class _Machine:
     )
     replan = ~feasible & lane.ends_free & (lane.rounds < self.opts.num_replans)
     return lane._replace(
-      phase=jnp.where(replan, MARCH, IDLE).astype(jnp.int32),  # IDLE: done, to be stored.
+      phase=jnp.where(replan, MARCH, LOAD).astype(jnp.int32),  # LOAD: done, to be stored.
       flags=flags,
       feasible=feasible,
       first=jnp.array(False),
@@ -462,15 +473,6 @@ class _Machine:
     )
 
 
-def _gated(mask: jax.Array, fn, lanes: Lane) -> Lane:
-  """`fn` on every lane, kept where `mask`; skipped when no lane needs it."""
-
-  def run(lanes):
-    return _where_lanes(mask, jax.vmap(fn)(lanes), lanes)
-
-  return jax.lax.cond(jnp.any(mask), run, lambda lanes: lanes, lanes)
-
-
 def _where_lanes(mask: jax.Array, new, old):
   def pick(x, y):
     m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
@@ -488,8 +490,14 @@ def plan_pool(
   lanes: int,
   opts: Options,
   params_table: Any = None,
-) -> Plan:
+  return_steps: bool = False,
+) -> Plan | tuple[Plan, jax.Array]:
   """Plans a pool of queries on `lanes` lanes in one `lax.while_loop`.
+
+  Each step makes the network calls of up to `lanes` active marches (one
+  batched matmul), then runs the other kind of work that the most lanes wait
+  for. A lane whose query is done stores its `Plan` and loads the next query
+  of the pool.
 
   Args:
     policy: `(params, encoding [E], current [D], target [D], key) -> [D]`;
@@ -503,13 +511,15 @@ def plan_pool(
     opts: the budgets.
     params_table: a pytree with a leading axis that `params_index` indexes,
       or None.
+    return_steps: also return the number of steps the loop took.
 
   Returns:
-    The `Plan`s, with a leading `[Q]` axis, in the pool's order.
+    The `Plan`s, with a leading `[Q]` axis, in the pool's order (and the
+    steps, with `return_steps`).
   """
   machine = _Machine(policy, make_checks, opts)
   index, encodings, starts, goals, geometry, keys = queries
-  q = num_queries
+  q, r = num_queries, opts.replan_segments
 
   def query(i):
     i = jnp.minimum(i, q - 1)
@@ -519,62 +529,116 @@ def plan_pool(
     )
     return params, encodings[i], starts[i], goals[i], take(geometry), keys[i]
 
-  def fresh(qid):
-    """A lane with query `qid` loaded (IDLE with no query when `qid >= Q`)."""
-    params, encoding, start, goal, geom, key = query(qid)
-    w, d, r, s = opts.width, start.shape[0], opts.replan_segments, machine.size
-    blank_march = jax.vmap(
-      lambda v: march_init(start, goal, key, 0, v, lambda a, b: jnp.array(False), s)
-    )(jnp.zeros((r,), bool))
-    blank = Lane(
-      qid=qid, phase=jnp.int32(IDLE), params=params, encoding=encoding, start=start, goal=goal,
-      geometry=geom, key_rounds=key, ends_free=jnp.array(False), first=jnp.array(True),
-      rounds=jnp.zeros((), jnp.int32), calls=jnp.zeros((), jnp.int32),
+  def blank(_):
+    """A lane waiting for a query (phase LOAD, no query: `qid = Q`)."""
+    params, encoding, start, goal, geom, key = query(jnp.int32(0))
+    w, d, s = opts.width, start.shape[0], machine.size
+    never = lambda a, b: jnp.array(False)
+    marches = jax.vmap(lambda v: march_init(start, goal, key, 0, v, never, s))(
+      jnp.zeros((r,), bool)
+    )
+    pts = jnp.broadcast_to(goal, (r, s + 2, d))
+    return Lane(
+      qid=jnp.int32(q), phase=jnp.int32(LOAD), params=params, encoding=encoding, start=start,
+      goal=goal, geometry=geom, key_rounds=key, ends_free=jnp.array(False),
+      first=jnp.array(True), rounds=jnp.zeros((), jnp.int32), calls=jnp.zeros((), jnp.int32),
       points=jnp.broadcast_to(goal, (w, d)), n=jnp.int32(2), flags=jnp.zeros((w,), bool),
-      feasible=jnp.array(False), marches=blank_march, sel=jnp.zeros((r,), jnp.int32),
-      sub_n=jnp.full((r,), 2, jnp.int32), sub_points=jnp.broadcast_to(goal, (r, s + 2, d)),
-      sub=jax.vmap(contract_init)(
-        jnp.broadcast_to(goal, (r, s + 2, d)), jnp.broadcast_to(goal, (r, d))),
+      feasible=jnp.array(False), marches=marches, sel=jnp.zeros((r,), jnp.int32),
+      sub_n=jnp.full((r,), 2, jnp.int32), sub_points=pts,
+      sub=jax.vmap(contract_init)(pts, jnp.broadcast_to(goal, (r, d))),
       lsc=contract_init(jnp.broadcast_to(goal, (w, d)), goal),
     )  # fmt: skip
-    return machine.load(blank, qid, jnp.where(qid < q, MARCH, IDLE).astype(jnp.int32), query(qid))
 
-  lane_ids = jnp.arange(lanes, dtype=jnp.int32)
-  state = jax.vmap(fresh)(lane_ids)
+  def load(lane, qid):
+    phase = jnp.where(qid < q, MARCH, IDLE).astype(jnp.int32)
+    return machine.load(lane, jnp.minimum(qid, q).astype(jnp.int32), phase, query(qid))
+
+  state = jax.vmap(blank)(jnp.arange(lanes))
   template = jax.eval_shape(machine.result, jax.tree_util.tree_map(lambda x: x[0], state))
   results = jax.tree_util.tree_map(lambda s: jnp.zeros((q, *s.shape), s.dtype), template)
-  init = (state, jnp.int32(lanes), results)
+
+  def flat(m):  # [L, R, ...] -> [L * R, ...]
+    return jax.tree_util.tree_map(lambda x: x.reshape(lanes * r, *x.shape[2:]), m)
+
+  def march_calls(state):
+    """One call of each of the first `lanes` active marches (of any lanes): one matmul."""
+    active = jax.vmap(jax.vmap(march_active))(state.marches).reshape(-1)
+    (idx,) = jnp.nonzero(active, size=lanes, fill_value=lanes * r)
+    at = lambda tree, i, n: jax.tree_util.tree_map(lambda x: x[jnp.minimum(i, n - 1)], tree)
+
+    def run(marches):
+      new = jax.vmap(machine.march)(at(marches, idx, lanes * r), at(state, idx // r, lanes))
+      return jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y, mode="drop"), marches, new)
+
+    marches = jax.lax.cond(jnp.any(active), run, lambda m: m, flat(state.marches))
+    return jax.tree_util.tree_map(lambda x: x.reshape(lanes, r, *x.shape[1:]), marches)
+
+  def everywhere(fn):
+    """`fn` on every lane, kept where `mask`."""
+    return lambda mask, state, *args: _where_lanes(mask, jax.vmap(fn)(state, *args), state)
+
+  def load_next(mask, state, next_id):
+    qid = jnp.where(mask, next_id + jnp.cumsum(mask.astype(jnp.int32)) - 1, q)
+    return everywhere(load)(mask, state, qid.astype(jnp.int32))
+
+  kinds = (
+    lambda mask, state: state._replace(marches=march_calls(state)),
+    everywhere(machine.march_done),
+    everywhere(machine.sub_lsc),
+    everywhere(machine.splice),
+    everywhere(machine.drop),
+    everywhere(machine.lsc),
+    everywhere(machine.flags),
+  )
 
   def step(carry):
+    """The network calls, then the other kind of work that the most lanes wait for."""
     state, next_id, results = carry
-    state = _gated(state.phase == MARCH, machine.march, state)
-    marched = (state.phase == MARCH) & ~jnp.any(jax.vmap(march_active)(state.marches), axis=-1)
-    state = _gated(marched, machine.march_done, state)
-    state = _gated(state.phase == SUB_LSC, machine.sub_lsc, state)
-    contracted = (state.phase == SUB_LSC) & jnp.all(state.sub.i >= state.sub_n - 1, axis=-1)
-    state = _gated(contracted, machine.splice, state)
-    state = _gated(state.phase == DROP, machine.drop, state)
-    state = _gated(state.phase == LSC, machine.lsc, state)
-    checking = state.phase == FLAGS
-    state = _gated(checking, machine.flags, state)
-    # Lanes whose query is done store its plan and load the next query of the pool.
-    done = checking & (state.phase == IDLE) & (state.qid < q)
+    marching = jnp.any(jax.vmap(jax.vmap(march_active))(state.marches), axis=-1)
+    contracted = jnp.all(state.sub.i >= state.sub_n - 1, axis=-1)
+    masks = jnp.stack(
+      [
+        (state.phase == MARCH) & marching,
+        (state.phase == MARCH) & ~marching,
+        (state.phase == SUB_LSC) & ~contracted,
+        (state.phase == SUB_LSC) & contracted,
+        state.phase == DROP,
+        state.phase == LSC,
+        state.phase == FLAGS,
+      ]
+    )
+    # The network calls run whenever a march is active; then the other kind that the most
+    # lanes wait for.
+    state = jax.lax.cond(jnp.any(masks[0]), lambda st: kinds[0](masks[0], st), lambda st: st, state)
+    counts = jnp.sum(masks[1:], axis=1)
+    others = [lambda st, k=k: kinds[k](masks[k], st) for k in range(1, len(kinds))]
+    state = jax.lax.cond(
+      jnp.any(counts > 0),
+      lambda st: jax.lax.switch(jnp.argmax(counts), others, st),
+      lambda st: st,
+      state,
+    )
+    # A lane whose query is done stores its plan and loads the next query of the pool
+    # (IDLE once the pool is empty).
+    done = state.phase == LOAD
 
     def store_and_load(args):
       state, next_id, results = args
       plans = jax.vmap(machine.result)(state)
-      slot = jnp.where(done, state.qid, q)
-      results = jax.tree_util.tree_map(lambda r, p: r.at[slot].set(p, mode="drop"), results, plans)
-      qid = next_id + jnp.cumsum(done.astype(jnp.int32)) - 1
-      qid = jnp.where(done & (qid < q), qid, q).astype(jnp.int32)
-      loaded = jax.vmap(fresh)(qid)
-      state = _where_lanes(done, loaded, state)
+      slot = jnp.where(done & (state.qid < q), state.qid, q)
+      results = jax.tree_util.tree_map(lambda x, p: x.at[slot].set(p, mode="drop"), results, plans)
+      state = load_next(done, state, next_id)
       return state, next_id + jnp.sum(done).astype(jnp.int32), results
 
-    return jax.lax.cond(jnp.any(done), store_and_load, lambda args: args, (state, next_id, results))
+    return jax.lax.cond(jnp.any(done), store_and_load, lambda a: a, (state, next_id, results))
 
   def busy(carry):
     return jnp.any(carry[0].phase != IDLE)
 
-  _, _, results = jax.lax.while_loop(busy, step, init)
-  return results
+  def counted(carry):
+    inner, steps = carry
+    return step(inner), steps + 1
+
+  init = ((state, jnp.int32(0), results), jnp.zeros((), jnp.int32))
+  (_, _, results), steps = jax.lax.while_loop(lambda carry: busy(carry[0]), counted, init)
+  return (results, steps) if return_steps else results

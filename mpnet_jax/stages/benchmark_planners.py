@@ -517,9 +517,11 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
 def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[dict[str, Any]]:
   """PNet NR's batched throughput at each of `config.planner.lanes_sweep` lanes.
 
-  Every lane count plans the same queries with the same keys, so the plans must
-  be equal: `same_plans` records whether they are (the first count is the
-  reference).
+  Every lane count plans the same queries with the same keys, so every
+  decision must be the same: `same_decisions` records whether mask, success,
+  calls and replans equal the first count's, and `max_point_difference` how far
+  the waypoints are apart (float32 rounding of the network at another batch
+  size; `mpnet_jax.planners.lanes`).
   """
   num = len(queries.starts)
   bounds_q = np.broadcast_to(np.asarray(bounds, np.float32), (num, *np.shape(bounds)))
@@ -541,8 +543,8 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
     out = jax.device_get(out)
     first = out if first is None else first
     same = all(
-      np.array_equal(a, b)
-      for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(first), strict=True)
+      np.array_equal(getattr(out, f), getattr(first, f))
+      for f in ("mask", "success", "free", "num_calls", "num_replans")
     )
     ok = [
       _exact_ok(out.points[i], out.mask[i], out.success[i], queries, i, bounds) for i in range(num)
@@ -558,7 +560,8 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
         batch_time_s=batch_s,
         compile_batch_s=compile_s,
         success_rate=float(np.mean(ok)),
-        same_plans=bool(same),
+        same_decisions=bool(same),
+        max_point_difference=float(np.max(np.abs(out.points - first.points))),
       )
     )
     watchdog.kick(f"{group}: lanes sweep at {lanes} lanes")

@@ -228,7 +228,8 @@ LANES_COLUMNS = (
   ("batch_time_s", "batch s"),
   ("compile_batch_s", "compile s"),
   ("success_rate", "success"),
-  ("same_plans", "plans equal to the first count's"),
+  ("same_decisions", "decisions equal to the first count's"),
+  ("max_point_difference", "max waypoint difference"),
 )
 
 

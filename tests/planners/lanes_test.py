@@ -61,10 +61,19 @@ def _rows(tree, sl):
 
 
 def _assert_plans_equal(a: planners.Plan, b: planners.Plan, what: str) -> None:
+  """Every decision equal; the waypoints equal to float32 rounding.
+
+  XLA:CPU's matmul rounds a row differently depending on how many rows it
+  multiplies at once (one lane, a batch, a pool), so the network's outputs
+  may differ in their last bits between batch sizes: the points agree to
+  about 1e-6 of the workspace, and every decision they lead to is the same.
+  """
   for field in planners.Plan._fields:
-    np.testing.assert_array_equal(
-      np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), err_msg=f"{what}: {field}"
-    )
+    x, y = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
+    if field == "points":
+      np.testing.assert_allclose(x, y, rtol=0, atol=1e-4, err_msg=f"{what}: {field}")
+    else:
+      np.testing.assert_array_equal(x, y, err_msg=f"{what}: {field}")
 
 
 def test_a_query_plans_the_same_alone_in_a_batch_of_7_and_in_a_pool_of_200_on_16_lanes():
@@ -119,7 +128,7 @@ def test_lane_count_changes_nothing_and_grouped_parameters_match_per_query_ones(
   # The two parameter sets plan differently, so the grouping is not vacuous.
   shared = planners.batched_planner(apply_fn, lanes=4, **OPTS)(params, *args)
   assert not np.array_equal(np.asarray(shared.points[6:]), np.asarray(reference.points[6:]))
-  np.testing.assert_array_equal(np.asarray(shared.points[:6]), np.asarray(reference.points[:6]))
+  _assert_plans_equal(_rows(shared, slice(0, 6)), _rows(reference, slice(0, 6)), "shared, env 0")
 
 
 def test_march_and_contraction_steps_match_their_whole_loops():

@@ -134,7 +134,8 @@ def test_lanes_sweep_records_throughput_and_equal_plans_at_every_lane_count(tmp_
     apply_fn, model, queries, "seen", config, jax.random.PRNGKey(0), bounds
   )
   assert [r["lanes"] for r in rows] == [1, 4, 9]  # At most one lane per query.
-  assert all(r["same_plans"] and r["throughput_qps"] > 0 for r in rows)
+  assert all(r["same_decisions"] and r["throughput_qps"] > 0 for r in rows)
+  assert all(r["max_point_difference"] < 1e-4 for r in rows)
   # The wall (x in [-3, 3], |y| <= 5) needs replanning: some queries solve it, and
   # every success passed the float64 re-check against the box.
   assert 0 < rows[0]["success_rate"] <= 1 and len({r["success_rate"] for r in rows}) == 1
