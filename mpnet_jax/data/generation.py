@@ -27,6 +27,7 @@ from absl import logging
 
 from mpnet_jax.data import datasets, environments, experts, geometry
 from mpnet_jax.runtime import seeds
+from mpnet_jax.runtime.progress import bar as progress_bar
 
 _DATA_FIELDS = {
   "env_seed": int,
@@ -471,7 +472,7 @@ def generate_dataset(
   `c % n == i` are made here; n such runs (on n machines sharing the
   directory, or whose `envs/` and `enet/` folders are merged) make the whole
   dataset, and an unsharded run afterwards only checks it.
-    progress: Whether to show a tqdm progress bar.
+    progress: Whether to show a progress bar (plain lines when stderr is not a terminal).
 
   Returns:
     A `GenerateResult`.
@@ -548,9 +549,7 @@ def generate_dataset(
     num_workers if num_workers is not None else full["data"].get("num_workers", 0)
   )
   workers = min(workers, max(len(tasks), 1))
-  from tqdm import auto as tqdm
-
-  bar = tqdm.tqdm(total=len(tasks), desc="environments", unit="env", disable=not progress)
+  bar = progress_bar(total=len(tasks), desc="environments", unit="env", disable=not progress)
   if workers <= 1:
     for task in tasks:
       _env_task(task)
@@ -612,11 +611,9 @@ def _generate_enet(
   if not ids_done:
     datasets._atomic_write(ids_path, lambda f: np.save(f, ids))
   num_chunks = -(-len(ids) // datasets.ENET_CHUNK)
-  from tqdm import auto as tqdm
-
   written = 0
   mine = range(shard, num_chunks, num_shards)
-  for c in tqdm.tqdm(mine, desc="enet clouds", unit="chunk", disable=not progress):
+  for c in progress_bar(mine, desc="enet clouds", unit="chunk", disable=not progress):
     path = os.path.join(out, f"clouds_{c:05d}.npy")
     chunk_ids = ids[c * datasets.ENET_CHUNK : (c + 1) * datasets.ENET_CHUNK]
     if os.path.exists(path):

@@ -28,13 +28,13 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from absl import logging
-from tqdm.auto import tqdm
 
 from mpnet_jax.core import adaptation, metrics, splines
 from mpnet_jax.experiment import builders, layout, variants
 from mpnet_jax.experiment.builders import MetaParams, MetaProblem
 from mpnet_jax.experiment.tasks import SplitProblems
 from mpnet_jax.runtime import watchdog
+from mpnet_jax.runtime.progress import bar as progress_bar
 from mpnet_jax.viz import reporting
 
 
@@ -226,7 +226,10 @@ def evaluate_method(
     predicted paths of the first environment [P, N, D])`.
   """
   per_path, before, after, first_paths = [], [], [], None
-  for e in tqdm(range(split.num_envs), desc=desc, disable=not progress, leave=False, unit="env"):
+  envs = progress_bar(
+    range(split.num_envs), desc=desc, disable=not progress, leave=False, unit="env"
+  )
+  for e in envs:
     m, b, a, paths = run(
       params,
       split.env_task(e),

@@ -41,13 +41,13 @@ import ml_collections
 import numpy as np
 import optax
 from absl import logging
-from tqdm.auto import tqdm
 
 from mpnet_jax.core import losses, models
 from mpnet_jax.core.meta import Params
 from mpnet_jax.experiment import builders, layout, tasks
 from mpnet_jax.experiment.builders import TrainState
 from mpnet_jax.runtime import seeds, sharding, watchdog
+from mpnet_jax.runtime.progress import bar as progress_bar
 from mpnet_jax.viz import reporting
 
 Batch = Any
@@ -373,7 +373,7 @@ def fit(
       epoch, logged after `train_loss`.
     curve_keys: the log keys of `DIR/plots/<stage>_curve.png` (default
       `train_loss` and the validation keys).
-    progress: show a tqdm bar.
+    progress: show a progress bar (plain lines when stderr is not a terminal).
     allow_config_change: when the stage has a checkpoint (epochs left or
       finished), whether `metadata['config']` may differ from the
       checkpoint's (beyond `RESUMABLE_FIELDS` and `STAGE_FREE_FIELDS`); None
@@ -437,7 +437,9 @@ def fit(
       row = {"epoch": 0, "step": 0, "num_devices": num_devices, **evaluate(state.params)}
       layout.append_log(workdir, stage, row)
     dog.kick("epoch 0 validated")
-    bar = tqdm(range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch")
+    bar = progress_bar(
+      range(start_epoch, num_epochs), desc=stage, disable=not progress, unit="epoch"
+    )
     for epoch in bar:
       t0, before = time.time(), state
       if scan:

@@ -6,6 +6,7 @@ End-to-end meta-training runs (which also go through `fit`) are in
 
 import json
 import os
+import re
 import shutil
 
 import jax
@@ -113,6 +114,23 @@ def test_fit_learns_and_resume_equals_uninterrupted(tmp_path):
   assert [r["epoch"] for r in log] == list(range(7))
   assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"]
   assert os.path.exists(tmp_path / "b" / "plots" / "toy_curve.png")
+
+
+def test_fit_writes_plain_progress_lines_to_a_log(tmp_path, capsys):
+  # The test's stderr is not a terminal (as a log): plain lines, no carriage returns.
+  state, step, data, eval_fn = _regression_setup()
+  batches = train.shuffled_batches(data, 16, 3)
+  wd = str(tmp_path)
+  train.fit(step, batches, eval_fn, stage="toy", workdir=wd, state=state, num_epochs=2)
+  err = capsys.readouterr().err
+  assert "\r" not in err
+  lines = [line for line in err.splitlines() if line.startswith("toy: ")]
+  last = layout.read_log(wd, "toy")[-1]
+  losses = f"train_loss={last['train_loss']:.4g}, val_loss={last['val_loss']:.4g}"
+  assert re.fullmatch(rf"toy: 2/2 epoch \(100%\) \d+\.\d s {re.escape(losses)}", lines[-1])
+  # Before it, at most the timed line of the first epoch (when it took over 10 s).
+  assert all(re.match(r"toy: 1/2 epoch \(50%\) ", line) for line in lines[:-1]), err
+  assert len(lines) <= 2, err
 
 
 def test_fit_skips_and_counts_non_finite_steps_and_stops_when_all_are(tmp_path):
