@@ -13,7 +13,9 @@ A = 5, with the inner loop of adaptation (`adapt.alpha`, `adapt.clipnorm`,
 widths come from `mpnet_jax.core.models`.
 
 `small(config)` and `tiny(config)` shrink models and epochs so the pipeline
-runs on 2 CPU cores in minutes (small) or seconds (tiny).
+runs on 2 CPU cores in minutes (small) or seconds (tiny); `small` keeps the
+study's twelve meta variants, `tiny` (the demo) trains four that show each
+method, collision term and MSL once (`TINY_META_VARIANTS`).
 """
 
 import ml_collections
@@ -223,6 +225,10 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   return config
 
 
+# The meta variants of `tiny`'s `--mode=all` (the demo).
+TINY_META_VARIANTS = ("maml:msl", "fomaml", "reptile:rnet:step=1", "metasgd:cnet")
+
+
 def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """Overrides for `small`: smaller PNet and rollouts, fewer epochs (minutes on 2 cores)."""
   config.enet.epochs = 60
@@ -272,4 +278,8 @@ def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     checkpoint_every=1,
   )
   config.planner.update(queries_per_env=2, classical_time=0.5, fallback_time=0.5)
+  # `make demo` shows each capability once: every method (MAML second order), every
+  # collision term and MSL, in the four combinations tests/stages/meta_train_test.py
+  # trains end to end. The study's list (the options rho, t, step and opt) is small's.
+  config.pipeline.meta_variants = TINY_META_VARIANTS
   return config

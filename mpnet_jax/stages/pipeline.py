@@ -8,7 +8,8 @@ benchmark_planners (MPNet's planner against OMPL's).
 A stage counts as done when its final checkpoint is there; `evaluate` and
 `benchmark_planners` when their results are newer than every checkpoint and
 were computed with this config (`results.json` and `planners_meta.json` hold
-it). An interrupted stage resumes from its last checkpoint.
+it). An interrupted stage resumes from its last checkpoint. Each stage run
+is logged with its wall time (`[all] <stage>: done in <s> s`).
 
 A finished training stage is checked as a resumed one is
 (`train.finished_stage`): one whose checkpoint was trained with another
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from collections.abc import Callable
 
 import ml_collections
@@ -199,7 +201,9 @@ def run_all(
       log(f"[all] {name}: outputs exist, skipped")
       continue
     log(f"[all] {name} ...")
+    t0 = time.perf_counter()
     run()
+    log(f"[all] {name}: done in {time.perf_counter() - t0:.1f} s")
   if panda:
     for name in PANDA_PENDING:
       log(f"[all] {name}: {PANDA_PENDING_REASON}, skipped")
@@ -209,10 +213,14 @@ def run_all(
       result = json.load(f)
   else:
     log("[all] evaluate ...")
+    t0 = time.perf_counter()
     result = evaluate.evaluate(config, workdir)
+    log(f"[all] evaluate: done in {time.perf_counter() - t0:.1f} s")
   planners = layout.results_path(workdir, "planners.json")
   planners_meta = layout.results_path(workdir, "planners_meta.json")
   if not _up_to_date(planners, planners_meta, config, workdir, log, "benchmark_planners"):
     log("[all] benchmark_planners ...")
+    t0 = time.perf_counter()
     benchmark_planners.benchmark_planners(config, workdir)
+    log(f"[all] benchmark_planners: done in {time.perf_counter() - t0:.1f} s")
   return result

@@ -7,9 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from experiments.configs import complex3d, simple2d
+from experiments.configs import complex3d, panda, simple2d
 from mpnet_jax import data
 from mpnet_jax.core import metrics
+from mpnet_jax.experiment import variants
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -92,3 +93,20 @@ def test_config_variants(module):
   assert tiny.dim == (2 if module is simple2d else 3) and tiny.env == module.__name__.split(".")[-1]
   with pytest.raises(ValueError, match="variant"):
     module.get_config("huge")
+
+
+@pytest.mark.parametrize("module", [simple2d, complex3d, panda])
+def test_tiny_demo_shows_each_capability_once_and_small_runs_the_study(module):
+  tiny = [variants.MetaVariant.parse(v) for v in module.get_config("tiny").pipeline.meta_variants]
+  # Each method once (MAML second order), every collision term, the multi-step loss.
+  assert sorted(v.method for v in tiny) == sorted(variants.META_METHODS)
+  assert {v.collision for v in tiny} == set(variants.META_COLLISIONS)
+  assert [v.method for v in tiny if v.msl] == ["maml"]
+  maml = next(v for v in tiny if v.method == "maml").configure(module.get_config("tiny"))
+  assert (maml.meta.method, maml.meta.msl) == ("maml", True)  # Second order, through MSL.
+  # The study's full list (every option: rho, t, step, opt) belongs to small and the default.
+  study = module.get_config("small").pipeline.meta_variants
+  assert tuple(study) == tuple(module.get_config("default").pipeline.meta_variants)
+  assert len(study) == 12 and len(tiny) == 4
+  options = {key for v in map(variants.MetaVariant.parse, study) for key, _ in v.options}
+  assert options == set(variants.VARIANT_OPTIONS)

@@ -146,6 +146,12 @@ CASES = {
 }
 
 
+def test_the_cases_are_the_tiny_demos_variants():
+  # Every variant `make demo` trains (`--mode=all` on tiny) is trained end to end here.
+  demo = {variants.MetaVariant.parse(v) for v in simple2d.get_config("tiny").pipeline.meta_variants}
+  assert {variants.MetaVariant.of(_config(**c)) for c in CASES.values()} == demo
+
+
 def _fields(params: builders.MetaParams) -> set[str]:
   return {k for k, v in params._asdict().items() if v is not None}
 
@@ -347,7 +353,9 @@ def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
     {f"meta.{k}": v for k, v in meta.items()},
     **{"data.mpnet_layouts": MPNET_SIMPLE2D, "data.num_workers": 1},
   )
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  # The session's XLA flags (conftest.py) and two forced host devices.
+  flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+  env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
 
   def python(*argv):
     proc = subprocess.run(
