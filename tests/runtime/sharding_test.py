@@ -121,7 +121,9 @@ _TWO_DEVICES = textwrap.dedent(
 
 
 def test_two_devices_give_one_devices_meta_steps_in_f64():
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  # The session's XLA flags (conftest.py) and two forced host devices.
+  flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+  env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
   env["PYTHONPATH"] = os.pathsep.join(p for p in (ROOT, env.get("PYTHONPATH")) if p)
   proc = subprocess.run(
     [sys.executable, "-c", _TWO_DEVICES],
