@@ -177,8 +177,9 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.planner.replan_segments = 2
   config.planner.max_waypoints = 0  # Path buffer W; 0: max_steps + 2.
   # Lanes of the batched planner: a pool of queries, each lane loads the next query when
-  # its own is done (`mpnet_jax.planners.lanes`). Not in the seed (it plans one at a time).
-  config.planner.lanes = 64
+  # its own is done (`mpnet_jax.planners.lanes`); 0: `planners.default_lanes()` (1 on
+  # CPU, where it measured fastest). Not in the seed (it plans one query at a time).
+  config.planner.lanes = 0
   # `--mode=benchmark_planners`: PNet NR's batched throughput also at these lane counts
   # (`results/planner_lanes.*`); () for none.
   config.planner.lanes_sweep = ()

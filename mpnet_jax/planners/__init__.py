@@ -16,11 +16,11 @@
 from mpnet_jax.planners.hybrid import plan_hybrid
 from mpnet_jax.planners.neural import (
   CHECKERS,
-  DEFAULT_LANES,
   Plan,
   batched_planner,
   box_checker,
   cloud_checker,
+  default_lanes,
   plan,
   plan_queries,
   robot_checker,
@@ -29,11 +29,11 @@ from mpnet_jax.planners.neural import (
 
 __all__ = (
   "CHECKERS",
-  "DEFAULT_LANES",
   "Plan",
   "batched_planner",
   "box_checker",
   "cloud_checker",
+  "default_lanes",
   "plan",
   "plan_hybrid",
   "plan_queries",

@@ -196,8 +196,19 @@ def _check_dim(point: jax.Array, dim: int) -> None:
 # ---------------------------------------------------------------------------
 # The planner: the state machine of `mpnet_jax.planners.lanes`.
 
-# Lanes of the batched planners when the caller does not say (`config.planner.lanes`).
-DEFAULT_LANES = 64
+# Lanes of the batched planners when the caller does not say (`config.planner.lanes = 0`),
+# by JAX backend. On the 2-core CPU one lane planned the most queries per second: a
+# step's cost grows about linearly with the lanes there (README, "Batched planning").
+# The accelerators' value is a starting point, not a measurement of this project.
+DEFAULT_LANES = {"cpu": 1}
+ACCELERATOR_LANES = 64
+
+
+def default_lanes(backend: str | None = None) -> int:
+  """The lanes of a pool when none are given: `DEFAULT_LANES` for the backend."""
+  backend = jax.default_backend() if backend is None else backend
+  return DEFAULT_LANES.get(backend, ACCELERATOR_LANES)
+
 
 _OPTIONS = ("max_steps", "num_replans", "goal_tolerance", "replan_steps", "replan_segments",
             "max_waypoints")  # fmt: skip
@@ -234,8 +245,10 @@ def _options(
 
 
 def _lanes(lanes: int | None, num_queries: int) -> int:
-  if lanes is None:
-    lanes = DEFAULT_LANES
+  if lanes is None or (
+    isinstance(lanes, (int, np.integer)) and not isinstance(lanes, bool) and lanes == 0
+  ):
+    lanes = default_lanes()
   if isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes < 1:
     raise ValueError(f"`lanes` must be an int >= 1, got {lanes!r}.")
   return int(min(lanes, num_queries))
@@ -412,7 +425,7 @@ def batched_planner(
       blocks (every query input gets a leading `[E, P]` instead of `[Q]`) and
       `params` has a leading `[E]` axis, one set per environment (for example
       per-environment Adapted PNets). The `Plan` then has a leading `[E, P]`.
-    lanes: the number of lanes (`DEFAULT_LANES` when None; at most Q).
+    lanes: the number of lanes (None or 0: `default_lanes()`; at most Q).
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -460,7 +473,7 @@ def robot_planner(
     stochastic: pass a fresh key to `apply_fn` (dropout on).
     per_query_params: `params` has a leading `[Q]` axis (per-query Adapted
       PNets); otherwise every query shares `params`.
-    lanes: the number of lanes (`DEFAULT_LANES` when None; at most Q).
+    lanes: the number of lanes (None or 0: `default_lanes()`; at most Q).
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:

@@ -339,7 +339,7 @@ def mpnet_baselines(
   stacked = worlds_lib.stack_worlds([pr.world for pr in problems])
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
-  lanes = int(p.get("lanes", planners.DEFAULT_LANES))
+  lanes = int(p.get("lanes", 0))  # 0: planners.default_lanes()
   shared = planners.robot_planner(apply_fn, robot, resolution=resolution, lanes=lanes, **options)
   own = planners.robot_planner(
     apply_fn, robot, resolution=resolution, per_query_params=True, lanes=lanes, **options

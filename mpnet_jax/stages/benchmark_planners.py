@@ -77,7 +77,7 @@ def check_planner_config(config: ml_collections.ConfigDict) -> None:
     ("replan_segments", 1),
     ("max_waypoints", 0),
     ("queries_per_env", 0),
-    ("lanes", 1),
+    ("lanes", 0),
   ):
     v = p[field]
     if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -342,7 +342,7 @@ def _hybrid(apply_fn, neural, queries: Queries, i: int, config, bounds) -> plann
 def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, bounds, bar):
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
-  lanes = config.planner.lanes
+  lanes = config.planner.lanes or planners.default_lanes()
   mp = _model_params(model, split_problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
@@ -464,7 +464,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
 
 def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
   """MPNet NR with the cloud checker (batched), judged by the exact box check."""
-  lanes = config.planner.lanes
+  lanes = config.planner.lanes or planners.default_lanes()
   fn = planners.batched_planner(
     apply_fn,
     checker="cloud",
@@ -534,7 +534,8 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
     jax.random.split(key, num),
   )
   rows, first = [], None
-  for lanes in config.planner.lanes_sweep:
+  counts = dict.fromkeys(min(int(v), num) for v in config.planner.lanes_sweep)
+  for lanes in counts:  # Each lane count once (a pool has at most one lane per query).
     fn = planners.batched_planner(
       apply_fn, checker="box", stochastic=True, lanes=lanes, **plan_options(config)
     )
@@ -555,7 +556,7 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
         model=model.label,
         split=group,
         num_queries=num,
-        lanes=min(int(lanes), num),
+        lanes=lanes,
         throughput_qps=num / batch_s,
         batch_time_s=batch_s,
         compile_batch_s=compile_s,

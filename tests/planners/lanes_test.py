@@ -163,7 +163,7 @@ def test_march_and_contraction_steps_match_their_whole_loops():
   np.testing.assert_array_equal(np.asarray(out[int(n) - 1]), np.asarray(b))
 
 
-@pytest.mark.parametrize("value", [0, -3, 2.5, True])
+@pytest.mark.parametrize("value", [-3, 2.5, True])
 def test_bad_lane_counts_are_refused(value):
   apply_fn, _ = _policy()
   with pytest.raises(ValueError, match="lanes"):
@@ -174,3 +174,24 @@ def test_unknown_planner_options_are_refused():
   apply_fn, _ = _policy()
   with pytest.raises(TypeError, match="max_step"):
     planners.batched_planner(apply_fn, max_step=3)
+
+
+def test_default_lanes_are_one_on_cpu_and_zero_means_the_default():
+  assert planners.default_lanes("cpu") == 1 and planners.default_lanes("gpu") == 64
+  apply_fn, params = _policy()
+  encodings, starts, goals, geometry, keys = _queries(3, seed=5)
+  fn = planners.batched_planner(apply_fn, lanes=0, **OPTS)
+  steps = lambda lanes_: lanes.plan_pool(
+    planners.neural._policy(apply_fn, True, params),
+    lambda g: (planners.box_checker(*g[:2]), g[2]),
+    (None, encodings, starts, goals, geometry, keys),
+    num_queries=3,
+    lanes=lanes_,
+    opts=planners.neural._options(**OPTS),
+    return_steps=True,
+  )
+  # One lane works through the queries one after another: more steps than three lanes.
+  (one, n1), (three, n3) = steps(1), steps(3)
+  assert int(n1) > int(n3)
+  _assert_plans_equal(one, three, "1 vs 3 lanes")
+  _assert_plans_equal(fn(params, encodings, starts, goals, geometry, keys), one, "lanes=0")

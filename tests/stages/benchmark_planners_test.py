@@ -127,13 +127,13 @@ def test_lanes_sweep_records_throughput_and_equal_plans_at_every_lane_count(tmp_
     clouds=np.zeros((num, 1, 2)), radius=np.zeros(num),
   )  # fmt: skip
   config = simple2d.get_config("tiny")
-  config.planner.update(lanes_sweep=(1, 4, 16), max_steps=20, num_replans=3, replan_steps=10)
+  config.planner.update(lanes_sweep=(1, 4, 16, 32), max_steps=20, num_replans=3, replan_steps=10)
   model = benchmark_planners.PlanningModel("pnet", "PNet", None, None)
   bounds = np.array([[-20.0, 20.0], [-20.0, 20.0]])
   rows = benchmark_planners.lanes_sweep(
     apply_fn, model, queries, "seen", config, jax.random.PRNGKey(0), bounds
   )
-  assert [r["lanes"] for r in rows] == [1, 4, 9]  # At most one lane per query.
+  assert [r["lanes"] for r in rows] == [1, 4, 9]  # At most one lane per query, each once.
   assert all(r["same_decisions"] and r["throughput_qps"] > 0 for r in rows)
   assert all(r["max_point_difference"] < 1e-4 for r in rows)
   # The wall (x in [-3, 3], |y| <= 5) needs replanning: some queries solve it, and
