@@ -52,6 +52,7 @@ from mpnet_jax.core import _checks
 from mpnet_jax.planners import lanes as lanes_lib
 from mpnet_jax.planners.lanes import Plan
 from mpnet_jax.robots import Robot
+from mpnet_jax.runtime import sharding
 from mpnet_jax.worlds import World
 
 ApplyFn = Callable[..., jax.Array]
@@ -350,9 +351,22 @@ def plan(
 
 
 def _pool_planner(
-  apply_fn: ApplyFn, make_checks: Callable, *, stochastic: bool, params_axis, lanes, options
+  apply_fn: ApplyFn,
+  make_checks: Callable,
+  *,
+  stochastic: bool,
+  params_axis,
+  lanes,
+  options,
+  num_devices: int = 1,
 ) -> Callable:
-  """The jitted `(params, encodings, starts, goals, geometry, keys) -> Plan` of a pool."""
+  """The jitted `(params, encodings, starts, goals, geometry, keys) -> Plan` of a pool.
+
+  With `num_devices` > 1 (0: every device), the queries are split into equal
+  pools (the last query repeated to fill them), one per device of a 1-D mesh,
+  each with `lanes` lanes: on a CPU with
+  `XLA_FLAGS=--xla_force_host_platform_device_count=2`, each core runs a pool.
+  """
   unknown = sorted(set(options) - set(_OPTIONS))
   if unknown:
     raise TypeError(f"Unknown planner options {unknown}; expected some of {_OPTIONS}.")
@@ -360,22 +374,11 @@ def _pool_planner(
   if params_axis not in (None, 0, "env"):
     raise ValueError(f"`params_axis` must be None, 0 or 'env', got {params_axis!r}.")
   _lanes(lanes, 1)  # Refuses a bad value now.
+  mesh = sharding.make_mesh(num_devices)
 
-  def run(params, encodings, starts, goals, geometry, keys):
-    lead = jnp.shape(starts)[: 2 if params_axis == "env" else 1]
-    size = math.prod(lead)
-    flat = lambda tree: jax.tree_util.tree_map(
-      lambda x: x.reshape(size, *x.shape[len(lead) :]), tree
-    )
-    encodings, starts, goals, geometry, keys = flat((encodings, starts, goals, geometry, keys))
+  def pool(index, encodings, starts, goals, geometry, keys, table, shared):
     q = starts.shape[0]
-    if params_axis is None:
-      index, table, shared = None, None, params
-    elif params_axis == 0:
-      index, table, shared = jnp.arange(q), params, None
-    else:  # [E, P] blocks: the P queries of an environment share its parameters.
-      index, table, shared = jnp.repeat(jnp.arange(lead[0]), lead[1]), params, None
-    out = lanes_lib.plan_pool(
+    return lanes_lib.plan_pool(
       _policy(apply_fn, stochastic, shared),
       make_checks,
       (index, encodings, starts, goals, geometry, keys),
@@ -384,9 +387,50 @@ def _pool_planner(
       opts=opts,
       params_table=table,
     )
+
+  def run(params, encodings, starts, goals, geometry, keys):
+    lead = jnp.shape(starts)[: 2 if params_axis == "env" else 1]
+    size = math.prod(lead)
+    flat = lambda tree: jax.tree_util.tree_map(
+      lambda x: x.reshape(size, *x.shape[len(lead) :]), tree
+    )
+    queries = flat((encodings, starts, goals, geometry, keys))
+    if params_axis is None:
+      index, table, shared = jnp.zeros((size,), jnp.int32), None, params
+    elif params_axis == 0:
+      index, table, shared = jnp.arange(size), params, None
+    else:  # [E, P] blocks: the P queries of an environment share its parameters.
+      index, table, shared = jnp.repeat(jnp.arange(lead[0]), lead[1]), params, None
+    if mesh.size == 1:
+      out = pool(index, *queries, table, shared)
+    else:
+      n = mesh.size
+      pad = -size % n
+      fill = lambda tree: jax.tree_util.tree_map(
+        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree
+      )
+      split = sharding.P(sharding.AXIS)
+      out = jax.shard_map(
+        pool,
+        mesh=mesh,
+        in_specs=(split,) * 6 + (sharding.P(), sharding.P()),
+        out_specs=split,
+        check_vma=False,
+      )(fill(index), *fill(queries), table, shared)
+      out = jax.tree_util.tree_map(lambda x: x[:size], out)
     return jax.tree_util.tree_map(lambda x: x.reshape(*lead, *x.shape[1:]), out)
 
-  return jax.jit(run)
+  if mesh.size == 1:
+    return jax.jit(run)
+  # Every input is placed on the whole mesh (replicated; `shard_map` splits the queries).
+  jitted = jax.jit(run, in_shardings=sharding.replicated(mesh))
+
+  def placed(*args):
+    return jitted(*sharding.replicate(args, mesh))
+
+  # `lower(...).compile()` gives a program that takes inputs already on the mesh.
+  placed.lower = lambda *args: jitted.lower(*sharding.replicate(args, mesh))
+  return placed
 
 
 # The batched planner's checkers by name: `geometry -> segment_collides` factories.
@@ -401,6 +445,7 @@ def batched_planner(
   stochastic: bool = True,
   params_axis: int | str | None = None,
   lanes: int | None = None,
+  num_devices: int = 1,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], geometry, keys [Q]) -> Plan`.
@@ -426,6 +471,8 @@ def batched_planner(
       `params` has a leading `[E]` axis, one set per environment (for example
       per-environment Adapted PNets). The `Plan` then has a leading `[E, P]`.
     lanes: the number of lanes (None or 0: `default_lanes()`; at most Q).
+    num_devices: devices to split the pool over, one pool each (0: all;
+      `mpnet_jax.runtime.sharding.make_mesh`).
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -442,7 +489,7 @@ def batched_planner(
 
   return _pool_planner(
     apply_fn, make_checks, stochastic=stochastic, params_axis=params_axis, lanes=lanes,
-    options=options,
+    options=options, num_devices=num_devices,
   )  # fmt: skip
 
 
@@ -454,6 +501,7 @@ def robot_planner(
   stochastic: bool = True,
   per_query_params: bool = False,
   lanes: int | None = None,
+  num_devices: int = 1,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, n], goals [Q, n], worlds, keys [Q]) -> Plan`.
@@ -474,6 +522,7 @@ def robot_planner(
     per_query_params: `params` has a leading `[Q]` axis (per-query Adapted
       PNets); otherwise every query shares `params`.
     lanes: the number of lanes (None or 0: `default_lanes()`; at most Q).
+    num_devices: devices to split the pool over, as in `batched_planner`.
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -488,7 +537,7 @@ def robot_planner(
 
   return _pool_planner(
     apply_fn, make_checks, stochastic=stochastic, params_axis=0 if per_query_params else None,
-    lanes=lanes, options=options,
+    lanes=lanes, options=options, num_devices=num_devices,
   )  # fmt: skip
 
 

@@ -7,6 +7,10 @@ runs in the pool.
 """
 
 import functools
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -195,3 +199,34 @@ def test_default_lanes_are_one_on_cpu_and_zero_means_the_default():
   assert int(n1) > int(n3)
   _assert_plans_equal(one, three, "1 vs 3 lanes")
   _assert_plans_equal(fn(params, encodings, starts, goals, geometry, keys), one, "lanes=0")
+
+
+_TWO_DEVICES = textwrap.dedent(
+  """
+  import jax, numpy as np
+  from mpnet_jax import planners
+  from tests.planners import lanes_test as t
+  assert len(jax.devices()) == 2
+  apply_fn, params = t._policy()
+  args = t._queries(25, seed=7)  # 25: the second device's pool is filled with a repeat
+  one = planners.batched_planner(apply_fn, lanes=2, **t.OPTS)(params, *args)
+  two = planners.batched_planner(apply_fn, lanes=2, num_devices=2, **t.OPTS)(params, *args)
+  assert len(two.points.sharding.device_set) == 2
+  t._assert_plans_equal(jax.device_get(two), jax.device_get(one), "2 devices vs 1")
+  assert 0 < float(np.mean(one.success)) < 1
+  print("two devices ok")
+  """
+)
+
+
+def test_a_pool_split_over_two_devices_plans_as_one_device():
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+  env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+  env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+  proc = subprocess.run(
+    [sys.executable, "-c", _TWO_DEVICES], cwd=root, env=env, capture_output=True, text=True,
+    timeout=600,
+  )  # fmt: skip
+  assert proc.returncode == 0, proc.stderr[-4000:]
+  assert "two devices ok" in proc.stdout
