@@ -291,8 +291,8 @@ def plan(
   """Plans a path from `start` to `goal` with MPNet's neural planner.
 
   The one-lane case of `mpnet_jax.planners.lanes.plan_pool`, the state machine
-  that the batched planners run on many lanes: a query's `Plan` is the same
-  here and in any batch.
+  that the batched planners run on many lanes: a query's decisions are the
+  same here and in any batch (its waypoints to float32 rounding).
 
   Args:
     apply_fn: `apply_fn(params, x[, key]) -> [D]` with
@@ -454,8 +454,8 @@ def batched_planner(
   program plans queries from many environments at once. The Q queries form a
   pool that `lanes` lanes work through (`mpnet_jax.planners.lanes`): a lane
   whose query is done loads the next one, and all lanes' network calls are
-  one matmul per step. A query's `Plan` is the same alone, in any batch and
-  with any number of lanes.
+  one matmul per step. A query's decisions are the same alone, in any batch
+  and with any number of lanes (its waypoints to float32 rounding).
 
   Args:
     apply_fn: as in `plan` (keep the same object to reuse the compilation).
@@ -512,7 +512,8 @@ def robot_planner(
   `mpnet_jax.worlds.stack_worlds`, so one padded shape serves every scene),
   checked by `robot_checker(robot, world, resolution=...)`. A state outside
   the joint limits, or non-finite, collides. A batch of one is the
-  single-query planner; its `Plan` is the query's row of any batch.
+  single-query planner; its decisions are those of the query's row of any
+  batch.
 
   Args:
     apply_fn: as in `plan`.
