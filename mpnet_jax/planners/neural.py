@@ -425,11 +425,15 @@ def _pool_planner(
   # Every input is placed on the whole mesh (replicated; `shard_map` splits the queries).
   jitted = jax.jit(run, in_shardings=sharding.replicated(mesh))
 
-  def placed(*args):
-    return jitted(*sharding.replicate(args, mesh))
+  place = lambda args: sharding.replicate(args, mesh)
 
-  # `lower(...).compile()` gives a program that takes inputs already on the mesh.
-  placed.lower = lambda *args: jitted.lower(*sharding.replicate(args, mesh))
+  def placed(*args):
+    return jitted(*place(args))
+
+  # `lower(...).compile()` gives a program that takes inputs already on the mesh
+  # (`placed.place(args)` puts them there).
+  placed.lower = lambda *args: jitted.lower(*place(args))
+  placed.place = place
   return placed
 
 

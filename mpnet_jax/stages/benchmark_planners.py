@@ -45,7 +45,7 @@ from mpnet_jax.experiment import builders, layout, variants
 from mpnet_jax.experiment.builders import MetaParams
 from mpnet_jax.experiment.tasks import SplitProblems
 from mpnet_jax.planners import classical
-from mpnet_jax.runtime import seeds, watchdog
+from mpnet_jax.runtime import seeds, sharding, watchdog
 from mpnet_jax.stages import benchmark_mbm
 from mpnet_jax.viz import reporting
 
@@ -269,10 +269,16 @@ def _env_blocks(env_pos: np.ndarray) -> int | None:
 
 
 def _compiled(fn, *args) -> tuple[Any, float]:
-  """`(fn` compiled ahead of time for `args`, compile seconds`)`: a real compile each time."""
+  """`(fn` compiled ahead of time for `args`, compile seconds`)`: a real compile each time.
+
+  A planner split over devices (`num_devices`) takes its inputs placed on the
+  mesh; the placement is part of each call's time.
+  """
   t0 = time.perf_counter()
   compiled = fn.lower(*args).compile()
-  return compiled, time.perf_counter() - t0
+  seconds = time.perf_counter() - t0
+  place = getattr(fn, "place", None)
+  return (compiled if place is None else lambda *a: compiled(*place(a))), seconds
 
 
 def _stats(times: np.ndarray, ok: np.ndarray) -> dict[str, float]:
@@ -343,6 +349,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
   lanes = config.planner.lanes or planners.default_lanes()
+  devices = _devices(config)
   mp = _model_params(model, split_problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
@@ -361,8 +368,9 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   if block:  # Each environment's queries share its parameters: a nested vmap.
     blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(-1, block, *x.shape[1:]), tree)
     batch_fn = planners.batched_planner(
-      apply_fn, checker="box", stochastic=True, params_axis="env", lanes=lanes, **opts
-    )
+      apply_fn, checker="box", stochastic=True, params_axis="env", lanes=lanes,
+      num_devices=devices, **opts,
+    )  # fmt: skip
     batch_args = (mp.params, *blocks(args), blocks(geometry), blocks(keys))
   else:
     batch_fn = planners.batched_planner(
@@ -371,6 +379,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
       stochastic=True,
       params_axis=0 if per_query else None,
       lanes=lanes,
+      num_devices=devices,
       **opts,
     )
     params_q = (
@@ -421,6 +430,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     checker="box",
     target="first",
     lanes=min(lanes, num),
+    num_devices=devices,
     compile_single_s=compile_single,
     compile_batch_s=compile_batch,
     adapt_time_per_env_s=mp.adapt_s,
@@ -471,6 +481,7 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
     stochastic=True,
     params_axis=None,
     lanes=lanes,
+    num_devices=_devices(config),
     **plan_options(config),
   )
   num = len(queries.starts)
@@ -514,6 +525,11 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
   )
 
 
+def _devices(config) -> int:
+  """The devices the batched planner splits its pool over: `config.num_devices` (0: all)."""
+  return sharding.make_mesh(config.get("num_devices", 0)).size
+
+
 def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[dict[str, Any]]:
   """PNet NR's batched throughput at each of `config.planner.lanes_sweep` lanes.
 
@@ -537,8 +553,9 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
   counts = dict.fromkeys(min(int(v), num) for v in config.planner.lanes_sweep)
   for lanes in counts:  # Each lane count once (a pool has at most one lane per query).
     fn = planners.batched_planner(
-      apply_fn, checker="box", stochastic=True, lanes=lanes, **plan_options(config)
-    )
+      apply_fn, checker="box", stochastic=True, lanes=lanes, num_devices=_devices(config),
+      **plan_options(config),
+    )  # fmt: skip
     fn, compile_s = _compiled(fn, *args)
     out, batch_s = _timed(fn, *args)
     out = jax.device_get(out)
@@ -557,6 +574,7 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
         split=group,
         num_queries=num,
         lanes=lanes,
+        num_devices=_devices(config),
         throughput_qps=num / batch_s,
         batch_time_s=batch_s,
         compile_batch_s=compile_s,
