@@ -1,14 +1,18 @@
-"""End-to-end test of the launcher's pre-training and adaptation stages.
+"""End-to-end test of the launcher: the whole study (`--mode=all`, what `make demo` runs) and
+single modes.
 
-Runs `generate -> pretrain_enet -> pretrain_pnet -> adapt_eval` (and a short
-`meta_train`) through `python -m experiments.main` with the tiny config
-(further shrunk), checks
-the outputs outside checks read, and kills a PNet run mid-training to check it
-resumes from its last checkpoint.
+One `python -m experiments.main --mode=all` run on the tiny config, further
+shrunk (one meta variant, FOMAML, for two meta-steps), builds the module's
+workdir: generate -> pretrain_enet -> pretrain_pnet -> adapt_eval ->
+meta_train -> evaluate -> benchmark_planners, in one process as the demo
+runs them. The tests check the outputs outside checks read; single modes
+(`plan`, and `pretrain_pnet` killed mid-training and resumed from its last
+checkpoint) run on that workdir.
 """
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -67,12 +71,56 @@ def _dense_hits(path, centers, sizes, n=2000):
   return False
 
 
+# The study of the module's workdir: one meta variant (FOMAML, the cheapest method) for two
+# meta-steps, and a short planner benchmark.
+STUDY = [
+  "--config.pipeline.meta_variants=('fomaml',)",
+  "--config.meta.epochs=1",
+  "--config.meta.steps_per_epoch=2",
+  "--config.meta.paths_per_task=4",
+  "--config.planner.queries_per_env=2",
+  "--config.planner.classical_time=0.3",
+]
+STAGES = (
+  "generate",
+  "pretrain_enet",
+  "pretrain_pnet",
+  "adapt_eval",
+  "meta_train (meta_fomaml)",
+  "evaluate",
+  "benchmark_planners",
+)
+
+
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
+def study(tmp_path_factory):
+  """`(workdir, the --mode=all process)`: the whole study, run once."""
   wd = tmp_path_factory.mktemp("pipeline")
-  for mode in ("generate", "pretrain_enet", "pretrain_pnet", "adapt_eval"):
-    _launch(wd, mode)
-  return wd
+  return wd, _launch(wd, "all", *STUDY)
+
+
+@pytest.fixture(scope="module")
+def workdir(study):
+  return study[0]
+
+
+def test_mode_all_runs_every_stage_once_in_order(study):
+  _, proc = study
+  lines = [line for line in proc.stdout.splitlines() if line.startswith("[all] ")]
+  # Each stage starts, then logs its wall time, in the study's order; no CNet variant
+  # was asked for, so CNet is not pre-trained.
+  expected = [f"[all] {s} ..." for s in STAGES]
+  assert [line for line in lines if line.endswith(" ...")] == expected, lines
+  done = [line for line in lines if " done in " in line]
+  assert [line.split(":")[0] for line in done] == [f"[all] {s}" for s in STAGES], lines
+  assert all(re.fullmatch(r"\[all\] .+: done in \d+\.\d s", line) for line in done), done
+  # Progress went to a pipe: plain lines, e.g. each training stage's last one.
+  for stage, epochs in (("enet", 10), ("pnet", 15), ("meta_fomaml", 1)):
+    assert re.search(rf"^{stage}: {epochs}/{epochs} epoch \(100%\) ", proc.stderr, re.M), stage
+  # No carriage-return redraws from the stages that report progress through
+  # `mpnet_jax.runtime.progress` (the planner benchmark's bars are still tqdm's).
+  redrawn = [seg for seg in proc.stderr.split("\n") if "\r" in seg]
+  assert all(seg.lstrip("\r").startswith("planners ") for seg in redrawn), redrawn[:3]
 
 
 def test_pretraining_outputs(workdir):
@@ -188,10 +236,8 @@ def test_adapt_eval_without_pretraining_is_a_clear_error(tmp_path):
   assert "run --mode=generate first" in proc.stderr
 
 
-def test_meta_train_from_launcher(workdir):
-  # Two FOMAML steps (the cheapest method): the launcher wires config.meta to the stage.
-  short = ["--config.meta.epochs=1", "--config.meta.steps_per_epoch=2"]
-  _launch(workdir, "meta_train", *short, "--config.meta.paths_per_task=4")
+def test_meta_train_in_the_study(workdir):
+  # Two FOMAML steps: the launcher wires config.meta to the stage.
   from experiments.configs import simple2d
 
   log = layout.read_log(str(workdir), "meta_fomaml")
@@ -219,13 +265,6 @@ def test_meta_train_from_launcher(workdir):
 
 
 def test_evaluate_every_model_writes_tables_and_figures(workdir):
-  short = [
-    "--config.meta.epochs=1",
-    "--config.meta.steps_per_epoch=2",
-    "--config.meta.paths_per_task=4",
-  ]
-  _launch(workdir, "meta_train", *short)  # A no-op when the FOMAML test already ran here.
-  _launch(workdir, "evaluate", "--config.adapt.steps=(1,)")
   result = json.loads((workdir / "results" / "results.json").read_text())
   assert result["config"]["env"] == "simple2d"
   by_method = {}
@@ -283,14 +322,6 @@ def test_plan_mode_rejects_a_start_outside_the_workspace(workdir):
 
 
 def test_benchmark_planners_records(workdir):
-  short = ["--config.meta.epochs=1", "--config.meta.steps_per_epoch=2"]
-  _launch(workdir, "meta_train", *short, "--config.meta.paths_per_task=4")  # No-op if done.
-  _launch(
-    workdir,
-    "benchmark_planners",
-    "--config.planner.queries_per_env=2",
-    "--config.planner.classical_time=0.3",
-  )
   records = json.loads((workdir / "results" / "planners.json").read_text())
   # The expert costs recomputed from the dataset (the first 2 test paths of each
   # environment), each expert path re-checked against its boxes in float64 NumPy.
