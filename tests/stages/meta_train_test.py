@@ -152,6 +152,12 @@ def test_the_cases_are_the_tiny_demos_variants():
   assert {variants.MetaVariant.of(_config(**c)) for c in CASES.values()} == demo
 
 
+def _max_abs_diff(a, b) -> float:
+  """The largest absolute difference between two pytrees' leaves (NumPy: no compilation)."""
+  diffs = jax.tree_util.tree_map(lambda x, y: np.max(np.abs(np.asarray(x) - np.asarray(y))), a, b)
+  return float(max(jax.tree_util.tree_leaves(diffs)))
+
+
 def _fields(params: builders.MetaParams) -> set[str]:
   return {k for k, v in params._asdict().items() if v is not None}
 
@@ -180,12 +186,9 @@ def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   extras = {"metasgd_cnet": {"pnet", "alpha", "loss"}, "reptile_rnet": {"pnet", "loss"}}
   assert set(_fields(restored)) == extras.get(key, {"pnet"})
   for name in _fields(restored):  # Every meta-parameter was learned.
-    diff = jax.tree_util.tree_map(
-      lambda a, b: float(jnp.max(jnp.abs(a - b))), getattr(restored, name), getattr(start, name)
-    )
-    assert max(jax.tree_util.tree_leaves(diff)) > 0, name
+    assert _max_abs_diff(getattr(restored, name), getattr(start, name)) > 0, name
   if cfg.meta.collision == "rnet":  # Zero-initialised output layer, now non-zero.
-    assert float(jnp.max(jnp.abs(restored.loss["output"]["kernel"]))) > 0
+    assert np.max(np.abs(np.asarray(restored.loss["output"]["kernel"]))) > 0
   problem = builders.make_meta_problem(cfg)
   ds = layout.workdir_dataset(cfg, workdir)
   split = layout.workdir_split(workdir, ds, "val", "unseen", as_numpy=True)
@@ -198,11 +201,17 @@ def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   theta, tx, loss_params = problem.split(restored)
   extra = () if loss_params is None else (loss_params,)
   value_and_grad = jax.jit(jax.value_and_grad(lambda p: problem.adapt_loss(p, task, *extra)))
+
+  @jax.jit  # One compilation, not one per operation and leaf shape.
+  def apply(grads, opt, p):
+    updates, opt = tx.update(grads, opt, p)
+    return optax.apply_updates(p, updates), opt
+
   p, opt, losses = theta, tx.init(theta), []
   for _ in range(2):
     value, grads = value_and_grad(p)
-    updates, opt = tx.update(grads, opt, p)
-    p, losses = optax.apply_updates(p, updates), [*losses, float(value)]
+    p, opt = apply(grads, opt, p)
+    losses.append(float(value))
   losses.append(float(value_and_grad(p)[0]))
   np.testing.assert_allclose([float(before), float(after)], [losses[0], losses[-1]], rtol=1e-4)
   chex.assert_trees_all_close(adapted, p, rtol=1e-4, atol=1e-6)
@@ -408,18 +417,25 @@ def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
 
 @pytest.mark.parametrize("key", ["fomaml", "reptile_rnet"])
 def test_meta_step_skips_a_non_finite_batch(workdir, key):
-  cfg = _config(**CASES[key])  # The end-to-end runs' step: compiled once.
-  m = cfg.meta
+  # The end-to-end runs' step on a batch made as `meta_train` makes them (the cloud grids
+  # included): the same program, so the session's compilation cache holds it.
+  cfg = _config(**CASES[key])
+  m, spec = cfg.meta, builders.rollout_spec(cfg)
   step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
   ds = layout.workdir_dataset(cfg, workdir)
-  split = layout.workdir_split(workdir, ds, "train", "seen", as_numpy=True)
+  split = layout.workdir_split(
+    workdir, ds, "train", "seen", as_numpy=True, grid=cfg.rollout.cloud_grid
+  )
   batch, mask = tasks.sample_meta_batch(
-    split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task
+    split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task, m.paths_per_env
   )
   batch_tasks = jax.tree_util.tree_map(jnp.asarray, batch)
   batch_tasks = batch_tasks._replace(
-    expert=adaptation.resample_experts(batch_tasks.expert, mask, cfg.rollout.num_points)
+    expert=adaptation.resample_experts(
+      batch_tasks.expert, mask, spec.num_points, spec.order, spec.merge_fraction
+    )
   )
+  # Committed to the device, as `fit` hands it over (`layout.resume`).
   state = jax.device_put(meta_train.init_meta_state(cfg, workdir), jax.local_devices()[0])
   # A corrupted start point: NaN rollouts, adapted parameters and gradients.
   bad = batch_tasks._replace(starts=batch_tasks.starts.at[1, 3, 0].set(jnp.nan))
@@ -430,10 +446,7 @@ def test_meta_step_skips_a_non_finite_batch(workdir, key):
   chex.assert_trees_all_equal(after_bad.opt_state, state.opt_state)
   after_good, metrics = step(after_bad, batch_tasks)
   assert bool(metrics["finite"]) and int(after_good.skipped) == 1 and int(after_good.step) == 2
-  moved = jax.tree_util.tree_map(
-    lambda a, b: float(jnp.max(jnp.abs(a - b))), after_good.params, state.params
-  )
-  assert max(jax.tree_util.tree_leaves(moved)) > 0
+  assert _max_abs_diff(after_good.params, state.params) > 0
 
 
 def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path, monkeypatch):
