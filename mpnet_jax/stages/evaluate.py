@@ -354,12 +354,34 @@ def resampled_experts(split: SplitProblems, config) -> np.ndarray:
   return np.asarray(fn(split.expert[0], split.expert_mask[0]))
 
 
+def adapts_as_pnet(config: ml_collections.ConfigDict, variant: variants.MetaVariant) -> bool:
+  """Whether `variant`'s test-time adaptation is Adapted PNet's (`builders.pnet_problem`).
+
+  MAML, FOMAML and Reptile with the analytic collision term adapt PNet alone,
+  with the same clipped SGD and `L_adapt`, at their own rho; so they do when
+  their soft-min temperature is `config.adapt.temperature` too. Meta-SGD
+  (learned rates) and RNet / CNet (learned collision terms) do not.
+  """
+  return (
+    variant.collision == "analytic"
+    and variant.method != "metasgd"
+    and float(variant.option("t")) == float(config.adapt.get("temperature", 0.0))
+  )
+
+
 def load_meta_models(config: ml_collections.ConfigDict, workdir: str) -> list[EvalModel]:
-  """Every meta-learned model of `workdir`, restored, with its evaluator."""
+  """Every meta-learned model of `workdir`, restored, with its evaluator.
+
+  A model that `adapts_as_pnet` shares PNet's evaluator (`pnet_evaluator`,
+  rho traced): one compiled program per A for all of them and Adapted PNet.
+  """
   out = []
   for variant in layout.meta_variants(workdir):
-    problem = builders.make_meta_problem(variant.configure(config), variant, remat=False)
-    run = make_env_evaluator(config, lambda rho, problem=problem: problem)
+    if adapts_as_pnet(config, variant):
+      run = pnet_evaluator(config)
+    else:
+      problem = builders.make_meta_problem(variant.configure(config), variant, remat=False)
+      run = make_env_evaluator(config, lambda rho, problem=problem: problem)
     out.append(EvalModel(variant, layout.restore_meta_params(config, workdir, variant), run))
   return out
 

@@ -1,10 +1,13 @@
 """Unit tests of stages.evaluate's host-side helpers (the loops run in the pipeline tests)."""
 
+import chex
+import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
 
-from mpnet_jax.experiment import tasks
+from mpnet_jax.experiment import builders, tasks, variants
 from mpnet_jax.stages import evaluate
 
 
@@ -41,3 +44,48 @@ def test_collision_epsilon_per_env_per_dataset_or_fixed():
   for bad in ("cloud", -1.0, 0, True):
     with pytest.raises(ValueError, match="config.eval.epsilon"):
       evaluate.collision_epsilon(_config(bad), [seen])
+
+
+@pytest.mark.parametrize(
+  "spec, shares",
+  [
+    ("fomaml", True),
+    ("maml:msl", True),
+    ("reptile:step=1", True),
+    ("fomaml:rho=0.5", True),
+    ("fomaml:opt=adam", True),
+    ("maml:t=0.1", False),  # Its own soft-min L_adapt.
+    ("metasgd", False),  # Learned inner rates.
+    ("fomaml:rnet", False),  # Learned collision terms.
+    ("reptile:cnet", False),
+  ],
+)
+def test_analytic_models_adapt_as_adapted_pnet(spec, shares):
+  from experiments.configs import simple2d
+  from tests.experiment.builders_test import _tiny_problem_setup
+
+  cfg, params, task = _tiny_problem_setup()
+  variant = variants.MetaVariant.parse(spec)
+  assert evaluate.adapts_as_pnet(cfg, variant) == shares
+  soft = simple2d.get_config("tiny")
+  soft.adapt.temperature = 0.1  # Adapted PNet with the soft min: only `maml:t=0.1` shares it.
+  assert evaluate.adapts_as_pnet(soft, variant) == (spec == "maml:t=0.1")
+  if not shares:
+    return
+  # The same computation: the variant's own test-time adaptation and Adapted PNet's at the
+  # variant's rho trace to the same program ...
+  rho = variant.rho if variant.rho is not None else cfg.meta.rho
+  own = builders.make_meta_problem(variant.configure(cfg), variant, remat=False)
+  adapt = lambda problem: (
+    lambda p: builders.adapt_to_task(problem, builders.MetaParams(pnet=p), task, steps=2)
+  )
+  program = lambda problem: str(jax.make_jaxpr(adapt(problem))(params))
+  assert program(own) == program(builders.pnet_problem(cfg, float(rho)))
+  if spec == "fomaml:rho=0.5":
+    # ... and give the same numbers with rho traced, as `pnet_evaluator` runs it.
+    shared = jax.jit(
+      lambda p, r: builders.adapt_to_task(
+        builders.pnet_problem(cfg, r), builders.MetaParams(pnet=p), task, steps=2
+      )
+    )(params, jnp.float32(rho))
+    chex.assert_trees_all_close(shared, jax.jit(adapt(own))(params), rtol=1e-6)
