@@ -112,6 +112,11 @@ flags.DEFINE_integer("task_batch_size", None, "With --task_batching=map, tasks p
 flags.DEFINE_bool("remat_rollout", False, "jax.checkpoint each rollout step (RolloutSpec.remat).")
 flags.DEFINE_bool("checkpoint_inner", True, "jax.checkpoint each inner step (meta's default).")
 flags.DEFINE_bool("cloud_grid", True, "Grid search of nearest cloud points (rollout.cloud_grid).")
+flags.DEFINE_bool(
+  "batched_weight_grads",
+  True,
+  "Rollout weight gradients as one matmul over steps and paths (rollout.batched_weight_grads).",
+)
 flags.DEFINE_enum(
   "remat_policy", "nothing", list(meta.REMAT_POLICIES), "What the checkpointed inner step saves."
 )
@@ -304,7 +309,7 @@ def main(argv: Sequence[str]) -> None:
     f"{w.inner_steps} inner steps, {w.num_points} points, cloud {w.cloud_size}; "
     f"task_batching={w.task_batching}, remat_rollout={w.remat_rollout}, "
     f"checkpoint_inner={w.checkpoint_inner}, remat_policy={w.remat_policy}, "
-    f"cloud_grid={w.cloud_grid}; "
+    f"cloud_grid={w.cloud_grid}, batched_weight_grads={w.batched_weight_grads}; "
     f"PNet hidden {list(w.hidden)}; "
     f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPUs"
   )

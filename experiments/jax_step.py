@@ -220,6 +220,7 @@ def measure_method(
     "checkpoint_inner": w.checkpoint_inner,
     "remat_policy": w.remat_policy,
     "cloud_grid": w.cloud_grid,
+    "batched_weight_grads": w.batched_weight_grads,
     "seconds": seconds,
     "seconds_all": times,
     "compile_seconds": compile_seconds,

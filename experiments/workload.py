@@ -127,6 +127,9 @@ class Workload:
     checkpoint_inner: `jax.checkpoint` each inner step.
     remat_policy: what the checkpointed inner step saves (`meta.REMAT_POLICIES`).
     cloud_grid: search nearest cloud points on a grid (`rollout.cloud_grid`).
+    batched_weight_grads: the rollouts' weight gradients as one matmul over all
+      steps and paths (`rollout.batched_weight_grads`, `rollout.rollout_mlp`);
+      False differentiates the scanned PNet with autodiff.
     metasgd_order: order of Meta-SGD (1 or 2).
     hidden: PNet's hidden widths (MPNet's by default; smaller for tests). Any
       sequence is stored as a tuple (JSON gives a list).
@@ -145,6 +148,7 @@ class Workload:
   checkpoint_inner: bool = True
   remat_policy: str = "nothing"
   cloud_grid: bool = True
+  batched_weight_grads: bool = True
   metasgd_order: int = 1
   hidden: tuple[int, ...] = models.PNET_HIDDEN
   seed: int = 0
@@ -164,7 +168,11 @@ def benchmark_config(method: str, workload: Workload):
   w = workload
   config = simple2d.get_config("paper")
   config.pnet.update(hidden=w.hidden, num_dropout_layers=0)
-  config.rollout.update(num_steps=w.rollout_steps, num_points=w.num_points)
+  config.rollout.update(
+    num_steps=w.rollout_steps,
+    num_points=w.num_points,
+    batched_weight_grads=w.batched_weight_grads,
+  )
   config.meta.update(
     method=method, inner_steps=w.inner_steps, metasgd_order=w.metasgd_order, remat=w.remat_rollout
   )

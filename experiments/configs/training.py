@@ -92,6 +92,10 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   # nearest-point candidates (`mpnet_jax.core.nearest`): the same value and gradient
   # as the brute-force search over the whole cloud, for a fraction of the time.
   config.rollout.cloud_grid = True
+  # The rollouts' backward pass takes each PNet layer's weight gradient as one matmul
+  # over all steps and paths (`rollout.rollout_mlp`), not step by step as autodiff of
+  # the scan does: the same values and gradients, faster (README, meta-step benchmark).
+  config.rollout.batched_weight_grads = True
 
   # Test-time adaptation; its inner loop (alpha, clipnorm, temperature) is also
   # meta-learning's (Meta-SGD starts its per-parameter rates at alpha).

@@ -73,6 +73,10 @@ class RolloutSpec(NamedTuple):
     remat: `jax.checkpoint` each rollout step (bounds memory under grad).
     merge_fraction: `splines.resample_path`'s merge distance for close
       waypoints, a fraction of the output spacing (0: keep all).
+    layers: optional `params -> rollout.MLP` (`models.pnet_layers` for PNet).
+      Given, `rollout_batch` runs `rollout.rollout_mlp` on those layers (the
+      same values and gradients, with each layer's weight gradient one matmul
+      over all steps and paths) instead of scanning `apply_fn`.
   """
 
   num_steps: int = 50
@@ -81,6 +85,7 @@ class RolloutSpec(NamedTuple):
   order: int = 2
   remat: bool = False
   merge_fraction: float = splines.DEFAULT_MERGE_FRACTION
+  layers: Callable[[Params], rollout_lib.MLP] | None = None
 
 
 _DEFAULT_SPEC = RolloutSpec()
@@ -103,10 +108,23 @@ def rollout_batch(
 ) -> rollout_lib.Rollout:
   """Rolls PNet out on every start/goal pair of `task` (vmapped).
 
+  With `spec.layers`, `rollout.rollout_mlp` of `spec.layers(params)` (which
+  must be the network `apply_fn` applies, dropout off).
+
   Returns:
     A `Rollout` with `points [P, num_steps + 2, D]`, `mask [P, num_steps + 2]`
     and `reached [P]`.
   """
+  if spec.layers is not None:
+    return rollout_lib.rollout_mlp(
+      spec.layers(params),
+      task.encoding,
+      task.starts,
+      task.goals,
+      num_steps=spec.num_steps,
+      goal_tolerance=spec.goal_tolerance,
+      remat=spec.remat,
+    )
   fn = lambda s, g: rollout_lib.rollout(
     apply_fn,
     params,

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpnet_jax.core import _checks
+from mpnet_jax.core import _checks, rollout
 
 # MPNet's sizes (Qureshi et al., 2019).
 ENET_2D_HIDDEN = (512, 256, 128)
@@ -286,6 +286,34 @@ class PNet(nn.Module):
       if i < self.num_dropout_layers:
         x = nn.Dropout(self.dropout_rate, name=f"dropout_{i}")(x, deterministic=deterministic)
     return nn.Dense(self.out_dim, name="output")(x)
+
+
+def pnet_layers(params: Mapping[str, Any]) -> rollout.MLP:
+  """PNet's parameters (`dense_0 .. dense_{H-1}`, `prelu_*`, `output`) as a `rollout.MLP`.
+
+  With dropout off, `rollout.mlp_apply(pnet_layers(params), x)` is
+  `PNet(...).apply({'params': params}, x)`; `rollout.rollout_mlp` rolls it out
+  with its batched backward pass.
+
+  Raises:
+    ValueError: if `params` is not a PNet's parameter tree.
+  """
+  hidden = 0
+  while f"dense_{hidden}" in params:
+    hidden += 1
+  expected = {f"dense_{i}" for i in range(hidden)} | {f"prelu_{i}" for i in range(hidden)}
+  expected.add("output")
+  if hidden == 0 or set(params) != expected:
+    raise ValueError(
+      f"Expected a PNet's parameters (dense_0 .. dense_{{H-1}}, prelu_0 .. prelu_{{H-1}}, "
+      f"output), got the keys {sorted(params)}."
+    )
+  dense = [params[f"dense_{i}"] for i in range(hidden)] + [params["output"]]
+  return rollout.MLP(
+    kernels=tuple(d["kernel"] for d in dense),
+    biases=tuple(d["bias"] for d in dense),
+    slopes=tuple(jnp.reshape(params[f"prelu_{i}"]["negative_slope"], ()) for i in range(hidden)),
+  )
 
 
 def pnet_default(out_dim: int, **kwargs: Any) -> PNet:

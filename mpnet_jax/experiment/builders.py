@@ -290,8 +290,17 @@ def cnet_template(config: ml_collections.ConfigDict) -> TrainState:
 def rollout_spec(
   config: ml_collections.ConfigDict, *, remat: bool = False
 ) -> adaptation.RolloutSpec:
-  """The `RolloutSpec` of `config.rollout`."""
+  """The `RolloutSpec` of `config.rollout`.
+
+  With `config.rollout.batched_weight_grads` (the default), rollouts run PNet
+  as `models.pnet_layers` through `rollout.rollout_mlp`: the same values and
+  gradients as autodiff of the scanned PNet, with each layer's weight gradient
+  one matmul over all steps and paths.
+  """
   r = config.rollout
+  batched = r.get("batched_weight_grads", True)
+  if not isinstance(batched, bool):
+    raise ValueError(f"config.rollout.batched_weight_grads must be a bool, got {batched!r}.")
   return adaptation.RolloutSpec(
     num_steps=r.num_steps,
     goal_tolerance=r.goal_tolerance,
@@ -299,6 +308,7 @@ def rollout_spec(
     order=r.order,
     remat=remat,
     merge_fraction=r.merge_fraction,
+    layers=models.pnet_layers if batched else None,
   )
 
 

@@ -53,6 +53,7 @@ _RESULT_NEUTRAL_FIELDS = (
   "watchdog_seconds",
   "num_devices",
   "rollout.cloud_grid",
+  "rollout.batched_weight_grads",
   "*.checkpoint_every",
 )
 

@@ -59,10 +59,12 @@ StepFn = Callable[[Any, Batch], tuple[Any, Mapping[str, jax.Array]]]
 # checkpoint cadence and the worker count, and the sections and fields that
 # only evaluation, planning or the pipeline's stage list read (no training
 # stage reads them, so they do not change a stage's results), and how the work
-# is spread or searched (devices, dataset shards, the exact nearest-point grid).
+# is spread or searched (devices, dataset shards, the exact nearest-point grid,
+# the rollouts' batched weight gradients).
 RESUMABLE_FIELDS = (
   "num_devices",
   "rollout.cloud_grid",
+  "rollout.batched_weight_grads",
   "*.epochs",
   "*.checkpoint_every",
   "data.num_workers",

@@ -223,3 +223,17 @@ def test_path_l2_and_resample_experts():
   np.testing.assert_allclose(float(meta_loss), float(jnp.mean(per_path)), rtol=1e-6)
   with pytest.raises(ValueError, match="mask"):
     adaptation.resample_experts(raw, mask[:, :3], 16)
+
+
+def test_spec_layers_give_the_scanned_pnet_s_loss_and_gradient(x64):
+  """`RolloutSpec.layers` (`rollout.rollout_mlp`) against autodiff of the scanned PNet, f64."""
+  apply_fn, params, task = _tiny()
+  params = jax.tree.map(lambda x: x.astype(jnp.float64), params)
+  task = jax.tree.map(lambda x: x.astype(jnp.float64), task)
+  values = []
+  for layers, remat in ((None, False), (models.pnet_layers, False), (models.pnet_layers, True)):
+    spec = SPEC._replace(layers=layers, remat=remat)
+    loss_fn = adaptation.make_adapt_loss(apply_fn, spec, rho=2.0)
+    values.append(jax.jit(jax.value_and_grad(loss_fn))(params, task))
+  for value in values[1:]:
+    chex.assert_trees_all_close(value, values[0], rtol=1e-10, atol=1e-12)
