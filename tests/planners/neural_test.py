@@ -5,6 +5,8 @@ of `mpnet_jax.planners.classical` and by dense sampling of each segment against 
 boxes in NumPy.
 """
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -86,22 +88,65 @@ def assert_valid_success(p, start, goal, centers, sizes, bounds=None):
     assert np.all((path >= bounds[:, 0]) & (path <= bounds[:, 1])), path
 
 
-def plan_2d(fn, start, goal, **kwargs):
-  """`planner.plan` in the one-box world, deterministic unless `rng` is given."""
-  kwargs.setdefault("rng", None)
-  return planners.plan(
-    fn,
-    None,
-    jnp.zeros(3),
+def steer(params, x, key=None):
+  """`greedy` and `detour` in one policy whose behaviour is its (traced) parameters.
+
+  `params = policy(...)`: steps `step` toward the target or, with `via`, around the box as
+  `detour` does; with a key, adds `noise` times Gaussian noise (as `greedy_nd`); with `nan`,
+  returns NaN. One function, so the plans of every test with the same options are one
+  compiled program (`plan_2d`): the planner's compilation is what these tests spend.
+  """
+  cur, tgt = x[-4:-2], x[-2:]
+  via = jnp.array([jnp.sign(cur[0]) * 3.0, 3.0])
+  blocked = planners.box_checker(BOX_C, BOX_S)(cur, tgt) & (cur[1] < 3.0 - 1e-6)
+  delta = jnp.where(params["via"] & blocked, via, tgt) - cur
+  dist = jnp.linalg.norm(delta)
+  nxt = cur + delta / jnp.maximum(dist, 1e-9) * jnp.minimum(params["step"], dist)
+  if key is not None:  # Zero noise adds zeros: `greedy_nd`'s noise-free step.
+    nxt = nxt + params["noise"] * jax.random.normal(key, nxt.shape)
+  return jnp.where(params["nan"], jnp.nan, nxt)
+
+
+def policy(step: float = 1.0, *, noise: float = 0.0, via: bool = False, nan: bool = False):
+  """`steer`'s parameters: `policy(s)` is `greedy(s)`, `policy(s, via=True)` `detour(s)`."""
+  return dict(step=np.float32(step), noise=np.float32(noise), via=np.bool_(via), nan=np.bool_(nan))
+
+
+@functools.cache
+def _plan_2d_program(stochastic: bool, bounded: bool, options: tuple):
+  def run(params, start, goal, key, bounds):
+    return planners.plan(
+      steer,
+      params,
+      jnp.zeros(3),
+      start,
+      goal,
+      segment_collides=planners.box_checker(BOX_C, BOX_S),
+      rng=key if stochastic else None,
+      bounds=bounds if bounded else None,
+      **dict(options),
+    )
+
+  return jax.jit(run)
+
+
+def plan_2d(params, start, goal, *, rng=None, bounds=None, **options):
+  """`planner.plan` of `steer` with `params` in the one-box world, deterministic unless `rng`
+  is given; jitted, one program per set of options (`test_jit_equals_eager`: the same plans)."""
+  run = _plan_2d_program(rng is not None, bounds is not None, tuple(sorted(options.items())))
+  return run(
+    params,
     jnp.asarray(start, jnp.float32),
     jnp.asarray(goal, jnp.float32),
-    segment_collides=planners.box_checker(BOX_C, BOX_S),
-    **kwargs,
+    jax.random.PRNGKey(0) if rng is None else rng,
+    None if bounds is None else jnp.asarray(bounds, jnp.float32),
   )
 
 
 def test_greedy_policy_in_free_space_gives_two_waypoints():
-  p = plan_2d(greedy(1.0), [-5.0, 3.0], [5.0, 3.0])
+  # (3 rounds, unused here: `test_blocked_policy_fails_without_hybrid_and_succeeds_with_it`'s
+  # program; the default 10 are `test_replanning_with_dropout_keys_repairs_a_noisy_policy`'s.)
+  p = plan_2d(policy(1.0), [-5.0, 3.0], [5.0, 3.0], num_replans=3)
   chex.assert_shape(p.points, (82, 2))
   chex.assert_shape(p.mask, (82,))
   assert bool(p.success)
@@ -113,7 +158,7 @@ def test_greedy_policy_in_free_space_gives_two_waypoints():
 def test_lsc_contracts_a_far_marched_line_to_two_points():
   # Without an obstacle in between but with a short reach, the march must take
   # steps; LSC then keeps only the states the reach allows.
-  p = plan_2d(greedy(1.0), [-5.0, 5.0], [5.0, 5.0], goal_tolerance=4.5)
+  p = plan_2d(policy(1.0), [-5.0, 5.0], [5.0, 5.0], goal_tolerance=4.5)
   path = real(p)
   assert bool(p.success)
   # Greedy from both ends: A at -4, -3, -2 and B at 4, 3, 2 (6 calls); they
@@ -144,7 +189,7 @@ def test_march_then_lsc_of_a_greedy_policy_in_free_space_is_two_points():
 
 def test_detour_policy_is_connected_by_the_bidirectional_march():
   start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
-  p = plan_2d(detour(1.0), start, goal)
+  p = plan_2d(policy(1.0, via=True), start, goal, num_replans=3)  # (The program above.)
   assert bool(p.success)
   assert int(p.num_replans) == 0
   assert_valid_success(p, start, goal, BOX_C, BOX_S)
@@ -156,8 +201,7 @@ def test_detour_policy_is_connected_by_the_bidirectional_march():
 
 def test_blocked_policy_fails_without_hybrid_and_succeeds_with_it():
   start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
-  kwargs = dict(segment_collides=planners.box_checker(BOX_C, BOX_S), rng=None, num_replans=3)
-  p = planners.plan(greedy(1.0), None, jnp.zeros(3), start, goal, **kwargs)
+  p = plan_2d(policy(1.0), start, goal, num_replans=3)
   assert not bool(p.success)
   assert int(p.num_replans) == 3
   assert int(p.num_calls) == 80 + 3 * 50
@@ -183,14 +227,14 @@ def test_blocked_policy_fails_without_hybrid_and_succeeds_with_it():
 
 
 def test_nan_policy_never_succeeds():
-  nan_fn = lambda params, x, key=None: jnp.full((2,), jnp.nan)
-  p = plan_2d(nan_fn, [-5.0, 0.0], [5.0, 0.0], num_replans=2)
+  # (3 rounds: `test_blocked_policy_fails_without_hybrid_and_succeeds_with_it`'s program.)
+  p = plan_2d(policy(nan=True), [-5.0, 0.0], [5.0, 0.0], num_replans=3)
   assert not bool(p.success)
   assert np.all(np.isfinite(real(p)))  # No NaN state is ever kept.
 
 
 def test_start_inside_obstacle_returns_failure():
-  p = plan_2d(greedy(1.0), [0.5, 0.5], [5.0, 5.0], rng=jax.random.PRNGKey(0))
+  p = plan_2d(policy(1.0), [0.5, 0.5], [5.0, 5.0], rng=jax.random.PRNGKey(0))
   assert not bool(p.success)
   assert int(p.num_replans) == 0  # No replanning when an end is in collision.
 
@@ -305,8 +349,7 @@ def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
   # Deterministic noise-free greedy is blocked by the box; with keys the noise
   # gives each replanning round new states, and some round finds a way around.
   start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
-  fn = greedy_nd(1.0, 2, noise=1.5)
-  p = plan_2d(fn, start, goal, rng=jax.random.PRNGKey(0), num_replans=10)
+  p = plan_2d(policy(1.0, noise=1.5), start, goal, rng=jax.random.PRNGKey(0))  # 10 rounds.
   assert bool(p.success)
   assert_valid_success(p, start, goal, BOX_C, BOX_S)
 
@@ -314,9 +357,8 @@ def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
 def test_splice_overflow_keeps_the_path_valid():
   # A tiny buffer: replanning marches cannot all fit; the path must stay a
   # valid start-to-goal sequence with the overflowing segments unconnected.
-  fn = greedy_nd(0.5, 2, noise=1.0)
   p = plan_2d(
-    fn,
+    policy(0.5, noise=1.0),
     [-5.0, 0.0],
     [5.0, 0.0],
     rng=jax.random.PRNGKey(1),
@@ -490,7 +532,7 @@ def test_plan_bounds_drop_states_outside_the_workspace():
   # every state above the cap is dropped, so it must fail; with room it succeeds.
   for top, ok in ((2.2, False), (6.0, True)):
     bounds = np.array([[-6.0, 6.0], [-6.0, top]])
-    p = plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=bounds, num_replans=2)
+    p = plan_2d(policy(1.0, via=True), [-5.0, 0.0], [5.0, 0.0], bounds=bounds, num_replans=2)
     assert bool(p.success) == ok
     assert np.all(real(p)[:, 1] <= top)
     if ok:
@@ -499,7 +541,7 @@ def test_plan_bounds_drop_states_outside_the_workspace():
     else:  # It did try: all the replanning rounds ran.
       assert int(p.num_replans) == 2
   with pytest.raises(ValueError, match="bounds"):
-    plan_2d(detour(1.0), [-5.0, 0.0], [5.0, 0.0], bounds=np.zeros((3, 2)))
+    plan_2d(policy(1.0, via=True), [-5.0, 0.0], [5.0, 0.0], bounds=np.zeros((3, 2)))
 
 
 def test_box_checker_bounds_and_bad_sizes():
@@ -515,7 +557,15 @@ def test_box_checker_bounds_and_bad_sizes():
 def test_wrong_policy_output_shape_is_a_clear_error():
   bad = lambda params, x, key=None: jnp.zeros(3)
   with pytest.raises(ValueError, match="apply_fn` returned shape"):
-    plan_2d(bad, [-5.0, 0.0], [5.0, 0.0])
+    planners.plan(
+      bad,
+      None,
+      jnp.zeros(3),
+      jnp.array([-5.0, 0.0]),
+      jnp.array([5.0, 0.0]),
+      segment_collides=planners.box_checker(BOX_C, BOX_S),
+      rng=None,
+    )
 
 
 def test_cloud_checker_inside_batched_planning():
@@ -540,7 +590,7 @@ def test_a_connecting_replan_march_is_contracted_to_fit_a_small_buffer():
   # the replanning march connects with 8 states, more than the 4 free slots,
   # but contracted it needs only 2 of them.
   p = plan_2d(
-    detour(1.0),
+    policy(1.0, via=True),
     [-5.0, 0.0],
     [5.0, 0.0],
     max_steps=2,
@@ -554,7 +604,9 @@ def test_a_connecting_replan_march_is_contracted_to_fit_a_small_buffer():
 
 def test_plan_hybrid_start_in_obstacle_fails_and_enclosed_state_falls_back_to_whole_query():
   pytest.importorskip("ompl")
-  kwargs = dict(box_centers=BOX_C, box_sizes=BOX_S, bounds=BOUNDS_2D, rng=None, num_replans=1)
+  # (3 rounds, none of which runs: the program of the hybrid plan of
+  # `test_blocked_policy_fails_without_hybrid_and_succeeds_with_it`, compiled once.)
+  kwargs = dict(box_centers=BOX_C, box_sizes=BOX_S, bounds=BOUNDS_2D, rng=None, num_replans=3)
   h = planners.plan_hybrid(greedy(1.0), None, jnp.zeros(3), [0.5, 0.5], [5.0, 5.0], **kwargs)
   assert not bool(h.success)
   # A free state enclosed by four walls: no classical plan reaches it, so the
