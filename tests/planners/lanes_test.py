@@ -183,13 +183,17 @@ def test_unknown_planner_options_are_refused():
 def test_default_lanes_are_one_on_cpu_and_zero_means_the_default():
   assert planners.default_lanes("cpu") == 1 and planners.default_lanes("gpu") == 64
   apply_fn, params = _policy()
-  encodings, starts, goals, geometry, keys = _queries(3, seed=5)
+  # 7 queries: `fn` is then the program of the batch of 7 of
+  # `test_a_query_plans_the_same_alone_in_a_batch_of_7_and_in_a_pool_of_200_on_16_lanes` (the
+  # session's compilation cache holds it), which one lane is (`lanes=None`), and which
+  # `lanes=0` must give.
+  encodings, starts, goals, geometry, keys = _queries(7, seed=5)
   fn = planners.batched_planner(apply_fn, lanes=0, **OPTS)
   steps = lambda lanes_: lanes.plan_pool(
     planners.neural._policy(apply_fn, True, params),
     lambda g: (planners.box_checker(*g[:2]), g[2]),
     (None, encodings, starts, goals, geometry, keys),
-    num_queries=3,
+    num_queries=7,
     lanes=lanes_,
     opts=planners.neural._options(**OPTS),
     return_steps=True,
