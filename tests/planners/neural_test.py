@@ -145,7 +145,7 @@ def plan_2d(params, start, goal, *, rng=None, bounds=None, **options):
 
 def test_greedy_policy_in_free_space_gives_two_waypoints():
   # (3 rounds, unused here: `test_blocked_policy_fails_without_hybrid_and_succeeds_with_it`'s
-  # program; the default 10 are `test_replanning_with_dropout_keys_repairs_a_noisy_policy`'s.)
+  # program. The default budgets are the batched tests' and the hybrid planners'.)
   p = plan_2d(policy(1.0), [-5.0, 3.0], [5.0, 3.0], num_replans=3)
   chex.assert_shape(p.points, (82, 2))
   chex.assert_shape(p.mask, (82,))
@@ -234,7 +234,8 @@ def test_nan_policy_never_succeeds():
 
 
 def test_start_inside_obstacle_returns_failure():
-  p = plan_2d(policy(1.0), [0.5, 0.5], [5.0, 5.0], rng=jax.random.PRNGKey(0))
+  # (3 rounds: `test_jit_equals_eager`'s program.)
+  p = plan_2d(policy(1.0), [0.5, 0.5], [5.0, 5.0], rng=jax.random.PRNGKey(0), num_replans=3)
   assert not bool(p.success)
   assert int(p.num_replans) == 0  # No replanning when an end is in collision.
 
@@ -349,7 +350,8 @@ def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
   # Deterministic noise-free greedy is blocked by the box; with keys the noise
   # gives each replanning round new states, and some round finds a way around.
   start, goal = jnp.array([-5.0, 0.0]), jnp.array([5.0, 0.0])
-  p = plan_2d(policy(1.0, noise=1.5), start, goal, rng=jax.random.PRNGKey(0))  # 10 rounds.
+  # (3 rounds: `test_jit_equals_eager`'s program.)
+  p = plan_2d(policy(1.0, noise=1.5), start, goal, rng=jax.random.PRNGKey(0), num_replans=3)
   assert bool(p.success)
   assert_valid_success(p, start, goal, BOX_C, BOX_S)
 
@@ -473,12 +475,13 @@ def test_env_grouped_batching_equals_per_query_parameters():
 
 
 def test_jit_equals_eager():
+  # The jitted plan is `plan_2d`'s (the program of the other keyed tests with 3 rounds).
   kwargs = dict(segment_collides=planners.box_checker(BOX_C, BOX_S), num_replans=3)
-  fn = greedy_nd(1.0, 2, noise=0.8)
+  params = policy(1.0, noise=0.8)
   args = (jnp.zeros(3), jnp.array([-5.0, 0.5]), jnp.array([5.0, -0.5]))
   key = jax.random.PRNGKey(2)  # Solved in the last of the 3 rounds.
-  eager = planners.plan(fn, None, *args, rng=key, **kwargs)
-  jitted = jax.jit(lambda e, s, g, k: planners.plan(fn, None, e, s, g, rng=k, **kwargs))(*args, key)
+  eager = planners.plan(steer, params, *args, rng=key, **kwargs)
+  jitted = plan_2d(params, *args[1:], rng=key, num_replans=3)
   for a, b in zip(eager, jitted, strict=True):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
   # The plan they agree on is a real success, found by replanning.
