@@ -37,6 +37,20 @@ class Rollout(NamedTuple):
   reached: jax.Array  # []
 
 
+def _advance(pred, goal, reached, goal_emitted, goal_tolerance):
+  """One step's goal padding: `(point, mask, reached, goal_emitted)` after PNet's `pred`.
+
+  `pred`, `goal`: `[..., D]`; `reached`, `goal_emitted`: `[...]`. The point is the
+  prediction, or the goal once it was reached; the mask is True for a real
+  prediction and for the first goal padding right after the goal was hit.
+  """
+  point = jnp.where(reached[..., None], goal, pred)
+  mask = jnp.logical_or(~reached, ~goal_emitted)
+  goal_emitted = jnp.logical_or(goal_emitted, reached)
+  hit = jnp.linalg.norm(pred - goal, axis=-1) <= goal_tolerance
+  return point, mask, jnp.logical_or(reached, hit), goal_emitted
+
+
 def rollout(
   apply_fn: ApplyFn,
   params: Any,
@@ -82,12 +96,7 @@ def rollout(
     x = jnp.concatenate([encoding, current, goal])
     pred = apply_fn(params, x) if key is None else apply_fn(params, x, key)
     chex.assert_shape(pred, goal.shape)
-    point = jnp.where(reached, goal, pred)
-    # Real prediction, or the first goal padding right after the goal was hit.
-    mask = jnp.logical_or(~reached, ~goal_emitted)
-    goal_emitted = jnp.logical_or(goal_emitted, reached)
-    hit = jnp.linalg.norm(pred - goal) <= goal_tolerance
-    reached = jnp.logical_or(reached, hit)
+    point, mask, reached, goal_emitted = _advance(pred, goal, reached, goal_emitted, goal_tolerance)
     return (point, reached, goal_emitted), (point, mask)
 
   if remat:
@@ -141,12 +150,11 @@ def _mlp_scan(mlp, encoding, starts, goals, num_steps, goal_tolerance, keep):
   def step(carry, _):
     current, reached, goal_emitted = carry
     pred, zs = mlp_apply(mlp, jnp.concatenate([encodings, current, goals], axis=-1))
-    point = jnp.where(reached[:, None], goals, pred)
-    mask = jnp.logical_or(~reached, ~goal_emitted)
-    goal_emitted = jnp.logical_or(goal_emitted, reached)
-    hit = jnp.linalg.norm(pred - goals, axis=-1) <= goal_tolerance
+    point, mask, reached_after, goal_emitted = _advance(
+      pred, goals, reached, goal_emitted, goal_tolerance
+    )
     ys = (point, mask, reached, current, zs if keep else None)
-    return (point, jnp.logical_or(reached, hit), goal_emitted), ys
+    return (point, reached_after, goal_emitted), ys
 
   init = (starts, jnp.zeros(num_paths, bool), jnp.zeros(num_paths, bool))
   (_, reached, goal_emitted), (preds, pred_mask, before, currents, zs) = jax.lax.scan(
