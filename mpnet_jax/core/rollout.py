@@ -37,6 +37,11 @@ class Rollout(NamedTuple):
   reached: jax.Array  # []
 
 
+def _check_num_steps(num_steps) -> None:
+  if not isinstance(num_steps, int) or num_steps < 1:
+    raise ValueError(f"`num_steps` must be a positive integer, got {num_steps!r}.")
+
+
 def _advance(pred, goal, reached, goal_emitted, goal_tolerance):
   """One step's goal padding: `(point, mask, reached, goal_emitted)` after PNet's `pred`.
 
@@ -87,8 +92,7 @@ def rollout(
   Returns:
     A `Rollout` with `points [num_steps + 2, D]`, `mask`, `reached`.
   """
-  if not isinstance(num_steps, int) or num_steps < 1:
-    raise ValueError(f"`num_steps` must be a positive integer, got {num_steps!r}.")
+  _check_num_steps(num_steps)
   encoding, start, goal = _checks.check_query(encoding, start, goal)
 
   def step(carry, key):
@@ -279,13 +283,13 @@ def rollout_mlp(
     A `Rollout` with `points [P, num_steps + 2, D]`, `mask [P, num_steps + 2]`
     and `reached [P]`.
   """
-  if not isinstance(num_steps, int) or num_steps < 1:
-    raise ValueError(f"`num_steps` must be a positive integer, got {num_steps!r}.")
+  _check_num_steps(num_steps)
   if len(mlp.kernels) != len(mlp.slopes) + 1 or len(mlp.biases) != len(mlp.kernels):
     raise ValueError(
       f"An MLP needs one kernel and one bias more than slopes, got {len(mlp.kernels)} "
       f"kernels, {len(mlp.biases)} biases and {len(mlp.slopes)} slopes."
     )
+  _checks.check_rank("encoding", encoding, 1)
   _checks.check_rank("starts", starts, 2)
   _checks.check_rank("goals", goals, 2)
   if np.shape(starts) != np.shape(goals):
@@ -293,9 +297,13 @@ def rollout_mlp(
       f"`starts` has shape {np.shape(starts)} but `goals` has shape {np.shape(goals)}; "
       "they must be the same [P, D]."
     )
-  encoding, _, _ = _checks.check_query(encoding, starts[0], goals[0])
-  starts = jnp.asarray(starts, encoding.dtype)
-  goals = jnp.asarray(goals, encoding.dtype)
+  for name, x in (("encoding", encoding), ("starts", starts), ("goals", goals)):
+    _checks.check_finite(name, x)  # Every path's, not only the first's.
+  starts = jnp.asarray(starts)
+  if not jnp.issubdtype(starts.dtype, jnp.floating):
+    starts = starts.astype(jnp.float32)
+  encoding = jnp.asarray(encoding, starts.dtype)
+  goals = jnp.asarray(goals, starts.dtype)
   width = np.shape(encoding)[-1] + 2 * np.shape(starts)[-1]
   if mlp.kernels[0].shape[0] != width or mlp.kernels[-1].shape[-1] != np.shape(starts)[-1]:
     raise ValueError(

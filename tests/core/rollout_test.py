@@ -380,3 +380,5 @@ def test_rollout_mlp_refuses_bad_input():
     run(layers._replace(slopes=layers.slopes[:1]), encoding, starts, goals)
   with pytest.raises(ValueError, match="finite"):
     run(layers, encoding.at[0].set(jnp.nan), starts, goals)
+  with pytest.raises(ValueError, match="`goals` must be finite"):
+    run(layers, encoding, starts, goals.at[-1, 1].set(jnp.inf))  # Not only the first path.
