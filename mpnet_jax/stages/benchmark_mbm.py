@@ -32,13 +32,13 @@ from concurrent import futures
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from mpnet_jax import worlds as worlds_lib
 from mpnet_jax.data import generation
 from mpnet_jax.planners import classical
 from mpnet_jax.robots import Robot
 from mpnet_jax.runtime import watchdog
+from mpnet_jax.runtime.progress import bar as progress_bar
 
 SPLIT = "mbm"
 
@@ -215,7 +215,9 @@ def classical_baselines(
   ]
   os.makedirs(os.path.dirname(os.path.abspath(rows_path)), exist_ok=True)
   _end_last_line(rows_path)
-  bar = tqdm(total=len(todo), desc="OMPL on MotionBenchMaker", disable=not progress, unit="query")
+  bar = progress_bar(
+    total=len(todo), desc="OMPL on MotionBenchMaker", disable=not progress, unit="query"
+  )
   finished: list[str] = []
   with open(rows_path, "a") as out:
 
@@ -350,7 +352,9 @@ def mpnet_baselines(
   models = benchmark_planners.load_models(config, workdir, p.models)
   rows, curves = [], {}
   total = len(models) * len(problems)
-  bar = tqdm(total=total, desc="MPNet on MotionBenchMaker", disable=not progress, unit="query")
+  bar = progress_bar(
+    total=total, desc="MPNet on MotionBenchMaker", disable=not progress, unit="query"
+  )
   for model in models:
     per_problem, adapt_s = [], []
     task_of = lambda i: adaptation.PathTask(

@@ -37,7 +37,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from absl import logging
-from tqdm.auto import tqdm
 
 from mpnet_jax import planners
 from mpnet_jax.core.meta import Params
@@ -46,6 +45,7 @@ from mpnet_jax.experiment.builders import MetaParams
 from mpnet_jax.experiment.tasks import SplitProblems
 from mpnet_jax.planners import classical
 from mpnet_jax.runtime import seeds, sharding, watchdog
+from mpnet_jax.runtime.progress import bar as progress_bar
 from mpnet_jax.stages import benchmark_mbm
 from mpnet_jax.viz import reporting
 
@@ -699,7 +699,7 @@ def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[st
       3 if c in classical.OPTIMAL_PLANNERS else 1 for c in config.planner.classical
     )
     work = num * per_query
-    bar = tqdm(total=work, desc=f"planners {group}", disable=not progress, unit="query")
+    bar = progress_bar(total=work, desc=f"planners {group}", disable=not progress, unit="query")
     group_curves, mpnet_cost = [], None
     for m, model in enumerate(models):
       rows, cv, hr_cost = _neural_rows(

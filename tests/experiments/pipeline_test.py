@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from mpnet_jax.experiment import layout
+from tests.notebook_runner import run_notebook
 
 # One worker builds this module's trained workdir once (`make test` runs `--dist loadgroup`).
 pytestmark = pytest.mark.xdist_group("pipeline")
@@ -117,10 +118,11 @@ def test_mode_all_runs_every_stage_once_in_order(study):
   # Progress went to a pipe: plain lines, e.g. each training stage's last one.
   for stage, epochs in (("enet", 10), ("pnet", 15), ("meta_fomaml", 1)):
     assert re.search(rf"^{stage}: {epochs}/{epochs} epoch \(100%\) ", proc.stderr, re.M), stage
-  # No carriage-return redraws from the stages that report progress through
-  # `mpnet_jax.runtime.progress` (the planner benchmark's bars are still tqdm's).
-  redrawn = [seg for seg in proc.stderr.split("\n") if "\r" in seg]
-  assert all(seg.lstrip("\r").startswith("planners ") for seg in redrawn), redrawn[:3]
+  # The planner benchmark's too, per split, and no carriage-return redraws at all: every
+  # stage reports progress through `mpnet_jax.runtime.progress`.
+  for split in ("seen", "unseen"):
+    assert re.search(rf"^planners {split}: (\d+)/\1 query \(100%\) ", proc.stderr, re.M), split
+  assert "\r" not in proc.stderr, [seg for seg in proc.stderr.split("\n") if "\r" in seg][:3]
 
 
 def test_pretraining_outputs(workdir):
@@ -288,6 +290,20 @@ def test_evaluate_every_model_writes_tables_and_figures(workdir):
   ):
     for ext in ("png", "pdf"):
       assert (workdir / "figures" / f"{name}.{ext}").stat().st_size > 1000, name
+
+
+def test_reproduce_notebook_shows_the_study(workdir, monkeypatch):
+  # The notebook on this study's workdir (`MPNET_WORKDIR`): without it, it runs
+  # `pipeline.run_all` on the tiny config itself, what `--mode=all` above ran.
+  monkeypatch.setenv("MPNET_WORKDIR", str(workdir))
+  monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+  monkeypatch.setenv("MPLBACKEND", "Agg")
+  text = run_notebook(os.path.join(ROOT, "notebooks", "reproduce.ipynb"))
+  records = json.loads((workdir / "results" / "results.json").read_text())["records"]
+  assert f"{len(records)} records; config: simple2d" in text, text[:2000]
+  assert "example_paths_seen.png" in text and "collision_vs_gamma_unseen.png" in text
+  for split in ("seen", "unseen"):
+    assert (workdir / "figures" / f"notebook_gamma_{split}.png").stat().st_size > 1000
 
 
 PLANNERS = {"mpnet_nr", "mpnet_hr", "rrt_connect", "rrt_star", "informed_rrt_star", "bit_star"}
