@@ -268,15 +268,37 @@ def _env_blocks(env_pos: np.ndarray) -> int | None:
   return int(counts[0]) if blocked and np.all(counts == counts[0]) else None
 
 
-def _compiled(fn, *args) -> tuple[Any, float]:
-  """`(fn` compiled ahead of time for `args`, compile seconds`)`: a real compile each time.
+# The programs one benchmark run has compiled: `(fn, argument signature) -> (compiled,
+# seconds)`. Filled by `_compiled`, emptied when the run ends (`_benchmark_planners`).
+_PROGRAMS: dict[Any, tuple[Any, float]] = {}
 
-  A planner split over devices (`num_devices`) takes its inputs placed on the
-  mesh; the placement is part of each call's time.
+
+def _signature(args) -> tuple:
+  """What a lowering depends on besides the function: the tree, shapes, dtypes, weak types."""
+  leaves, tree = jax.tree_util.tree_flatten(args)
+  return tree, tuple(
+    (tuple(np.shape(x)), str(jnp.result_type(x)), bool(getattr(x, "weak_type", False)))
+    for x in leaves
+  )
+
+
+def _compiled(fn, *args) -> tuple[Any, float]:
+  """`(fn` compiled ahead of time for `args`, the seconds its compilation took`)`.
+
+  JAX keeps an executable for each program it has compiled: lowering and
+  compiling the same program again (another model of the same architecture,
+  the other split's single-query planner) returns it in a millisecond. So the
+  first call for a program (the same jitted planner, argument tree, shapes and
+  dtypes) in a run times its compilation, and a later one reports those
+  seconds. A planner split over devices (`num_devices`) takes its inputs placed
+  on the mesh; the placement is part of each call's time.
   """
-  t0 = time.perf_counter()
-  compiled = fn.lower(*args).compile()
-  seconds = time.perf_counter() - t0
+  key = (fn, _signature(args))
+  if key not in _PROGRAMS:
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    _PROGRAMS[key] = compiled, time.perf_counter() - t0
+  compiled, seconds = _PROGRAMS[key]
   place = getattr(fn, "place", None)
   return (compiled if place is None else lambda *a: compiled(*place(a))), seconds
 
@@ -683,6 +705,13 @@ def benchmark_planners(
 
 
 def _benchmark_planners(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
+  try:
+    return _benchmark_point_planners(config, workdir, progress=progress)
+  finally:
+    _PROGRAMS.clear()
+
+
+def _benchmark_point_planners(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]:
   check_planner_config(config)
   ds = layout.workdir_dataset(config, workdir)
   models = load_models(config, workdir, config.planner.models)

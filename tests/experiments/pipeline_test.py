@@ -412,6 +412,12 @@ def test_benchmark_planners_records(workdir):
   assert any(r["success_rate"] > 0 for r in first if r["planner"] == "mpnet_nr")
   nr = by["mpnet_nr", "PNet", "seen"]
   assert nr["throughput_qps"] > 0 and nr["compile_batch_s"] > 0
+  # Each MPNet row reports its program's compilation (seconds long), also where an earlier
+  # row compiled the same program (FOMAML's is Adapted PNet's; the unseen single-query
+  # planners are the seen ones'), not the millisecond JAX takes to return it again.
+  for r in records:
+    if r["planner"] in ("mpnet_nr", "mpnet_hr"):
+      assert r["compile_batch_s"] > 0.1 and r.get("compile_single_s", 1.0) > 0.1, r
   md = (workdir / "results" / "planners.md").read_text()
   assert "| mpnet_hr | PNet | seen | 8 |" in md
   assert (workdir / "results" / "planners.csv").read_text().startswith("planner,")
