@@ -28,10 +28,12 @@ available for the Panda.
 
 Variants (`--config=experiments/configs/panda.py:<variant>`):
 
-- `default` / `small`: the study size: 7 families x 10 seen scenes x
-  (20 train, 2 val, 2 test) paths, 2 unseen scenes a family x (2, 2): 1,736
-  expert paths, about an hour on 2 cores at the rate `tiny` was generated
-  (3.6 s a simplified RRT-Connect path under load; an estimate, not a run);
+- `default` / `small`: the study size: 70 seen scenes of the five training
+  families (14 each) x (20 train, 2 val, 2 test) paths, and 2 unseen scenes
+  of each of the 7 families x (2, 2), so `cage` and `bookshelf_thin`
+  (`data.held_out_families`) have only unseen scenes: 1,736 expert paths,
+  about an hour on 2 cores at the rate `tiny` was generated (3.6 s a
+  simplified RRT-Connect path under load; an estimate, not a run);
   every problem of the benchmark; the training sizes of `training.small`.
 - `tiny`: 2 seen and 1 unseen `table_pick` scenes with a few paths; the
   first 2 `table_pick` problems; the toy models of `training.tiny`. About a
@@ -64,6 +66,9 @@ def _panda() -> ml_collections.ConfigDict:
   config.data = ml_collections.ConfigDict()
   config.data.mbm_dir = default_mbm_dir()
   config.data.mbm_families = mbm.FAMILIES
+  # Families no seen (training) scene is drawn from: their scenes are all unseen, and the
+  # study reports them apart (`held_out` split; `mbm_scenes.env_family`). () holds none out.
+  config.data.held_out_families = ()
   # Obstacle padding of every collision check (m); 0 as MotionBenchMaker and VAMP.
   config.data.margin = 0.0
   config.data.env_seed = 0
@@ -119,9 +124,15 @@ def _with_training(config: ml_collections.ConfigDict, shrink) -> ml_collections.
   return config
 
 
+# The study's held-out families (issue 21's example): trained on the other five.
+SMALL_HELD_OUT = ("bookshelf_thin", "cage")
+
+
 def small() -> ml_collections.ConfigDict:
-  """The study-size Panda config."""
-  return _with_training(_panda(), training.small)
+  """The study-size Panda config, `cage` and `bookshelf_thin` held out of training."""
+  config = _with_training(_panda(), training.small)
+  config.data.held_out_families = SMALL_HELD_OUT
+  return config
 
 
 def tiny() -> ml_collections.ConfigDict:

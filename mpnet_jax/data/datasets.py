@@ -51,7 +51,7 @@ import numpy as np
 FORMAT = "mpnet_jax.dataset"
 VERSION = 1
 SPLITS = ("train", "val", "test")
-ENV_GROUPS = ("seen", "unseen", "all")
+ENV_GROUPS = ("seen", "unseen", "held_out", "all")
 ENET_CHUNK = 1000
 
 
@@ -75,7 +75,7 @@ class Split(NamedTuple):
   """
 
   name: str  # 'train', 'val' or 'test'.
-  envs: str  # 'seen', 'unseen' or 'all'.
+  envs: str  # 'seen', 'unseen', 'held_out' or 'all'.
   rows: np.ndarray  # [E_s] rows into the dataset's environment axis.
   env_ids: np.ndarray  # [E_s] environment ids.
   path_start: np.ndarray  # [E_s] first path index on the dataset's path axis.
@@ -108,7 +108,8 @@ class Dataset:
     bounds: `[W, 2]` workspace bounds.
     env_ids: `[E]` environment id of each row: seen ones first, then unseen.
     seen_envs: `[E_seen]` ids of the seen environments.
-    unseen_envs: `[E_unseen]` ids of the unseen environments.
+    unseen_envs: `[E_unseen]` ids of the unseen environments (never trained on),
+      those of held-out families (`held_out_envs`) included.
     clouds: `[E, M, W]` float32 obstacle clouds in the workspace.
     box_centers: `[E, K, W]` box centres, or None for MPNet-format data.
     box_sizes: `[E, K, W]` box sizes, or None for MPNet-format data.
@@ -161,6 +162,20 @@ class Dataset:
     """Pad width W of the paths."""
     return self.paths.shape[2]
 
+  @property
+  def held_out_envs(self) -> np.ndarray:
+    """`[E_held]` ids of the unseen environments of held-out families, a part of `unseen_envs`.
+
+    Only a Panda dataset generated with `config.data.held_out_families` has
+    them (`mbm_scenes.env_family`); empty otherwise.
+    """
+    data = self.config.get("data") if isinstance(self.config, Mapping) else None
+    if not isinstance(data, Mapping) or not data.get("held_out_families"):
+      return self.unseen_envs[:0]
+    from mpnet_jax.data import mbm_scenes
+
+    return mbm_scenes.held_out_envs(self.config, self.unseen_envs)
+
   def row(self, env_id: int) -> int:
     """Row of environment `env_id` on the environment axis."""
     hits = np.flatnonzero(self.env_ids == env_id)
@@ -175,8 +190,11 @@ class Dataset:
 
     Args:
       name: `'train'`, `'val'` or `'test'`.
-      envs: `'seen'` (default), `'unseen'` or `'all'`. Environments without
-        paths in this split (unseen ones for `'train'`) are left out.
+      envs: `'seen'` (default), `'unseen'`, `'held_out'` or `'all'`.
+        `'unseen'` are the unseen environments of the training families (every
+        unseen one unless families are held out, `held_out_envs`), `'held_out'`
+        those of the held-out families. Environments without paths in this
+        split (unseen ones for `'train'`) are left out.
 
     Returns:
       A `Split`.
@@ -190,7 +208,13 @@ class Dataset:
     if envs not in ENV_GROUPS:
       raise ValueError(f"Unknown environment group {envs!r}; expected one of {ENV_GROUPS}.")
     k = SPLITS.index(name)
-    group = {"seen": self.seen_envs, "unseen": self.unseen_envs, "all": self.env_ids}[envs]
+    held = self.held_out_envs
+    group = {
+      "seen": self.seen_envs,
+      "unseen": np.setdiff1d(self.unseen_envs, held),
+      "held_out": held,
+      "all": self.env_ids,
+    }[envs]
     in_group = np.isin(self.env_ids, group)
     rows = np.flatnonzero(in_group & (self.split_counts[:, k] > 0))
     if not rows.size:

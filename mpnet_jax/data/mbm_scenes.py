@@ -294,14 +294,55 @@ def generation_spec(config: Mapping[str, Any]) -> dict[str, Any]:
       digest.update(hashlib.sha256(f.read()).digest())
   keep = {k: data[k] for k in _FIELDS}
   keep.update(mbm_dir=folder, mbm_sha256=digest.hexdigest(), mbm_families=list(families))
+  held = tuple(data.get("held_out_families") or ())
+  if held:  # Absent when empty: the datasets made before the field keep their fingerprint.
+    if len(set(held)) != len(held) or not set(held) < set(families):
+      raise ValueError(
+        f"`config.data.held_out_families` is {held}; expected distinct families of "
+        f"`config.data.mbm_families` ({families}), and not all of them."
+      )
+    if data["num_unseen_envs"] < len(families):
+      raise ValueError(
+        f"`config.data.num_unseen_envs` is {data['num_unseen_envs']}; with held-out families "
+        f"it must be at least the {len(families)} families, so every held-out one has a scene."
+      )
+    keep["held_out_families"] = [f for f in families if f in held]
   keep["camera"] = list(camera)
   return {"seed": int(config["seed"]), "env": ENV, "dim": 7, "robot": "panda", "data": keep}
 
 
+def held_out_families(spec: Mapping[str, Any]) -> tuple[str, ...]:
+  """The families of a spec that no seen (training) environment is drawn from."""
+  return tuple(spec["data"].get("held_out_families") or ())
+
+
 def env_family(spec: Mapping[str, Any], env_id: int) -> str:
-  """Environment `env_id`'s family: `mbm_families[env_id % len(mbm_families)]`."""
-  families = spec["data"]["mbm_families"]
-  return families[int(env_id) % len(families)]
+  """Environment `env_id`'s family.
+
+  Without held-out families, `mbm_families[env_id % len(mbm_families)]`. With
+  `held_out_families`, the seen environments (`env_id < num_seen_envs`) cycle
+  over the other families and the unseen ones over every family in order, so
+  the unseen environments are new scenes of the training families and the
+  held-out families' only scenes.
+  """
+  data, env_id = spec["data"], int(env_id)
+  families, held = list(data["mbm_families"]), held_out_families(spec)
+  if not held:
+    return families[env_id % len(families)]
+  num_seen = int(data["num_seen_envs"])
+  if env_id < num_seen:
+    training = [f for f in families if f not in held]
+    return training[env_id % len(training)]
+  return families[(env_id - num_seen) % len(families)]
+
+
+def held_out_envs(spec: Mapping[str, Any], env_ids) -> np.ndarray:
+  """The ids among `env_ids` whose family is held out (empty without held-out families)."""
+  held = held_out_families(spec)
+  ids = np.asarray(env_ids, np.int64).reshape(-1)
+  if not held:
+    return ids[:0]
+  return ids[np.array([env_family(spec, int(i)) in held for i in ids], bool)]
 
 
 def spec_robot(spec: Mapping[str, Any]) -> Robot:

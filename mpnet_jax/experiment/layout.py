@@ -196,10 +196,15 @@ def split_worlds(ds, split) -> list | None:
 
 
 def test_splits(ds, workdir: str):
-  """Yields `(group, split, problems)` for the seen and (when present) unseen test paths."""
-  for group in ("seen", "unseen"):
-    if group == "unseen" and not len(ds.unseen_envs):
-      continue
+  """Yields `(group, split, problems)` for the seen test paths and, when present, the unseen
+  ones (of the training families) and those of the held-out families (`'held_out'`)."""
+  held = ds.held_out_envs
+  present = {
+    "seen": True,
+    "unseen": len(np.setdiff1d(ds.unseen_envs, held)) > 0,
+    "held_out": len(held) > 0,
+  }
+  for group in (g for g, ok in present.items() if ok):
     split = ds.split("test", group)
     yield (
       group,

@@ -121,8 +121,28 @@ def _stats(values: Sequence[float], prefix: str) -> dict[str, float]:
   }
 
 
-def summarise(rows: Sequence[dict[str, Any]], *, budget: float, resolution: float) -> list[dict]:
-  """One record per planner and family, and per planner over all (`family='all'`)."""
+# The `family` of the summary records over several families.
+TRAINING_FAMILIES, HELD_OUT_FAMILIES = "training families", "held-out families"
+
+
+def summarise(
+  rows: Sequence[dict[str, Any]],
+  *,
+  budget: float,
+  resolution: float,
+  held_out: Sequence[str] = (),
+) -> list[dict]:
+  """One record per planner and family, and per planner over all (`family='all'`).
+
+  With `held_out` families (`config.data.held_out_families`, never trained on),
+  each planner also has a record over the other families (`family =
+  TRAINING_FAMILIES`) and one over the held-out ones (`HELD_OUT_FAMILIES`).
+  """
+  held = set(held_out)
+  within = {"all": lambda f: True}
+  if held:
+    within[TRAINING_FAMILIES] = lambda f: f not in held
+    within[HELD_OUT_FAMILIES] = lambda f: f in held
   records = []
   model_of = lambda r: (
     r.get("model") or ("simplified" if r["planner"] == "rrt_connect" else "first solution")
@@ -133,8 +153,11 @@ def summarise(rows: Sequence[dict[str, Any]], *, budget: float, resolution: floa
   for planner, model in dict.fromkeys((r["planner"], model_of(r)) for r in rows):
     mine = [r for r in rows if r["planner"] == planner and model_of(r) == model]
     families = sorted({r["family"] for r in mine})
-    for family in [*families, "all"]:
-      group = [r for r in mine if family in ("all", r["family"])]
+    for family in [*families, *within]:
+      keep = within.get(family, lambda f, family=family: f == family)
+      group = [r for r in mine if keep(r["family"])]
+      if not group:
+        continue
       valid = [r for r in group if r["valid"]]
       solved = [r for r in valid if r["ok"]]
       records.append(
@@ -182,6 +205,7 @@ def classical_baselines(
   rows_path: str,
   num_workers: int = 1,
   progress: bool = True,
+  held_out: Sequence[str] = (),
 ) -> tuple[list[dict[str, Any]], dict[str, tuple[np.ndarray, np.ndarray]]]:
   """Plans every problem with every planner (resuming from `rows_path`).
 
@@ -195,6 +219,7 @@ def classical_baselines(
     rows_path: the JSON-lines file of finished queries (appended to).
     num_workers: processes (1: in this process).
     progress: show a progress bar.
+    held_out: families held out of training, summarised apart (`summarise`).
 
   Returns:
     `(records, curves)`: the `summarise` records and, per planner, the
@@ -250,7 +275,7 @@ def classical_baselines(
       np.array([r["time_s"] + r["simplify_s"] for r in mine]),
       np.array([r["ok"] for r in mine]),
     )
-  return summarise(rows, budget=budget, resolution=resolution), curves
+  return summarise(rows, budget=budget, resolution=resolution, held_out=held_out), curves
 
 
 # How far (rad) a plan's float32 ends may lie from the query's float64 start and goal.
@@ -529,6 +554,7 @@ def run(config, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
   robot = panda_robot(config)
   problems = test_problems(config)
   p = config.planner
+  held_out = tuple(config.data.get("held_out_families", ()) or ())
   records, curves = classical_baselines(
     problems,
     robot,
@@ -539,11 +565,15 @@ def run(config, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
     rows_path=layout.results_path(workdir, "mbm_classical_rows.jsonl"),
     num_workers=int(p.get("num_workers", 1)),
     progress=progress,
+    held_out=held_out,
   )
   if _has_mpnet(workdir):
     rows, mpnet_curves = mpnet_baselines(config, workdir, problems, robot, progress=progress)
-    records = summarise(rows, budget=float(p.classical_time), resolution=float(p.resolution)) + (
-      records
+    records = (
+      summarise(
+        rows, budget=float(p.classical_time), resolution=float(p.resolution), held_out=held_out
+      )
+      + records
     )
     curves = {**mpnet_curves, **curves}
   reporting.write_planner_results(workdir, records, {SPLIT: curves}, budget=float(p.classical_time))

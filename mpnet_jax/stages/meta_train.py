@@ -256,7 +256,8 @@ def meta_train(
   )
   val_task = val.task._replace(expert=resample(val.expert, val.expert_mask))
   unseen = np.isin(val.env_ids, ds.unseen_envs)
-  groups = {"seen": ~unseen, "unseen": unseen}
+  held = np.isin(val.env_ids, ds.held_out_envs)  # Logged apart, as evaluation reports them.
+  groups = {"seen": ~unseen, "unseen": unseen & ~held, "held_out": held}
   groups = {g: rows for g, rows in groups.items() if rows.any()}
   validate = make_meta_validator(problem, steps=m.val_steps)
 

@@ -40,6 +40,12 @@ PLANNER_COLUMNS = (
 )
 
 
+# The evaluation splits in report order (`layout.test_splits`): seen environments, unseen
+# ones of the training families, the held-out families' (a Panda study with
+# `data.held_out_families`).
+SPLITS = ("seen", "unseen", "held_out")
+
+
 def method_label(method: str, adapt_steps: int) -> str:
   """Table row label, e.g. 'PNet' or 'PNet w/ 5 adapt steps'."""
   if method == "PNet" or adapt_steps == 0:
@@ -50,7 +56,7 @@ def method_label(method: str, adapt_steps: int) -> str:
 def markdown_tables(records: Sequence[dict[str, Any]], metric_names=TABLE_METRICS) -> str:
   """Markdown tables: rows are methods, columns rho x split (the seed's layout)."""
   rhos = sorted({r["rho"] for r in records if r.get("rho") is not None})
-  splits = [s for s in ("seen", "unseen") if any(r["split"] == s for r in records)]
+  splits = [s for s in SPLITS if any(r["split"] == s for r in records)]
   rows = []
   for r in records:
     label = method_label(r["method"], r["adapt_steps"])
@@ -90,7 +96,7 @@ def summary_table(records: Sequence[dict[str, Any]], rho: float, metric_names=TA
     "| " + " | ".join(header) + " |",
     "|" + "---|" * len(header),
   ]
-  for split in ("seen", "unseen"):
+  for split in SPLITS:
     for r in at_rho:
       if r["split"] == split:
         cells = [f"{r[key]:.3f}" for key, _ in metric_names]
@@ -142,7 +148,7 @@ def planners_table(records: Sequence[dict[str, Any]]) -> str:
   header = ["planner", "model / target", "split", "queries"] + [t for _, t in PLANNER_COLUMNS]
   lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
   fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-  for split in ("seen", "unseen"):
+  for split in SPLITS:
     rows = [r for r in records if r["split"] == split]
     for r in rows:
       cells = [r["planner"], r["model"], split, str(r["num_queries"])]

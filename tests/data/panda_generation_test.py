@@ -219,6 +219,8 @@ def test_a_killed_generation_resumes_to_the_same_arrays(tiny, tmp_path):
     ("expert_time", 0.0, "config.data.expert_time"),
     ("num_train_paths", -1, "config.data.num_train_paths"),
     ("max_waypoints", 1, "config.data.max_waypoints"),
+    ("held_out_families", ("table_pick",), "config.data.held_out_families"),
+    ("held_out_families", ("box",), "config.data.held_out_families"),
   ],
 )
 def test_bad_config_names_the_field(tmp_path, field, value, match):
@@ -231,3 +233,55 @@ def test_bad_config_names_the_field(tmp_path, field, value, match):
   with pytest.raises(ValueError, match=match):
     data.generate_dataset(config, directory, progress=False)
   assert not directory.exists()
+
+
+def test_held_out_families_have_only_unseen_scenes(tmp_path):
+  # Two families, `box` held out: the seen scene is table_pick's, the unseen ones cycle
+  # over both families, so `box`'s only scene is unseen and its own evaluation group.
+  config = _config()
+  d = config.data
+  d.mbm_families, d.held_out_families = ("table_pick", "box"), ("box",)
+  d.num_seen_envs, d.num_unseen_envs = 1, 2
+  d.num_train_paths, d.num_val_paths = 1, 0
+  d.num_unseen_val_paths, d.num_unseen_test_paths = 0, 1
+  spec = generation._generation_spec(config)
+  assert spec["data"]["held_out_families"] == ["box"]
+  assert [mbm_scenes.env_family(spec, i) for i in range(3)] == ["table_pick", "table_pick", "box"]
+  # Without held-out families the spec has no such field (the fingerprints made before
+  # the field stay valid), and the families cycle over every id.
+  plain = _config()
+  plain.data.mbm_families = ("table_pick", "box")
+  plain_spec = generation._generation_spec(plain)
+  assert "held_out_families" not in plain_spec["data"]
+  families = [mbm_scenes.env_family(plain_spec, i) for i in range(3)]
+  assert families == ["table_pick", "box", "table_pick"]
+  directory = tmp_path / "held_out"
+  data.generate_dataset(config, directory, progress=False)
+  ds = data.load_dataset(directory)
+  np.testing.assert_array_equal(ds.unseen_envs, [1, 2])
+  np.testing.assert_array_equal(ds.held_out_envs, [2])
+  for group, ids in (("seen", [0]), ("unseen", [1]), ("held_out", [2]), ("all", [0, 1, 2])):
+    name = "train" if group == "seen" else "test"
+    if group == "all":
+      name = "train"
+      ids = [0]  # Only the seen scene has training paths.
+    np.testing.assert_array_equal(ds.split(name, group).env_ids, ids, err_msg=group)
+  for env_id, family in ((0, "table_pick"), (1, "table_pick"), (2, "box")):
+    with np.load(datasets.env_file(str(directory), env_id)) as z:
+      assert str(z["family"]) == family
+  # A dataset without held-out families has none, and its unseen group is every unseen id.
+  with pytest.raises(ValueError, match="held_out environments have no test paths"):
+    data.load_dataset(_make_plain(tmp_path)).split("test", "held_out")
+
+
+def _make_plain(tmp_path):
+  config = _config()
+  config.data.num_seen_envs, config.data.num_unseen_envs = 1, 1
+  config.data.num_train_paths, config.data.num_val_paths = 1, 0
+  config.data.num_unseen_val_paths, config.data.num_unseen_test_paths = 0, 1
+  directory = tmp_path / "plain"
+  data.generate_dataset(config, directory, progress=False)
+  ds = data.load_dataset(directory)
+  assert len(ds.held_out_envs) == 0
+  np.testing.assert_array_equal(ds.split("test", "unseen").env_ids, ds.unseen_envs)
+  return directory

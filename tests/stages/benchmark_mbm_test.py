@@ -411,3 +411,35 @@ def test_mpnet_rows_name_invalid_ends_and_recheck_every_claimed_path(problems, r
   draws = rng.uniform(robot.lower, robot.upper, (64, 7))
   hit = draws[worlds.states_collide_f64(robot, good.world, draws)][0]
   assert not recheck(np.stack([good.start, hit, good.goal]))
+
+
+def test_held_out_families_are_summarised_apart():
+  # Hand-made rows of two families, one held out: per family, over the training families,
+  # over the held-out ones and over all; no held-out records without held-out families.
+  def row(family, index, ok, time_s, cost):
+    return dict(
+      planner="rrt_connect", family=family, index=index, valid=True, ok=ok, time_s=time_s,
+      simplify_s=0.0, cost=cost, state_checks=10, motion_checks=2, reason="",
+    )  # fmt: skip
+
+  rows = [
+    row("box", 0, True, 0.1, 4.0),
+    row("box", 1, True, 0.3, 6.0),
+    row("cage", 0, False, 1.0, None),
+    row("cage", 1, True, 0.5, 8.0),
+    row("table_pick", 0, True, 0.2, 2.0),
+  ]
+  records = benchmark_mbm.summarise(rows, budget=1.0, resolution=0.05, held_out=("cage",))
+  by = {r["family"]: r for r in records}
+  training, held = benchmark_mbm.TRAINING_FAMILIES, benchmark_mbm.HELD_OUT_FAMILIES
+  assert list(by) == ["box", "cage", "table_pick", "all", training, held]
+  assert (by[training]["num_queries"], by[training]["success_rate"]) == (3, 1.0)
+  assert by[training]["cost_mean"] == pytest.approx(4.0)
+  assert (by[held]["num_queries"], by[held]["success_rate"]) == (2, 0.5)
+  assert by[held]["time_median_s"] == pytest.approx(0.5) and by[held]["cost_mean"] == 8.0
+  assert (by["all"]["num_queries"], by["all"]["num_solved"]) == (5, 4)
+  plain = benchmark_mbm.summarise(rows, budget=1.0, resolution=0.05)
+  assert [r["family"] for r in plain] == ["box", "cage", "table_pick", "all"]
+  # Only held-out families planned (e.g. a test set of them): no empty training record.
+  only = benchmark_mbm.summarise(rows[2:4], budget=1.0, resolution=0.05, held_out=("cage",))
+  assert [r["family"] for r in only] == ["cage", "all", held]
