@@ -236,6 +236,21 @@ def _timed(fn, *args) -> tuple[Any, float]:
   return out, time.perf_counter() - t0
 
 
+# Calls of a batched planner timed per row; its time is the fastest (as `timeit`'s). One
+# call of the same program varied by 1.8x on complex3d.py:small (610 against 1,088
+# queries/s, idle machine): a single call measures the machine as much as the planner.
+BATCH_REPEATS = 3
+
+
+def _timed_batch(fn, *args) -> tuple[Any, float]:
+  """`(fn(*args), the fastest of BATCH_REPEATS calls' wall seconds)`; the planner is
+  deterministic in its keys, so every call returns the same plans."""
+  out, best = _timed(fn, *args)
+  for _ in range(BATCH_REPEATS - 1):
+    best = min(best, _timed(fn, *args)[1])
+  return out, best
+
+
 class _ModelParams(NamedTuple):
   params: Params  # shared, or stacked per environment with a leading [E_q] axis
   env_pos: np.ndarray | None  # [Q] row of each query's environment in `params`
@@ -409,7 +424,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     )
     batch_args = (params_q, *args, geometry, keys)
   batch_fn, compile_batch = _compiled(batch_fn, *batch_args)
-  batch, batch_s = _timed(batch_fn, *batch_args)
+  batch, batch_s = _timed_batch(batch_fn, *batch_args)
   batch = jax.device_get(batch)
   batch = jax.tree_util.tree_map(lambda x: x.reshape(num, *x.shape[2 if block else 1 :]), batch)
 
@@ -517,7 +532,7 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
     keys,
   )
   fn, compile_s = _compiled(fn, *args)
-  out, batch_s = _timed(fn, *args)
+  out, batch_s = _timed_batch(fn, *args)
   out = jax.device_get(out)
   claimed = np.asarray(out.success, bool)
   ok = np.array(
@@ -579,7 +594,7 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
       **plan_options(config),
     )  # fmt: skip
     fn, compile_s = _compiled(fn, *args)
-    out, batch_s = _timed(fn, *args)
+    out, batch_s = _timed_batch(fn, *args)
     out = jax.device_get(out)
     first = out if first is None else first
     same = all(
