@@ -102,6 +102,8 @@ def _panda() -> ml_collections.ConfigDict:
   config.planner.classical_time = 10.0  # OMPL's budget per problem (seconds).
   config.planner.resolution = 0.05  # The motion validator's joint-space step (rad).
   config.planner.mbm_per_family = 0  # Problems per family; 0: all 100.
+  # The families whose problems are benchmarked; (): `data.mbm_families`.
+  config.planner.mbm_families = ()
   config.planner.num_workers = 2
   return config
 

@@ -523,10 +523,13 @@ def mbm_dir(config) -> str:
 
 def test_problems(config) -> list[Any]:
   """MotionBenchMaker's problems the config benchmarks: the first `planner.mbm_per_family`
-  (0: all 100) of each family in `data.mbm_families`."""
+  (0: all 100) of each family in `planner.mbm_families` (empty: `data.mbm_families`)."""
   from mpnet_jax.data import mbm
 
-  families = tuple(config.data.mbm_families)
+  families = tuple(config.planner.get("mbm_families", ()) or config.data.mbm_families)
+  bad = [f for f in families if f not in mbm.FAMILIES]
+  if bad:
+    raise ValueError(f"config.planner.mbm_families has {bad}; expected families of {mbm.FAMILIES}.")
   problems = mbm.load_problems(mbm_dir(config), families=families, margin=config.data.margin)
   per = int(config.planner.get("mbm_per_family", 0))
   if per:

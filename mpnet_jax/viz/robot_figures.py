@@ -135,6 +135,7 @@ def _world_points(world: World, *, cloud: bool) -> np.ndarray:
 
 def _equal_axes(ax: Any, points: np.ndarray, pad: float = 0.03) -> None:
   """Limits around `points [P, 3]` with one scale on all three axes (box aspect = ranges)."""
+  points = points[np.all(np.isfinite(points), axis=1)]
   if points.shape[0] == 0:
     return
   lo, hi = points.min(0), points.max(0)
@@ -251,12 +252,16 @@ def _configuration(robot: Robot, q: Any, name: str) -> np.ndarray:
 
 
 def _path(robot: Robot, path: Any) -> np.ndarray:
+  """`path` as float64 `[N, n]`, its non-finite waypoints (a diverged rollout's) left out."""
   path = np.asarray(path, np.float64)
   if path.ndim != 2 or path.shape[1] != robot.dof or path.shape[0] < 1:
     raise ValueError(
       f"`path` has shape {path.shape}; expected [N, {robot.dof}] with N >= 1 for {robot.name}."
     )
-  return path
+  finite = np.all(np.isfinite(path), axis=1)
+  if not finite.any():
+    raise ValueError(f"`path` has no finite waypoint (all {len(path)} hold NaN or inf).")
+  return path[finite]
 
 
 def sphere_hits(robot: Robot, world: World, q: Any) -> np.ndarray:
@@ -384,7 +389,8 @@ def plot_arm_path(
   Args:
     robot: a robot whose spheres move in 3D.
     world: a 3D `World`.
-    path: `[N, n]` joint-space waypoints.
+    path: `[N, n]` joint-space waypoints; non-finite ones (a diverged rollout's)
+      are left out.
     ax: a 3D Axes to draw into; None makes a new Figure.
     frames: how many arms to draw (>= 1; 1 draws the start).
     colour: the colour of free spheres; None: each frame its own, from
@@ -399,7 +405,8 @@ def plot_arm_path(
     The Figure of `ax`.
 
   Raises:
-    ValueError: a `path` of the wrong shape, `frames < 1`, or an `ax` that is not 3D.
+    ValueError: a `path` of the wrong shape or without a finite waypoint, `frames < 1`,
+      or an `ax` that is not 3D.
   """
   path = _path(robot, path)
   if frames < 1:
@@ -442,14 +449,14 @@ def plot_joint_angles(robot: Robot, path: Any, ax: Any | None = None):
 
   Args:
     robot: the robot (its `lower` and `upper` limits are drawn).
-    path: `[N, n]` joint-space waypoints.
+    path: `[N, n]` joint-space waypoints; non-finite ones are left out.
     ax: a 2D Axes for all joints; None makes a Figure with n subplots.
 
   Returns:
     The Figure.
 
   Raises:
-    ValueError: a `path` of the wrong shape.
+    ValueError: a `path` of the wrong shape or without a finite waypoint.
   """
   from matplotlib import colormaps
 

@@ -443,3 +443,20 @@ def test_held_out_families_are_summarised_apart():
   # Only held-out families planned (e.g. a test set of them): no empty training record.
   only = benchmark_mbm.summarise(rows[2:4], budget=1.0, resolution=0.05, held_out=("cage",))
   assert [r["family"] for r in only] == ["cage", "all", held]
+
+
+def test_the_benchmarked_families_can_be_a_subset():
+  config = panda.get_config("tiny")
+  config.data.mbm_dir = PANDA_MBM
+  config.data.mbm_families = ("table_pick", "box")
+  config.planner.mbm_per_family = 2
+  assert [(p.family, p.index) for p in benchmark_mbm.test_problems(config)] == [
+    ("box", 1), ("box", 2), ("table_pick", 1), ("table_pick", 2)
+  ]  # fmt: skip
+  config.planner.mbm_families = ("box",)  # E.g. only a held-out family's problems.
+  assert [(p.family, p.index) for p in benchmark_mbm.test_problems(config)] == [
+    ("box", 1), ("box", 2)
+  ]  # fmt: skip
+  config.planner.mbm_families = ("kitchen",)
+  with pytest.raises(ValueError, match="config.planner.mbm_families"):
+    benchmark_mbm.test_problems(config)

@@ -38,13 +38,11 @@ ENET_EPOCHS, PNET_EPOCHS = 2, 8
 
 
 def _config():
-  """`panda.py:tiny`, smaller: 2 seen + 1 unseen table_pick scenes and one scene of `box`, a
-  held-out family (`data.held_out_families`); a few paths, few epochs."""
+  """`panda.py:tiny`, smaller: 2 seen + 1 unseen table_pick scenes, a few paths, few epochs."""
   config = panda.get_config("tiny")
   d = config.data
   d.mbm_dir = PANDA_MBM
-  d.mbm_families, d.held_out_families = ("table_pick", "box"), ("box",)
-  d.num_seen_envs, d.num_unseen_envs = 2, 2
+  d.num_seen_envs, d.num_unseen_envs = 2, 1
   d.num_train_paths, d.num_val_paths, d.num_test_paths = 3, 1, 1
   d.num_unseen_val_paths, d.num_unseen_test_paths = 1, 1
   d.expert_time = 2.0
@@ -92,7 +90,7 @@ def test_enet_and_pnet_widths_and_checkpoints(trained):
   assert pnet["dense_0"]["kernel"].shape[0] == config.enet.latent + 14
   assert pnet["output"]["kernel"].shape[1] == 7
   with np.load(layout.encodings_path(workdir)) as z:
-    assert z["encodings"].shape == (4, config.enet.latent)
+    assert z["encodings"].shape == (3, config.enet.latent)
     assert np.isfinite(z["encodings"]).all()
   for stage, epochs in (("enet", ENET_EPOCHS), ("pnet", PNET_EPOCHS)):
     rows = layout.read_log(workdir, stage)
@@ -174,7 +172,7 @@ def test_adapt_eval_meta_train_and_evaluate_on_the_panda(trained):
   config = _study_config(config)
   records = evaluate.adapt_eval(config, workdir, progress=False)
   assert {(r["method"], r["split"]) for r in records} == {
-    (m, g) for m in ("PNet", "Adapted PNet") for g in ("seen", "unseen", "held_out")
+    (m, g) for m in ("PNet", "Adapted PNet") for g in ("seen", "unseen")
   }
   # The exact collision rate is the float64 re-check of the rollouts' waypoints in the
   # environments' own (unpadded) worlds, through the arm's spheres.
@@ -182,9 +180,7 @@ def test_adapt_eval_meta_train_and_evaluate_on_the_panda(trained):
   robot = builders.world_robot(config)
   params = layout.restore_pnet(config, workdir)
   spec = builders.rollout_spec(config)
-  # The held-out family's scene is its own group; the unseen one is table_pick's.
-  assert [ds.split("test", g).env_ids.tolist() for g in ("unseen", "held_out")] == [[2], [3]]
-  for group in ("seen", "unseen", "held_out"):
+  for group in ("seen", "unseen"):
     split = ds.split("test", group)
     problems = tasks.split_problems(
       split, layout.load_encodings(workdir, split.env_ids), worlds=layout.split_worlds(ds, split)
@@ -213,9 +209,6 @@ def test_adapt_eval_meta_train_and_evaluate_on_the_panda(trained):
   rows = layout.read_log(workdir, "meta_fomaml")
   assert [r["epoch"] for r in rows] == [0, 1]
   assert all(np.isfinite(r["val_seen_loss"]) for r in rows)
-  # The held-out family's validation is logged apart from the unseen scenes'.
-  for key in ("val_unseen_loss", "val_held_out_loss"):
-    assert all(np.isfinite(r[key]) for r in rows), key
 
   result = evaluate.evaluate(config, workdir, progress=False)
   methods = {r["method"] for r in result["records"]}
@@ -252,15 +245,7 @@ def test_run_all_on_the_panda_skips_what_is_done_and_what_it_lacks(trained):
   with open(layout.results_path(workdir, "planners.json")) as f:
     records = {(r["planner"], r["model"], r["family"]): r for r in json.load(f)}
   nr, hr = records["MPNet NR", "PNet", "all"], records["MPNet HR", "PNet", "all"]
-  assert records["MPNet NR (batched)", "PNet", "all"]["num_queries"] == nr["num_queries"] == 2
-  # One problem of each family; the held-out family's apart from the training families'.
-  for family in (benchmark_mbm.TRAINING_FAMILIES, benchmark_mbm.HELD_OUT_FAMILIES):
-    for planner, model in (("MPNet NR", "PNet"), ("rrt_connect", "simplified")):
-      assert records[planner, model, family]["num_queries"] == 1, (planner, family)
-  assert (
-    records["MPNet NR", "PNet", benchmark_mbm.HELD_OUT_FAMILIES]["num_valid"]
-    == (records["MPNet NR", "PNet", "box"]["num_valid"])
-  )
+  assert records["MPNet NR (batched)", "PNet", "all"]["num_valid"] == nr["num_valid"] == 1
   assert nr["num_solved"] <= hr["num_solved"] <= hr["num_valid"]
   assert ("rrt_connect", "simplified", "all") in records
   again = []

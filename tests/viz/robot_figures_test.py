@@ -209,3 +209,22 @@ def test_bad_inputs_name_the_problem(scene):
     rf.plot_arm_path(robot, world, path[:, :6])
   with pytest.raises(ValueError, match="`frames`"):
     rf.plot_arm_path(robot, world, path, frames=0)
+  with pytest.raises(ValueError, match="no finite waypoint"):
+    rf.plot_joint_angles(robot, np.full_like(path, np.nan))
+
+
+def test_a_diverged_path_is_drawn_from_its_finite_waypoints(scene, tmp_path):
+  # A rollout that blew up (inf, then NaN waypoints, as a tiny meta-learned PNet made in
+  # the Panda study test): the figures show the finite ones, with finite axis limits.
+  robot, _, world, path, _ = scene
+  broken = np.concatenate([path, np.full((1, 7), np.inf), np.full((1, 7), np.nan)])
+  fig = rf.plot_arm_path(robot, world, broken, frames=3)
+  ax = fig.axes[0]
+  (trace,) = [ln for ln in ax.get_lines() if ln.get_gid() == "ee_trace"]
+  ee = np.stack(trace.get_data_3d(), -1)
+  hand = rf.end_effector_spheres(robot)
+  np.testing.assert_allclose(ee[-1], body_spheres(robot, path[-1])[0][hand].mean(0), atol=1e-9)
+  assert all(np.isfinite(lim).all() for lim in (ax.get_xlim(), ax.get_ylim(), ax.get_zlim()))
+  joints = rf.plot_joint_angles(robot, broken)
+  np.testing.assert_allclose(joints.axes[0].get_lines()[0].get_ydata(), path[:, 0])
+  _save(fig, tmp_path, "diverged")
