@@ -242,7 +242,7 @@ def test_held_out_families_have_only_unseen_scenes(tmp_path):
   d = config.data
   d.mbm_families, d.held_out_families = ("table_pick", "box"), ("box",)
   d.num_seen_envs, d.num_unseen_envs = 1, 2
-  d.num_train_paths, d.num_val_paths = 1, 0
+  d.num_train_paths, d.num_val_paths, d.num_test_paths = 1, 0, 1
   d.num_unseen_val_paths, d.num_unseen_test_paths = 0, 1
   spec = generation._generation_spec(config)
   assert spec["data"]["held_out_families"] == ["box"]
@@ -269,6 +269,15 @@ def test_held_out_families_have_only_unseen_scenes(tmp_path):
   for env_id, family in ((0, "table_pick"), (1, "table_pick"), (2, "box")):
     with np.load(datasets.env_file(str(directory), env_id)) as z:
       assert str(z["family"]) == family
+  # The evaluation's splits (`layout.test_splits`, what adapt_eval, evaluate and the
+  # figures loop over): the held-out family's scene is a third group.
+  from mpnet_jax.experiment import layout
+
+  workdir = str(tmp_path)
+  os.rename(directory, layout.dataset_dir(workdir))
+  np.savez(layout.encodings_path(workdir), env_ids=ds.env_ids, encodings=np.ones((3, 4)))
+  groups = [(g, s.env_ids.tolist(), p.num_envs) for g, s, p in layout.test_splits(ds, workdir)]
+  assert groups == [("seen", [0], 1), ("unseen", [1], 1), ("held_out", [2], 1)], groups
   # A dataset without held-out families has none, and its unseen group is every unseen id.
   with pytest.raises(ValueError, match="held_out environments have no test paths"):
     data.load_dataset(_make_plain(tmp_path)).split("test", "held_out")
