@@ -32,8 +32,8 @@ Variants (`--config=experiments/configs/panda.py:<variant>`):
   families (14 each) x (20 train, 2 val, 2 test) paths, and 2 unseen scenes
   of each of the 7 families x (2, 2), so `cage` and `bookshelf_thin`
   (`data.held_out_families`) have only unseen scenes: 1,736 expert paths,
-  about an hour on 2 cores at the rate `tiny` was generated (3.6 s a
-  simplified RRT-Connect path under load; an estimate, not a run);
+  generated in 10 min 23 s with 2 workers (another job on one of the 2
+  cores for most of it);
   every problem of the benchmark; the training sizes of `training.small`.
 - `tiny`: 2 seen and 1 unseen `table_pick` scenes with a few paths; the
   first 2 `table_pick` problems; the toy models of `training.tiny`. About a

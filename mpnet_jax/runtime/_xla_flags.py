@@ -35,7 +35,9 @@ def apply_cpu_workarounds(environ=os.environ) -> str:
   """Appends each of `CPU_FLAGS` to `XLA_FLAGS` unless that flag is already set.
 
   Warns when a flag is added after JAX has created its backends (it then has
-  no effect in this process).
+  no effect in this process). For the process's own environment it also
+  registers the unrolled Threefry-2x32 lowering on CPU
+  (`mpnet_jax.runtime.threefry`: the same random bits, faster dropout in loops).
 
   Returns:
     The resulting `XLA_FLAGS`.
@@ -48,6 +50,10 @@ def apply_cpu_workarounds(environ=os.environ) -> str:
       flags = f"{flags} {flag}".strip()
       added.append(flag)
   environ["XLA_FLAGS"] = flags
+  if environ is os.environ:
+    from mpnet_jax.runtime import threefry
+
+    threefry.unroll_cpu_threefry()
   if added and environ is os.environ and _backends_initialized():
     warnings.warn(
       f"apply_cpu_workarounds() ran after JAX created its backends, so {' '.join(added)} "
