@@ -69,6 +69,10 @@ def plan_hybrid(
 
   Returns:
     A `Plan` of NumPy arrays; `points` may be longer than `plan`'s buffer.
+    Its `num_state_checks` and `num_motion_checks` are the neural plan's,
+    plus every state and segment checked here in float64 (the dropped
+    states, the segments' flags, LSC, the final ends), plus the checks of
+    each OMPL fallback (`ClassicalResult.state_checks`, `motion_checks`).
   """
   _checks.check_rank("start", start, 1)
   _checks.check_rank("goal", goal, 1)
@@ -89,8 +93,8 @@ def plan_hybrid(
     bounds = np.asarray(bounds, np.float64)
     checker = box_checker(centers, sizes)
     geometry = dict(box_centers=centers, box_sizes=sizes, bounds=bounds)
-    segments_bad = lambda a, b: classical.segments_hit(a, b, centers, sizes, bounds)
-    points_bad = lambda p: classical.points_hit(p, centers, sizes, bounds)
+    segments_test = lambda a, b: classical.segments_hit(a, b, centers, sizes, bounds)
+    points_test = lambda p: classical.points_hit(p, centers, sizes, bounds)
   else:
     if world is None or box_centers is not None:
       raise ValueError("Give `robot` with `world`, or the boxes, not both.")
@@ -99,13 +103,23 @@ def plan_hybrid(
       raise ValueError(f"`start` {np.shape(start)} and `goal` {np.shape(goal)} must be [{dim}].")
     checker = robot_checker(robot, world, resolution=resolution)
     geometry = dict(robot=robot, world=world, resolution=resolution)
-    segments_bad = classical.host_segment_test(robot, world, resolution)
-    points_bad = lambda p: worlds.states_collide_f64(robot, world, p)
+    segments_test = classical.host_segment_test(robot, world, resolution)
+    points_test = lambda p: worlds.states_collide_f64(robot, world, p)
   if fallback not in classical.PLANNERS:
     raise ValueError(f"Unknown fallback {fallback!r}; expected one of {classical.PLANNERS}.")
   if not fallback_time > 0:
     raise ValueError(f"`fallback_time` must be > 0 seconds, got {fallback_time!r}.")
   start64, goal64 = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+  checks = [0, 0]  # The state and segment checks made here and by OMPL.
+
+  def points_bad(p):
+    checks[0] += len(p)
+    return points_test(p)
+
+  def segments_bad(a, b):
+    checks[1] += len(a)
+    return segments_test(a, b)
+
   if neural is None:
     neural = plan(
       apply_fn,
@@ -135,14 +149,17 @@ def plan_hybrid(
   def classical_path(a, b):
     nonlocal fallbacks
     fallbacks += 1
-    return classical.plan_classical(
+    found = classical.plan_classical(
       fallback,
       a,
       b,
       **geometry,
       time_limit=fallback_time,
       seed=seed + fallbacks - 1,
-    ).path
+    )
+    checks[0] += found.state_checks
+    checks[1] += found.motion_checks
+    return found.path
 
   if hits.any():
     pieces = [path[:1]]
@@ -174,4 +191,6 @@ def plan_hybrid(
     num_replans=np.asarray(neural.num_replans),
     num_calls=np.asarray(neural.num_calls),
     num_fallbacks=np.asarray(fallbacks, np.int32),
+    num_state_checks=np.asarray(neural.num_state_checks + checks[0], np.int32),
+    num_motion_checks=np.asarray(neural.num_motion_checks + checks[1], np.int32),
   )

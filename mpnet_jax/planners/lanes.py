@@ -30,6 +30,10 @@ rows it multiplies at once, so the network's outputs, and so the waypoints,
 may differ in their last bits between batch sizes (2.4e-5 at most on 200
 queries of a 256-wide PNet, every decision the same).
 
+Each lane also counts its query's collision checks (`Plan.num_state_checks`
+and `Plan.num_motion_checks`): these count what the algorithm needs, not the
+padded rows and lanes that the vectorised code also evaluates.
+
 On a CPU the batch buys less than on an accelerator: a step's cost grows about
 linearly with the lanes there (the network with dropout, the segment checks),
 so a few lanes plan the most queries per second; `config.planner.lanes_sweep`
@@ -67,6 +71,20 @@ class Plan(NamedTuple):
     num_calls: `[]` int32 network calls made.
     num_fallbacks: `[]` int32 segments handed to a classical planner
       (`plan_hybrid` only; 0 for `plan`).
+    num_state_checks: `[]` int32 state checks made for the query: its start
+      and goal once, and each time states in collision are dropped from a
+      path of `n` waypoints, its `n - 2` interior states.
+    num_motion_checks: `[]` int32 segment checks made for the query: the
+      segment between a march's two ends when the march starts and after
+      each of its network calls; in each LSC step from state `i` of `n`
+      (of the path, or of a replanning march being contracted), the
+      segments from `i` to every state `k` with `i + 2 <= k < n`, all of
+      which the step evaluates (it jumps to the furthest free one; state
+      `i + 1` is taken unchecked when none is); and the `n - 1` segments of
+      each path whose flags are computed. A replanning march's first check
+      repeats its segment's flag check, and counts again. Only real operands
+      count, not the padding of the fixed-size buffers, nor the unused
+      marches and the idle lanes (`plan_hybrid` adds its own checks).
   """
 
   points: Any  # [W, D]
@@ -76,6 +94,8 @@ class Plan(NamedTuple):
   num_replans: Any  # []
   num_calls: Any  # []
   num_fallbacks: Any = 0  # []
+  num_state_checks: Any = 0  # []
+  num_motion_checks: Any = 0  # []
 
 
 class Options(NamedTuple):
@@ -245,6 +265,11 @@ def contract_step(c: Contraction, points, n, free) -> Contraction:
   return jax.tree_util.tree_map(lambda x, y: jnp.where(c.i < n - 1, x, y), new, c)
 
 
+def contract_checks(c: Contraction, n) -> jax.Array:
+  """`[]` int32 segments `contract_step` checks from `c`: `i` to each `k` in `[i + 2, n)`."""
+  return jnp.where(c.i < n - 1, n - c.i - 2, 0).astype(jnp.int32)
+
+
 def contract(points, n, free, goal):
   """Lazy states contraction of `points[:n]`, to its end: `(points, n)`."""
   c = jax.lax.while_loop(
@@ -298,6 +323,8 @@ class Lane(NamedTuple):
   first: jax.Array  # [] bool: the first march (not a replanning round)
   rounds: jax.Array  # [] int32 replanning rounds started
   calls: jax.Array  # [] int32 network calls made
+  state_checks: jax.Array  # [] int32 (`Plan.num_state_checks`)
+  motion_checks: jax.Array  # [] int32 (`Plan.num_motion_checks`)
   points: jax.Array  # [W, D]
   n: jax.Array  # [] int32
   flags: jax.Array  # [W] bool
@@ -343,15 +370,18 @@ class _Machine:
     free, state_free = self.checks(lane)
     key0, key_rounds = jax.random.split(key)
     r = self.opts.replan_segments
+    # One march, the first; none for an idle lane (no query left), which makes no calls.
     marches = jax.vmap(
       lambda valid: march_init(start, goal, key0, self.opts.max_steps, valid, free, self.size)
-    )(jnp.arange(r) == 0)
+    )((jnp.arange(r) == 0) & (phase == MARCH))
     return lane._replace(
       key_rounds=key_rounds,
       ends_free=state_free(start) & state_free(goal),
       first=jnp.array(True),
       rounds=jnp.zeros((), jnp.int32),
       calls=jnp.zeros((), jnp.int32),
+      state_checks=jnp.int32(2),  # The start and the goal.
+      motion_checks=jnp.int32(1),  # The first march's start-goal segment.
       marches=marches,
     )
 
@@ -369,8 +399,13 @@ class _Machine:
     direct = jnp.concatenate([lane.start[None], jnp.broadcast_to(goal, (w - 1, goal.shape[0]))])
     first_points = jnp.where(connected[0], _rows(pts[0], w, goal), direct)
     first_n = jnp.where(connected[0], count[0], 2).astype(jnp.int32)
+    # Each network call was followed by one check of the segment between the march's ends.
     first = lane._replace(
-      phase=jnp.int32(DROP), points=first_points, n=first_n, calls=lane.calls + m.step[0]
+      phase=jnp.int32(DROP),
+      points=first_points,
+      n=first_n,
+      calls=lane.calls + m.step[0],
+      motion_checks=lane.motion_checks + m.step[0],
     )
     # A replanning round: each connecting march is contracted on its own first, so it
     # needs as few slots as it can; one that did not connect is not spliced.
@@ -378,9 +413,11 @@ class _Machine:
     sub_n = jnp.where(use, count, 2).astype(jnp.int32)
     sub = jax.vmap(contract_init)(pts, m.b)
     sub = sub._replace(i=jnp.where(use, 0, 1).astype(jnp.int32))
+    calls = jnp.sum(jnp.where(m.valid, m.step, 0))
     again = lane._replace(
       phase=jnp.int32(SUB_LSC),
-      calls=lane.calls + jnp.sum(jnp.where(m.valid, m.step, 0)),
+      calls=lane.calls + calls,
+      motion_checks=lane.motion_checks + calls,
       sub_n=sub_n,
       sub_points=pts,
       sub=sub,
@@ -392,7 +429,8 @@ class _Machine:
     sub = jax.vmap(lambda c, p, n: contract_step(c, p, n, free))(
       lane.sub, lane.sub_points, lane.sub_n
     )
-    return lane._replace(sub=sub)
+    checks = jnp.sum(jax.vmap(contract_checks)(lane.sub, lane.sub_n))
+    return lane._replace(sub=sub, motion_checks=lane.motion_checks + checks)
 
   def splice(self, lane: Lane) -> Lane:
     """The contracted marches spliced into the path in order, while the buffer has room."""
@@ -423,12 +461,17 @@ class _Machine:
     _, state_free = self.checks(lane)
     points, n = drop_colliding(lane.points, lane.n, state_free, lane.goal)
     return lane._replace(
-      phase=jnp.int32(LSC), points=points, n=n, lsc=contract_init(points, lane.goal)
+      phase=jnp.int32(LSC),
+      points=points,
+      n=n,
+      lsc=contract_init(points, lane.goal),
+      state_checks=lane.state_checks + lane.n - 2,  # The interior states (n >= 2).
     )
 
   def lsc(self, lane: Lane) -> Lane:
     free, _ = self.checks(lane)
     c = contract_step(lane.lsc, lane.points, lane.n, free)
+    lane = lane._replace(motion_checks=lane.motion_checks + contract_checks(lane.lsc, lane.n))
     done = c.i >= lane.n - 1
     finished = lane._replace(phase=jnp.int32(FLAGS), points=c.out, n=c.m, lsc=c)
     return _where(done, finished, lane._replace(lsc=c))
@@ -450,8 +493,11 @@ class _Machine:
       a, b, keys, valid
     )
     replan = ~feasible & lane.ends_free & (lane.rounds < self.opts.num_replans)
+    # The n - 1 segments, and the first check of each replanning march.
+    checks = lane.n - 1 + jnp.where(replan, jnp.sum(valid), 0)
     return lane._replace(
       phase=jnp.where(replan, MARCH, LOAD).astype(jnp.int32),  # LOAD: done, to be stored.
+      motion_checks=lane.motion_checks + checks.astype(jnp.int32),
       flags=flags,
       feasible=feasible,
       first=jnp.array(False),
@@ -470,6 +516,8 @@ class _Machine:
       num_replans=lane.rounds,
       num_calls=lane.calls,
       num_fallbacks=jnp.zeros((), jnp.int32),
+      num_state_checks=lane.state_checks,
+      num_motion_checks=lane.motion_checks,
     )
 
 
@@ -542,6 +590,7 @@ def plan_pool(
       qid=jnp.int32(q), phase=jnp.int32(LOAD), params=params, encoding=encoding, start=start,
       goal=goal, geometry=geom, key_rounds=key, ends_free=jnp.array(False),
       first=jnp.array(True), rounds=jnp.zeros((), jnp.int32), calls=jnp.zeros((), jnp.int32),
+      state_checks=jnp.zeros((), jnp.int32), motion_checks=jnp.zeros((), jnp.int32),
       points=jnp.broadcast_to(goal, (w, d)), n=jnp.int32(2), flags=jnp.zeros((w,), bool),
       feasible=jnp.array(False), marches=marches, sel=jnp.zeros((r,), jnp.int32),
       sub_n=jnp.full((r,), 2, jnp.int32), sub_points=pts,

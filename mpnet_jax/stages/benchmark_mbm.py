@@ -343,7 +343,10 @@ def mpnet_baselines(
   OMPL's `planner.fallback` (`plan_hybrid`, in 7D, the same checker). Every
   success is re-checked in float64 against the scene's own primitives
   (`_recheck`); a start or goal in collision or outside the limits is a
-  failure with its reason, never a success.
+  failure with its reason, never a success. A row's `state_checks` and
+  `motion_checks` are its plan's (`Plan.num_state_checks`, for HR with its
+  float64 checks and its fallbacks'; the re-check is not counted, as OMPL's
+  rows do not count theirs).
 
   Returns:
     `(rows, curves)` as `classical_baselines` (rows of `summarise`'s format).
@@ -433,8 +436,6 @@ def mpnet_baselines(
         model=model.label,
         valid=not reason,
         simplify_s=0.0,
-        state_checks=None,
-        motion_checks=None,
         adapt_s=adapt_s[i],
         checker="panda spheres, float32 (re-checked in float64)",
       )
@@ -485,6 +486,8 @@ def mpnet_baselines(
             "waypoints": int(len(path)),
             "replans": int(out.num_replans),
             "fallbacks": int(out.num_fallbacks),
+            "state_checks": int(out.num_state_checks),
+            "motion_checks": int(out.num_motion_checks),
           }
         )
       bar.update(1)

@@ -438,6 +438,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   )
   single_fn, compile_single = _compiled(single_fn, *inputs(0))
   nr_t, nr_ok, nr_cost, hr_t, hr_ok, hr_cost, calls, replans, fallbacks = ([] for _ in range(9))
+  nr_checks, hr_checks = [], []  # (state checks, motion checks) per query
   batch_ok, claimed, batch_fallback_s = [], [], 0.0
   for i in range(num):
     query = jax.block_until_ready(inputs(i))  # Sliced before the clock starts.
@@ -450,12 +451,14 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     nr_cost.append(classical.path_cost(one.points[one.mask]) if ok else math.inf)
     calls.append(int(one.num_calls))
     replans.append(int(one.num_replans))
+    nr_checks.append((int(one.num_state_checks), int(one.num_motion_checks)))
     hybrid, hybrid_s = _timed(_hybrid, apply_fn, one, queries, i, config, bounds)
     hr_t.append(dt + hybrid_s)
     ok_h = _exact_ok(hybrid.points, hybrid.mask, hybrid.success, queries, i, bounds)
     hr_ok.append(ok_h)
     hr_cost.append(classical.path_cost(hybrid.points[hybrid.mask]) if ok_h else math.inf)
     fallbacks.append(int(hybrid.num_fallbacks))
+    hr_checks.append((int(hybrid.num_state_checks), int(hybrid.num_motion_checks)))
     # The batched HR throughput: the batch's own plan of this query, then its fallback.
     b_i = jax.tree_util.tree_map(lambda x, i=i: x[i], batch)
     batch_ok.append(_exact_ok(b_i.points, b_i.mask, b_i.success, queries, i, bounds))
@@ -474,6 +477,12 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     mean_network_calls=float(np.mean(calls)),
     mean_replans=float(np.mean(replans)),
   )
+
+  def checks(counts):
+    """The mean collision checks per query of `(state checks, motion checks)` pairs."""
+    state, motion = np.mean(counts, axis=0)
+    return dict(state_checks_mean=float(state), motion_checks_mean=float(motion))
+
   rows = [
     _record(
       "mpnet_nr",
@@ -487,6 +496,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
       batch_time_s=batch_s,
       batch_success_rate=float(np.mean(batch_ok)),
       claimed_success_rate=float(np.mean(claimed)),
+      **checks(nr_checks),
       **common,
     ),
     _record(
@@ -499,6 +509,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
       queries.expert_cost,
       mean_fallbacks=float(np.mean(fallbacks)),
       throughput_qps=num / (batch_s + batch_fallback_s),
+      **checks(hr_checks),
       **common,
     ),
   ]
@@ -558,6 +569,8 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
     batch_time_s=batch_s,
     compile_batch_s=compile_s,
     claimed_success_rate=float(np.mean(claimed)),
+    state_checks_mean=float(np.mean(out.num_state_checks)),
+    motion_checks_mean=float(np.mean(out.num_motion_checks)),
     mean_cloud_radius=float(np.mean(queries.radius)),
   )
 
@@ -571,8 +584,9 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
   """PNet NR's batched throughput at each of `config.planner.lanes_sweep` lanes.
 
   Every lane count plans the same queries with the same keys, so every
-  decision must be the same: `same_decisions` records whether mask, success,
-  calls and replans equal the first count's, and `max_point_difference` how far
+  decision must be the same: `same_decisions` records whether every field of
+  the plans but the points (mask, success, flags, calls, replans, collision
+  checks) equals the first count's, and `max_point_difference` how far
   the waypoints are apart (float32 rounding of the network at another batch
   size; `mpnet_jax.planners.lanes`).
   """
@@ -599,7 +613,8 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
     first = out if first is None else first
     same = all(
       np.array_equal(getattr(out, f), getattr(first, f))
-      for f in ("mask", "success", "free", "num_calls", "num_replans")
+      for f in planners.Plan._fields
+      if f != "points"
     )
     ok = [
       _exact_ok(out.points[i], out.mask[i], out.success[i], queries, i, bounds) for i in range(num)

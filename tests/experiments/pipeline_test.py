@@ -418,6 +418,14 @@ def test_benchmark_planners_records(workdir):
   for r in records:
     if r["planner"] in ("mpnet_nr", "mpnet_hr"):
       assert r["compile_batch_s"] > 0.1 and r.get("compile_single_s", 1.0) > 0.1, r
+      # Each query's start and goal, its first march's segment and a flag at least.
+      assert r["state_checks_mean"] >= 2 and r["motion_checks_mean"] >= 2, r
+  for (p, m, s), r in by.items():
+    if p == "mpnet_hr":  # HR adds its own checks to NR's, and NR one per network call.
+      neural = by["mpnet_nr", m, s]
+      assert neural["motion_checks_mean"] >= neural["mean_network_calls"] + 2, neural
+      assert r["state_checks_mean"] > neural["state_checks_mean"], r
+      assert r["motion_checks_mean"] > neural["motion_checks_mean"], r
   md = (workdir / "results" / "planners.md").read_text()
   assert "| mpnet_hr | PNet | seen | 8 |" in md
   assert (workdir / "results" / "planners.csv").read_text().startswith("planner,")

@@ -92,6 +92,13 @@ def test_a_query_plans_the_same_alone_in_a_batch_of_7_and_in_a_pool_of_200_on_16
   replans = np.asarray(pool.num_replans)
   assert 0.5 < pool.success.mean() < 1.0, pool.success.mean()
   assert (replans > 0).sum() >= 10 and (replans == OPTS["num_replans"]).any()
+  # The collision checks (compared with every other field below): the start and goal at
+  # least; each call's check, the first march's and a flag or more; each replanning
+  # round a march's first check and a flag or more.
+  calls, states = np.asarray(pool.num_calls), np.asarray(pool.num_state_checks)
+  motions = np.asarray(pool.num_motion_checks)
+  assert np.all(states >= 2) and np.all(motions >= calls + 2 + 2 * replans)
+  assert np.any(states > 2) and len(np.unique(motions)) > 20
   batch = jax.device_get(
     planners.batched_planner(apply_fn, **OPTS)(
       params, *_rows((encodings, starts, goals, geometry, keys), slice(0, 7))

@@ -311,7 +311,7 @@ def test_vmap_equals_per_query_plans_and_every_success_is_exact(dim):
   successes = 0
   for q in range(12):
     p = one(jnp.asarray(starts[q], jnp.float32), jnp.asarray(goals[q], jnp.float32), keys[q])
-    for field in ("points", "mask", "success", "free", "num_replans", "num_calls"):
+    for field in planners.Plan._fields:
       np.testing.assert_allclose(
         np.asarray(getattr(batched, field)[q]), np.asarray(getattr(p, field)), atol=1e-5
       )
@@ -339,11 +339,20 @@ def test_vmap_equals_per_query_plans_and_every_success_is_exact(dim):
     )
     assert bool(h.success), q  # Free start and goal: hybrid planning always succeeds.
     assert_valid_success(h, starts[q], goals[q], centers, sizes)
+    # The neural plan's checks, then its own in float64: the n - 2 interior states, the
+    # segments between the states kept and the two ends; after a fallback also OMPL's,
+    # LSC's and the spliced path's segments.
+    path = real(row)
+    n, kept = len(path), 2 + int(np.sum(~classical.points_hit(path[1:-1], centers, sizes, bounds)))
+    states = int(h.num_state_checks) - int(row.num_state_checks)
+    motions = int(h.num_motion_checks) - int(row.num_motion_checks)
     if bool(row.success):  # Nothing to repair: the neural path is kept as it is.
       assert int(h.num_fallbacks) == 0
       np.testing.assert_allclose(real(h), real(row), atol=1e-5)
+      assert kept == n and (states, motions) == (n, n - 1), q
     else:
       assert int(h.num_fallbacks) >= 1
+      assert states >= n and motions >= kept, q
 
 
 def test_replanning_with_dropout_keys_repairs_a_noisy_policy():
@@ -457,7 +466,7 @@ def test_env_grouped_batching_equals_per_query_parameters():
   grouped = planners.batched_planner(fn, params_axis="env", **opts)(
     steps, *blocks((enc, s32, g32)), blocks(geometry), blocks(keys)
   )
-  for field in ("points", "mask", "success", "num_calls", "num_replans"):
+  for field in planners.Plan._fields:
     got = np.asarray(getattr(grouped, field))
     np.testing.assert_allclose(got.reshape(6, *got.shape[2:]), getattr(per_query, field), atol=1e-5)
   # Every success of either batching is a real path, checked on its own.
@@ -643,3 +652,125 @@ def test_plan_hybrid_start_in_obstacle_fails_and_enclosed_state_falls_back_to_wh
   assert bool(h.success) and int(h.num_fallbacks) == 3  # Two segments, then the whole query.
   assert_valid_success(h, start, goal, walls_c, walls_s)
   np.testing.assert_array_equal(neural.points[1], [0.0, 0.0])  # The caller's plan is unchanged.
+
+
+def test_collision_checks_by_hand():
+  # Free space, the start sees the goal: its start and goal; the first march's start-goal
+  # segment; then the path [start, goal] has no interior state to drop, LSC from state 0
+  # has no state past state 1 to try (1 is taken unchecked), and one segment is flagged.
+  # (The programs of the tests above.)
+  p = plan_2d(policy(1.0), [-5.0, 3.0], [5.0, 3.0], num_replans=3)
+  assert (int(p.num_state_checks), int(p.num_motion_checks)) == (2, 2)
+  # A reach of 4.5: the start-goal segment, then 6 calls each followed by the check of the
+  # two ends; the 8 states x = -5, -4, -3, -2, 2, 3, 4, 5: 6 interior states checked; LSC
+  # from 0 tries states 2..7 (6), jumps to -2 (3), tries 5..7 (3), none within reach, so
+  # takes 2 (4) and tries 6..7 (2) to reach 5; the 3 segments of -5, -2, 2, 5 are flagged.
+  p = plan_2d(policy(1.0), [-5.0, 5.0], [5.0, 5.0], goal_tolerance=4.5)
+  assert int(p.num_calls) == 6 and len(real(p)) == 4
+  assert int(p.num_state_checks) == 2 + 6
+  assert int(p.num_motion_checks) == 1 + 6 + (6 + 3 + 2) + 3
+  # Blocked: the first march and each of the 3 rounds' marches use all their calls, so
+  # the path stays [start, goal]: each march's first check and one per call, one flag per
+  # plan; nothing to drop or contract.
+  p = plan_2d(policy(1.0), [-5.0, 0.0], [5.0, 0.0], num_replans=3)
+  assert int(p.num_replans) == 3 and len(real(p)) == 2
+  assert int(p.num_state_checks) == 2
+  assert int(p.num_motion_checks) == (1 + 80 + 1) + 3 * (1 + 50 + 1)
+
+
+def _checks_in_loops(params, start, goal, *, rng=None, **options):
+  """`plan_2d` as plain Python loops, counting each check it calls.
+
+  MPNet's planner, one check at a time: the march (each end in turn, then the check of
+  the two ends), dropping states, LSC (from state i, the furthest later state it sees
+  past i + 1, else i + 1), the flags, and the replanning rounds whose contracted marches
+  are spliced in while the buffer has room. The same keys as `plan` draw the noise.
+
+  Returns:
+    `(path, state checks, motion checks, network calls, rounds)`.
+  """
+  opts = planners.neural._options(**options)
+  check = jax.jit(lanes.free_fn(planners.box_checker(BOX_C, BOX_S), np.inf))
+  stochastic = rng is not None
+  call = jax.jit(
+    lambda cur, tgt, key: steer(
+      params, jnp.concatenate([jnp.zeros(3), cur, tgt]), key if stochastic else None
+    )
+  )
+  counts = dict(state=0, motion=0, calls=0)
+
+  def free(a, b):
+    counts["motion"] += 1
+    return bool(check(a, b))
+
+  def state_free(p):
+    counts["state"] += 1
+    return bool(check(p, p))
+
+  def march(a, b, key, limit):
+    ends, trees = [a, b], [[a], [b]]
+    connected, step = free(a, b), 0
+    while not connected and step < limit:
+      turn = step % 2
+      nxt = call(ends[turn], ends[1 - turn], jax.random.fold_in(key, step))
+      counts["calls"] += 1
+      step += 1
+      ends[turn] = nxt
+      trees[turn].append(nxt)
+      connected = free(ends[0], ends[1])
+      if not np.all(np.isfinite(nxt)):
+        return None
+    return trees[0] + trees[1][::-1] if connected else None
+
+  def contract(path):
+    out, i = [path[0]], 0
+    while i < len(path) - 1:
+      i = max((k for k in range(i + 2, len(path)) if free(path[i], path[k])), default=i + 1)
+      out.append(path[i])
+    return out
+
+  start, goal = jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32)
+  key0, key_rounds = jax.random.split(jax.random.PRNGKey(0) if rng is None else rng)
+  ends_free = state_free(start) & state_free(goal)
+  path = march(start, goal, key0, opts.max_steps) or [start, goal]
+  rounds = 0
+  while True:
+    path = contract([path[0], *(p for p in path[1:-1] if state_free(p)), path[-1]])
+    flags = [free(a, b) for a, b in zip(path[:-1], path[1:], strict=True)]
+    if all(flags) or not ends_free or rounds == opts.num_replans:
+      return path, counts["state"], counts["motion"], counts["calls"], rounds
+    bad = [k for k, ok in enumerate(flags) if not ok][: opts.replan_segments]
+    keys = jax.random.split(jax.random.fold_in(key_rounds, rounds), opts.replan_segments)
+    rounds += 1
+    room, spliced = opts.width - len(path), {}
+    for j, k in enumerate(bad):
+      found = march(path[k], path[k + 1], keys[j], opts.replan_steps)
+      states = [] if found is None else contract(found)[1:-1]
+      if len(states) <= room:
+        room -= len(states)
+        spliced[k] = states
+    path = [p for k, q in enumerate(path) for p in [q, *spliced.get(k, [])]]
+
+
+@pytest.mark.parametrize(
+  "params, start, goal, options",
+  [
+    # A replanning round whose deterministic detour connects (a small buffer).
+    (policy(1.0, via=True), [-5.0, 0.0], [5.0, 0.0],
+     dict(max_steps=2, max_waypoints=6, replan_steps=20, num_replans=1)),
+    # Noisy replanning, solved in the last of 3 rounds (`test_jit_equals_eager`'s query).
+    (policy(1.0, noise=0.8), [-5.0, 0.5], [5.0, -0.5],
+     dict(rng=jax.random.PRNGKey(2), num_replans=3)),
+    # Replanning marches that overflow a tiny buffer (`test_splice_overflow_...`'s query).
+    (policy(0.5, noise=1.0), [-5.0, 0.0], [5.0, 0.0],
+     dict(rng=jax.random.PRNGKey(1), max_steps=6, max_waypoints=8, replan_steps=20,
+          num_replans=3)),
+  ],
+)  # fmt: skip
+def test_collision_checks_equal_those_of_plain_loops(params, start, goal, options):
+  p = plan_2d(params, start, goal, **options)
+  path, states, motions, calls, rounds = _checks_in_loops(params, start, goal, **options)
+  # The same decisions (so the loops replay the plan), then the same checks.
+  np.testing.assert_allclose(real(p), np.stack(path), atol=1e-5)
+  assert (int(p.num_calls), int(p.num_replans)) == (calls, rounds) and rounds >= 1
+  assert (int(p.num_state_checks), int(p.num_motion_checks)) == (states, motions)

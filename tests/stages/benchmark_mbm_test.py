@@ -13,6 +13,7 @@ from mpnet_jax import worlds
 from mpnet_jax.data import mbm
 from mpnet_jax.planners import classical
 from mpnet_jax.stages import benchmark_mbm, benchmark_planners
+from mpnet_jax.viz import reporting
 from tests.shared_data import PANDA_MBM
 
 pytestmark = pytest.mark.skipif(
@@ -460,3 +461,56 @@ def test_the_benchmarked_families_can_be_a_subset():
   config.planner.mbm_families = ("kitchen",)
   with pytest.raises(ValueError, match="config.planner.mbm_families"):
     benchmark_mbm.test_problems(config)
+
+
+def test_mpnet_rows_count_their_collision_checks(problems, robot, monkeypatch):
+  # MPNet NR, batched and HR on the three problems with an untrained PNet (the workdir's
+  # ENet and PNet stand-ins: zero encodings, the freshly initialised PNet), small budgets.
+  from mpnet_jax.experiment import builders
+  from mpnet_jax.stages import train
+
+  config = _config()
+  config.planner.update(
+    models=("pnet",), max_steps=8, num_replans=1, replan_steps=4, fallback_time=0.5
+  )
+  latent, size = config.enet.latent, config.data.cloud_size
+  monkeypatch.setattr(
+    benchmark_mbm, "problem_clouds", lambda config, ps: np.zeros((len(ps), size, 3), np.float32)
+  )
+  monkeypatch.setattr(
+    train, "encode_clouds", lambda config, workdir, c: np.zeros((len(c), latent), np.float32)
+  )
+  pnet = builders.pnet_template(config).params
+  model = benchmark_planners.PlanningModel("pnet", "PNet", None, pnet)
+  monkeypatch.setattr(benchmark_planners, "load_models", lambda config, workdir, keys: [model])
+  rows, _ = benchmark_mbm.mpnet_baselines(config, "unused", problems, robot, progress=False)
+  by = {(r["planner"], r["index"]): r for r in rows}
+  assert len(by) == 3 * len(INDICES)
+  for index in INDICES:
+    nr, batched, hr = (by[name, index] for name in ("MPNet NR", "MPNet NR (batched)", "MPNet HR"))
+    for r in (nr, batched, hr):
+      assert isinstance(r["state_checks"], int) and isinstance(r["motion_checks"], int)
+      # The start and goal; the start-goal segment, one per network call and a flag or more.
+      assert r["state_checks"] >= 2 and r["motion_checks"] >= 2, r
+    assert nr["valid"] == (index != 41)
+    # One lane both: the batch's plan of the problem is its plan alone.
+    assert (batched["state_checks"], batched["motion_checks"]) == (
+      nr["state_checks"],
+      nr["motion_checks"],
+    )
+    # HR adds its float64 checks (at least the two ends and a segment) to NR's.
+    assert hr["state_checks"] >= nr["state_checks"] + 2
+    assert hr["motion_checks"] > nr["motion_checks"]
+  # The summary's means are over the valid problems, and the table shows them.
+  records = benchmark_mbm.summarise(rows, budget=BUDGET, resolution=RESOLUTION)
+  for record in records:
+    mine = [r for r in rows if r["planner"] == record["planner"] and r["valid"]]
+    assert record["num_valid"] == 2
+    assert record["state_checks_mean"] == pytest.approx(np.mean([r["state_checks"] for r in mine]))
+    assert record["motion_checks_mean"] == pytest.approx(
+      np.mean([r["motion_checks"] for r in mine])
+    )
+  table = reporting.family_table(records)
+  nr_all = next(r for r in records if r["planner"] == "MPNet NR" and r["family"] == "all")
+  line = next(x for x in table.splitlines() if x.startswith("| MPNet NR | PNet | all |"))
+  assert line.rstrip(" |").endswith(f"{nr_all['motion_checks_mean']:.4g}")
