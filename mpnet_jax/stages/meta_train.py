@@ -120,8 +120,16 @@ def make_meta_step(
     adapt = lambda t: meta.inner_adapt(
       problem.adapt_loss, theta, t, inner_tx=tx, num_steps=inner_steps, loss_params=loss_params
     )[0]
-    adapted = jax.vmap(adapt)(tasks)
-    return jnp.mean(jax.vmap(problem.meta_loss)(adapted, tasks)), adapted
+
+    def one(task):
+      adapted = adapt(task)
+      return problem.meta_loss(adapted, task), adapted
+
+    # One task (or `task_batch_size`) at a time, as the gradient methods' `lax.map`: a
+    # `vmap` over every task held all their rollouts at once (on the Panda 12 GB, and an
+    # epoch 15x FOMAML's).
+    losses, adapted = jax.lax.map(one, tasks, batch_size=task_batch_size)
+    return jnp.mean(losses), adapted
 
   reptile_rest = parallel(reptile_rest, task_argnums=(2,), num_per_task_outputs=1)
   reptile_adapt = parallel(reptile_adapt, num_per_task_outputs=1)

@@ -472,3 +472,34 @@ def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path, monkeyp
   assert np.isfinite(log[-1]["train_loss"]) and np.isfinite(log[-1]["val_seen_loss"])
   assert bool(meta.is_finite_tree(state.params))
   assert log[-1]["val_seen_loss"] != log[0]["val_seen_loss"]  # The finite steps were taken.
+
+
+def test_reptile_adapts_one_task_at_a_time(workdir):
+  # Reptile adapts each task inside `lax.map`, as the gradient methods do: a `vmap` over
+  # the meta-batch held every task's rollouts at once (on the Panda 10.6 GB and 91 s a
+  # meta-step, against 1.1 GB and 2.7 s). Its program then needs no more scratch memory
+  # than FOMAML's, which also differentiates L_meta.
+  cfg = _config(**CASES["fomaml"])
+  ds = layout.workdir_dataset(cfg, workdir)
+  split = layout.workdir_split(
+    workdir, ds, "train", "seen", as_numpy=True, grid=cfg.rollout.cloud_grid
+  )
+  m, spec = cfg.meta, builders.rollout_spec(cfg)
+  batch, mask = tasks.sample_meta_batch(
+    split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task, m.paths_per_env
+  )
+  batch = jax.tree_util.tree_map(jnp.asarray, batch)
+  batch = batch._replace(
+    expert=adaptation.resample_experts(
+      batch.expert, mask, spec.num_points, spec.order, spec.merge_fraction
+    )
+  )
+  temp = {}
+  for method in ("fomaml", "reptile"):
+    cfg.meta.method = method
+    state = meta_train.init_meta_state(cfg, workdir)
+    step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
+    compiled = step.lower(state, batch).compile()
+    temp[method] = compiled.memory_analysis().temp_size_in_bytes
+  assert m.tasks_per_step == 4
+  assert temp["reptile"] <= temp["fomaml"], temp
