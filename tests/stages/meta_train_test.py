@@ -415,13 +415,9 @@ def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
 # ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("key", ["fomaml", "reptile_rnet"])
-def test_meta_step_skips_a_non_finite_batch(workdir, key):
-  # The end-to-end runs' step on a batch made as `meta_train` makes them (the cloud grids
-  # included): the same program, so the session's compilation cache holds it.
-  cfg = _config(**CASES[key])
+def _meta_batch(cfg, workdir):
+  """Meta-step 0's batch of `workdir`, made as `meta_train` makes it (cloud grids included)."""
   m, spec = cfg.meta, builders.rollout_spec(cfg)
-  step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
   ds = layout.workdir_dataset(cfg, workdir)
   split = layout.workdir_split(
     workdir, ds, "train", "seen", as_numpy=True, grid=cfg.rollout.cloud_grid
@@ -429,12 +425,21 @@ def test_meta_step_skips_a_non_finite_batch(workdir, key):
   batch, mask = tasks.sample_meta_batch(
     split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task, m.paths_per_env
   )
-  batch_tasks = jax.tree_util.tree_map(jnp.asarray, batch)
-  batch_tasks = batch_tasks._replace(
+  batch = jax.tree_util.tree_map(jnp.asarray, batch)
+  return batch._replace(
     expert=adaptation.resample_experts(
-      batch_tasks.expert, mask, spec.num_points, spec.order, spec.merge_fraction
+      batch.expert, mask, spec.num_points, spec.order, spec.merge_fraction
     )
   )
+
+
+@pytest.mark.parametrize("key", ["fomaml", "reptile_rnet"])
+def test_meta_step_skips_a_non_finite_batch(workdir, key):
+  # The end-to-end runs' step on a batch made as `meta_train` makes them (the cloud grids
+  # included): the same program, so the session's compilation cache holds it.
+  cfg = _config(**CASES[key])
+  step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
+  batch_tasks = _meta_batch(cfg, workdir)
   # Committed to the device, as `fit` hands it over (`layout.resume`).
   state = jax.device_put(meta_train.init_meta_state(cfg, workdir), jax.local_devices()[0])
   # A corrupted start point: NaN rollouts, adapted parameters and gradients.
@@ -480,20 +485,7 @@ def test_reptile_adapts_one_task_at_a_time(workdir):
   # meta-step, against 1.1 GB and 2.7 s). Its program then needs no more scratch memory
   # than FOMAML's, which also differentiates L_meta.
   cfg = _config(**CASES["fomaml"])
-  ds = layout.workdir_dataset(cfg, workdir)
-  split = layout.workdir_split(
-    workdir, ds, "train", "seen", as_numpy=True, grid=cfg.rollout.cloud_grid
-  )
-  m, spec = cfg.meta, builders.rollout_spec(cfg)
-  batch, mask = tasks.sample_meta_batch(
-    split, np.random.default_rng(0), m.tasks_per_step, m.paths_per_task, m.paths_per_env
-  )
-  batch = jax.tree_util.tree_map(jnp.asarray, batch)
-  batch = batch._replace(
-    expert=adaptation.resample_experts(
-      batch.expert, mask, spec.num_points, spec.order, spec.merge_fraction
-    )
-  )
+  batch = _meta_batch(cfg, workdir)
   temp = {}
   for method in ("fomaml", "reptile"):
     cfg.meta.method = method
@@ -501,5 +493,5 @@ def test_reptile_adapts_one_task_at_a_time(workdir):
     step = jax.jit(meta_train.meta_step_from_config(cfg, builders.make_meta_problem(cfg)))
     compiled = step.lower(state, batch).compile()
     temp[method] = compiled.memory_analysis().temp_size_in_bytes
-  assert m.tasks_per_step == 4
+  assert cfg.meta.tasks_per_step == 4
   assert temp["reptile"] <= temp["fomaml"], temp
