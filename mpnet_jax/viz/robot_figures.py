@@ -87,15 +87,23 @@ def _box_faces(centre: np.ndarray, size: np.ndarray, rotation: np.ndarray) -> np
   return np.asarray(faces)
 
 
-def _cylinder_faces(centre, rotation, radius, height) -> list[np.ndarray]:
-  """The side quads and two caps of a cylinder (axis: the local z of `rotation`)."""
+def _cylinder_faces(centre, rotation, radius, height) -> np.ndarray:
+  """`[3 T, 4, 3]` faces of a cylinder (axis: the local z of `rotation`): T side quads, 2 T cap triangles.
+
+  Every face has 4 vertices (a cap's triangle repeats its last), so matplotlib
+  takes them as one array: a ragged list makes it pad with `np.empty`, whose
+  garbage then enters the Axes' autoscaling (an infinite limit, at random).
+  """
   t = np.linspace(0.0, 2.0 * np.pi, _CYLINDER_SIDES + 1)
   ring = np.stack([radius * np.cos(t), radius * np.sin(t), np.zeros_like(t)], -1)  # [T+1, 3]
   lo = ring + np.array([0.0, 0.0, -0.5 * height])
   hi = ring + np.array([0.0, 0.0, 0.5 * height])
-  sides = [np.stack([lo[i], lo[i + 1], hi[i + 1], hi[i]]) for i in range(_CYLINDER_SIDES)]
-  local = [*sides, lo[:-1], hi[:-1]]
-  return [f @ rotation.T + centre for f in local]
+  sides = np.stack([lo[:-1], lo[1:], hi[1:], hi[:-1]], 1)  # [T, 4, 3]
+  caps = [  # [T, 4, 3] each: (the cap's centre, ring[i], ring[i+1], ring[i+1])
+    np.stack([np.broadcast_to([0.0, 0.0, z], end[:-1].shape), end[:-1], end[1:], end[1:]], 1)
+    for z, end in ((-0.5 * height, lo), (0.5 * height, hi))
+  ]
+  return np.concatenate([sides, *caps]) @ rotation.T + centre
 
 
 def _boxes(world: World) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

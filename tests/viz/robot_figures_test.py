@@ -110,9 +110,32 @@ def test_box_and_cylinder_faces_follow_the_rotations(scene):
     local = (rf._box_faces(c, size, rot).reshape(-1, 3) - c) @ rot  # R^T (v - c)
     np.testing.assert_allclose(np.abs(local), np.broadcast_to(size / 2, local.shape), atol=1e-12)
   for c, rot, r, h in rf._cylinders(world):
-    local = (np.concatenate(rf._cylinder_faces(c, rot, r, h)) - c) @ rot
-    np.testing.assert_allclose(np.hypot(local[:, 0], local[:, 1]), r, atol=1e-12)
+    faces = rf._cylinder_faces(c, rot, r, h)
+    assert faces.shape == (3 * rf._CYLINDER_SIDES, 4, 3)  # one array: no ragged padding
+    local = (faces.reshape(-1, 3) - c) @ rot
+    rim = np.hypot(local[:, 0], local[:, 1])
+    on_axis = rim < 1e-12  # the caps' centres
+    assert on_axis.sum() == 2 * rf._CYLINDER_SIDES
+    np.testing.assert_allclose(rim[~on_axis], r, atol=1e-12)
     np.testing.assert_allclose(np.abs(local[:, 2]), h / 2, atol=1e-12)
+
+
+def test_limits_ignore_what_numpy_empty_leaves(scene, monkeypatch):
+  # matplotlib pads a ragged face list with np.empty; garbage there once gave CI an
+  # infinite z-limit. Fill np.empty with huge numbers: the limits must still fit the world.
+  _, _, world, _, _ = scene
+  real_empty = np.empty
+
+  def huge_empty(shape, *args, **kwargs):
+    out = real_empty(shape, *args, **kwargs)
+    if out.dtype.kind == "f":
+      out.fill(np.finfo(out.dtype).max)
+    return out
+
+  monkeypatch.setattr(np, "empty", huge_empty)
+  ax = rf.plot_world_3d(world, cloud=False).axes[0]
+  lims = np.array([ax.get_xlim(), ax.get_ylim(), ax.get_zlim()])
+  assert np.all(np.isfinite(lims)) and np.abs(lims).max() < 10.0
 
 
 def test_sphere_mesh_has_the_true_radius():
