@@ -20,15 +20,23 @@ Importing `mpnet_jax` does not set it (a library import changes no
 environment variable).
 
 To opt out, set the flag yourself in `XLA_FLAGS` (e.g. `=true`).
+
+jaxlib 0.10.2's XLA:CPU computes wrong results for the Panda's evaluation
+(`metrics.evaluate_paths` with a world: the collision fraction, each
+compilation differently; `tests/core/body_collision_compile_test.py`).
+`pyproject.toml` excludes it; `apply_cpu_workarounds()` warns when it finds it.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import sys
 import warnings
 
 CPU_FLAGS = ("--xla_cpu_enable_concurrency_optimized_scheduler=false",)
+# jaxlib releases whose XLA:CPU computes wrong results for this library's programs.
+MISCOMPILING_JAXLIB = ("0.10.2",)
 
 
 def apply_cpu_workarounds(environ=os.environ) -> str:
@@ -54,6 +62,14 @@ def apply_cpu_workarounds(environ=os.environ) -> str:
     from mpnet_jax.runtime import threefry
 
     threefry.unroll_cpu_threefry()
+  if environ is os.environ and _jaxlib_version() in MISCOMPILING_JAXLIB:
+    warnings.warn(
+      f"jaxlib {_jaxlib_version()} miscompiles the Panda's collision fraction on CPU "
+      "(tests/core/body_collision_compile_test.py); install another release, e.g. "
+      "`pip install 'jax==0.10.1' 'jaxlib==0.10.1'`.",
+      RuntimeWarning,
+      stacklevel=2,
+    )
   if added and environ is os.environ and _backends_initialized():
     warnings.warn(
       f"apply_cpu_workarounds() ran after JAX created its backends, so {' '.join(added)} "
@@ -63,6 +79,13 @@ def apply_cpu_workarounds(environ=os.environ) -> str:
       stacklevel=2,
     )
   return flags
+
+
+def _jaxlib_version() -> str | None:
+  try:
+    return importlib.metadata.version("jaxlib")
+  except importlib.metadata.PackageNotFoundError:
+    return None
 
 
 def _backends_initialized() -> bool:

@@ -88,7 +88,7 @@ def _box_faces(centre: np.ndarray, size: np.ndarray, rotation: np.ndarray) -> np
 
 
 def _cylinder_faces(centre, rotation, radius, height) -> np.ndarray:
-  """`[3 T, 4, 3]` faces of a cylinder (axis: the local z of `rotation`): T side quads, 2 T cap triangles.
+  """`[3 T, 4, 3]` faces of a cylinder (its axis: local z): T side quads and 2 T cap triangles.
 
   Every face has 4 vertices (a cap's triangle repeats its last), so matplotlib
   takes them as one array: a ragged list makes it pad with `np.empty`, whose

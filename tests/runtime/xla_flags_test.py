@@ -110,3 +110,13 @@ def test_the_evaluation_reproducer_finishes_under_the_workaround():
   proc = _python(_EVALUATION_REPRODUCER)
   assert proc.returncode == 0, proc.stderr[-3000:]
   assert proc.stdout.split() == ["finished", "20"]
+
+
+def test_a_miscompiling_jaxlib_is_named_in_a_warning(monkeypatch):
+  monkeypatch.setattr(_xla_flags, "_jaxlib_version", lambda: "0.10.2")
+  with pytest.warns(RuntimeWarning, match="jaxlib 0.10.2 miscompiles"):
+    _xla_flags.apply_cpu_workarounds()
+  monkeypatch.setattr(_xla_flags, "_jaxlib_version", lambda: "0.10.1")
+  with warnings.catch_warnings():
+    warnings.filterwarnings("error", message="jaxlib")
+    _xla_flags.apply_cpu_workarounds()

@@ -1,0 +1,72 @@
+"""A regression test of XLA:CPU in jaxlib 0.10.2, which miscompiles the arm's collision fraction.
+
+With jaxlib 0.10.2, `metrics.evaluate_paths` on the Panda with a world (its
+exact check runs the forward kinematics a second time in the same program)
+returns wrong collision fractions. States are misclassified by margins of up
+to 10 cm, and every compilation of the same optimised HLO is wrong its own way
+(each executable repeats its own values). The fraction without the exact check
+is right, and so are jaxlib 0.9.2, 0.10.0 and 0.10.1. `pyproject.toml`
+therefore excludes 0.10.2, and `apply_cpu_workarounds()` warns when it runs on
+it. On 0.10.2 this test fails at its first compilation (12 and 41 of 1,000
+states near the cloud, where float64 finds 36 and 44); it guards an upgrade.
+"""
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import tests.shared_data as shared_data
+from mpnet_jax.core import metrics, splines
+from mpnet_jax.data import mbm
+from mpnet_jax.robots import body_spheres
+from mpnet_jax.robots.panda import panda
+
+
+@pytest.fixture(scope="module")
+def arm_and_cloud():
+  robot = panda(
+    urdf=os.path.join(shared_data.PANDA_MBM, "panda_spherized.urdf"),
+    srdf=os.path.join(shared_data.PANDA_MBM, "panda.srdf"),
+  )
+  problem = mbm.load_problems(shared_data.PANDA_MBM, families=("table_pick",))[0]
+  cloud = np.asarray(mbm.sample_cloud(problem.world, 2000, seed=0), np.float32)
+  return robot, problem.world, cloud
+
+
+def _near_f64(robot, q, cloud, eps):
+  """`[P, N]` bool: some sphere within `eps` of the cloud, float64 brute force."""
+  centres, radii = body_spheres(robot, np.asarray(q, np.float64))
+  d = np.sqrt(((centres[..., None, :] - np.asarray(cloud, np.float64)) ** 2).sum(-1)).min(-1)
+  return (d <= eps + radii).any(-1)
+
+
+def test_evaluate_paths_collision_fraction_on_the_arm_is_float64_s(arm_and_cloud):
+  robot, world, cloud = arm_and_cloud
+  rng = np.random.default_rng(0)
+  lower, upper = np.asarray(robot.lower), np.asarray(robot.upper)
+  points = (lower + (upper - lower) * rng.random((2, 32, 7))).astype(np.float32)
+  mask = np.ones((2, 32), bool)
+  eps = np.float32(0.0128)
+  n = 1000
+  dense = jax.jit(jax.vmap(lambda p, m: splines.resample_path(p, n, m, 2)))(points, mask)
+  near = _near_f64(robot, dense, cloud, float(eps))
+  assert 0 < near.sum() < near.size  # both kinds of state are there
+  measure = lambda p, m: metrics.evaluate_paths(
+    p,
+    m,
+    np.ones(2, bool),
+    p,
+    m,
+    cloud,
+    eps,
+    num_points_collision=n,
+    robot=robot,
+    world=world,
+    resolution=0.05,
+  )
+  for _ in range(2):  # each compilation of 0.10.2 went wrong its own way
+    frac = jax.jit(measure)(points, mask).collision_fraction
+    np.testing.assert_array_equal(np.round(np.asarray(frac) * n).astype(int), near.sum(-1))
+    jax.clear_caches()
