@@ -53,9 +53,9 @@ def _launch(workdir, mode, *extra, wait=True, check=True):
   ]
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   if not wait:
-    return subprocess.Popen(
-      cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
+    # Its log goes to a file: a pipe nobody reads fills up (64 KiB) and blocks the run.
+    with open(os.path.join(workdir, "launch.log"), "w") as log:
+      return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log)
   proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
   if check:
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -175,14 +175,17 @@ def test_killed_pnet_run_resumes(workdir, tmp_path):
   extra = ("--config.pnet.epochs=400", "--config.pnet.checkpoint_every=1")
   proc = _launch(wd, "pretrain_pnet", *extra, wait=False)
   ckpt = wd / "checkpoints" / "pnet"
-  deadline = time.time() + 240
+  deadline = time.time() + 480
   while time.time() < deadline:
     done = [int(p.name) for p in ckpt.iterdir() if p.name.isdigit()] if ckpt.exists() else []
     if done and max(done) >= 3:
       break
+    if proc.poll() is not None:
+      pytest.fail(f"pretrain_pnet exited ({proc.returncode}):\n{(wd / 'launch.log').read_text()}")
     time.sleep(0.2)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
+  assert ckpt.exists(), f"no checkpoint in 480 s:\n{(wd / 'launch.log').read_text()[-3000:]}"
   killed_at = max(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
   assert 3 <= killed_at < 400
   final = killed_at + 3
