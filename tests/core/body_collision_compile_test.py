@@ -7,8 +7,9 @@ to 10 cm, and every compilation of the same optimised HLO is wrong its own way
 (each executable repeats its own values). The fraction without the exact check
 is right, and so are jaxlib 0.9.2, 0.10.0 and 0.10.1. `pyproject.toml`
 therefore excludes 0.10.2, and `apply_cpu_workarounds()` warns when it runs on
-it. On 0.10.2 this test fails at its first compilation (12 and 41 of 1,000
-states near the cloud, where float64 finds 36 and 44); it guards an upgrade.
+it. On 0.10.2 this test failed at its first compilation in both runs (12 and
+41 of 1,000 states near the cloud in one, 30 and 57 in the other, where
+float64 finds 36 and 44); it guards an upgrade.
 """
 
 import os
@@ -35,11 +36,11 @@ def arm_and_cloud():
   return robot, problem.world, cloud
 
 
-def _near_f64(robot, q, cloud, eps):
-  """`[P, N]` bool: some sphere within `eps` of the cloud, float64 brute force."""
+def _near_f64(robot, q, cloud, eps, slack=0.0):
+  """`[P, N]` bool: some sphere within `eps + slack` of the cloud, float64 brute force."""
   centres, radii = body_spheres(robot, np.asarray(q, np.float64))
   d = np.sqrt(((centres[..., None, :] - np.asarray(cloud, np.float64)) ** 2).sum(-1)).min(-1)
-  return (d <= eps + radii).any(-1)
+  return (d <= eps + slack + radii).any(-1)
 
 
 def test_evaluate_paths_collision_fraction_on_the_arm_is_float64_s(arm_and_cloud):
@@ -53,6 +54,9 @@ def test_evaluate_paths_collision_fraction_on_the_arm_is_float64_s(arm_and_cloud
   dense = jax.jit(jax.vmap(lambda p, m: splines.resample_path(p, n, m, 2)))(points, mask)
   near = _near_f64(robot, dense, cloud, float(eps))
   assert 0 < near.sum() < near.size  # both kinds of state are there
+  # States within float32 rounding (1 um) of the threshold may go either way.
+  surely = _near_f64(robot, dense, cloud, float(eps), slack=-1e-6).sum(-1)
+  maybe = _near_f64(robot, dense, cloud, float(eps), slack=1e-6).sum(-1)
   measure = lambda p, m: metrics.evaluate_paths(
     p,
     m,
@@ -68,5 +72,6 @@ def test_evaluate_paths_collision_fraction_on_the_arm_is_float64_s(arm_and_cloud
   )
   for _ in range(2):  # each compilation of 0.10.2 went wrong its own way
     frac = jax.jit(measure)(points, mask).collision_fraction
-    np.testing.assert_array_equal(np.round(np.asarray(frac) * n).astype(int), near.sum(-1))
+    got = np.round(np.asarray(frac) * n).astype(int)
+    assert np.all(surely <= got) and np.all(got <= maybe), (got, near.sum(-1))
     jax.clear_caches()
