@@ -62,9 +62,10 @@ def apply_cpu_workarounds(environ=os.environ) -> str:
     from mpnet_jax.runtime import threefry
 
     threefry.unroll_cpu_threefry()
-  if environ is os.environ and _jaxlib_version() in MISCOMPILING_JAXLIB:
+  jaxlib = _jaxlib_version()
+  if environ is os.environ and jaxlib in MISCOMPILING_JAXLIB:
     warnings.warn(
-      f"jaxlib {_jaxlib_version()} miscompiles the Panda's collision fraction on CPU "
+      f"jaxlib {jaxlib} miscompiles the Panda's collision fraction on CPU "
       "(tests/core/body_collision_compile_test.py); install another release, e.g. "
       "`pip install 'jax==0.10.1' 'jaxlib==0.10.1'`.",
       RuntimeWarning,

@@ -175,7 +175,8 @@ def test_killed_pnet_run_resumes(workdir, tmp_path):
   extra = ("--config.pnet.epochs=400", "--config.pnet.checkpoint_every=1")
   proc = _launch(wd, "pretrain_pnet", *extra, wait=False)
   ckpt = wd / "checkpoints" / "pnet"
-  deadline = time.time() + 480
+  wait_s = 480
+  deadline = time.time() + wait_s
   while time.time() < deadline:
     done = [int(p.name) for p in ckpt.iterdir() if p.name.isdigit()] if ckpt.exists() else []
     if done and max(done) >= 3:
@@ -185,7 +186,7 @@ def test_killed_pnet_run_resumes(workdir, tmp_path):
     time.sleep(0.2)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
-  assert ckpt.exists(), f"no checkpoint in 480 s:\n{(wd / 'launch.log').read_text()[-3000:]}"
+  assert ckpt.exists(), f"no checkpoint in {wait_s} s:\n{(wd / 'launch.log').read_text()[-3000:]}"
   killed_at = max(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
   assert 3 <= killed_at < 400
   final = killed_at + 3
