@@ -36,11 +36,17 @@ def arm_and_cloud():
   return robot, problem.world, cloud
 
 
-def _near_f64(robot, q, cloud, eps, slack=0.0):
-  """`[P, N]` bool: some sphere within `eps + slack` of the cloud, float64 brute force."""
+def _margin_f64(robot, q, cloud):
+  """`[P, N]`: each state's least (distance to the cloud - radius) over its spheres, float64
+  brute force, a block of states at a time (the whole `[P, N, B, M, 3]` would be 5.6 GB)."""
   centres, radii = body_spheres(robot, np.asarray(q, np.float64))
-  d = np.sqrt(((centres[..., None, :] - np.asarray(cloud, np.float64)) ** 2).sum(-1)).min(-1)
-  return (d <= eps + slack + radii).any(-1)
+  cloud = np.asarray(cloud, np.float64)
+  flat = centres.reshape(-1, *centres.shape[-2:])  # [P * N, B, 3]
+  margins = []
+  for block in np.array_split(flat, max(1, len(flat) // 50)):
+    d = np.sqrt(((block[..., None, :] - cloud) ** 2).sum(-1)).min(-1)  # [n, B]
+    margins.append((d - radii).min(-1))
+  return np.concatenate(margins).reshape(centres.shape[:-2])
 
 
 def test_evaluate_paths_collision_fraction_on_the_arm_is_float64_s(arm_and_cloud):
@@ -52,11 +58,12 @@ def test_evaluate_paths_collision_fraction_on_the_arm_is_float64_s(arm_and_cloud
   eps = np.float32(0.0128)
   n = 1000
   dense = jax.jit(jax.vmap(lambda p, m: splines.resample_path(p, n, m, 2)))(points, mask)
-  near = _near_f64(robot, dense, cloud, float(eps))
+  margin = _margin_f64(robot, dense, cloud)
+  near = margin <= float(eps)  # some sphere within eps of the cloud
   assert 0 < near.sum() < near.size  # both kinds of state are there
   # States within float32 rounding (1 um) of the threshold may go either way.
-  surely = _near_f64(robot, dense, cloud, float(eps), slack=-1e-6).sum(-1)
-  maybe = _near_f64(robot, dense, cloud, float(eps), slack=1e-6).sum(-1)
+  surely = (margin <= float(eps) - 1e-6).sum(-1)
+  maybe = (margin <= float(eps) + 1e-6).sum(-1)
   measure = lambda p, m: metrics.evaluate_paths(
     p,
     m,

@@ -8,7 +8,7 @@ float32 they differ by rounding: the tiny rollouts are so sensitive that a
 1e-7 relative change of PNet's weights moves the meta-loss by ~3e-4, and two
 devices sum in another order (see the README's sharding section). The
 launcher's two-device `--mode=meta_train` is compared with one device, in
-float32 and float64 and on the same meta-batches, in `stages/meta_train_test.py`.
+float64 and on the same meta-batches, in `stages/meta_train_test.py`.
 """
 
 import os

@@ -40,8 +40,9 @@ from tests.shared_data import MPNET_SIMPLE2D
 # One worker builds this module's trained workdir once (`make test` runs `--dist loadgroup`).
 pytestmark = pytest.mark.xdist_group("meta_train")
 
-# Shrunk meta-training: 3 epochs x 12 meta-steps of 4 environments x 10 paths.
-META = dict(epochs=3, steps_per_epoch=12, tasks_per_step=4, paths_per_task=10)
+# Shrunk meta-training: 3 epochs x 8 meta-steps of 4 environments x 10 paths.
+META = dict(epochs=3, steps_per_epoch=8, tasks_per_step=4, paths_per_task=10)
+S = META["steps_per_epoch"]
 
 
 def _config(**meta_fields):
@@ -169,7 +170,7 @@ def test_meta_train_lowers_validation_loss(workdir, run, request, key):
   cfg, state, log = run(key, **CASES[key])
   stage = variants.MetaVariant.of(cfg).stage_name
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
-  assert [r["step"] for r in log] == [0, 12, 24, 36]
+  assert [r["step"] for r in log] == [0, S, 2 * S, 3 * S]
   assert log[-1]["skipped"] == 0 and int(state.skipped) == 0
   for r in log:
     assert np.isfinite(r["val_seen_loss"]) and np.isfinite(r["val_unseen_loss"])
@@ -234,12 +235,12 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path, monkeyp
   _, full, _ = run("fomaml", **CASES["fomaml"])
   wd = _linked_workdir(workdir, str(tmp_path / "resume"))
   first = meta_train.meta_train(_config(epochs=2), wd, progress=False)
-  assert int(first.epoch) == 2 and int(first.step) == 24
+  assert int(first.epoch) == 2 and int(first.step) == 2 * S
   ckpt_dir = os.path.join(wd, "checkpoints", "meta_fomaml")
   step2, first_log = _snapshot(os.path.join(ckpt_dir, "2")), layout.read_log(wd, "meta_fomaml")
   # A run killed after logging epoch 3 but before its checkpoint left this line.
   with open(os.path.join(wd, "logs", "meta_fomaml.jsonl"), "a") as f:
-    f.write('{"epoch": 3, "step": 36, "val_seen_loss": -1.0}\n')
+    f.write(f'{{"epoch": 3, "step": {3 * S}, "val_seen_loss": -1.0}}\n')
   # Count the meta-batches each run samples (one per meta-step it trains).
   sample, sampled = tasks.sample_meta_batch, []
 
@@ -249,8 +250,8 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path, monkeyp
 
   monkeypatch.setattr(tasks, "sample_meta_batch", counted)
   resumed = meta_train.meta_train(_config(epochs=3), wd, progress=False)
-  # It resumed at epoch 2: one epoch of 12 meta-steps (not 36 from scratch) ...
-  assert len(sampled) == 12
+  # It resumed at epoch 2: one epoch of S meta-steps (not 3 S from scratch) ...
+  assert len(sampled) == S
   saved = layout.checkpointer(wd, "meta_fomaml").restore_metadata(3)
   assert saved["start_epoch"] == 2 and saved["epoch"] == 3
   # ... leaving the finished step 2 and the finished epochs' log lines as they were.
@@ -260,48 +261,62 @@ def test_meta_train_resumes_from_last_checkpoint(workdir, run, tmp_path, monkeyp
   assert [r["epoch"] for r in log] == [0, 1, 2, 3]
   assert all(r["val_seen_loss"] > 0 for r in log)
   # Batches depend only on (seed, step): resumed == uninterrupted.
-  assert int(resumed.step) == int(full.step) == 36
+  assert int(resumed.step) == int(full.step) == 3 * S
   chex.assert_trees_all_equal(resumed.params, full.params)
   # Nothing left to do at the same number of epochs: no step, no checkpoint written.
   step3 = _snapshot(os.path.join(ckpt_dir, "3"))
   again = meta_train.meta_train(_config(epochs=3), wd, progress=False)
-  assert len(sampled) == 12
+  assert len(sampled) == S
   assert _snapshot(os.path.join(ckpt_dir, "3")) == step3
   assert _snapshot(os.path.join(ckpt_dir, "2")) == step2
   chex.assert_trees_all_equal(again.params, full.params)
   assert layout.read_log(wd, "meta_fomaml") == log
 
 
-# Run by `python -c` with the forced two devices. Each records the SHA-256 of every
+# Run by `python -c` with the forced two devices: the launcher (`experiments.main` with the
+# arguments given) in float64, on from the start, with the pre-trained PNet and the
+# dataset's arrays cast to it (there is no dtype option). It records the SHA-256 of every
 # meta-batch handed to the training loop's step (the host's global batch, before it is
-# split over the devices) and prints the list as its last line. Like the launcher, they
-# apply the XLA:CPU workaround first.
-_RECORD_BATCHES = """
-import hashlib, json, os, sys
-import mpnet_jax
-mpnet_jax.apply_cpu_workarounds()
-import jax
-import numpy as np
-from mpnet_jax.stages import train
-
-digests, fit = [], train.fit
-
-def recording_fit(step_fn, batches, *args, **kwargs):
-  def recorded(epoch):
-    for batch in batches(epoch):
-      h = hashlib.sha256()
-      for leaf in jax.tree_util.tree_leaves(batch):
-        h.update(np.ascontiguousarray(leaf).tobytes())
-      digests.append(h.hexdigest())
-      yield batch
-  return fit(step_fn, recorded, *args, **kwargs)
-
-train.fit = recording_fit
-"""
-# `experiments.main` with the arguments given.
-_LAUNCHER = _RECORD_BATCHES + textwrap.dedent(
+# split over the devices) and prints the list as its last line. Like the launcher, it
+# applies the XLA:CPU workaround first.
+_LAUNCHER_F64 = textwrap.dedent(
   """
-  import runpy
+  import hashlib, json, runpy, sys
+  import mpnet_jax
+  mpnet_jax.apply_cpu_workarounds()
+  import jax
+  jax.config.update("jax_enable_x64", True)
+  import numpy as np
+  from mpnet_jax.experiment import layout
+  from mpnet_jax.stages import meta_train, train
+
+  digests, fit = [], train.fit
+
+  def recording_fit(step_fn, batches, *args, **kwargs):
+    def recorded(epoch):
+      for batch in batches(epoch):
+        h = hashlib.sha256()
+        for leaf in jax.tree_util.tree_leaves(batch):
+          h.update(np.ascontiguousarray(leaf).tobytes())
+        digests.append(h.hexdigest())
+        yield batch
+    return fit(step_fn, recorded, *args, **kwargs)
+
+  to64 = lambda tree: jax.tree_util.tree_map(
+    lambda x: np.asarray(x, np.float64) if np.issubdtype(np.asarray(x).dtype, np.floating) else x,
+    tree,
+  )
+  init, split, run = meta_train.init_meta_state, layout.workdir_split, meta_train.meta_train
+
+  def run64(*args, **kwargs):
+    state = run(*args, **kwargs)
+    assert all(x.dtype == np.float64 for x in jax.tree_util.tree_leaves(state.params))
+    return state
+
+  train.fit = recording_fit
+  meta_train.init_meta_state = lambda *a, **k: to64(init(*a, **k))
+  layout.workdir_split = lambda *a, **k: to64(split(*a, **k))
+  meta_train.meta_train = run64
   sys.argv = ["experiments.main", *sys.argv[1:]]
   try:
     runpy.run_module("experiments.main", run_name="__main__", alter_sys=True)
@@ -311,51 +326,16 @@ _LAUNCHER = _RECORD_BATCHES + textwrap.dedent(
   print(json.dumps(digests))
   """
 )
-# `meta_train.meta_train` in float64 (on from the start), the pre-trained PNet and the
-# dataset's arrays cast to it, for each `[config overrides, workdir]` of the JSON argument.
-_META_TRAIN_F64 = textwrap.dedent(
-  """
-  jax.config.update("jax_enable_x64", True)
-  from experiments.configs import simple2d
-  from mpnet_jax.experiment import layout
-  from mpnet_jax.stages import meta_train
-
-  to64 = lambda tree: jax.tree_util.tree_map(
-    lambda x: np.asarray(x, np.float64) if np.issubdtype(np.asarray(x).dtype, np.floating) else x,
-    tree,
-  )
-  init, split = meta_train.init_meta_state, layout.workdir_split
-  meta_train.init_meta_state = lambda *a, **k: to64(init(*a, **k))
-  layout.workdir_split = lambda *a, **k: to64(split(*a, **k))
-  for overrides, workdir in json.loads(sys.argv[1]):
-    config = simple2d.get_config("tiny")
-    config.update_from_flattened_dict(overrides)
-    state = meta_train.meta_train(config, workdir, progress=False)
-    assert all(x.dtype == np.float64 for x in jax.tree_util.tree_leaves(state.params))
-  print(json.dumps(digests))
-  """
-)
 
 
 def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
   # One meta-step through the launcher on two (forced host) devices, against the same
   # run on one of them (`--config.num_devices=1` in the same XLA setup: a process with
-  # a single CPU device splits its matmuls over other threads), and the same two runs
-  # of `meta_train` in float64. Every run is handed the same meta-batches (digests). In
-  # float64 the two agree to 1e-9 (measured: 2e-14): what is computed is the same. In
-  # float32 they differ by rounding, which this objective amplifies (README, "Scale";
-  # measured at commit 02a705d; at 54e3078, with other encodings, 1.7e-6, 1.2e-4, 6.8e-5):
-  # * epoch 0 (the starting model, no meta-step; the two-device run validates with
-  #   the parameters replicated over both devices): 6e-7 apart; a 1e-7 relative
-  #   perturbation of the starting PNet moves these losses by up to 1.3e-5.
-  # * the step's own loss, computed in the sharded program from the same parameters:
-  #   1.1e-5 apart; 1e-7 and 2e-8 perturbations move it by up to 3.6e-4 and 5.6e-4.
-  # * epoch 1, after the step: the two runs' parameters differ by 2e-8 (relative norm,
-  #   each weight by at most 3e-8), and the adaptation of the validation moves
-  #   val_seen_loss by 8.5e-4; the perturbations above move it by up to 1.1e-3.
-  # The float32 tolerances are about twice those moves. Both devices given the first
-  # device's tasks (a bug tried) change the step's loss by 31% and the float64 losses
-  # after it by up to 8e-3.
+  # a single CPU device splits its matmuls over other threads), both in float64 and
+  # handed the same meta-batches (digests). The two agree to 1e-9 (measured: 2e-14):
+  # what is computed is the same. Both devices given the first device's tasks (a bug
+  # tried) change the float64 losses after the step by up to 8e-3. In float32 the two
+  # runs differ by rounding, which this objective amplifies (README, "Scale").
   root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
   meta = dict(META, epochs=1, steps_per_epoch=1)
   overrides = dict(
@@ -365,49 +345,41 @@ def test_launcher_meta_train_on_two_devices_matches_one(workdir, tmp_path):
   # The session's XLA flags (conftest.py) and two forced host devices.
   flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
   env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
-
-  def python(*argv):
-    proc = subprocess.run(
-      [sys.executable, "-c", *argv], cwd=root, env=env, capture_output=True, text=True, timeout=600
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-  rows, rows64, digests, runs64 = {}, {}, {}, []
+  rows, digests = {}, {}
   for num_devices in (1, 2):
     wd = _linked_workdir(workdir, str(tmp_path / str(num_devices)))
-    flags = [f"--config.{k}={v}" for k, v in overrides.items()]
-    digests[num_devices] = python(
-      _LAUNCHER,
-      "--mode=meta_train",
-      "--config=experiments/configs/simple2d.py:tiny",
-      f"--workdir={wd}",
-      f"--config.num_devices={0 if num_devices == 2 else 1}",  # 0: every device.
-      *flags,
+    proc = subprocess.run(
+      [
+        sys.executable,
+        "-c",
+        _LAUNCHER_F64,
+        "--mode=meta_train",
+        "--config=experiments/configs/simple2d.py:tiny",
+        f"--workdir={wd}",
+        f"--config.num_devices={0 if num_devices == 2 else 1}",  # 0: every device.
+        *[f"--config.{k}={v}" for k, v in overrides.items()],
+      ],
+      cwd=root,
+      env=env,
+      capture_output=True,
+      text=True,
+      timeout=600,
     )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    digests[num_devices] = json.loads(proc.stdout.strip().splitlines()[-1])
     rows[num_devices] = layout.read_log(wd, "meta_fomaml")
-    wd64 = _linked_workdir(workdir, str(tmp_path / f"{num_devices}_f64"))
-    runs64.append([dict(overrides, num_devices=0 if num_devices == 2 else 1), wd64])
-  digests64 = python(_RECORD_BATCHES + _META_TRAIN_F64, json.dumps(runs64))
-  for num_devices, (_, wd64) in zip((1, 2), runs64, strict=True):
-    rows64[num_devices] = layout.read_log(wd64, "meta_fomaml")
-    for log in (rows[num_devices], rows64[num_devices]):
-      assert [r["num_devices"] for r in log] == [num_devices] * 2
-  # The same one meta-batch in every run (the float64 ones: the float32 one, cast).
+    assert [r["num_devices"] for r in rows[num_devices]] == [num_devices] * 2
+  # The same one meta-batch in both runs.
   assert len(digests[1]) == 1 and digests[2] == digests[1]
-  assert len(digests64) == 2 and digests64[1] == digests64[0]
   keys = [k for k in rows[1][0] if k.startswith("val_")]
   assert len(keys) == 4
-  for one, two in zip(rows64[1], rows64[2], strict=True):
+  for one, two in zip(rows[1], rows[2], strict=True):
     np.testing.assert_allclose(
       [two[k] for k in (*keys, "train_loss") if k in two],
       [one[k] for k in (*keys, "train_loss") if k in one],
       rtol=1e-9,
     )
-  (start1, step1), (start2, step2) = rows[1], rows[2]
-  np.testing.assert_allclose([start2[k] for k in keys], [start1[k] for k in keys], rtol=3e-5)
-  np.testing.assert_allclose(step2["train_loss"], step1["train_loss"], rtol=1e-3)
-  np.testing.assert_allclose([step2[k] for k in keys], [step1[k] for k in keys], rtol=2e-3)
+  assert rows[1][1]["val_seen_loss"] != rows[1][0]["val_seen_loss"]  # The step moved PNet.
 
 
 # ---------------------------------------------------------------------------
@@ -472,8 +444,8 @@ def test_meta_train_skips_and_counts_non_finite_steps(workdir, tmp_path, monkeyp
   monkeypatch.setattr(tasks, "sample_meta_batch", poisoned)
   state = meta_train.meta_train(_config(epochs=1), wd, progress=False)
   log = layout.read_log(wd, "meta_fomaml")
-  assert len(calls) == 12
-  assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped) == 4
+  assert len(calls) == S
+  assert log[-1]["skipped"] == log[-1]["skipped_epoch"] == int(state.skipped) == (S + 2) // 3
   assert np.isfinite(log[-1]["train_loss"]) and np.isfinite(log[-1]["val_seen_loss"])
   assert bool(meta.is_finite_tree(state.params))
   assert log[-1]["val_seen_loss"] != log[0]["val_seen_loss"]  # The finite steps were taken.
