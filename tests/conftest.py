@@ -29,10 +29,13 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 # LLVM optimisation costs more than it saves there (body_collision_test and
 # robot_checker_test: 162 s at the default level, 95 s at 0, under a load of 4). Results
 # agree within the tests' tolerances; benchmarks and programs keep the default.
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-  ).strip()
+# For the same reason the suite compiles fusions with XLA:CPU's elemental emitters, not its
+# MLIR fusion emitters (`--xla_cpu_use_fusion_emitters=false`): on jaxlib 0.10.1, the
+# planner, spline, meta and collision tests took 196 s with the fusion emitters and 113 s
+# without, one run right after the other, nothing else running.
+for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+  if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 # The test session is a program that runs the library's loops: like
 # `experiments/main.py`, it applies the XLA:CPU workaround before any JAX computation.
