@@ -9,7 +9,9 @@ is right, and so are jaxlib 0.9.2, 0.10.0 and 0.10.1. `pyproject.toml`
 therefore excludes 0.10.2, and `apply_cpu_workarounds()` warns when it runs on
 it. On 0.10.2 this test failed at its first compilation in both runs (12 and
 41 of 1,000 states near the cloud in one, 30 and 57 in the other, where
-float64 finds 36 and 44); it guards an upgrade.
+float64 finds 36 and 44); it guards an upgrade. With the suite's XLA flags
+(`conftest.py`: optimisation level 0, no fusion emitters) it fails there too (21
+and 47).
 """
 
 import os
