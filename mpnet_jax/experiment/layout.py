@@ -32,7 +32,7 @@ import fnmatch
 import json
 import os
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
@@ -478,14 +478,25 @@ def results_config_changes(
   return config_diff(saved["config"], config.to_dict(), ignore=ignore)
 
 
-def newer_than_checkpoints(path: str, workdir: str) -> bool:
-  """True when `path` exists and is newer than every checkpoint folder."""
+# Config fields that change neither `evaluate`'s nor the planner benchmark's results.
+RESULT_NEUTRAL_FIELDS = (
+  "plan.*",
+  "pipeline.*",
+  "data.num_workers",
+  "data.shard",
+  "watchdog_seconds",
+  "num_devices",
+  "rollout.cloud_grid",
+  "rollout.batched_weight_grads",
+  "*.checkpoint_every",
+)
+
+
+def newer_than_checkpoints(path: str, workdir: str, stages: Sequence[str] | None = None) -> bool:
+  """True when `path` exists and is newer than every checkpoint folder (of `stages`: all)."""
   if not os.path.exists(path):
     return False
   root = os.path.join(workdir, "checkpoints")
-  stamps = (
-    [os.path.getmtime(os.path.join(root, d)) for d in os.listdir(root)]
-    if os.path.isdir(root)
-    else []
-  )
+  names = os.listdir(root) if os.path.isdir(root) else []
+  stamps = [os.path.getmtime(os.path.join(root, d)) for d in names if stages is None or d in stages]
   return os.path.getmtime(path) > max(stamps, default=0.0)

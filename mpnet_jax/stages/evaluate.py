@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import collections
 import functools
+import json
+import os
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, NamedTuple
 
@@ -218,17 +220,17 @@ def evaluate_method(
   steps: int,
   desc: str,
   progress: bool = True,
+  max_envs: int | None = None,
 ) -> tuple[list[metrics.PathMetrics], np.ndarray, np.ndarray, np.ndarray]:
-  """Runs the jitted evaluator on every environment of a split.
+  """Runs the jitted evaluator on every environment of a split (the first `max_envs`).
 
   Returns:
     `(per-environment PathMetrics, L_adapt before [E], after [E], resampled
     predicted paths of the first environment [P, N, D])`.
   """
   per_path, before, after, first_paths = [], [], [], None
-  envs = progress_bar(
-    range(split.num_envs), desc=desc, disable=not progress, leave=False, unit="env"
-  )
+  num = split.num_envs if max_envs is None else min(max_envs, split.num_envs)
+  envs = progress_bar(range(num), desc=desc, disable=not progress, leave=False, unit="env")
   for e in envs:
     m, b, a, paths = run(
       params,
@@ -319,6 +321,43 @@ def _adapt_eval(config, workdir: str, *, progress: bool) -> list[dict[str, Any]]
   md = reporting.write_results(workdir, "adapt_eval", records, extra={"config": config.to_dict()})
   logging.info("adapt_eval:\n%s", md)
   return records
+
+
+# Config fields that change `evaluate`'s results but not PNet's and Adapted PNet's records.
+_PNET_NEUTRAL_FIELDS = ("meta.*", "cnet.*", "rnet.*", "planner.*")
+
+
+def adapt_eval_records(config: ml_collections.ConfigDict, workdir: str) -> list[dict] | None:
+  """`results/adapt_eval.json`'s records when `evaluate` may take its PNet rows from them.
+
+  They are `pnet_records`' for `config` when the file is newer than the
+  dataset and the ENet and PNet checkpoints, `adapt_eval_meta.json` holds
+  `config` (up to fields that change no PNet or Adapted PNet record), and the
+  records are PNet's and Adapted PNet's at every rho x A of `config.adapt` on
+  each test split. Otherwise None (`evaluate` computes them).
+  """
+  path = layout.results_path(workdir, "adapt_eval.json")
+  if not layout.newer_than_checkpoints(path, workdir, stages=("enet", "pnet")):
+    return None
+  if os.path.getmtime(path) <= os.path.getmtime(layout.dataset_dir(workdir)):
+    return None
+  changes = layout.results_config_changes(
+    layout.results_path(workdir, "adapt_eval_meta.json"),
+    config,
+    ignore=layout.RESULT_NEUTRAL_FIELDS + _PNET_NEUTRAL_FIELDS,
+  )
+  if changes is None or changes:
+    return None
+  try:
+    with open(path) as f:
+      records = json.load(f)
+    found = sorted((r["split"], float(r["rho"]), int(r["adapt_steps"])) for r in records)
+  except (OSError, ValueError, TypeError, KeyError):
+    return None
+  groups = {r["split"] for r in records}
+  steps = (0, *(int(a) for a in config.adapt.steps))
+  wanted = sorted((g, float(rho), a) for g in groups for rho in config.adapt.rhos for a in steps)
+  return records if found == wanted else None
 
 
 def expert_record(split: SplitProblems, config, *, group: str, label: str) -> dict[str, Any]:
@@ -421,13 +460,38 @@ def _evaluate(config, workdir: str, *, progress: bool) -> dict[str, Any]:
   max_steps = max(config.adapt.steps)
   expert_label = f"Expert ({ds.config.get('data', {}).get('expert', 'dataset')})"
   records, examples = [], {}
-  for group, split, problems_ in _test_splits(config, ds, workdir):
+  # PNet's and Adapted PNet's rows are adapt_eval's, when it ran on this config and PNet.
+  reused = adapt_eval_records(config, workdir)
+  if reused is not None:
+    logging.info("evaluate: PNet and Adapted PNet rows from results/adapt_eval.json")
+  splits = _test_splits(config, ds, workdir)
+  if reused is not None and {r["split"] for r in reused} != {g for g, _, _ in splits}:
+    reused = None
+  for group, split, problems_ in splits:
     expert = expert_record(problems_, config, group=group, label=expert_label)
     rows = [dict(expert, rho=rho) for rho in rhos]
     paths = {"expert": resampled_experts(problems_, config)}
-    pnet, firsts = pnet_records(
-      pnet_run, pnet_params, problems_, config, group=group, progress=progress
-    )
+    if reused is None:
+      pnet, firsts = pnet_records(
+        pnet_run, pnet_params, problems_, config, group=group, progress=progress
+      )
+    else:
+      pnet = [r for r in reused if r["split"] == group]
+      # The figures' paths: the first environment's, at the meta-training rho.
+      firsts = {
+        (meta_rho, steps): evaluate_method(
+          pnet_run,
+          MetaParams(pnet=pnet_params),
+          problems_,
+          rho=meta_rho,
+          steps=steps,
+          desc=f"{group} PNet A={steps} (figures)",
+          progress=progress,
+          max_envs=1,
+        )[3]
+        for steps in (0, max_steps)
+        if meta_rho in rhos
+      }
     rows += pnet
     for steps in (0, max_steps):
       if (meta_rho, steps) in firsts:
@@ -451,7 +515,11 @@ def _evaluate(config, workdir: str, *, progress: bool) -> dict[str, Any]:
         paths[reporting.method_label(label, meta_steps)] = first
     records += rows
     examples[group] = (split, problems_, paths)
-  result = {"config": config.to_dict(), "records": records}
+  result = {
+    "config": config.to_dict(),
+    "records": records,
+    "pnet_records_from": "computed" if reused is None else "adapt_eval.json",
+  }
   md = reporting.write_results(workdir, "results", records, payload=result, summary_rho=meta_rho)
   trained = [(m.variant, m.params) for m in models]
   result["figures"] = reporting.write_evaluation_figures(

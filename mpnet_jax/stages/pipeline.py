@@ -44,23 +44,10 @@ from mpnet_jax.stages import benchmark_planners, evaluate, meta_train, train
 PANDA_PENDING = ("pretrain_cnet",)
 PANDA_PENDING_REASON = "not yet available for the Panda (config.robot = 'panda')"
 
-# Config fields that change neither `evaluate`'s nor the planner benchmark's results.
-_RESULT_NEUTRAL_FIELDS = (
-  "plan.*",
-  "pipeline.*",
-  "data.num_workers",
-  "data.shard",
-  "watchdog_seconds",
-  "num_devices",
-  "rollout.cloud_grid",
-  "rollout.batched_weight_grads",
-  "*.checkpoint_every",
-)
-
 
 def _same_config(meta_path, config, log, stage="adapt_eval") -> bool:
   """Whether the JSON file `meta_path` holds `config` (its `"config"`; none: False)."""
-  changes = layout.results_config_changes(meta_path, config, ignore=_RESULT_NEUTRAL_FIELDS)
+  changes = layout.results_config_changes(meta_path, config, ignore=layout.RESULT_NEUTRAL_FIELDS)
   if changes is None:
     log(f"[all] {stage}: {meta_path} holds no config; rerun")
     return False

@@ -273,6 +273,8 @@ def test_meta_train_in_the_study(workdir):
 def test_evaluate_every_model_writes_tables_and_figures(workdir):
   result = json.loads((workdir / "results" / "results.json").read_text())
   assert result["config"]["env"] == "simple2d"
+  # adapt_eval ran on the same config and PNet just before: its rows are reused.
+  assert result["pnet_records_from"] == "adapt_eval.json"
   by_method = {}
   for r in result["records"]:
     by_method.setdefault(r["method"], []).append(r)

@@ -34,7 +34,7 @@ from mpnet_jax import data
 from mpnet_jax.core import adaptation, meta
 from mpnet_jax.experiment import builders, layout, tasks, variants
 from mpnet_jax.runtime import seeds
-from mpnet_jax.stages import meta_train, train
+from mpnet_jax.stages import evaluate, meta_train, train
 from tests.shared_data import MPNET_SIMPLE2D
 
 # One worker builds this module's trained workdir once (`make test` runs `--dist loadgroup`).
@@ -288,7 +288,7 @@ _LAUNCHER_F64 = textwrap.dedent(
   jax.config.update("jax_enable_x64", True)
   import numpy as np
   from mpnet_jax.experiment import layout
-  from mpnet_jax.stages import meta_train, train
+  from mpnet_jax.stages import evaluate, meta_train, train
 
   digests, fit = [], train.fit
 
@@ -467,3 +467,48 @@ def test_reptile_adapts_one_task_at_a_time(workdir):
     temp[method] = compiled.memory_analysis().temp_size_in_bytes
   assert cfg.meta.tasks_per_step == 4
   assert temp["reptile"] <= temp["fomaml"], temp
+
+
+# ---------------------------------------------------------------------------
+# `evaluate` reusing adapt_eval's PNet rows (here for the module's trained workdir).
+# ---------------------------------------------------------------------------
+
+
+def test_evaluate_takes_pnet_rows_from_adapt_eval_only_when_it_ran_on_this_config(
+  workdir, tmp_path
+):
+  wd = _linked_workdir(workdir, str(tmp_path / "eval"))  # PNet, no meta-learned model
+  cfg = _config()
+  cfg.adapt.update(rhos=(1.0,), steps=(2,))
+  cfg.eval.num_points_collision = 100
+  evaluate.adapt_eval(cfg, wd, progress=False)
+  reused = evaluate.evaluate(cfg, wd, progress=False)
+  assert reused["pnet_records_from"] == "adapt_eval.json"
+  # The same rows as computing them (and the same figures' inputs, so the same files).
+  path = layout.results_path(wd, "adapt_eval.json")
+  stamp = os.path.getmtime(path)
+  os.rename(path, path + ".away")
+  computed = evaluate.evaluate(cfg, wd, progress=False)
+  assert computed["pnet_records_from"] == "computed"
+  roundtrip = lambda records: json.loads(json.dumps(records))
+  assert roundtrip(reused["records"]) == roundtrip(computed["records"])
+  assert sorted(map(os.path.basename, reused["figures"])) == sorted(
+    map(os.path.basename, computed["figures"])
+  )
+  os.rename(path + ".away", path)
+  os.utime(path, (stamp, stamp))
+  assert evaluate.adapt_eval_records(cfg, wd) is not None
+  # Not reused: another config that changes PNet's rows, other rho x A, or a PNet
+  # checkpoint newer than the file. A meta-learning field changes none of them.
+  other = _config()
+  other.adapt.update(rhos=(1.0,), steps=(2,), alpha=2 * cfg.adapt.alpha)
+  other.eval.num_points_collision = 100
+  assert evaluate.adapt_eval_records(other, wd) is None
+  other.adapt.update(alpha=cfg.adapt.alpha, steps=(2, 3))
+  assert evaluate.adapt_eval_records(other, wd) is None
+  other.adapt.steps = (2,)
+  other.meta.inner_steps = 3
+  assert evaluate.adapt_eval_records(other, wd) is not None
+  pnet_mtime = os.path.getmtime(layout.checkpoint_dir(wd, "pnet"))
+  os.utime(path, (pnet_mtime - 1.0, pnet_mtime - 1.0))
+  assert evaluate.adapt_eval_records(cfg, wd) is None
