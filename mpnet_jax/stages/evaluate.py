@@ -337,12 +337,16 @@ def adapt_eval_records(config: ml_collections.ConfigDict, workdir: str) -> list[
   each test split. Otherwise None (`evaluate` computes them).
   """
   path = layout.results_path(workdir, "adapt_eval.json")
+  meta_path = layout.results_path(workdir, "adapt_eval_meta.json")
   if not layout.newer_than_checkpoints(path, workdir, stages=("enet", "pnet")):
     return None
   if os.path.getmtime(path) <= os.path.getmtime(layout.dataset_dir(workdir)):
     return None
+  # The config is written after the records: an older one is another run's.
+  if not os.path.exists(meta_path) or os.path.getmtime(meta_path) < os.path.getmtime(path):
+    return None
   changes = layout.results_config_changes(
-    layout.results_path(workdir, "adapt_eval_meta.json"),
+    meta_path,
     config,
     ignore=layout.RESULT_NEUTRAL_FIELDS + _PNET_NEUTRAL_FIELDS,
   )
@@ -436,13 +440,16 @@ def evaluate(
   `config.meta.inner_steps` steps, in the column of the rho it was trained at;
   RNet and CNet models in `rho = config.meta.rho`'s).
   Writes `results/results.{json,csv,md}` (`results.json` holds the config and
-  every record) and the figures under `figures/` (PNG and PDF).
+  every record) and the figures under `figures/` (PNG and PDF). PNet's and
+  Adapted PNet's rows are `results/adapt_eval.json`'s when `adapt_eval_records`
+  finds them valid (`pnet_records_from` says which).
 
   A stage that makes no progress for `config.watchdog_seconds` stops the
   process (`mpnet_jax.runtime.watchdog`).
 
   Returns:
-    `{"config": ..., "records": [...], "figures": [paths]}`.
+    `{"config": ..., "records": [...], "pnet_records_from": "computed" or
+    "adapt_eval.json", "figures": [paths]}`.
   """
   with watchdog.watch(config.get("watchdog_seconds", 0), "evaluate"):
     return _evaluate(config, workdir, progress=progress)
@@ -462,11 +469,11 @@ def _evaluate(config, workdir: str, *, progress: bool) -> dict[str, Any]:
   records, examples = [], {}
   # PNet's and Adapted PNet's rows are adapt_eval's, when it ran on this config and PNet.
   reused = adapt_eval_records(config, workdir)
-  if reused is not None:
-    logging.info("evaluate: PNet and Adapted PNet rows from results/adapt_eval.json")
   splits = _test_splits(config, ds, workdir)
   if reused is not None and {r["split"] for r in reused} != {g for g, _, _ in splits}:
     reused = None
+  if reused is not None:
+    logging.info("evaluate: PNet and Adapted PNet rows from results/adapt_eval.json")
   for group, split, problems_ in splits:
     expert = expert_record(problems_, config, group=group, label=expert_label)
     rows = [dict(expert, rho=rho) for rho in rhos]

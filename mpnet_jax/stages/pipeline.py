@@ -163,8 +163,11 @@ def run_all(
   stages.append(
     (
       "adapt_eval",
+      # Newer than the ENet and PNet it measured (meta-training comes after it).
       lambda: (
-        os.path.exists(layout.results_path(workdir, "adapt_eval.json"))
+        layout.newer_than_checkpoints(
+          layout.results_path(workdir, "adapt_eval.json"), workdir, stages=("enet", "pnet")
+        )
         and _same_config(layout.results_path(workdir, "adapt_eval_meta.json"), config, log)
       ),
       lambda: evaluate.adapt_eval(config, workdir),

@@ -8,10 +8,13 @@ smaller pieces are in `problems_test.py`.)
 * Resume after a run that was stopped (and left a stale log line).
 * The non-finite guard: a NaN batch is skipped and counted, in the pure step
   and in the training loop.
+* The launcher on two forced devices against one, in float64.
+* `evaluate` taking PNet's rows from `adapt_eval`'s results only when they are
+  this config's and PNet's.
 
 A module fixture builds one tiny workdir (dataset, ENet, PNet). The session's
 JAX persistent compilation cache (conftest.py) lets runs that compile the same
-computation (resume, the guard's loop run, the launcher's process) compile it once.
+computation (resume, the guard's loop run) compile it once.
 """
 
 import json
@@ -475,28 +478,40 @@ def test_reptile_adapts_one_task_at_a_time(workdir):
 
 
 def test_evaluate_takes_pnet_rows_from_adapt_eval_only_when_it_ran_on_this_config(
-  workdir, tmp_path
+  workdir, tmp_path, monkeypatch
 ):
   wd = _linked_workdir(workdir, str(tmp_path / "eval"))  # PNet, no meta-learned model
   cfg = _config()
   cfg.adapt.update(rhos=(1.0,), steps=(2,))
   cfg.eval.num_points_collision = 100
   evaluate.adapt_eval(cfg, wd, progress=False)
+  # The figures' inputs (each split's paths by method), as `evaluate` hands them over.
+  drawn, draw = [], evaluate.reporting.write_evaluation_figures
+
+  def recording(config, workdir, records, examples, *args):
+    drawn.append({g: paths for g, (_, _, paths) in examples.items()})
+    return draw(config, workdir, records, examples, *args)
+
+  monkeypatch.setattr(evaluate.reporting, "write_evaluation_figures", recording)
   reused = evaluate.evaluate(cfg, wd, progress=False)
   assert reused["pnet_records_from"] == "adapt_eval.json"
-  # The same rows as computing them (and the same figures' inputs, so the same files).
+  # The same rows and figure paths as computing them.
   path = layout.results_path(wd, "adapt_eval.json")
-  stamp = os.path.getmtime(path)
+  stamps = {p: os.path.getmtime(p) for p in (path, layout.results_path(wd, "adapt_eval_meta.json"))}
   os.rename(path, path + ".away")
   computed = evaluate.evaluate(cfg, wd, progress=False)
   assert computed["pnet_records_from"] == "computed"
   roundtrip = lambda records: json.loads(json.dumps(records))
   assert roundtrip(reused["records"]) == roundtrip(computed["records"])
-  assert sorted(map(os.path.basename, reused["figures"])) == sorted(
-    map(os.path.basename, computed["figures"])
-  )
+  assert drawn[0].keys() == drawn[1].keys() == {"seen", "unseen"}
+  for group in drawn[0]:
+    assert drawn[0][group].keys() == drawn[1][group].keys(), group
+    assert any(k.startswith("Adapted PNet") for k in drawn[0][group])
+    for name, paths in drawn[0][group].items():
+      np.testing.assert_array_equal(paths, drawn[1][group][name], err_msg=f"{group} {name}")
   os.rename(path + ".away", path)
-  os.utime(path, (stamp, stamp))
+  for p, stamp in stamps.items():
+    os.utime(p, (stamp, stamp))
   assert evaluate.adapt_eval_records(cfg, wd) is not None
   # Not reused: another config that changes PNet's rows, other rho x A, or a PNet
   # checkpoint newer than the file. A meta-learning field changes none of them.
@@ -509,6 +524,14 @@ def test_evaluate_takes_pnet_rows_from_adapt_eval_only_when_it_ran_on_this_confi
   other.adapt.steps = (2,)
   other.meta.inner_steps = 3
   assert evaluate.adapt_eval_records(other, wd) is not None
+  # Between the dataset's time and PNet's: only the PNet check refuses it.
   pnet_mtime = os.path.getmtime(layout.checkpoint_dir(wd, "pnet"))
-  os.utime(path, (pnet_mtime - 1.0, pnet_mtime - 1.0))
+  data_mtime = os.path.getmtime(layout.dataset_dir(wd))
+  assert data_mtime < pnet_mtime
+  between = (data_mtime + pnet_mtime) / 2
+  os.utime(path, (between, between))
+  assert evaluate.adapt_eval_records(cfg, wd) is None
+  # Records newer than their config (a run killed between the two writes): refused.
+  later = max(stamps.values()) + 10.0
+  os.utime(path, (later, later))
   assert evaluate.adapt_eval_records(cfg, wd) is None
