@@ -331,7 +331,7 @@ def adapt_eval_records(config: ml_collections.ConfigDict, workdir: str) -> list[
   """`results/adapt_eval.json`'s records when `evaluate` may take its PNet rows from them.
 
   They are `pnet_records`' for `config` when the file is newer than the
-  dataset and the ENet and PNet checkpoints, `adapt_eval_meta.json` holds
+  dataset's `dataset.json` and the ENet and PNet checkpoints, `adapt_eval_meta.json` holds
   `config` (up to fields that change no PNet or Adapted PNet record), and the
   records are PNet's and Adapted PNet's at every rho x A of `config.adapt` on
   each test split. Otherwise None (`evaluate` computes them).
@@ -340,7 +340,10 @@ def adapt_eval_records(config: ml_collections.ConfigDict, workdir: str) -> list[
   meta_path = layout.results_path(workdir, "adapt_eval_meta.json")
   if not layout.newer_than_checkpoints(path, workdir, stages=("enet", "pnet")):
     return None
-  if os.path.getmtime(path) <= os.path.getmtime(layout.dataset_dir(workdir)):
+  # `dataset.json` is written when a dataset is complete (the folder's own time moves
+  # with any file made or removed in it).
+  manifest = os.path.join(layout.dataset_dir(workdir), "dataset.json")
+  if not os.path.exists(manifest) or os.path.getmtime(path) <= os.path.getmtime(manifest):
     return None
   # The config is written after the records: an older one is another run's.
   if not os.path.exists(meta_path) or os.path.getmtime(meta_path) < os.path.getmtime(path):

@@ -526,7 +526,7 @@ def test_evaluate_takes_pnet_rows_from_adapt_eval_only_when_it_ran_on_this_confi
   assert evaluate.adapt_eval_records(other, wd) is not None
   # Between the dataset's time and PNet's: only the PNet check refuses it.
   pnet_mtime = os.path.getmtime(layout.checkpoint_dir(wd, "pnet"))
-  data_mtime = os.path.getmtime(layout.dataset_dir(wd))
+  data_mtime = os.path.getmtime(os.path.join(layout.dataset_dir(wd), "dataset.json"))
   assert data_mtime < pnet_mtime
   between = (data_mtime + pnet_mtime) / 2
   os.utime(path, (between, between))
