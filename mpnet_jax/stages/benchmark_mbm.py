@@ -32,6 +32,7 @@ from concurrent import futures
 from typing import Any
 
 import numpy as np
+from absl import logging
 
 from mpnet_jax import worlds as worlds_lib
 from mpnet_jax.data import generation
@@ -329,8 +330,54 @@ def problem_clouds(config, problems: Sequence[Any]) -> np.ndarray:
   return np.stack(out).astype(np.float32)
 
 
+# MPNet's planner rows, in the order each problem's are written.
+MPNET_ROWS = ("MPNet NR", "MPNet NR (batched)", "MPNet HR")
+
+# Config fields that change no MPNet row (OMPL's, the problem selection, the workers).
+_MPNET_NEUTRAL = (
+  "planner.classical",
+  "planner.classical_time",
+  "planner.num_workers",
+  "planner.models",
+  "planner.mbm_per_family",
+  "planner.mbm_families",
+  "planner.lanes_sweep",
+)
+
+
+def mpnet_settings(config, workdir: str, model_key: str) -> dict[str, Any]:
+  """What an MPNet row of `model_key` depends on: the config and the checkpoints it reads.
+
+  The config's fields (less the neutral ones, `layout.RESULT_NEUTRAL_FIELDS` and
+  `_MPNET_NEUTRAL`) as a SHA-1, and, for ENet, PNet and the model's meta stage,
+  the newest step and the checkpoint folder's time, so rows made by an earlier
+  training are never read back.
+  """
+  import fnmatch
+  import hashlib
+
+  from mpnet_jax.experiment import layout
+
+  ignore = (*layout.RESULT_NEUTRAL_FIELDS, *_MPNET_NEUTRAL)
+  flat = layout._flatten(json.loads(json.dumps(config.to_dict(), default=str)))
+  kept = {k: v for k, v in flat.items() if not any(fnmatch.fnmatchcase(k, i) for i in ignore)}
+  digest = hashlib.sha1(json.dumps(kept, sort_keys=True).encode()).hexdigest()
+  stages = ["enet", "pnet"] + ([model_key] if model_key.startswith("meta_") else [])
+  stamps = {
+    s: [layout.latest_step(workdir, s), os.path.getmtime(layout.checkpoint_dir(workdir, s))]
+    for s in stages
+  }
+  return {"model": model_key, "config": digest, "checkpoints": stamps}
+
+
 def mpnet_baselines(
-  config, workdir: str, problems: Sequence[Any], robot: Robot, *, progress: bool = True
+  config,
+  workdir: str,
+  problems: Sequence[Any],
+  robot: Robot,
+  *,
+  progress: bool = True,
+  rows_path: str | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, tuple[np.ndarray, np.ndarray]]]:
   """MPNet NR and HR with each model of `config.planner.models` on every problem.
 
@@ -348,6 +395,13 @@ def mpnet_baselines(
   float64 checks and its fallbacks'; the re-check is not counted, as OMPL's
   rows do not count theirs).
 
+  Each problem's rows are appended to `rows_path` (default
+  `results/mbm_mpnet_rows.jsonl`) as soon as they are made, the batch's all at
+  once, under `mpnet_settings`: a killed run resumes, adapting and planning
+  only the problems it lacks (all of them again when the batch is not done,
+  since its time is the whole batch's); rows of another config or training
+  are ignored.
+
   Returns:
     `(rows, curves)` as `classical_baselines` (rows of `summarise`'s format).
   """
@@ -358,12 +412,15 @@ def mpnet_baselines(
 
   from mpnet_jax import planners
   from mpnet_jax.core import adaptation
-  from mpnet_jax.experiment import builders
+  from mpnet_jax.experiment import builders, layout
   from mpnet_jax.runtime import seeds
   from mpnet_jax.stages import benchmark_planners, train
 
   p = config.planner
   resolution = float(p.resolution)
+  rows_path = rows_path or layout.results_path(workdir, "mbm_mpnet_rows.jsonl")
+  os.makedirs(os.path.dirname(os.path.abspath(rows_path)), exist_ok=True)
+  _end_last_line(rows_path)
   clouds = problem_clouds(config, problems)
   encodings = train.encode_clouds(config, workdir, clouds)
   stacked = worlds_lib.stack_worlds([pr.world for pr in problems])
@@ -378,128 +435,165 @@ def mpnet_baselines(
   starts = jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32)
   goals = jnp.asarray(np.stack([pr.goal for pr in problems]), jnp.float32)
   models = benchmark_planners.load_models(config, workdir, p.models)
-  rows, curves = [], {}
-  total = len(models) * len(problems)
-  bar = progress_bar(
-    total=total, desc="MPNet on MotionBenchMaker", disable=not progress, unit="query"
-  )
+  row_key = lambda name, model, pr: f"{name}/{model.key}/{pr.family}/{pr.index}"
+  reasons = [_ends_reason(robot, pr.world, pr.start, pr.goal) for pr in problems]
+  all_rows, curves = [], {}
   for model in models:
-    per_problem, adapt_s = [], []
+    settings = mpnet_settings(config, workdir, model.key)
+    done = read_rows(rows_path, settings)
+    have = lambda name, pr, model=model: row_key(name, model, pr) in done
+    batch_done = all(
+      have("MPNet NR (batched)", pr)
+      and done[row_key("MPNet NR (batched)", model, pr)].get("batch_size") == len(problems)
+      for pr in problems
+    )
+    single = [
+      i for i, pr in enumerate(problems) if not (have("MPNet NR", pr) and have("MPNet HR", pr))
+    ]
+    todo = list(range(len(problems))) if not batch_done else single
+    if todo:
+      logging.info(
+        "MPNet (%s): %d of %d problems to plan (%s)",
+        model.label,
+        len(todo),
+        len(problems),
+        "the batch and each alone" if not batch_done else "each alone",
+      )
+    shared_params = model.env_params is None
+    per_problem, adapt_s = {}, {}
     task_of = lambda i: adaptation.PathTask(
       jnp.asarray(encodings[i]),
       jnp.asarray(clouds[i]),
       jnp.asarray(problems[i].start[None], jnp.float32),
       jnp.asarray(problems[i].goal[None], jnp.float32),
     )
-    if model.env_params is not None:
-      jax.block_until_ready(model.env_params(task_of(0)))  # Compiles; not timed.
-    for i in range(len(problems)):
-      if model.env_params is None:
-        per_problem.append(model.params)
-        adapt_s.append(0.0)
-        continue
-      t0 = time.perf_counter()
-      per_problem.append(jax.block_until_ready(model.env_params(task_of(i))))
-      adapt_s.append(time.perf_counter() - t0)
-    fn = shared if model.env_params is None else own
-    shared_params = model.env_params is None
-    params_q = (
-      model.params
-      if shared_params
-      else jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per_problem)
-    )
+    if shared_params:
+      per_problem = {i: model.params for i in todo}
+      adapt_s = {i: 0.0 for i in todo}
+    elif todo:
+      jax.block_until_ready(model.env_params(task_of(todo[0])))  # Compiles; not timed.
+      bar = progress_bar(
+        total=len(todo), desc=f"Adapting {model.label}", disable=not progress, unit="problem"
+      )
+      for i in todo:
+        t0 = time.perf_counter()
+        per_problem[i] = jax.block_until_ready(model.env_params(task_of(i)))
+        adapt_s[i] = time.perf_counter() - t0
+        bar.update(1)
+        watchdog.kick(f"adapting {model.label}: problem {i + 1} of {len(problems)}")
+      bar.close()
+    fn = shared if shared_params else own
 
-    def args(sl, params_q=params_q, shared_params=shared_params):
-      """The planner's arguments for the problems `sl` (a slice)."""
+    def args(idx, shared_params=shared_params, per_problem=per_problem):
+      """The planner's arguments for the problems `idx` (a list of indices)."""
+      sel = jnp.asarray(idx)
+      params = (
+        per_problem[idx[0]]
+        if shared_params
+        else jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[per_problem[i] for i in idx])
+      )
       return (
-        params_q if shared_params else jax.tree_util.tree_map(lambda a: a[sl], params_q),
-        jnp.asarray(encodings[sl]),
-        starts[sl],
-        goals[sl],
-        jax.tree_util.tree_map(lambda a: a[sl], stacked),
-        keys[sl],
+        params,
+        jnp.asarray(encodings[np.asarray(idx)]),
+        starts[sel],
+        goals[sel],
+        jax.tree_util.tree_map(lambda a: a[sel], stacked),
+        keys[sel],
       )
 
-    # Compiled once per kind of model (shared or per-problem parameters) and batch size
-    # (one problem: one lane), before the timing; the jit cache serves the other models.
-    jax.block_until_ready(fn(*args(slice(0, 1))))
-    jax.block_until_ready(fn(*args(slice(None))))
-    t0 = time.perf_counter()
-    batch = jax.device_get(jax.block_until_ready(fn(*args(slice(None)))))
-    batch_s = (time.perf_counter() - t0) / len(problems)
-    for i, pr in enumerate(problems):
-      world = pr.world
-      reason = _ends_reason(robot, world, pr.start, pr.goal)
-      base = dict(
-        family=pr.family,
-        index=int(pr.index),
-        model=model.label,
-        valid=not reason,
-        simplify_s=0.0,
-        adapt_s=adapt_s[i],
-        checker="panda spheres, float32 (re-checked in float64)",
-      )
-      t0 = time.perf_counter()
-      nr = jax.device_get(jax.block_until_ready(fn(*args(slice(i, i + 1)))))
-      nr_s = time.perf_counter() - t0
-      nr = jax.tree_util.tree_map(lambda a: a[0], nr)
-      b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)
-      t0 = time.perf_counter()
-      hr = planners.plan_hybrid(
-        apply_fn,
-        per_problem[i],
-        encodings[i],
-        pr.start,
-        pr.goal,
-        robot=robot,
-        world=world,
-        resolution=resolution,
-        rng=None,
-        fallback=p.fallback,
-        fallback_time=float(p.fallback_time),
-        neural=nr,
-        seed=seeds.hybrid_seed(config.seed, i),
-        **options,
-      )
-      hr_s = nr_s + time.perf_counter() - t0
-      for name, out, seconds in (
-        ("MPNet NR", nr, nr_s),
-        ("MPNet NR (batched)", b_i, batch_s),
-        ("MPNet HR", hr, hr_s),
-      ):
-        path = np.asarray(out.points, np.float64)[np.asarray(out.mask, bool)]
+    with open(rows_path, "a") as out:
+
+      def keep(row, settings=settings, done=done):
+        row["settings"] = settings
+        out.write(json.dumps(row) + "\n")
+        out.flush()
+        done[row["key"]] = row
+
+      def row_of(name, i, plan, seconds):
+        pr, reason = problems[i], reasons[i]
+        path = np.asarray(plan.points, np.float64)[np.asarray(plan.mask, bool)]
         ok = (
-          bool(out.success)
+          bool(plan.success)
           and not reason
-          and _recheck(robot, world, path, pr.start, pr.goal, resolution)
+          and _recheck(robot, pr.world, path, pr.start, pr.goal, resolution)
         )
-        why = reason or ("" if ok else "no plan" if not bool(out.success) else "re-check failed")
-        rows.append(
-          {
-            **base,
-            "key": f"{name}/{model.key}/{pr.family}/{pr.index}",
-            "planner": name,
-            "ok": ok,
-            "reason": why,
-            "time_s": seconds + adapt_s[i],
-            "cost": float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=-1))) if ok else None,
-            "waypoints": int(len(path)),
-            "replans": int(out.num_replans),
-            "fallbacks": int(out.num_fallbacks),
-            "state_checks": int(out.num_state_checks),
-            "motion_checks": int(out.num_motion_checks),
-          }
-        )
-      bar.update(1)
-      watchdog.kick(f"MPNet ({model.label}): {i + 1} of {len(problems)} problems")
-    for name in ("MPNet NR", "MPNet NR (batched)", "MPNet HR"):
-      mine = [r for r in rows if r["planner"] == name and r["model"] == model.label and r["valid"]]
-      curves[f"{name}, {model.label}"] = (
-        np.array([r["time_s"] for r in mine]),
-        np.array([r["ok"] for r in mine]),
+        why = reason or ("" if ok else "no plan" if not bool(plan.success) else "re-check failed")
+        return {
+          "key": row_key(name, model, pr),
+          "planner": name,
+          "family": pr.family,
+          "index": int(pr.index),
+          "model": model.label,
+          "valid": not reason,
+          "ok": ok,
+          "reason": why,
+          "time_s": seconds + adapt_s[i],
+          "simplify_s": 0.0,
+          "adapt_s": adapt_s[i],
+          "cost": float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=-1))) if ok else None,
+          "waypoints": int(len(path)),
+          "replans": int(plan.num_replans),
+          "fallbacks": int(plan.num_fallbacks),
+          "state_checks": int(plan.num_state_checks),
+          "motion_checks": int(plan.num_motion_checks),
+          "checker": "panda spheres, float32 (re-checked in float64)",
+        }
+
+      if not batch_done:
+        everyone = list(range(len(problems)))
+        whole = args(everyone)
+        jax.block_until_ready(fn(*whole))  # Compiles; not timed.
+        logging.info("MPNet (%s): planning %d problems in one batch", model.label, len(problems))
+        t0 = time.perf_counter()
+        batch = jax.device_get(jax.block_until_ready(fn(*whole)))
+        batch_s = (time.perf_counter() - t0) / len(problems)
+        for i in everyone:
+          b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)
+          keep({**row_of("MPNet NR (batched)", i, b_i, batch_s), "batch_size": len(problems)})
+        watchdog.kick(f"MPNet ({model.label}): the batch of {len(problems)} problems")
+      if single:
+        jax.block_until_ready(fn(*args(single[:1])))  # Compiles the one-lane program; not timed.
+      bar = progress_bar(
+        total=len(single), desc=f"MPNet {model.label}", disable=not progress, unit="problem"
       )
-  bar.close()
-  return rows, curves
+      for i in single:
+        pr, one = problems[i], args([i])
+        t0 = time.perf_counter()
+        nr = jax.device_get(jax.block_until_ready(fn(*one)))
+        nr_s = time.perf_counter() - t0
+        nr = jax.tree_util.tree_map(lambda a: a[0], nr)
+        t0 = time.perf_counter()
+        hr = planners.plan_hybrid(
+          apply_fn,
+          per_problem[i],
+          encodings[i],
+          pr.start,
+          pr.goal,
+          robot=robot,
+          world=pr.world,
+          resolution=resolution,
+          rng=None,
+          fallback=p.fallback,
+          fallback_time=float(p.fallback_time),
+          neural=nr,
+          seed=seeds.hybrid_seed(config.seed, i),
+          **options,
+        )
+        hr_s = nr_s + time.perf_counter() - t0
+        keep(row_of("MPNet NR", i, nr, nr_s))
+        keep(row_of("MPNet HR", i, hr, hr_s))
+        bar.update(1)
+        watchdog.kick(f"MPNet ({model.label}): {i + 1} of {len(problems)} problems")
+      bar.close()
+    mine = [done[row_key(name, model, pr)] for pr in problems for name in MPNET_ROWS]
+    all_rows.extend(mine)
+    for name in MPNET_ROWS:
+      valid = [r for r in mine if r["planner"] == name and r["valid"]]
+      curves[f"{name}, {model.label}"] = (
+        np.array([r["time_s"] for r in valid]),
+        np.array([r["ok"] for r in valid]),
+      )
+  return all_rows, curves
 
 
 def panda_robot(config) -> Robot:

@@ -221,7 +221,7 @@ def test_adapt_eval_meta_train_and_evaluate_on_the_panda(trained):
   assert {"example_arm_seen.png", "example_joints_unseen.png"} <= names
 
 
-def test_run_all_on_the_panda_skips_what_is_done_and_what_it_lacks(trained):
+def test_run_all_on_the_panda_skips_what_is_done_and_what_it_lacks(trained, monkeypatch):
   config, workdir = trained
   config = _study_config(config)
   config.pipeline.meta_variants = ("fomaml", "fomaml:cnet")
@@ -251,3 +251,42 @@ def test_run_all_on_the_panda_skips_what_is_done_and_what_it_lacks(trained):
   again = []
   pipeline.run_all(config, workdir, log=again.append)
   assert "[all] benchmark_planners ..." not in again and "[all] evaluate ..." not in again
+  _mpnet_rows_resume(config, workdir, monkeypatch)
+
+
+def _mpnet_rows_resume(config, workdir, monkeypatch):
+  """MPNet's rows on MotionBenchMaker are read back, and a killed run plans only what it lacks."""
+  from mpnet_jax import planners
+
+  robot, problems = benchmark_mbm.panda_robot(config), benchmark_mbm.test_problems(config)
+  path = layout.results_path(workdir, "mbm_mpnet_rows.jsonl")
+  with open(path) as f:
+    lines = f.read().splitlines()
+  first = [json.loads(line) for line in lines]
+  assert [r["planner"] for r in first] == ["MPNet NR (batched)", "MPNet NR", "MPNet HR"]
+
+  def refuse(*args, **kwargs):
+    raise AssertionError("planned a problem whose rows are on file")
+
+  with monkeypatch.context() as m:
+    m.setattr(planners, "plan_hybrid", refuse)
+    m.setattr(planners, "robot_planner", lambda *args, **kwargs: refuse)
+    rows, curves = benchmark_mbm.mpnet_baselines(config, workdir, problems, robot, progress=False)
+  assert {r["key"] for r in rows} == {r["key"] for r in first} and len(rows) == 3
+  assert set(curves) == {f"{name}, PNet" for name in benchmark_mbm.MPNET_ROWS}
+  # Killed while writing the NR row: the batch is kept, NR and HR are planned again, alike.
+  with open(path, "w") as f:
+    f.write(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
+  again, _ = benchmark_mbm.mpnet_baselines(config, workdir, problems, robot, progress=False)
+  with open(path) as f:
+    assert len(f.read().splitlines()) == 4  # The cut line is ended, and skipped.
+  timing = ("time_s", "adapt_s", "settings")
+  same = lambda r: {k: v for k, v in r.items() if k not in timing}
+  assert sorted(map(same, again), key=str) == sorted(map(same, first), key=str)
+  # Rows of another planner config are not read back; OMPL's settings do not matter.
+  settings = benchmark_mbm.mpnet_settings(config, workdir, "pnet")
+  other = config.copy_and_resolve_references()
+  other.planner.classical_time += 1.0
+  assert benchmark_mbm.mpnet_settings(other, workdir, "pnet") == settings
+  other.planner.max_steps += 1
+  assert benchmark_mbm.mpnet_settings(other, workdir, "pnet")["config"] != settings["config"]
