@@ -363,11 +363,26 @@ def mpnet_settings(config, workdir: str, model_key: str) -> dict[str, Any]:
   kept = {k: v for k, v in flat.items() if not any(fnmatch.fnmatchcase(k, i) for i in ignore)}
   digest = hashlib.sha1(json.dumps(kept, sort_keys=True).encode()).hexdigest()
   stages = ["enet", "pnet"] + ([model_key] if model_key.startswith("meta_") else [])
+  folder = lambda s: layout.checkpoint_dir(workdir, s)
   stamps = {
-    s: [layout.latest_step(workdir, s), os.path.getmtime(layout.checkpoint_dir(workdir, s))]
+    s: [layout.latest_step(workdir, s), os.path.getmtime(folder(s))]
+    if os.path.isdir(folder(s))
+    else None  # Stand-in models (tests).
     for s in stages
   }
   return {"model": model_key, "config": digest, "checkpoints": stamps}
+
+
+def _compiled(fn, args) -> tuple[Any, float]:
+  """`(program, seconds)`: `fn` (a planner of `neural.robot_planner`) compiled ahead of time
+  for `args`, so that compiling never runs a plan (a 700-problem batch would run twice)."""
+  import time
+
+  t0 = time.perf_counter()
+  compiled = fn.lower(*args).compile()
+  seconds = time.perf_counter() - t0
+  place = getattr(fn, "place", None)  # A multi-device planner takes its inputs placed.
+  return (compiled if place is None else lambda *a: compiled(*place(a))), seconds
 
 
 def mpnet_baselines(
@@ -384,13 +399,15 @@ def mpnet_baselines(
   Each scene's cloud (`problem_clouds`) is encoded by the workdir's ENet;
   Adapted PNet and meta-learned models adapt on the problem's own start and
   goal (unsupervised, `config.meta.inner_steps` steps; the time counts).
-  NR is `neural.robot_planner` on one problem at a time (the same compiled
-  program as the batch) and, as a whole batch, `MPNet NR (batched)` with the
-  batch's wall time shared out; HR hands the segments NR leaves colliding to
-  OMPL's `planner.fallback` (`plan_hybrid`, in 7D, the same checker). Every
-  success is re-checked in float64 against the scene's own primitives
-  (`_recheck`); a start or goal in collision or outside the limits is a
-  failure with its reason, never a success. A row's `state_checks` and
+  NR is `neural.robot_planner` on one problem at a time (the batch's code,
+  compiled for one problem) and, as a whole batch, `MPNet NR (batched)` with
+  the batch's wall time shared out (split over `config.num_devices` devices,
+  a pool each; the compile times are in the rows, never in the plans'); HR
+  hands the segments NR leaves colliding to OMPL's `planner.fallback`
+  (`plan_hybrid`, in 7D, the same checker). Every success is re-checked in
+  float64 against the scene's own primitives (`_recheck`); a start or goal in
+  collision or outside the limits is a failure with its reason, never a
+  success. A row's `state_checks` and
   `motion_checks` are its plan's (`Plan.num_state_checks`, for HR with its
   float64 checks and its fallbacks'; the re-check is not counted, as OMPL's
   rows do not count theirs).
@@ -427,21 +444,25 @@ def mpnet_baselines(
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
   lanes = int(p.get("lanes", 0))  # 0: planners.default_lanes()
-  shared = planners.robot_planner(apply_fn, robot, resolution=resolution, lanes=lanes, **options)
-  own = planners.robot_planner(
-    apply_fn, robot, resolution=resolution, per_query_params=True, lanes=lanes, **options
-  )
+  devices = benchmark_planners.batch_devices(config)  # The batch: one pool per device.
+  make = lambda own, n: planners.robot_planner(
+    apply_fn, robot, resolution=resolution, per_query_params=own, lanes=lanes, num_devices=n,
+    **options,
+  )  # fmt: skip
+  # (batch, single problem) programs, with shared or per-problem parameters.
+  shared, own = (make(False, devices), make(False, 1)), (make(True, devices), make(True, 1))
   keys = jax.random.split(seeds.planner_key(config.seed), len(problems))
   starts = jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32)
   goals = jnp.asarray(np.stack([pr.goal for pr in problems]), jnp.float32)
   models = benchmark_planners.load_models(config, workdir, p.models)
   row_key = lambda name, model, pr: f"{name}/{model.key}/{pr.family}/{pr.index}"
   reasons = [_ends_reason(robot, pr.world, pr.start, pr.goal) for pr in problems]
-  all_rows, curves = [], {}
-  for model in models:
+
+  def plan_model(model) -> list[dict[str, Any]]:
+    """The rows of `model` on every problem, planned where `rows_path` lacks them."""
     settings = mpnet_settings(config, workdir, model.key)
     done = read_rows(rows_path, settings)
-    have = lambda name, pr, model=model: row_key(name, model, pr) in done
+    have = lambda name, pr: row_key(name, model, pr) in done
     batch_done = all(
       have("MPNet NR (batched)", pr)
       and done[row_key("MPNet NR (batched)", model, pr)].get("batch_size") == len(problems)
@@ -482,9 +503,9 @@ def mpnet_baselines(
         bar.update(1)
         watchdog.kick(f"adapting {model.label}: problem {i + 1} of {len(problems)}")
       bar.close()
-    fn = shared if shared_params else own
+    batch_planner, one_planner = shared if shared_params else own
 
-    def args(idx, shared_params=shared_params, per_problem=per_problem):
+    def args(idx):
       """The planner's arguments for the problems `idx` (a list of indices)."""
       sel = jnp.asarray(idx)
       params = (
@@ -503,7 +524,7 @@ def mpnet_baselines(
 
     with open(rows_path, "a") as out:
 
-      def keep(row, settings=settings, done=done):
+      def keep(row):
         row["settings"] = settings
         out.write(json.dumps(row) + "\n")
         out.flush()
@@ -542,24 +563,30 @@ def mpnet_baselines(
       if not batch_done:
         everyone = list(range(len(problems)))
         whole = args(everyone)
-        jax.block_until_ready(fn(*whole))  # Compiles; not timed.
-        logging.info("MPNet (%s): planning %d problems in one batch", model.label, len(problems))
+        batch_fn, compile_s = _compiled(batch_planner, whole)  # Not timed with the plans.
+        logging.info(
+          "MPNet (%s): %d problems in one batch (compiled in %.1f s)",
+          model.label,
+          len(problems),
+          compile_s,
+        )
         t0 = time.perf_counter()
-        batch = jax.device_get(jax.block_until_ready(fn(*whole)))
+        batch = jax.device_get(jax.block_until_ready(batch_fn(*whole)))
         batch_s = (time.perf_counter() - t0) / len(problems)
         for i in everyone:
           b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)
-          keep({**row_of("MPNet NR (batched)", i, b_i, batch_s), "batch_size": len(problems)})
+          extra = {"batch_size": len(problems), "compile_s": compile_s, "num_devices": devices}
+          keep({**row_of("MPNet NR (batched)", i, b_i, batch_s), **extra})
         watchdog.kick(f"MPNet ({model.label}): the batch of {len(problems)} problems")
       if single:
-        jax.block_until_ready(fn(*args(single[:1])))  # Compiles the one-lane program; not timed.
+        one_fn, compile_s = _compiled(one_planner, args(single[:1]))  # The one-lane program.
       bar = progress_bar(
         total=len(single), desc=f"MPNet {model.label}", disable=not progress, unit="problem"
       )
       for i in single:
         pr, one = problems[i], args([i])
         t0 = time.perf_counter()
-        nr = jax.device_get(jax.block_until_ready(fn(*one)))
+        nr = jax.device_get(jax.block_until_ready(one_fn(*one)))
         nr_s = time.perf_counter() - t0
         nr = jax.tree_util.tree_map(lambda a: a[0], nr)
         t0 = time.perf_counter()
@@ -580,12 +607,16 @@ def mpnet_baselines(
           **options,
         )
         hr_s = nr_s + time.perf_counter() - t0
-        keep(row_of("MPNet NR", i, nr, nr_s))
+        keep({**row_of("MPNet NR", i, nr, nr_s), "compile_s": compile_s})
         keep(row_of("MPNet HR", i, hr, hr_s))
         bar.update(1)
         watchdog.kick(f"MPNet ({model.label}): {i + 1} of {len(problems)} problems")
       bar.close()
-    mine = [done[row_key(name, model, pr)] for pr in problems for name in MPNET_ROWS]
+    return [done[row_key(name, model, pr)] for pr in problems for name in MPNET_ROWS]
+
+  all_rows, curves = [], {}
+  for model in models:
+    mine = plan_model(model)
     all_rows.extend(mine)
     for name in MPNET_ROWS:
       valid = [r for r in mine if r["planner"] == name and r["valid"]]

@@ -386,7 +386,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
   opts = plan_options(config)
   lanes = config.planner.lanes or planners.default_lanes()
-  devices = _devices(config)
+  devices = batch_devices(config)
   mp = _model_params(model, split_problems, queries)
   num = len(queries.starts)
   keys = jax.random.split(key, num)
@@ -529,7 +529,7 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
     stochastic=True,
     params_axis=None,
     lanes=lanes,
-    num_devices=_devices(config),
+    num_devices=batch_devices(config),
     **plan_options(config),
   )
   num = len(queries.starts)
@@ -575,7 +575,7 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
   )
 
 
-def _devices(config) -> int:
+def batch_devices(config) -> int:
   """The devices the batched planner splits its pool over: `config.num_devices` (0: all)."""
   return sharding.make_mesh(config.get("num_devices", 0)).size
 
@@ -604,7 +604,7 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
   counts = dict.fromkeys(min(int(v), num) for v in config.planner.lanes_sweep)
   for lanes in counts:  # Each lane count once (a pool has at most one lane per query).
     fn = planners.batched_planner(
-      apply_fn, checker="box", stochastic=True, lanes=lanes, num_devices=_devices(config),
+      apply_fn, checker="box", stochastic=True, lanes=lanes, num_devices=batch_devices(config),
       **plan_options(config),
     )  # fmt: skip
     fn, compile_s = _compiled(fn, *args)
@@ -626,7 +626,7 @@ def lanes_sweep(apply_fn, model, queries, group, config, key, bounds) -> list[di
         split=group,
         num_queries=num,
         lanes=lanes,
-        num_devices=_devices(config),
+        num_devices=batch_devices(config),
         throughput_qps=num / batch_s,
         batch_time_s=batch_s,
         compile_batch_s=compile_s,

@@ -463,7 +463,7 @@ def test_the_benchmarked_families_can_be_a_subset():
     benchmark_mbm.test_problems(config)
 
 
-def test_mpnet_rows_count_their_collision_checks(problems, robot, monkeypatch):
+def test_mpnet_rows_count_their_collision_checks(problems, robot, monkeypatch, tmp_path):
   # MPNet NR, batched and HR on the three problems with an untrained PNet (the workdir's
   # ENet and PNet stand-ins: zero encodings, the freshly initialised PNet), small budgets.
   from mpnet_jax.experiment import builders
@@ -483,7 +483,9 @@ def test_mpnet_rows_count_their_collision_checks(problems, robot, monkeypatch):
   pnet = builders.pnet_template(config).params
   model = benchmark_planners.PlanningModel("pnet", "PNet", None, pnet)
   monkeypatch.setattr(benchmark_planners, "load_models", lambda config, workdir, keys: [model])
-  rows, _ = benchmark_mbm.mpnet_baselines(config, "unused", problems, robot, progress=False)
+  rows, _ = benchmark_mbm.mpnet_baselines(
+    config, str(tmp_path), problems, robot, progress=False, rows_path=str(tmp_path / "rows.jsonl")
+  )
   by = {(r["planner"], r["index"]): r for r in rows}
   assert len(by) == 3 * len(INDICES)
   for index in INDICES:

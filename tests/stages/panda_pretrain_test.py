@@ -280,7 +280,7 @@ def _mpnet_rows_resume(config, workdir, monkeypatch):
   again, _ = benchmark_mbm.mpnet_baselines(config, workdir, problems, robot, progress=False)
   with open(path) as f:
     assert len(f.read().splitlines()) == 4  # The cut line is ended, and skipped.
-  timing = ("time_s", "adapt_s", "settings")
+  timing = ("time_s", "adapt_s", "compile_s", "settings")
   same = lambda r: {k: v for k, v in r.items() if k not in timing}
   assert sorted(map(same, again), key=str) == sorted(map(same, first), key=str)
   # Rows of another planner config are not read back; OMPL's settings do not matter.
