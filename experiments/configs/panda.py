@@ -123,6 +123,9 @@ def _with_training(config: ml_collections.ConfigDict, shrink) -> ml_collections.
   # The joint-limit term of L_adapt (rad of excursion past a limit, summed over the
   # resampled path's states); the point worlds have none. A departure from the seed.
   config.adapt.limit_weight = 1.0
+  # The length (m) over which a sphere's collision cost sigmoid(-clearance / length) falls;
+  # 1, the seed's sigmoid(-d), is nearly flat across the arm's reach.
+  config.adapt.collision_length = 1.0
   return config
 
 

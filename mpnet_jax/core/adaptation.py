@@ -158,6 +158,7 @@ def make_adapt_loss(
   collision_fn: CollisionFn | None = None,
   robot: Robot | None = None,
   limit_weight: float = 0.0,
+  collision_length: float = 1.0,
 ) -> Callable[..., jax.Array]:
   """Builds `L_adapt(params, task[, loss_params])`, the mean unsupervised loss over the paths.
 
@@ -182,16 +183,21 @@ def make_adapt_loss(
     limit_weight: weight of the joint-limit term `losses.limit_violation`
       over the resampled path's states (needs `robot`; 0, the default, leaves
       it out, as in the seed).
+    collision_length: the distance over which a body sphere's
+      `sigmoid(-clearance / length)` falls (`losses.body_collision_term`;
+      needs `robot`); 1, the default, is the seed's `sigmoid(-d)`.
 
   Returns:
     A function `(params, task, loss_params=None) -> []`.
 
   Raises:
     ValueError: for a negative or NaN `rho` or `limit_weight`, a
-      `limit_weight > 0` without a robot, or a `temperature <= 0`.
+      `limit_weight > 0` without a robot, a `temperature <= 0`, or a
+      `collision_length` that is not positive or is set without a robot's body.
   """
   _checks.check_nonnegative("rho", rho)
   _checks.check_nonnegative("limit_weight", limit_weight)
+  _checks.check_nonnegative("collision_length", collision_length, strict=True)
   limits = not (isinstance(limit_weight, (int, float)) and limit_weight == 0)
   if limits and robot is None:
     raise ValueError("`limit_weight` > 0 needs the `robot` whose joint limits it enforces.")
@@ -199,6 +205,11 @@ def make_adapt_loss(
     _checks.check_nonnegative("temperature", temperature, strict=True)
   # A point robot's body is its configuration: the seed's term, computed as it always was.
   body = None if robot is None or robot.is_point else robot
+  if body is None and not (isinstance(collision_length, (int, float)) and collision_length == 1):
+    raise ValueError(
+      f"`collision_length` ({collision_length}) scales a robot body's collision term; a point's "
+      "term is the seed's sigmoid(-d)."
+    )
 
   def loss(params: Params, task: PathTask, loss_params: Params | None = None) -> jax.Array:
     if collision_fn is not None and loss_params is None:
@@ -218,7 +229,9 @@ def make_adapt_loss(
         if body is None:
           term = losses.collision_term(path, task.cloud, temperature=temperature)
         else:
-          term = losses.body_collision_term(body, path, task.cloud, temperature=temperature)
+          term = losses.body_collision_term(
+            body, path, task.cloud, temperature=temperature, length=collision_length
+          )
         value = value + rho * term
       if limits:
         value = value + limit_weight * losses.limit_violation(robot, path)
@@ -229,7 +242,9 @@ def make_adapt_loss(
     total = jnp.mean(jax.vmap(per_path)(resampled, task.goals))
     if on_grid and body is not None:
       centres, radii = robots.body_spheres(body, resampled)  # [P, N, B, W]
-      terms = nearest.grid_body_collision_term(centres, radii, task.cloud, task.grid)
+      terms = nearest.grid_body_collision_term(
+        centres, radii, task.cloud, task.grid, length=collision_length
+      )
       total = total + rho * jnp.mean(terms)
     elif on_grid:
       terms = nearest.grid_collision_term(resampled, task.cloud, task.grid)  # [P]
@@ -346,6 +361,7 @@ def adapt_pnet(
   loss_params: Params | None = None,
   robot: Robot | None = None,
   limit_weight: float = 0.0,
+  collision_length: float = 1.0,
 ) -> AdaptResult:
   """Refines PNet on one environment with `steps` steps of `L_adapt`.
 
@@ -368,6 +384,7 @@ def adapt_pnet(
     robot: the robot of the configurations (see `make_adapt_loss`); None: a
       point of the cloud's workspace.
     limit_weight: weight of the joint-limit term (see `make_adapt_loss`).
+    collision_length: the body term's length scale (see `make_adapt_loss`).
 
   Returns:
     `AdaptResult(params, losses [steps + 1])`.
@@ -391,6 +408,7 @@ def adapt_pnet(
     collision_fn=collision_fn,
     robot=robot,
     limit_weight=limit_weight,
+    collision_length=collision_length,
   )
   adapted, step_losses = meta.inner_adapt(
     loss_fn, params, task, inner_tx=inner_tx, num_steps=steps, loss_params=loss_params

@@ -134,8 +134,9 @@ def body_collision_term(
   cloud_mask: jax.typing.ArrayLike | None = None,
   *,
   temperature: float | None = None,
+  length: float = 1.0,
 ) -> jax.Array:
-  """`sum_n sum_b sigmoid(-(d(c_b(q_n), cloud) - r_b))`: the collision term of a robot's body.
+  """`sum_n sum_b sigmoid(-(d(c_b(q_n), cloud) - r_b) / length)`: a robot body's collision term.
 
   Summed over the states of a path and the B spheres of the body (centres
   `c_b(q)` from `robot.fk`, radii `r_b`). For a point robot (one sphere of
@@ -147,6 +148,8 @@ def body_collision_term(
     cloud: `[M, W]` obstacle cloud in the workspace.
     cloud_mask: optional `[M]` bool for padded clouds.
     temperature: optional soft-min temperature (see `nearest_distance`).
+    length: the distance over which the sigmoid falls (workspace units); 1,
+      the default, is the seed's `sigmoid(-d)`.
 
   Returns:
     `[]` collision term.
@@ -155,7 +158,14 @@ def body_collision_term(
   centres, radii = robots.body_spheres(robot, jnp.asarray(configurations))  # [N, B, W]
   n, b, w = centres.shape
   d = nearest_distance(centres.reshape(n * b, w), cloud, cloud_mask, temperature=temperature)
-  return jnp.sum(jax.nn.sigmoid(-(d.reshape(n, b) - radii)))
+  return jnp.sum(jax.nn.sigmoid(scaled_clearance(d.reshape(n, b) - radii, length)))
+
+
+def scaled_clearance(clearance: jax.Array, length: float) -> jax.Array:
+  """`-clearance / length`, the sigmoid's argument; `length` 1 is the seed's `-clearance`."""
+  if isinstance(length, (int, float)) and length == 1:
+    return -clearance  # Exactly the seed's program.
+  return -clearance / length
 
 
 def limit_violation(

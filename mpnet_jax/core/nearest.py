@@ -674,8 +674,10 @@ def grid_body_collision_term(
   cloud: jax.typing.ArrayLike,
   grid: CloudGrid,
   cloud_mask: jax.typing.ArrayLike | None = None,
+  *,
+  length: float = 1.0,
 ) -> jax.Array:
-  """`sum_n sum_b sigmoid(-(d(c_nb, cloud) - r_b))` by `grid_nearest_distance`.
+  """`sum_n sum_b sigmoid(-(d(c_nb, cloud) - r_b) / length)` by `grid_nearest_distance`.
 
   Equal to `losses.body_collision_term` (hard minimum) for one path's sphere
   centres; a batch of paths gives one term per path.
@@ -686,12 +688,15 @@ def grid_body_collision_term(
     cloud: `[M, W]` obstacle cloud.
     grid: its `CloudGrid`.
     cloud_mask: optional `[M]` bool (see `grid_nearest_distance`).
+    length: the sigmoid's length scale (see `losses.body_collision_term`).
 
   Returns:
     `[...]` collision terms.
   """
+  from mpnet_jax.core import losses  # (losses imports this module)
+
   if np.ndim(centres) < 3:
     raise ValueError(f"`centres` must have shape [..., N, B, W], got {np.shape(centres)}.")
   d = grid_nearest_distance(centres, cloud, grid, cloud_mask)
   d = d - jnp.asarray(radii, d.dtype)
-  return jnp.sum(jax.nn.sigmoid(-d), axis=(-1, -2))
+  return jnp.sum(jax.nn.sigmoid(losses.scaled_clearance(d, length)), axis=(-1, -2))

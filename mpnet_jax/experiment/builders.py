@@ -383,7 +383,11 @@ def make_meta_problem(
   temperature = (variant.option("t") if temperature is None else temperature) or None
   # The Panda's L_adapt sums the collision term over its body's spheres and may add
   # the joint-limit term; a point world's is the seed's (no robot, no limit term).
-  body = dict(robot=world_robot(config), limit_weight=limit_weight(config))
+  body = dict(
+    robot=world_robot(config),
+    limit_weight=limit_weight(config),
+    collision_length=collision_length(config),
+  )
   if not is_panda(config):
     body = {}
   if variant.collision == "analytic":
@@ -436,6 +440,24 @@ def limit_weight(config: ml_collections.ConfigDict) -> float:
     raise ValueError(
       "config.adapt.limit_weight applies to a robot's joint limits (config.robot = 'panda'); "
       "a point world's L_adapt has no limit term."
+    )
+  return value
+
+
+def collision_length(config: ml_collections.ConfigDict) -> float:
+  """`config.adapt.collision_length`, the body collision term's length scale (1 when absent).
+
+  The seed's `sigmoid(-d)` falls over one workspace unit: 2.5% of Simple2D's
+  40-unit side, but about 40% of the Panda's 2.5 m workspace. Only a robot
+  config may change it; a point world's term is the seed's.
+  """
+  value = float(config.adapt.get("collision_length", 1.0))
+  if not (np.isfinite(value) and value > 0):
+    raise ValueError(f"config.adapt.collision_length must be finite and > 0, got {value!r}.")
+  if value != 1 and not is_panda(config):
+    raise ValueError(
+      "config.adapt.collision_length scales a robot body's collision term (config.robot = "
+      "'panda'); a point world's L_adapt is the seed's sigmoid(-d)."
     )
   return value
 

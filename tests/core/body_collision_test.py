@@ -256,3 +256,58 @@ def test_adapt_loss_limit_term_adds_the_weighted_violation_of_the_resampled_path
     adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, limit_weight=1.0)
   with pytest.raises(ValueError, match="limit_weight"):
     adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, robot=arm, limit_weight=-1.0)
+
+
+@pytest.mark.parametrize("length", [0.05, 0.3])
+def test_body_term_length_scale_equals_float64_brute_force_on_and_off_the_grid(x64, length):
+  # sigmoid(-clearance / length): the float64 sum over states and spheres, by brute force.
+  rng = np.random.default_rng(5)
+  cloud = _cloud(rng)
+  q = rng.uniform(-np.pi, np.pi, (2, 12, 3))
+  want = 0.0
+  for x in q.reshape(-1, 3):
+    for c in planar_arm.fk_reference(x):
+      d = np.min(np.linalg.norm(cloud - c, axis=-1)) - planar_arm.RADIUS
+      want += 1.0 / (1.0 + np.exp(d / length))
+  arm, c = planar_arm.arm(), jnp.asarray(cloud)
+  brute = lambda q: sum(losses.body_collision_term(arm, q[i], c, length=length) for i in range(2))
+  np.testing.assert_allclose(float(brute(jnp.asarray(q))), want, rtol=1e-12)
+  grid = nearest.build_grid(cloud, lower=-4.5, upper=4.5, cells_per_axis=16)
+
+  def on_grid(q):
+    centres, radii = robots.body_spheres(arm, q)
+    return jnp.sum(nearest.grid_body_collision_term(centres, radii, c, grid, length=length))
+
+  qj = jnp.asarray(q)
+  np.testing.assert_allclose(float(on_grid(qj)), want, rtol=1e-12)
+  np.testing.assert_allclose(jax.grad(on_grid)(qj), jax.grad(brute)(qj), rtol=1e-10, atol=1e-12)
+  # Its gradient against central differences (the soft minimum keeps it smooth).
+  soft = lambda q: losses.body_collision_term(arm, q, c, temperature=0.3, length=length)
+  q0 = qj[0, :4]
+  grad, eps, fd = jax.grad(soft)(q0), 1e-6, np.zeros(q0.shape)
+  for idx in np.ndindex(*q0.shape):
+    e = np.zeros(q0.shape)
+    e[idx] = eps
+    fd[idx] = (soft(q0 + e) - soft(q0 - e)) / (2 * eps)
+  # (Central differences of a sum of about 70 sigmoids round to about 1e-9 at this eps.)
+  np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=2e-8)
+  # The default is the seed's term, exactly.
+  assert float(losses.body_collision_term(arm, qj[0], c, length=1.0)) == float(
+    losses.body_collision_term(arm, qj[0], c)
+  )
+
+
+def test_collision_length_is_refused_without_a_body_and_when_not_positive():
+  pnet = models.PNet(out_dim=2, hidden=(8,), num_dropout_layers=0)
+  apply_fn = lambda p, x: pnet.apply({"params": p}, x)
+  spec = adaptation.RolloutSpec(num_steps=2, num_points=6)
+  with pytest.raises(ValueError, match="collision_length"):
+    adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, collision_length=0.1)
+  point = robots.point_robot(np.array([[-4.0, 4.0], [-4.0, 4.0]]))
+  with pytest.raises(ValueError, match="collision_length"):
+    adaptation.make_adapt_loss(apply_fn, spec, rho=1.0, robot=point, collision_length=0.1)
+  for bad in (0.0, -1.0, float("nan")):
+    with pytest.raises(ValueError, match="collision_length"):
+      adaptation.make_adapt_loss(
+        apply_fn, spec, rho=1.0, robot=planar_arm.arm(), collision_length=bad
+      )

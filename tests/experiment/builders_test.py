@@ -460,3 +460,21 @@ def test_meta_params_keep_the_former_dict_keys_in_checkpoints():
   assert keys(rnet) == [".pnet['w']", ".rnet['v']"]
   back = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(rnet), [leaf, leaf + 1])
   assert back.loss_name == "rnet" and float(back.loss["v"][0]) == 1.0
+
+
+def test_collision_length_is_the_seeds_by_default_and_only_a_robots_to_change():
+  from experiments.configs import panda
+
+  config = simple2d.get_config("tiny")
+  assert builders.collision_length(config) == 1.0  # Absent: the seed's sigmoid(-d).
+  config.adapt.collision_length = 0.05
+  with pytest.raises(ValueError, match="point world"):
+    builders.collision_length(config)
+  arm = panda.get_config("tiny")
+  assert builders.collision_length(arm) == 1.0
+  arm.adapt.collision_length = 0.05
+  assert builders.collision_length(arm) == 0.05
+  for bad in (0.0, -0.1, float("nan"), float("inf")):
+    arm.adapt.collision_length = bad
+    with pytest.raises(ValueError, match="finite and > 0"):
+      builders.collision_length(arm)
