@@ -539,6 +539,7 @@ def plan_pool(
   opts: Options,
   params_table: Any = None,
   return_steps: bool = False,
+  count: jax.typing.ArrayLike | None = None,
 ) -> Plan | tuple[Plan, jax.Array]:
   """Plans a pool of queries on `lanes` lanes in one `lax.while_loop`.
 
@@ -560,6 +561,9 @@ def plan_pool(
     params_table: a pytree with a leading axis that `params_index` indexes,
       or None.
     return_steps: also return the number of steps the loop took.
+    count: how many of the Q queries to plan (traced; None: all Q). The
+      others are padding: never loaded, their `Plan`s left zero. One program
+      then serves every pool of up to Q queries.
 
   Returns:
     The `Plan`s, with a leading `[Q]` axis, in the pool's order (and the
@@ -568,6 +572,7 @@ def plan_pool(
   machine = _Machine(policy, make_checks, opts)
   index, encodings, starts, goals, geometry, keys = queries
   q, r = num_queries, opts.replan_segments
+  count = q if count is None else jnp.minimum(jnp.asarray(count, jnp.int32), q)
 
   def query(i):
     i = jnp.minimum(i, q - 1)
@@ -599,7 +604,7 @@ def plan_pool(
     )  # fmt: skip
 
   def load(lane, qid):
-    phase = jnp.where(qid < q, MARCH, IDLE).astype(jnp.int32)
+    phase = jnp.where(qid < count, MARCH, IDLE).astype(jnp.int32)
     return machine.load(lane, jnp.minimum(qid, q).astype(jnp.int32), phase, query(qid))
 
   state = jax.vmap(blank)(jnp.arange(lanes))
@@ -674,7 +679,7 @@ def plan_pool(
     def store_and_load(args):
       state, next_id, results = args
       plans = jax.vmap(machine.result)(state)
-      slot = jnp.where(done & (state.qid < q), state.qid, q)
+      slot = jnp.where(done & (state.qid < count), state.qid, q)
       results = jax.tree_util.tree_map(lambda x, p: x.at[slot].set(p, mode="drop"), results, plans)
       state = load_next(done, state, next_id)
       return state, next_id + jnp.sum(done).astype(jnp.int32), results

@@ -359,6 +359,7 @@ def _pool_planner(
   lanes,
   options,
   num_devices: int = 1,
+  capacity: int = 0,
 ) -> Callable:
   """The jitted `(params, encodings, starts, goals, geometry, keys) -> Plan` of a pool.
 
@@ -366,6 +367,13 @@ def _pool_planner(
   pools (the last query repeated to fill them), one per device of a 1-D mesh,
   each with `lanes` lanes: on a CPU with
   `XLA_FLAGS=--xla_force_host_platform_device_count=2`, each core runs a pool.
+
+  With `capacity` > 0, every batch of up to `capacity` queries is padded to it
+  (the last query repeated, never planned: `lanes.plan_pool`'s traced
+  `count`), so one program serves them all; 0 compiles one per batch size.
+
+  The planner's `compile(*args)` compiles it ahead of time for arguments like
+  `args` and returns a function of the same arguments (cached per shape).
   """
   unknown = sorted(set(options) - set(_OPTIONS))
   if unknown:
@@ -374,10 +382,16 @@ def _pool_planner(
   if params_axis not in (None, 0, "env"):
     raise ValueError(f"`params_axis` must be None, 0 or 'env', got {params_axis!r}.")
   _lanes(lanes, 1)  # Refuses a bad value now.
+  if not (isinstance(capacity, int) and capacity >= 0):
+    raise ValueError(f"`capacity` must be an int >= 0 (0: the batch's size), got {capacity!r}.")
   mesh = sharding.make_mesh(num_devices)
+  n = mesh.size
+  capacity = -(-capacity // n) * n  # Equal pools on the devices.
 
-  def pool(index, encodings, starts, goals, geometry, keys, table, shared):
+  def pool(index, encodings, starts, goals, geometry, keys, table, shared, count=None):
     q = starts.shape[0]
+    if count is not None and n > 1:  # This device's share of the real queries.
+      count = jnp.clip(count - jax.lax.axis_index(sharding.AXIS) * q, 0, q)
     return lanes_lib.plan_pool(
       _policy(apply_fn, stochastic, shared),
       make_checks,
@@ -386,9 +400,11 @@ def _pool_planner(
       lanes=_lanes(lanes, q),
       opts=opts,
       params_table=table,
+      count=count,
     )
 
-  def run(params, encodings, starts, goals, geometry, keys):
+  def flat_inputs(params, encodings, starts, goals, geometry, keys):
+    """`(lead, (index, encodings, starts, goals, geometry, keys), table, shared)`, flat `[size]`."""
     lead = jnp.shape(starts)[: 2 if params_axis == "env" else 1]
     size = math.prod(lead)
     flat = lambda tree: jax.tree_util.tree_map(
@@ -401,40 +417,91 @@ def _pool_planner(
       index, table, shared = jnp.arange(size), params, None
     else:  # [E, P] blocks: the P queries of an environment share its parameters.
       index, table, shared = jnp.repeat(jnp.arange(lead[0]), lead[1]), params, None
-    if mesh.size == 1:
-      out = pool(index, *queries, table, shared)
-    else:
-      n = mesh.size
-      pad = -size % n
-      fill = lambda tree: jax.tree_util.tree_map(
-        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree
-      )
-      split = sharding.P(sharding.AXIS)
-      out = jax.shard_map(
-        pool,
-        mesh=mesh,
-        in_specs=(split,) * 6 + (sharding.P(), sharding.P()),
-        out_specs=split,
-        check_vma=False,
-      )(fill(index), *fill(queries), table, shared)
-      out = jax.tree_util.tree_map(lambda x: x[:size], out)
+    return lead, (index, *queries), table, shared
+
+  def repeat_last(tree, total):
+    """`tree`'s leading axis filled to `total` rows with its last row."""
+    fill = lambda x: (
+      x
+      if x.shape[0] == total
+      else jnp.concatenate([x, jnp.repeat(x[-1:], total - x.shape[0], axis=0)])
+    )
+    return jax.tree_util.tree_map(fill, tree)
+
+  def sharded_pool(*args):
+    """`pool` on one device, or split over the mesh (`args` of a multiple of its size)."""
+    if n == 1:
+      return pool(*args)
+    specs = (sharding.P(sharding.AXIS),) * 6 + (sharding.P(),) * (len(args) - 6)
+    return jax.shard_map(
+      pool,
+      mesh=mesh,
+      in_specs=specs,
+      out_specs=sharding.P(sharding.AXIS),
+      check_vma=False,
+    )(*args)
+
+  def run(params, encodings, starts, goals, geometry, keys):
+    lead, queries, table, shared = flat_inputs(params, encodings, starts, goals, geometry, keys)
+    size = math.prod(lead)
+    out = sharded_pool(*repeat_last(queries, -(-size // n) * n), table, shared)
+    out = jax.tree_util.tree_map(lambda x: x[:size], out)
     return jax.tree_util.tree_map(lambda x: x.reshape(*lead, *x.shape[1:]), out)
 
-  if mesh.size == 1:
-    return jax.jit(run)
-  # Every input is placed on the whole mesh (replicated; `shard_map` splits the queries).
-  jitted = jax.jit(run, in_shardings=sharding.replicated(mesh))
+  place = (lambda args: args) if n == 1 else (lambda args: sharding.replicate(args, mesh))
+  on_mesh = {} if n == 1 else {"in_shardings": sharding.replicated(mesh)}
+  if capacity:
+    # Padded outside the program, so its shapes are the capacity's whatever the batch.
+    jitted = jax.jit(
+      lambda queries, table, shared, count: sharded_pool(*queries, table, shared, count),
+      **on_mesh,
+    )
 
-  place = lambda args: sharding.replicate(args, mesh)
+    def prepare(args):
+      lead, queries, table, shared = flat_inputs(*args)
+      size = math.prod(lead)
+      if size > capacity:
+        raise ValueError(f"{size} queries exceed the planner's capacity ({capacity}).")
+      table = None if table is None else repeat_last(table, capacity)
+      return lead, place((repeat_last(queries, capacity), table, shared, jnp.int32(size)))
 
-  def placed(*args):
-    return jitted(*place(args))
+    def finish(lead, out):
+      size = math.prod(lead)
+      return jax.tree_util.tree_map(lambda x: x[:size].reshape(*lead, *x.shape[1:]), out)
 
-  # `lower(...).compile()` gives a program that takes inputs already on the mesh
-  # (`placed.place(args)` puts them there).
-  placed.lower = lambda *args: jitted.lower(*place(args))
-  placed.place = place
-  return placed
+  else:
+    jitted = jax.jit(run, **on_mesh)
+    prepare = lambda args: (None, place(args))
+    finish = lambda lead, out: out
+
+  def planner(*args):
+    lead, inputs = prepare(args)
+    return finish(lead, jitted(*inputs))
+
+  programs = {}
+
+  def compile_for(*args):
+    """`planner` compiled ahead of time for arguments shaped like `args` (cached per shape).
+
+    Returns a function of the same arguments; compiling runs no plan.
+    """
+    _, inputs = prepare(args)
+    leaves, treedef = jax.tree_util.tree_flatten(inputs)
+    key = (treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
+    if key not in programs:
+      programs[key] = jitted.lower(*inputs).compile()
+    compiled = programs[key]
+
+    def call(*args):
+      lead, inputs = prepare(args)
+      return finish(lead, compiled(*inputs))
+
+    return call
+
+  planner.lower = lambda *args: jitted.lower(*prepare(args)[1])
+  planner.compile = compile_for
+  planner.capacity = capacity
+  return planner
 
 
 # The batched planner's checkers by name: `geometry -> segment_collides` factories.
@@ -450,6 +517,7 @@ def batched_planner(
   params_axis: int | str | None = None,
   lanes: int | None = None,
   num_devices: int = 1,
+  capacity: int = 0,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, D], goals [Q, D], geometry, keys [Q]) -> Plan`.
@@ -477,10 +545,13 @@ def batched_planner(
     lanes: the number of lanes (None or 0: `default_lanes()`; at most Q).
     num_devices: devices to split the pool over, one pool each (0: all;
       `mpnet_jax.runtime.sharding.make_mesh`).
+    capacity: pad every batch of up to this many queries to it, so one
+      program serves them all (0: one program per batch size).
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
-    The jitted function; the `Plan` it returns has a leading `[Q]` axis.
+    The jitted function; the `Plan` it returns has a leading `[Q]` axis. Its
+    `compile(*args)` compiles it ahead of time (see `_pool_planner`).
   """
   if checker not in CHECKERS:
     raise ValueError(f"Unknown checker {checker!r}; expected one of {tuple(CHECKERS)}.")
@@ -493,7 +564,7 @@ def batched_planner(
 
   return _pool_planner(
     apply_fn, make_checks, stochastic=stochastic, params_axis=params_axis, lanes=lanes,
-    options=options, num_devices=num_devices,
+    options=options, num_devices=num_devices, capacity=capacity,
   )  # fmt: skip
 
 
@@ -506,6 +577,7 @@ def robot_planner(
   per_query_params: bool = False,
   lanes: int | None = None,
   num_devices: int = 1,
+  capacity: int = 0,
   **options,
 ) -> Callable:
   """A jitted `(params, encodings [Q, E], starts [Q, n], goals [Q, n], worlds, keys [Q]) -> Plan`.
@@ -528,6 +600,8 @@ def robot_planner(
       PNets); otherwise every query shares `params`.
     lanes: the number of lanes (None or 0: `default_lanes()`; at most Q).
     num_devices: devices to split the pool over, as in `batched_planner`.
+    capacity: one program for every batch of up to this many queries, as in
+      `batched_planner`.
     **options: `plan`'s keyword options (`max_steps`, `num_replans`, ...).
 
   Returns:
@@ -542,7 +616,7 @@ def robot_planner(
 
   return _pool_planner(
     apply_fn, make_checks, stochastic=stochastic, params_axis=0 if per_query_params else None,
-    lanes=lanes, options=options, num_devices=num_devices,
+    lanes=lanes, options=options, num_devices=num_devices, capacity=capacity,
   )  # fmt: skip
 
 

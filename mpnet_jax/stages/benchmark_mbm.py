@@ -379,10 +379,8 @@ def _compiled(fn, args) -> tuple[Any, float]:
   import time
 
   t0 = time.perf_counter()
-  compiled = fn.lower(*args).compile()
-  seconds = time.perf_counter() - t0
-  place = getattr(fn, "place", None)  # A multi-device planner takes its inputs placed.
-  return (compiled if place is None else lambda *a: compiled(*place(a))), seconds
+  compiled = fn.compile(*args)
+  return compiled, time.perf_counter() - t0
 
 
 def mpnet_baselines(

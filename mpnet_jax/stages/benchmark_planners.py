@@ -306,16 +306,15 @@ def _compiled(fn, *args) -> tuple[Any, float]:
   first call for a program (the same jitted planner, argument tree, shapes and
   dtypes) in a run times its compilation, and a later one reports those
   seconds. A planner split over devices (`num_devices`) takes its inputs placed
-  on the mesh; the placement is part of each call's time.
+  on the mesh, and one with a `capacity` pads them; both are part of each
+  call's time (`neural._pool_planner`'s `compile`).
   """
   key = (fn, _signature(args))
   if key not in _PROGRAMS:
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
+    compiled = fn.compile(*args)
     _PROGRAMS[key] = compiled, time.perf_counter() - t0
-  compiled, seconds = _PROGRAMS[key]
-  place = getattr(fn, "place", None)
-  return (compiled if place is None else lambda *a: compiled(*place(a))), seconds
+  return _PROGRAMS[key]
 
 
 def _stats(times: np.ndarray, ok: np.ndarray) -> dict[str, float]:
@@ -382,8 +381,14 @@ def _hybrid(apply_fn, neural, queries: Queries, i: int, config, bounds) -> plann
   )
 
 
-def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, bounds, bar):
-  """MPNet NR and HR rows (and their success-vs-time curves) for one model and split."""
+def _neural_rows(
+  apply_fn, model, split_problems, queries, group, config, key, bounds, bar, capacity=0
+):
+  """MPNet NR and HR rows (and their success-vs-time curves) for one model and split.
+
+  `capacity`: the batched planner's (the largest split's size, so that every
+  split runs one program; 0: one per split).
+  """
   opts = plan_options(config)
   lanes = config.planner.lanes or planners.default_lanes()
   devices = batch_devices(config)
@@ -406,7 +411,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
     blocks = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(-1, block, *x.shape[1:]), tree)
     batch_fn = planners.batched_planner(
       apply_fn, checker="box", stochastic=True, params_axis="env", lanes=lanes,
-      num_devices=devices, **opts,
+      num_devices=devices, capacity=capacity, **opts,
     )  # fmt: skip
     batch_args = (mp.params, *blocks(args), blocks(geometry), blocks(keys))
   else:
@@ -417,6 +422,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
       params_axis=0 if per_query else None,
       lanes=lanes,
       num_devices=devices,
+      capacity=capacity,
       **opts,
     )
     params_q = (
@@ -520,7 +526,7 @@ def _neural_rows(apply_fn, model, split_problems, queries, group, config, key, b
   return rows, curves, np.array(hr_cost)
 
 
-def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
+def _cloud_row(apply_fn, model, queries, group, config, key, bounds, capacity=0):
   """MPNet NR with the cloud checker (batched), judged by the exact box check."""
   lanes = config.planner.lanes or planners.default_lanes()
   fn = planners.batched_planner(
@@ -530,6 +536,7 @@ def _cloud_row(apply_fn, model, queries, group, config, key, bounds):
     params_axis=None,
     lanes=lanes,
     num_devices=batch_devices(config),
+    capacity=capacity,
     **plan_options(config),
   )
   num = len(queries.starts)
@@ -751,8 +758,13 @@ def _benchmark_point_planners(config, workdir: str, *, progress: bool) -> list[d
   bounds = np.asarray(ds.bounds, np.float64)
   key = seeds.planner_key(config.seed)
   records, curves, sweep = [], {}, []
-  for g, (group, split, split_problems) in enumerate(layout.test_splits(ds, workdir)):
-    queries = split_queries(split, split_problems, config)
+  splits = [
+    (group, split_problems, split_queries(split, split_problems, config))
+    for group, split, split_problems in layout.test_splits(ds, workdir)
+  ]
+  # One batched program per planner for every split: padded to the largest.
+  capacity = max(len(queries.starts) for *_, queries in splits)
+  for g, (group, split_problems, queries) in enumerate(splits):
     num = len(queries.starts)
     per_query = len(models) + sum(
       3 if c in classical.OPTIMAL_PLANNERS else 1 for c in config.planner.classical
@@ -771,6 +783,7 @@ def _benchmark_point_planners(config, workdir: str, *, progress: bool) -> list[d
         jax.random.fold_in(key, 1000 * g + m),
         bounds,
         bar,
+        capacity,
       )
       records += rows
       group_curves += cv
@@ -790,6 +803,7 @@ def _benchmark_point_planners(config, workdir: str, *, progress: bool) -> list[d
             config,
             jax.random.fold_in(key, 1000 * g + 999),
             bounds,
+            capacity,
           )
         )
     for name in config.planner.classical:

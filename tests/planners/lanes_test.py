@@ -212,6 +212,41 @@ def test_default_lanes_are_one_on_cpu_and_zero_means_the_default():
   _assert_plans_equal(fn(params, encodings, starts, goals, geometry, keys), one, "lanes=0")
 
 
+def test_a_planner_with_a_capacity_plans_every_batch_up_to_it_with_one_program():
+  base, params = _policy()
+  traces = []
+
+  def apply_fn(params, x, key=None):
+    traces.append(1)  # Runs when a program is traced, never when it runs.
+    return base(params, x, key)
+
+  encodings, starts, goals, geometry, keys = _queries(12, seed=5)
+  args = (encodings, starts, goals, geometry, keys)
+  exact = planners.batched_planner(base, lanes=2, **OPTS)(params, *args)
+  padded = planners.batched_planner(apply_fn, lanes=2, capacity=16, **OPTS)
+  assert padded.capacity == 16
+  _assert_plans_equal(padded(params, *args), exact, "capacity 16 vs exact, 12 queries")
+  first = len(traces)
+  _assert_plans_equal(padded(params, *_rows(args, slice(0, 7))), _rows(exact, slice(0, 7)), "7")
+  compiled = padded.compile(params, *_rows(args, slice(0, 3)))
+  _assert_plans_equal(compiled(params, *_rows(args, slice(2, 5))), _rows(exact, slice(2, 5)), "AOT")
+  assert len(traces) == first  # Batches of 12, 7 and 3: one traced program.
+  # Per-query and per-environment parameters are padded too.
+  per_query = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 12), params)
+  own = planners.batched_planner(base, params_axis=0, lanes=2, capacity=16, **OPTS)
+  _assert_plans_equal(own(per_query, *args), exact, "per-query parameters")
+  blocks = jax.tree_util.tree_map(lambda x: x.reshape(3, 4, *x.shape[1:]), args)
+  per_env = jax.tree_util.tree_map(lambda x: x[:3], per_query)
+  grouped = planners.batched_planner(base, params_axis="env", lanes=2, capacity=16, **OPTS)
+  out = jax.tree_util.tree_map(lambda x: x.reshape(12, *x.shape[2:]), grouped(per_env, *blocks))
+  _assert_plans_equal(out, exact, "per-environment parameters")
+  with pytest.raises(ValueError, match="exceed the planner's capacity"):
+    planners.batched_planner(base, capacity=8, **OPTS)(params, *args)
+  for bad in (-1, 2.5):
+    with pytest.raises(ValueError, match="capacity"):
+      planners.batched_planner(base, capacity=bad, **OPTS)
+
+
 _TWO_DEVICES = textwrap.dedent(
   """
   import jax, numpy as np
@@ -225,6 +260,10 @@ _TWO_DEVICES = textwrap.dedent(
   assert len(two.points.sharding.device_set) == 2
   t._assert_plans_equal(jax.device_get(two), jax.device_get(one), "2 devices vs 1")
   assert 0 < float(np.mean(one.success)) < 1
+  # With a capacity (31: rounded up to 32, 16 a device) the second pool holds 9 real queries.
+  padded = planners.batched_planner(apply_fn, lanes=2, num_devices=2, capacity=31, **t.OPTS)
+  assert padded.capacity == 32
+  t._assert_plans_equal(jax.device_get(padded(params, *args)), jax.device_get(one), "capacity")
   print("two devices ok")
   """
 )
