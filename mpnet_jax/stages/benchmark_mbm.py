@@ -606,7 +606,10 @@ def mpnet_baselines(
         )
         hr_s = nr_s + time.perf_counter() - t0
         keep({**row_of("MPNet NR", i, nr, nr_s), "compile_s": compile_s})
-        keep(row_of("MPNet HR", i, hr, hr_s))
+        hr_row = row_of("MPNet HR", i, hr, hr_s)
+        if hr_row["ok"]:  # Its waypoints, for the figures (`family_motions`).
+          hr_row["path"] = np.asarray(hr.points, np.float64)[np.asarray(hr.mask, bool)].tolist()
+        keep(hr_row)
         bar.update(1)
         watchdog.kick(f"MPNet ({model.label}): {i + 1} of {len(problems)} problems")
       bar.close()
@@ -623,6 +626,40 @@ def mpnet_baselines(
         np.array([r["ok"] for r in valid]),
       )
   return all_rows, curves
+
+
+def family_motions(workdir: str, robot: Robot, problems: Sequence[Any], rows) -> list[str]:
+  """One planned motion per family as frames of the arm: `figures/mbm_motion_<family>.*`.
+
+  The problem of the family with the lowest index that MPNet HR solved, with
+  the last model of `rows` that solved one (the models come in
+  `planner.models`' order, the meta-learned last); its re-checked waypoints
+  are drawn by `robot_figures.plot_arm_path` in the problem's own scene.
+  """
+  import matplotlib.pyplot as plt
+
+  from mpnet_jax.experiment import layout
+  from mpnet_jax.viz import figures, robot_figures
+
+  by_key = {(p.family, p.index): p for p in problems}
+  solved = [r for r in rows if r["planner"] == "MPNet HR" and r["ok"] and r.get("path")]
+  models = list(dict.fromkeys(r["model"] for r in rows))
+  written = []
+  for family in dict.fromkeys(p.family for p in problems):
+    mine = [r for r in solved if r["family"] == family]
+    if not mine:
+      continue
+    model = max((r["model"] for r in mine), key=models.index)
+    row = min((r for r in mine if r["model"] == model), key=lambda r: r["index"])
+    fig = robot_figures.plot_arm_path(
+      robot, by_key[family, row["index"]].world, np.asarray(row["path"])
+    )
+    fig.suptitle(
+      f"{family} {row['index']}: MPNet HR, {model}; {row['cost']:.2f} rad, {row['time_s']:.2f} s"
+    )
+    written += figures.save(fig, layout.figure_stem(workdir, f"mbm_motion_{family}"))
+    plt.close(fig)
+  return written
 
 
 def panda_robot(config) -> Robot:
@@ -705,6 +742,7 @@ def run(config, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
       + records
     )
     curves = {**mpnet_curves, **curves}
+    family_motions(workdir, robot, problems, rows)
   reporting.write_planner_results(workdir, records, {SPLIT: curves}, budget=float(p.classical_time))
   layout.write_json(
     layout.results_path(workdir, "planners_meta.json"), {"config": config.to_dict()}

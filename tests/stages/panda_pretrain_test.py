@@ -264,6 +264,13 @@ def _mpnet_rows_resume(config, workdir, monkeypatch):
     lines = f.read().splitlines()
   first = [json.loads(line) for line in lines]
   assert [r["planner"] for r in first] == ["MPNet NR (batched)", "MPNet NR", "MPNet HR"]
+  hr = first[2]
+  assert hr["ok"]  # The fallback solves table_pick 1; its motion is drawn, from its waypoints.
+  np.testing.assert_allclose(hr["path"][0], problems[0].start, atol=1e-5)
+  assert benchmark_mbm._recheck(
+    robot, problems[0].world, np.asarray(hr["path"]), problems[0].start, problems[0].goal, 0.05
+  )
+  assert os.path.isfile(os.path.join(workdir, "figures", "mbm_motion_table_pick.png"))
 
   def refuse(*args, **kwargs):
     raise AssertionError("planned a problem whose rows are on file")
