@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -483,19 +484,22 @@ def _pool_planner(
   def compile_for(*args):
     """`planner` compiled ahead of time for arguments shaped like `args` (cached per shape).
 
-    Returns a function of the same arguments; compiling runs no plan.
+    Returns a function of the same arguments, whose `compile_s` is the seconds
+    its program took to compile the first time; compiling runs no plan.
     """
     _, inputs = prepare(args)
     leaves, treedef = jax.tree_util.tree_flatten(inputs)
     key = (treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
     if key not in programs:
-      programs[key] = jitted.lower(*inputs).compile()
-    compiled = programs[key]
+      t0 = time.perf_counter()
+      programs[key] = jitted.lower(*inputs).compile(), time.perf_counter() - t0
+    compiled, seconds = programs[key]
 
     def call(*args):
       lead, inputs = prepare(args)
       return finish(lead, compiled(*inputs))
 
+    call.compile_s = seconds
     return call
 
   planner.lower = lambda *args: jitted.lower(*prepare(args)[1])

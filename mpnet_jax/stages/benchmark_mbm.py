@@ -380,7 +380,7 @@ def _compiled(fn, args) -> tuple[Any, float]:
 
   t0 = time.perf_counter()
   compiled = fn.compile(*args)
-  return compiled, time.perf_counter() - t0
+  return compiled, getattr(compiled, "compile_s", time.perf_counter() - t0)
 
 
 def mpnet_baselines(

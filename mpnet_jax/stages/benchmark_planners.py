@@ -313,7 +313,9 @@ def _compiled(fn, *args) -> tuple[Any, float]:
   if key not in _PROGRAMS:
     t0 = time.perf_counter()
     compiled = fn.compile(*args)
-    _PROGRAMS[key] = compiled, time.perf_counter() - t0
+    # A program another batch size compiled (a planner with a `capacity`) reports that
+    # compilation, not the padding's milliseconds.
+    _PROGRAMS[key] = compiled, getattr(compiled, "compile_s", time.perf_counter() - t0)
   return _PROGRAMS[key]
 
 

@@ -434,7 +434,12 @@ def test_resample_f32_accuracy_is_the_seeds():
   gaps = lambda out: np.linalg.norm(np.diff(out, axis=1), axis=-1)
   spread = lambda out: np.max(np.abs(gaps(out) / gaps(out).mean(1, keepdims=True) - 1), axis=1)
   np.testing.assert_allclose(spread(new), spread(seed), atol=1e-4)
-  np.testing.assert_allclose(spread(new), spread(exact), atol=2e-4)
+  # Against float64: as close as the seed's float32. (Under the suite's
+  # --xla_backend_optimization_level=0 an AMD EPYC core rounds both float32 programs
+  # 3e-4 away on one path, where the default level gives 5e-6; earlier sessions'
+  # machines passed an absolute 2e-4.)
+  off = lambda out: np.abs(spread(out) - spread(exact))
+  assert np.all(off(new) <= off(seed) + 1e-4) and np.all(off(new) < 1e-3), (off(new), off(seed))
 
 
 @pytest.mark.parametrize("num_dense", [100, 600])

@@ -436,7 +436,9 @@ def test_adapt_is_adapted_pnet_for_the_analytic_problem():
     apply_fn=apply_fn,
     spec=builders.rollout_spec(cfg),
   )
-  chex.assert_trees_all_close(adapted, reference.params, rtol=1e-6)
+  # Two compiled programs: equal to float32 rounding of the summed gradient steps (an
+  # adapted bias of 1.7e-5 differed by 6.7e-11 on an AMD EPYC core).
+  chex.assert_trees_all_close(adapted, reference.params, rtol=1e-6, atol=1e-9)
   np.testing.assert_allclose([before, after], np.asarray(reference.losses)[[0, -1]], rtol=1e-6)
   # No steps: PNet as it is, and its loss.
   same, b0, a0 = builders.adapt_to_task(problem, builders.MetaParams(pnet=params), task, steps=0)

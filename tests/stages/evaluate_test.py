@@ -88,4 +88,6 @@ def test_analytic_models_adapt_as_adapted_pnet(spec, shares):
         builders.pnet_problem(cfg, r), builders.MetaParams(pnet=p), task, steps=2
       )
     )(params, jnp.float32(rho))
-    chex.assert_trees_all_close(shared, jax.jit(adapt(own))(params), rtol=1e-6)
+    # To float32 rounding of the summed steps (a bias of 7.4e-6 differed by 3.3e-11 on an
+    # AMD EPYC core): two compiled programs.
+    chex.assert_trees_all_close(shared, jax.jit(adapt(own))(params), rtol=1e-6, atol=1e-9)
