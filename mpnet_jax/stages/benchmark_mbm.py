@@ -107,6 +107,14 @@ def _end_last_line(path: str) -> None:
       f.write(b"\n")
 
 
+def _append_row(out, row: dict[str, Any], settings: dict[str, Any], done: dict) -> None:
+  """Writes `row` (with its `settings`) as one flushed line of `out`, and keeps it in `done`."""
+  row["settings"] = settings
+  out.write(json.dumps(row) + "\n")
+  out.flush()
+  done[row["key"]] = row
+
+
 def _stats(values: Sequence[float], prefix: str) -> dict[str, float]:
   v = np.asarray(values, float)
   if not v.size:
@@ -248,10 +256,7 @@ def classical_baselines(
   with open(rows_path, "a") as out:
 
     def keep(row):
-      row["settings"] = settings
-      out.write(json.dumps(row) + "\n")
-      out.flush()
-      done[row["key"]] = row
+      _append_row(out, row, settings, done)
       bar.update(1)
       finished.append(row["key"])  # (a disabled bar counts nothing)
       watchdog.kick(f"{len(finished)} of {len(todo)} MotionBenchMaker queries")
@@ -523,10 +528,7 @@ def mpnet_baselines(
     with open(rows_path, "a") as out:
 
       def keep(row):
-        row["settings"] = settings
-        out.write(json.dumps(row) + "\n")
-        out.flush()
-        done[row["key"]] = row
+        _append_row(out, row, settings, done)
 
       def row_of(name, i, plan, seconds):
         pr, reason = problems[i], reasons[i]
