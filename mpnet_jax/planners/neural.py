@@ -372,6 +372,9 @@ def _pool_planner(
   With `capacity` > 0, every batch of up to `capacity` queries is padded to it
   (the last query repeated, never planned: `lanes.plan_pool`'s traced
   `count`), so one program serves them all; 0 compiles one per batch size.
+  Per-environment parameters (`params_axis='env'`) are not padded, so their
+  program is one per number of environments. The pool's lanes are
+  `min(lanes, capacity)` whatever the batch.
 
   The planner's `compile(*args)` compiles it ahead of time for arguments like
   `args` and returns a function of the same arguments (cached per shape).
@@ -383,11 +386,13 @@ def _pool_planner(
   if params_axis not in (None, 0, "env"):
     raise ValueError(f"`params_axis` must be None, 0 or 'env', got {params_axis!r}.")
   _lanes(lanes, 1)  # Refuses a bad value now.
-  if not (isinstance(capacity, int) and capacity >= 0):
+  if isinstance(capacity, (bool, np.bool_)) or not (
+    isinstance(capacity, (int, np.integer)) and capacity >= 0
+  ):
     raise ValueError(f"`capacity` must be an int >= 0 (0: the batch's size), got {capacity!r}.")
   mesh = sharding.make_mesh(num_devices)
   n = mesh.size
-  capacity = -(-capacity // n) * n  # Equal pools on the devices.
+  capacity = -(-int(capacity) // n) * n  # Equal pools on the devices.
 
   def pool(index, encodings, starts, goals, geometry, keys, table, shared, count=None):
     q = starts.shape[0]
@@ -461,9 +466,11 @@ def _pool_planner(
     def prepare(args):
       lead, queries, table, shared = flat_inputs(*args)
       size = math.prod(lead)
-      if size > capacity:
-        raise ValueError(f"{size} queries exceed the planner's capacity ({capacity}).")
-      table = None if table is None else repeat_last(table, capacity)
+      if not 0 < size <= capacity:
+        raise ValueError(f"{size} queries: a planner of capacity {capacity} takes 1 to {capacity}.")
+      # A table of one row per query is padded with them; one of one row per environment
+      # ('env') is not: padded to `capacity` rows it would hold a copy per query.
+      table = table if table is None or params_axis == "env" else repeat_last(table, capacity)
       return lead, place((repeat_last(queries, capacity), table, shared, jnp.int32(size)))
 
     def finish(lead, out):

@@ -317,6 +317,13 @@ def _ends_reason(robot: Robot, world, start, goal) -> str:
   )
 
 
+def problem_id(problem) -> int:
+  """`1000 * family + index`: a MotionBenchMaker problem's id in every seed stream."""
+  from mpnet_jax.data import mbm
+
+  return 1000 * mbm.FAMILIES.index(problem.family) + int(problem.index)
+
+
 def problem_clouds(config, problems: Sequence[Any]) -> np.ndarray:
   """`[Q, M, 3]` clouds of MotionBenchMaker's scenes, sampled as the training scenes' are.
 
@@ -329,8 +336,7 @@ def problem_clouds(config, problems: Sequence[Any]) -> np.ndarray:
   d = config.data
   out = []
   for p in problems:
-    pid = 1000 * mbm.FAMILIES.index(p.family) + int(p.index)
-    seed = int(seeds.env_sequence(config.seed, pid, "mbm_cloud").generate_state(1)[0])
+    seed = int(seeds.env_sequence(config.seed, problem_id(p), "mbm_cloud").generate_state(1)[0])
     out.append(mbm.sample_cloud(p.world, int(d.cloud_size), seed=seed, camera=d.camera or None))
   return np.stack(out).astype(np.float32)
 
@@ -375,7 +381,9 @@ def mpnet_settings(config, workdir: str, model_key: str) -> dict[str, Any]:
     else None  # Stand-in models (tests).
     for s in stages
   }
-  return {"model": model_key, "config": digest, "checkpoints": stamps}
+  # "keys": each problem's planner key and fallback seed come from its id, not from its
+  # place in the selection (rows made before, with positional keys, are not read back).
+  return {"model": model_key, "config": digest, "checkpoints": stamps, "keys": "problem id"}
 
 
 def _compiled(fn, args) -> tuple[Any, float]:
@@ -454,7 +462,11 @@ def mpnet_baselines(
   )  # fmt: skip
   # (batch, single problem) programs, with shared or per-problem parameters.
   shared, own = (make(False, devices), make(False, 1)), (make(True, devices), make(True, 1))
-  keys = jax.random.split(seeds.planner_key(config.seed), len(problems))
+  # Each problem's key and fallback seed follow its id, so a row is the same whatever else
+  # is selected (`planner.mbm_families`, `planner.mbm_per_family`).
+  pids = [problem_id(pr) for pr in problems]
+  base = seeds.planner_key(config.seed)
+  keys = jax.vmap(lambda pid: jax.random.fold_in(base, pid))(jnp.asarray(pids, jnp.int32))
   starts = jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32)
   goals = jnp.asarray(np.stack([pr.goal for pr in problems]), jnp.float32)
   models = benchmark_planners.load_models(config, workdir, p.models)
@@ -466,10 +478,13 @@ def mpnet_baselines(
     settings = mpnet_settings(config, workdir, model.key)
     done = read_rows(rows_path, settings)
     have = lambda name, pr: row_key(name, model, pr) in done
-    batch_done = all(
-      have("MPNet NR (batched)", pr)
-      and done[row_key("MPNet NR (batched)", model, pr)].get("batch_size") == len(problems)
-      for pr in problems
+    # The batch's rows count only as one whole batch of these problems, on as many devices.
+    batch_rows = [done.get(row_key("MPNet NR (batched)", model, pr)) for pr in problems]
+    batch_done = (
+      all(r is not None for r in batch_rows)
+      and len({r.get("batch_id") for r in batch_rows}) == 1
+      and all(r.get("batch_size") == len(problems) for r in batch_rows)
+      and all(r.get("num_devices") == devices for r in batch_rows)
     )
     single = [
       i for i, pr in enumerate(problems) if not (have("MPNet NR", pr) and have("MPNet HR", pr))
@@ -573,13 +588,17 @@ def mpnet_baselines(
         t0 = time.perf_counter()
         batch = jax.device_get(jax.block_until_ready(batch_fn(*whole)))
         batch_s = (time.perf_counter() - t0) / len(problems)
+        batch_id = f"{time.time():.6f}"
         for i in everyone:
           b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)
-          extra = {"batch_size": len(problems), "compile_s": compile_s, "num_devices": devices}
+          extra = dict(
+            batch_size=len(problems), batch_id=batch_id, compile_s=compile_s, num_devices=devices
+          )
           keep({**row_of("MPNet NR (batched)", i, b_i, batch_s), **extra})
         watchdog.kick(f"MPNet ({model.label}): the batch of {len(problems)} problems")
       if single:
         one_fn, compile_s = _compiled(one_planner, args(single[:1]))  # The one-lane program.
+        jax.block_until_ready(one_fn(*args(single[:1])))  # Its first run, not timed.
       bar = progress_bar(
         total=len(single), desc=f"MPNet {model.label}", disable=not progress, unit="problem"
       )
@@ -603,7 +622,7 @@ def mpnet_baselines(
           fallback=p.fallback,
           fallback_time=float(p.fallback_time),
           neural=nr,
-          seed=seeds.hybrid_seed(config.seed, i),
+          seed=seeds.hybrid_seed(config.seed, pids[i]),
           **options,
         )
         hr_s = nr_s + time.perf_counter() - t0
@@ -744,9 +763,10 @@ def run(config, workdir: str, *, progress: bool = True) -> list[dict[str, Any]]:
       + records
     )
     curves = {**mpnet_curves, **curves}
-    family_motions(workdir, robot, problems, rows)
   reporting.write_planner_results(workdir, records, {SPLIT: curves}, budget=float(p.classical_time))
   layout.write_json(
     layout.results_path(workdir, "planners_meta.json"), {"config": config.to_dict()}
   )
+  if _has_mpnet(workdir):  # After the results: a figure never costs them.
+    family_motions(workdir, robot, problems, rows)
   return records

@@ -479,6 +479,7 @@ def _neural_rows(
     target="first",
     lanes=min(lanes, num),
     num_devices=devices,
+    capacity=capacity,  # The batch was padded to it (`neural._pool_planner`).
     compile_single_s=compile_single,
     compile_batch_s=compile_batch,
     adapt_time_per_env_s=mp.adapt_s,

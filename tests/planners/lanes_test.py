@@ -240,9 +240,9 @@ def test_a_planner_with_a_capacity_plans_every_batch_up_to_it_with_one_program()
   grouped = planners.batched_planner(base, params_axis="env", lanes=2, capacity=16, **OPTS)
   out = jax.tree_util.tree_map(lambda x: x.reshape(12, *x.shape[2:]), grouped(per_env, *blocks))
   _assert_plans_equal(out, exact, "per-environment parameters")
-  with pytest.raises(ValueError, match="exceed the planner's capacity"):
+  with pytest.raises(ValueError, match="a planner of capacity 8 takes 1 to 8"):
     planners.batched_planner(base, capacity=8, **OPTS)(params, *args)
-  for bad in (-1, 2.5):
+  for bad in (-1, 2.5, True):
     with pytest.raises(ValueError, match="capacity"):
       planners.batched_planner(base, capacity=bad, **OPTS)
 
