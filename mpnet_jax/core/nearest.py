@@ -693,8 +693,6 @@ def grid_body_collision_term(
   Returns:
     `[...]` collision terms.
   """
-  from mpnet_jax.core import losses  # (losses imports this module)
-
   if np.ndim(centres) < 3:
     raise ValueError(f"`centres` must have shape [..., N, B, W], got {np.shape(centres)}.")
   d = grid_nearest_distance(centres, cloud, grid, cloud_mask)
