@@ -113,26 +113,68 @@ class Options(NamedTuple):
 # Checks.
 
 
-def free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
-  """`free(a, b)`: finite, not colliding, and (with a finite reach) short enough."""
+BatchFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-  def free(a, b):
-    ok = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(b))
-    safe_a, safe_b = jnp.where(ok, a, 0.0), jnp.where(ok, b, 0.0)
-    ok = ok & ~segment_collides(safe_a, safe_b)
+
+def batch_of(fn: SegmentFn) -> BatchFn:
+  """`fn`'s batched form: `(a [S, D], b [S, D], live [S]) -> [S]`, False where not `live`.
+
+  A segment function may carry its own as `fn.batch` (`neural.robot_checker`'s
+  tests only the states each live segment needs); otherwise `fn` is vmapped
+  over every row.
+  """
+  own = getattr(fn, "batch", None)
+  if own is not None:
+    return own
+  return lambda a, b, live: jax.vmap(fn)(a, b) & live
+
+
+def free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
+  """`free(a, b)`: finite, not colliding, and (with a finite reach) short enough.
+
+  `free.batch(a [S, D], b [S, D], live [S])` is the same test on the live rows
+  (False elsewhere), through `batch_of(segment_collides)`.
+  """
+
+  def ends_ok(a, b):
+    ok = jnp.all(jnp.isfinite(a), axis=-1) & jnp.all(jnp.isfinite(b), axis=-1)
     if math.isfinite(reach):
-      ok = ok & (jnp.sum(jnp.square(b - a)) <= reach * reach)
+      ok = ok & (jnp.sum(jnp.square(b - a), axis=-1) <= reach * reach)
     return ok
 
+  def free(a, b):
+    ok = ends_ok(a, b)
+    safe_a, safe_b = jnp.where(ok, a, 0.0), jnp.where(ok, b, 0.0)
+    return ok & ~segment_collides(safe_a, safe_b)
+
+  many = batch_of(segment_collides)
+
+  def batch(a, b, live):
+    ok = live & ends_ok(a, b)
+    safe_a, safe_b = jnp.where(ok[:, None], a, 0.0), jnp.where(ok[:, None], b, 0.0)
+    return ok & ~many(safe_a, safe_b, ok)
+
+  free.batch = batch
   return free
 
 
 def state_free_fn(free: SegmentFn, bounds: jax.Array | None) -> Callable[[jax.Array], jax.Array]:
-  """`state_free(p)`: the zero-length segment at `p` is free, and `p` is within `bounds`."""
+  """`state_free(p)`: the zero-length segment at `p` is free, and `p` is within `bounds`.
+
+  `state_free.batch(p [S, D], live [S])` is the same test on the live rows.
+  """
+  many = batch_of(free)
   if bounds is None:
-    return lambda p: free(p, p)
-  lo, hi = bounds[:, 0], bounds[:, 1]
-  return lambda p: free(p, p) & jnp.all((p >= lo) & (p <= hi))
+    inside = lambda p: jnp.ones(p.shape[:-1], bool)
+  else:
+    lo, hi = bounds[:, 0], bounds[:, 1]
+    inside = lambda p: jnp.all((p >= lo) & (p <= hi), axis=-1)
+
+  def state_free(p):
+    return free(p, p) & inside(p)
+
+  state_free.batch = lambda p, live: many(p, p, live & inside(p))
+  return state_free
 
 
 # ---------------------------------------------------------------------------
@@ -237,7 +279,9 @@ def compact(points: jax.Array, keep: jax.Array, fill: jax.Array) -> tuple[jax.Ar
 def drop_colliding(points, n, state_free, goal):
   """Drops interior states that are in collision (or not finite)."""
   k = jnp.arange(points.shape[0])
-  ok = jax.vmap(state_free)(points)
+  interior = (k > 0) & (k < n - 1)
+  many = getattr(state_free, "batch", None)
+  ok = many(points, interior) if many is not None else jax.vmap(state_free)(points)
   keep = (k < n) & ((k == 0) | (k == n - 1) | ok)
   return compact(points, keep, goal)
 
@@ -258,8 +302,9 @@ def contract_init(points, goal) -> Contraction:
 def contract_step(c: Contraction, points, n, free) -> Contraction:
   """From state `i`, jump to the furthest later state that `i` sees (at least `i + 1`)."""
   k = jnp.arange(points.shape[0])
-  sees = jax.vmap(lambda q: free(points[c.i], q))(points)
-  ok = ((k > c.i + 1) & (k < n) & sees) | (k == c.i + 1)
+  wanted = (k > c.i + 1) & (k < n) & (c.i < n - 1)
+  sees = batch_of(free)(jnp.broadcast_to(points[c.i], points.shape), points, wanted)
+  ok = sees | (k == c.i + 1)
   j = jnp.max(jnp.where(ok, k, -1))
   new = Contraction(j, c.out.at[c.m].set(points[j]), c.m + 1)
   return jax.tree_util.tree_map(lambda x, y: jnp.where(c.i < n - 1, x, y), new, c)
@@ -293,8 +338,7 @@ def march(policy, free, a, b, key, num_steps: int):
 def segment_flags(points, n, free):
   """`[W]` bool: the segment from real waypoint k to k + 1 is free."""
   nxt = jnp.concatenate([points[1:], points[-1:]], axis=0)
-  ok = jax.vmap(free)(points, nxt)
-  return ok & (jnp.arange(points.shape[0]) < n - 1)
+  return batch_of(free)(points, nxt, jnp.arange(points.shape[0]) < n - 1)
 
 
 def _rows(points: jax.Array, width: int, fill: jax.Array) -> jax.Array:

@@ -64,6 +64,12 @@ SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
 # Collision checkers.
 
 
+# States per iteration of `robot_checker`'s discretised checks: of one segment (a march's
+# two ends), and of a batch (LSC's and the path's segments).
+_SINGLE_CHUNK = 64
+_BATCH_CHUNK = 128
+
+
 def robot_checker(robot: Robot, world: World, *, resolution: float | None = None) -> SegmentFn:
   """The segment checker of `plan` for any robot in any world.
 
@@ -77,15 +83,27 @@ def robot_checker(robot: Robot, world: World, *, resolution: float | None = None
   Returns:
     `segment_collides(a [n], b [n]) -> [] bool`, jittable.
   """
-  if not worlds.exact_segments(robot, world):
+  exact = worlds.exact_segments(robot, world)
+  if not exact:
     worlds.num_segment_states(robot, resolution)  # Refuses a bad resolution now.
   dof = robot.dof
+
+  def batch(a, b, live):
+    return worlds.segments_collide_batch(
+      robot, world, a, b, live, resolution=resolution, chunk=_BATCH_CHUNK
+    )
 
   def segment_collides(a, b):
     a, b = jnp.asarray(a), jnp.asarray(b)
     _check_dim(a, dof)
-    return worlds.segment_collides(robot, world, a, b, resolution=resolution)
+    if exact or a.ndim != 1 or b.shape != a.shape:
+      return worlds.segment_collides(robot, world, a, b, resolution=resolution)
+    live = jnp.ones((1,), bool)
+    return worlds.segments_collide_batch(
+      robot, world, a[None], b[None], live, resolution=resolution, chunk=_SINGLE_CHUNK
+    )[0]
 
+  segment_collides.batch = batch
   return segment_collides
 
 

@@ -21,6 +21,7 @@ import functools
 import math
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -322,6 +323,108 @@ def segment_collides(
   a, b = jnp.asarray(a), jnp.asarray(b)
   dtype = jnp.result_type(a.dtype, b.dtype, jnp.float32)
   return _segments_hit(jnp, robot, world, a.astype(dtype), b.astype(dtype), resolution)
+
+
+# The batched check's order within a segment: every 8th state first (residue 0), then
+# the residues 4, 2, 6, 1, 5, 3, 7 (coarse to fine, as `_host_segments_hit`).
+_STRIDE = 8
+_RESIDUES = (0, 4, 2, 6, 1, 5, 3, 7)
+
+
+def segments_collide_batch(
+  robot: Robot,
+  world: World,
+  a: Any,
+  b: Any,
+  live: Any,
+  *,
+  resolution: float | None = None,
+  chunk: int = 256,
+) -> Any:
+  """`segment_collides` over a batch of segments, testing only the states each one needs.
+
+  The fixed-size check of `segment_collides` evaluates, for every segment,
+  enough states for the longest segment in the limits (121 on the Panda at
+  0.05 rad), and a batch of them evaluates that for every row, padding
+  included. Here segment `s` costs its own states, `t = i / steps_s` for
+  `i = 0 .. steps_s` (the same states, and so the same result, as
+  `segment_collides`, whose extra states repeat the end), and a row that is
+  not `live` costs none. The states of all live segments are laid out in one
+  list, every 8th state of every segment first and then the finer ones, and
+  evaluated `chunk` at a time in a `lax.while_loop`; a segment that has hit
+  drops out of the later chunks, and the loop ends when every live segment
+  has hit or is fully checked. Where the test is exact (a point robot among
+  axis-aligned boxes and spheres) it is `segment_collides` on every row.
+
+  Args:
+    robot: the robot.
+    world: the world.
+    a: `[S, n]` start configurations.
+    b: `[S, n]` end configurations.
+    live: `[S]` bool, the rows to check; the others are False at no cost.
+    resolution: as in `segment_collides`.
+    chunk: states evaluated per iteration (static).
+
+  Returns:
+    `[S]` bool: `live & segment_collides(a, b)`. Jittable and vmappable
+    (under `vmap`, each iteration evaluates `chunk` states per batch row,
+    until every row's loop is done).
+  """
+  _check_q(robot, "a", a)
+  _check_q(robot, "b", b)
+  a, b = jnp.asarray(a), jnp.asarray(b)
+  if a.ndim != 2 or b.shape != a.shape or jnp.shape(live) != a.shape[:1]:
+    raise ValueError(
+      f"`a` {a.shape}, `b` {b.shape} and `live` {jnp.shape(live)} must be [S, n], [S, n], [S]."
+    )
+  if not (isinstance(chunk, int) and chunk > 0):
+    raise ValueError(f"`chunk` must be an int > 0, got {chunk!r}.")
+  live = jnp.asarray(live, bool)
+  dtype = jnp.result_type(a.dtype, b.dtype, jnp.float32)
+  a, b = a.astype(dtype), b.astype(dtype)
+  if exact_segments(robot, world):
+    return live & _segments_hit(jnp, robot, world, a, b, resolution)
+  num = num_segment_states(robot, resolution)
+  size = a.shape[0]
+  finite = jnp.all(jnp.isfinite(a), axis=-1) & jnp.all(jnp.isfinite(b), axis=-1)
+  lower = jnp.asarray(robot.lower, dtype)
+  sa = jnp.where(finite[:, None], a, lower)
+  sb = jnp.where(finite[:, None], b, lower)
+  d = sb - sa
+  span = jnp.max(jnp.abs(d), axis=-1)
+  steps = jnp.maximum(jnp.ceil(span / resolution), 1.0)  # [S], as in `_segments_hit`
+  # States i = 0 .. count - 1; the last is the end itself (a zero-length segment has one).
+  count = jnp.where(span == 0, 1, jnp.minimum(steps.astype(jnp.int32) + 1, num))
+  count = jnp.where(live & finite, count, 0)
+  res = jnp.asarray(_RESIDUES, jnp.int32)
+  # States per cell (residue r, segment s): those i < count with i % 8 == r. [8 * S]
+  per_cell = jnp.maximum((count[None, :] - res[:, None] + _STRIDE - 1) // _STRIDE, 0).reshape(-1)
+  cell_seg = jnp.tile(jnp.arange(size), len(_RESIDUES))
+  cell_res = jnp.repeat(res, size)
+  slots = jnp.arange(chunk)
+
+  def body(carry):
+    hit, done, _ = carry
+    left = jnp.where(hit[cell_seg], 0, per_cell - done)  # [8S]
+    ends = jnp.cumsum(left)
+    begins = ends - left
+    cell = jnp.minimum(jnp.sum(ends[None, :] <= slots[:, None], axis=1), left.shape[0] - 1)
+    used = slots < ends[-1]
+    seg = cell_seg[cell]
+    i = cell_res[cell] + _STRIDE * (done[cell] + slots - begins[cell])
+    t = jnp.minimum(i.astype(dtype) / steps[seg], 1.0)
+    t = jnp.where(i == count[seg] - 1, 1.0, t)
+    states = sa[seg] + t[:, None] * d[seg]
+    states = jnp.where((t == 1.0)[:, None], sb[seg], states)
+    new = _states_hit(jnp, robot, world, states) & used
+    hit = hit | jnp.zeros((size,), bool).at[seg].max(new)
+    done = done + jnp.clip(chunk - begins, 0, left)
+    more = jnp.any(jnp.where(hit[cell_seg], 0, per_cell - done) > 0)
+    return hit, done, more
+
+  init = (~finite & live, jnp.zeros_like(per_cell), jnp.any(per_cell > 0))
+  hit, _, _ = jax.lax.while_loop(lambda c: c[2], body, init)
+  return hit
 
 
 def states_collide_f64(robot: Robot, world: World, q: Any) -> np.ndarray:

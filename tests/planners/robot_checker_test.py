@@ -225,3 +225,36 @@ def test_robot_planner_treats_an_output_outside_the_limits_or_non_finite_as_coll
   assert not bool(out.success[0])
   path = out.points[0][out.mask[0]]
   assert np.all(np.isfinite(path)) and robots.within_limits(arm, path.astype(np.float64)).all()
+
+
+def test_the_length_scaled_checks_plan_exactly_as_the_fixed_size_checks():
+  """`robot_checker`'s batched checks (`.batch`) against a plain fixed-size checker."""
+  arm, world = planar_arm.arm(), _world()
+  batched = planners.robot_checker(arm, world, resolution=RESOLUTION)
+  assert hasattr(batched, "batch")
+
+  def fixed(a, b):  # No `.batch`: the planner vmaps it over every row.
+    return worlds.segment_collides(arm, world, a, b, resolution=RESOLUTION)
+
+  def apply_fn(params, x, key):  # A noisy step towards the target.
+    current, target = x[4:7], x[7:10]
+    return current + params * (target - current) + 0.6 * jax.random.normal(key, (3,))
+
+  def run(checker, start, goal, key):
+    return planners.plan(
+      apply_fn, jnp.float32(0.4), jnp.zeros(4), start, goal, segment_collides=checker, rng=key,
+      max_steps=8, num_replans=3, replan_steps=6,
+    )  # fmt: skip
+
+  rng = np.random.default_rng(4)
+  starts = rng.uniform(-2.5, 2.5, (6, 3)).astype(np.float32)
+  goals = rng.uniform(-2.5, 2.5, (6, 3)).astype(np.float32)
+  starts[0], goals[0] = START, GOAL
+  keys = jax.random.split(jax.random.PRNGKey(5), 6)
+  many = lambda checker: jax.jit(jax.vmap(functools.partial(run, checker)))(starts, goals, keys)
+  got, want = many(batched), many(fixed)
+  # The waypoints to float32 rounding (the two programs fuse the network differently),
+  # every decision and count exactly.
+  np.testing.assert_allclose(got.points, want.points, atol=1e-6)
+  jax.tree_util.tree_map(np.testing.assert_array_equal, got._replace(points=0), want._replace(points=0))
+  assert 0 < int(np.sum(want.success)) < 6 and int(np.sum(want.num_replans)) > 0

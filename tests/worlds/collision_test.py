@@ -140,3 +140,56 @@ def test_float32_step_counts_never_leave_a_gap_wider_than_the_resolution():
       robot, world, a.astype(np.float32), b.astype(np.float32), resolution=resolution
     )
     assert bool(got), x
+
+
+def test_the_batched_segment_check_equals_the_fixed_size_one_and_vmaps():
+  arm, world = planar_arm.arm(), _arm_world()
+  rng = np.random.default_rng(3)
+  a = rng.uniform(-3, 3, (3, 40, 3)).astype(np.float32)
+  b = (a + rng.normal(size=a.shape) * rng.uniform(0.0, 2.0, (3, 40, 1))).astype(np.float32)
+  b[0, 0] = a[0, 0]
+  a[0, 1, 2] = np.inf
+  live = rng.uniform(size=(3, 40)) < 0.75
+  live[0, :2] = True
+  seg = jax.vmap(jax.vmap(lambda x, y: worlds.segment_collides(arm, world, x, y, resolution=0.1)))
+  want = np.asarray(seg(a, b)) & live
+  assert want[0, 1] and 10 < want.sum() < live.sum() - 10
+  for chunk in (3, 32, 512):
+    many = jax.jit(
+      jax.vmap(
+        lambda x, y, m: worlds.segments_collide_batch(
+          arm, world, x, y, m, resolution=0.1, chunk=chunk
+        )
+      )
+    )
+    np.testing.assert_array_equal(np.asarray(many(a, b, live)), want, err_msg=f"chunk {chunk}")
+  with pytest.raises(ValueError, match="must be \\[S, n\\], \\[S, n\\], \\[S\\]"):
+    worlds.segments_collide_batch(arm, world, a[0], b[0], live[0, :3], resolution=0.1)
+  with pytest.raises(ValueError, match="`chunk` must be an int > 0"):
+    worlds.segments_collide_batch(arm, world, a[0], b[0], live[0], resolution=0.1, chunk=0)
+  with pytest.raises(ValueError, match="`resolution` must be a finite number > 0"):
+    worlds.segments_collide_batch(arm, world, a[0], b[0], live[0])
+
+
+def test_the_batched_segment_check_finds_a_collision_at_any_single_state():
+  """Row j meets a thin box only at its state j: every state of every segment is tested."""
+  steps, res = 23, 2.0 / 23
+  h = 2.0 / steps
+  robot = robots.make_robot([-4.0, -1.0], [4.0, 1.0], robots.point_fk, np.zeros(1))
+  world = worlds.make_world(
+    np.array([[-5.0, 5.0], [-5.0, 5.0]]),
+    box_centers=[[0.0, 0.0]],
+    box_sizes=[[0.1 * h, 0.5]],
+    box_rotations=np.eye(2)[None],  # Rotated boxes are checked state by state.
+  )
+  hits = np.arange(steps + 1)
+  offsets = np.concatenate([-hits * h, -(hits[:-1] + 0.5) * h])  # Then between two states.
+  a = np.stack([offsets, np.zeros_like(offsets)], axis=-1).astype(np.float32)
+  b = (a + np.array([2.0, 0.0])).astype(np.float32)
+  live = np.ones(len(a), bool)
+  want = np.arange(len(a)) <= steps
+  fixed = jax.vmap(lambda x, y: worlds.segment_collides(robot, world, x, y, resolution=res))
+  np.testing.assert_array_equal(np.asarray(fixed(a, b)), want)
+  for chunk in (1, 7, 100):
+    got = worlds.segments_collide_batch(robot, world, a, b, live, resolution=res, chunk=chunk)
+    np.testing.assert_array_equal(np.asarray(got), want, err_msg=f"chunk {chunk}")

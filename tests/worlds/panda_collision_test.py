@@ -236,3 +236,29 @@ def test_segments_are_the_dense_states_at_the_resolution(robot, scenes, scene):
     want[s] = worlds.states_collide_f64(robot, world, states).any()
   np.testing.assert_array_equal(got, want)
   assert 10 < want.sum() < len(want) - 10
+
+
+@pytest.mark.parametrize("scene", range(len(SCENES)))
+def test_the_batched_check_equals_the_fixed_size_check(robot, scenes, scene):
+  """`segments_collide_batch` tests the same states as `segment_collides`, in any chunking."""
+  world = scenes[scene]
+  rng = np.random.default_rng(20 + scene)
+  a = rng.uniform(robot.lower, robot.upper, (90, 7))
+  b = rng.uniform(robot.lower, robot.upper, (90, 7))
+  b[:45] = a[:45] + rng.normal(size=(45, 7)) * rng.uniform(0.01, 0.5, (45, 1))
+  b[45] = a[45]  # A point.
+  b[46, 3] = np.nan
+  a[47] = robot.upper + 0.2  # Outside the limits.
+  a, b = a.astype(np.float32), b.astype(np.float32)
+  live = rng.uniform(size=90) < 0.8
+  live[45:48] = True
+  fixed = jax.jit(jax.vmap(lambda x, y: worlds.segment_collides(robot, world, x, y, resolution=0.05)))
+  want = np.asarray(fixed(a, b)) & live
+  assert 10 < want.sum() < live.sum() - 10 and want[46] and want[47]
+  for chunk in (1, 5, 64, 4096):
+    got = jax.jit(
+      lambda x, y, m: worlds.segments_collide_batch(
+        robot, world, x, y, m, resolution=0.05, chunk=chunk
+      )
+    )(a, b, live)
+    np.testing.assert_array_equal(np.asarray(got), want, err_msg=f"chunk {chunk}")
