@@ -30,6 +30,15 @@ rows it multiplies at once, so the network's outputs, and so the waypoints,
 may differ in their last bits between batch sizes (2.4e-5 at most on 200
 queries of a 256-wide PNet, every decision the same).
 
+The checks of a step are the pool's, not each lane's: a kind of work that
+checks segments first lists the rows it needs on every lane (none on a lane
+that does not take part), and all of them go through one call. With a
+batched checker (`plan_pool`'s `pool_collides`, which `neural.robot_planner`
+gives: `mpnet_jax.worlds.segments_collide_batch` with each row in its lane's
+world) that call costs the states the live rows need, so a step with many
+lanes costs about what their own work does, not the lanes times the longest
+segment.
+
 Each lane also counts its query's collision checks (`Plan.num_state_checks`
 and `Plan.num_motion_checks`): these count what the algorithm needs, not the
 padded rows and lanes that the vectorised code also evaluates.
@@ -129,6 +138,21 @@ def batch_of(fn: SegmentFn) -> BatchFn:
   return lambda a, b, live: jax.vmap(fn)(a, b) & live
 
 
+def _ends_ok(a, b, reach: float):
+  """`[...]` bool: both ends finite and (with a finite reach) at most `reach` apart."""
+  ok = jnp.all(jnp.isfinite(a), axis=-1) & jnp.all(jnp.isfinite(b), axis=-1)
+  if math.isfinite(reach):
+    ok = ok & (jnp.sum(jnp.square(b - a), axis=-1) <= reach * reach)
+  return ok
+
+
+def _free_rows(collides: BatchFn, reach: float, a, b, live):
+  """`[S]` bool: the live rows whose segments are finite, short enough and free."""
+  ok = live & _ends_ok(a, b, reach)
+  safe_a, safe_b = jnp.where(ok[:, None], a, 0.0), jnp.where(ok[:, None], b, 0.0)
+  return ok & ~collides(safe_a, safe_b, ok)
+
+
 def free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
   """`free(a, b)`: finite, not colliding, and (with a finite reach) short enough.
 
@@ -136,26 +160,21 @@ def free_fn(segment_collides: SegmentFn, reach: float) -> SegmentFn:
   (False elsewhere), through `batch_of(segment_collides)`.
   """
 
-  def ends_ok(a, b):
-    ok = jnp.all(jnp.isfinite(a), axis=-1) & jnp.all(jnp.isfinite(b), axis=-1)
-    if math.isfinite(reach):
-      ok = ok & (jnp.sum(jnp.square(b - a), axis=-1) <= reach * reach)
-    return ok
-
   def free(a, b):
-    ok = ends_ok(a, b)
+    ok = _ends_ok(a, b, reach)
     safe_a, safe_b = jnp.where(ok, a, 0.0), jnp.where(ok, b, 0.0)
     return ok & ~segment_collides(safe_a, safe_b)
 
   many = batch_of(segment_collides)
-
-  def batch(a, b, live):
-    ok = live & ends_ok(a, b)
-    safe_a, safe_b = jnp.where(ok[:, None], a, 0.0), jnp.where(ok[:, None], b, 0.0)
-    return ok & ~many(safe_a, safe_b, ok)
-
-  free.batch = batch
+  free.batch = lambda a, b, live: _free_rows(many, reach, a, b, live)
   return free
+
+
+def _inside(bounds, p):
+  """`[...]` bool: `p [..., D]` lies within `bounds [D, 2]` (True without bounds)."""
+  if bounds is None:
+    return jnp.ones(p.shape[:-1], bool)
+  return jnp.all((p >= bounds[:, 0]) & (p <= bounds[:, 1]), axis=-1)
 
 
 def state_free_fn(free: SegmentFn, bounds: jax.Array | None) -> Callable[[jax.Array], jax.Array]:
@@ -164,16 +183,11 @@ def state_free_fn(free: SegmentFn, bounds: jax.Array | None) -> Callable[[jax.Ar
   `state_free.batch(p [S, D], live [S])` is the same test on the live rows.
   """
   many = batch_of(free)
-  if bounds is None:
-    inside = lambda p: jnp.ones(p.shape[:-1], bool)
-  else:
-    lo, hi = bounds[:, 0], bounds[:, 1]
-    inside = lambda p: jnp.all((p >= lo) & (p <= hi), axis=-1)
 
   def state_free(p):
-    return free(p, p) & inside(p)
+    return free(p, p) & _inside(bounds, p)
 
-  state_free.batch = lambda p, live: many(p, p, live & inside(p))
+  state_free.batch = lambda p, live: many(p, p, live & _inside(bounds, p))
   return state_free
 
 
@@ -200,8 +214,11 @@ class March(NamedTuple):
   valid: jax.Array  # [] bool: the march is in use
 
 
-def march_init(a, b, key, limit, valid, free, size: int) -> March:
-  """A march with buffers for `size` calls, connected at once when `a` sees `b`."""
+def march_init(a, b, key, limit, valid, free, size: int, *, connected=None) -> March:
+  """A march with buffers for `size` calls, connected at once when `a` sees `b`.
+
+  `connected`, when given, is that check's result already (`free` is not called).
+  """
   dim = a.shape[0]
   one = jnp.ones((), jnp.int32)
   return March(
@@ -213,7 +230,7 @@ def march_init(a, b, key, limit, valid, free, size: int) -> March:
     nb=one,
     end_a=a,
     end_b=b,
-    connected=free(a, b),
+    connected=free(a, b) if connected is None else jnp.asarray(connected, bool),
     step=jnp.zeros((), jnp.int32),
     broken=jnp.array(False),
     key=key,
@@ -228,6 +245,18 @@ def march_active(m: March) -> jax.Array:
 
 def march_step(m: March, policy, free) -> March:
   """One network call: the end whose turn it is moves; then the two ends are checked."""
+  moved, active = march_move(m, policy)
+  return march_checked(m, moved, active, free(moved.end_a, moved.end_b))
+
+
+def march_checked(m: March, moved: March, active, connected) -> March:
+  """`march_move`'s march with its ends' check, where it was active (else `m`)."""
+  new = moved._replace(connected=connected)
+  return jax.tree_util.tree_map(lambda x, y: jnp.where(active, x, y), new, m)
+
+
+def march_move(m: March, policy) -> tuple[March, jax.Array]:
+  """`(march, active)`: one network call of `m` when active; its ends are not yet checked."""
   size = m.tree_a.shape[0] - 1
   turn_a = m.step % 2 == 0
   current = jnp.where(turn_a, m.end_a, m.end_b)
@@ -245,12 +274,10 @@ def march_step(m: March, policy, free) -> March:
     nb=m.nb + (~turn_a).astype(jnp.int32),
     end_a=end_a,
     end_b=end_b,
-    connected=free(end_a, end_b),
     step=m.step + 1,
     broken=broken,
   )
-  active = march_active(m)
-  return jax.tree_util.tree_map(lambda x, y: jnp.where(active, x, y), new, m)
+  return new, march_active(m)
 
 
 def march_points(m: March) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -278,10 +305,20 @@ def compact(points: jax.Array, keep: jax.Array, fill: jax.Array) -> tuple[jax.Ar
 
 def drop_colliding(points, n, state_free, goal):
   """Drops interior states that are in collision (or not finite)."""
-  k = jnp.arange(points.shape[0])
-  interior = (k > 0) & (k < n - 1)
+  interior = _interior(points, n)
   many = getattr(state_free, "batch", None)
   ok = many(points, interior) if many is not None else jax.vmap(state_free)(points)
+  return drop_apply(points, n, goal, ok)
+
+
+def _interior(points, n):
+  k = jnp.arange(points.shape[0])
+  return (k > 0) & (k < n - 1)
+
+
+def drop_apply(points, n, goal, ok):
+  """`drop_colliding` given `ok [W]`, the interior states found free."""
+  k = jnp.arange(points.shape[0])
   keep = (k < n) & ((k == 0) | (k == n - 1) | ok)
   return compact(points, keep, goal)
 
@@ -301,9 +338,19 @@ def contract_init(points, goal) -> Contraction:
 
 def contract_step(c: Contraction, points, n, free) -> Contraction:
   """From state `i`, jump to the furthest later state that `i` sees (at least `i + 1`)."""
+  return contract_apply(c, points, n, batch_of(free)(*contract_request(c, points, n)))
+
+
+def contract_request(c: Contraction, points, n):
+  """`(a [W, D], b [W, D], live [W])`: the segments `contract_step` checks, `i` to each `k`."""
   k = jnp.arange(points.shape[0])
   wanted = (k > c.i + 1) & (k < n) & (c.i < n - 1)
-  sees = batch_of(free)(jnp.broadcast_to(points[c.i], points.shape), points, wanted)
+  return jnp.broadcast_to(points[c.i], points.shape), points, wanted
+
+
+def contract_apply(c: Contraction, points, n, sees) -> Contraction:
+  """`contract_step` given `sees [W]`, the checks of `contract_request`."""
+  k = jnp.arange(points.shape[0])
   ok = sees | (k == c.i + 1)
   j = jnp.max(jnp.where(ok, k, -1))
   new = Contraction(j, c.out.at[c.m].set(points[j]), c.m + 1)
@@ -337,8 +384,13 @@ def march(policy, free, a, b, key, num_steps: int):
 
 def segment_flags(points, n, free):
   """`[W]` bool: the segment from real waypoint k to k + 1 is free."""
+  return batch_of(free)(*flags_request(points, n))
+
+
+def flags_request(points, n):
+  """`(a, b, live)`: the segments between consecutive real waypoints."""
   nxt = jnp.concatenate([points[1:], points[-1:]], axis=0)
-  return batch_of(free)(points, nxt, jnp.arange(points.shape[0]) < n - 1)
+  return points, nxt, jnp.arange(points.shape[0]) < n - 1
 
 
 def _rows(points: jax.Array, width: int, fill: jax.Array) -> jax.Array:
@@ -386,18 +438,52 @@ def _where(mask, new, old):
 
 
 class _Machine:
-  """The step functions of one lane, given its checks and the policy."""
+  """The step functions of one lane, given its checks and the policy.
 
-  def __init__(self, policy, make_checks, opts: Options):
+  A kind of work that checks segments is a pair: `*_request(lane, active)`
+  returns the rows `(a [S, D], b [S, D], live [S])` it needs (none live
+  unless `active`), and `*_apply(lane, active, ok)` takes their results
+  (`ok`: live and free). The pool checks every lane's rows at once
+  (`free_lanes`, `free_rows`), so a batched checker costs the states the
+  live rows need, whatever the lanes.
+  """
+
+  def __init__(self, policy, make_checks, opts: Options, pool_collides=None):
     self.policy = policy  # (params, encoding, current, target, key) -> [D]
-    self.make_checks = make_checks  # geometry -> (free, state_free)
+    self.make_checks = make_checks  # geometry -> (segment_collides, bounds)
     self.opts = opts
     self.size = max(opts.max_steps, opts.replan_steps)
+    self.pool_collides = pool_collides
 
-  def checks(self, lane: Lane):
-    segment_collides, bounds = self.make_checks(lane.geometry)
-    free = free_fn(segment_collides, self.opts.goal_tolerance)
-    return free, state_free_fn(free, bounds)
+  def bounds(self, lane: Lane):
+    return self.make_checks(lane.geometry)[1]
+
+  def free_rows(self, geometry, owner, a, b, live):
+    """`[N]` ok: row `i`'s segment in the geometry of lane `owner[i]` (`geometry`: `[L]` lanes)."""
+    reach = self.opts.goal_tolerance
+    if self.pool_collides is not None:
+      collides = lambda x, y, on: self.pool_collides(geometry, owner, x, y, on)
+      return _free_rows(collides, reach, a, b, live)
+
+    def one(g, x, y, on):
+      return free_fn(self.make_checks(g)[0], reach)(x, y) & on
+
+    take = jax.tree_util.tree_map(lambda x: x[owner], geometry)
+    return jax.vmap(one)(take, a, b, live)
+
+  def free_lanes(self, geometry, a, b, live):
+    """`[L, S]` ok: lane `l`'s rows `[l]` in its own geometry."""
+    lanes, rows = live.shape
+    if self.pool_collides is not None:
+      flat = lambda x: x.reshape(lanes * rows, *x.shape[2:])
+      owner = jnp.repeat(jnp.arange(lanes), rows)
+      ok = self.free_rows(geometry, owner, flat(a), flat(b), flat(live))
+      return ok.reshape(lanes, rows)
+
+    def one(g, x, y, on):
+      return free_fn(self.make_checks(g)[0], self.opts.goal_tolerance).batch(x, y, on)
+
+    return jax.vmap(one)(geometry, a, b, live)
 
   def lane_policy(self, lane: Lane):
     return lambda current, target, key: self.policy(
@@ -405,22 +491,22 @@ class _Machine:
     )
 
   def load(self, lane: Lane, qid, phase, query) -> Lane:
-    """The lane with `query` loaded: its first march set up, its ends checked."""
+    """The lane with `query` loaded and its first march set up (`load_request` checks it)."""
     params, encoding, start, goal, geometry, key = query
     lane = lane._replace(
       qid=qid, phase=phase, params=params, encoding=encoding, start=start, goal=goal,
       geometry=geometry,
     )  # fmt: skip
-    free, state_free = self.checks(lane)
     key0, key_rounds = jax.random.split(key)
     r = self.opts.replan_segments
     # One march, the first; none for an idle lane (no query left), which makes no calls.
     marches = jax.vmap(
-      lambda valid: march_init(start, goal, key0, self.opts.max_steps, valid, free, self.size)
+      lambda valid: march_init(
+        start, goal, key0, self.opts.max_steps, valid, None, self.size, connected=False
+      )
     )((jnp.arange(r) == 0) & (phase == MARCH))
     return lane._replace(
       key_rounds=key_rounds,
-      ends_free=state_free(start) & state_free(goal),
       first=jnp.array(True),
       rounds=jnp.zeros((), jnp.int32),
       calls=jnp.zeros((), jnp.int32),
@@ -429,10 +515,19 @@ class _Machine:
       marches=marches,
     )
 
-  def march(self, m: March, lane: Lane) -> March:
-    """One network call of march `m` of `lane` (a march's lane is read, not changed)."""
-    free, _ = self.checks(lane)
-    return march_step(m, self.lane_policy(lane), free)
+  def load_request(self, lane: Lane, active):
+    """The start and the goal (zero-length segments), and the start-goal segment."""
+    on = active & (lane.phase == MARCH)
+    bounds = self.bounds(lane)
+    start, goal = lane.start, lane.goal
+    live = jnp.stack([on & _inside(bounds, start), on & _inside(bounds, goal), on])
+    return jnp.stack([start, goal, start]), jnp.stack([start, goal, goal]), live
+
+  def load_apply(self, lane: Lane, active, ok) -> Lane:
+    m = lane.marches
+    return lane._replace(
+      ends_free=ok[0] & ok[1], marches=m._replace(connected=m.valid & ok[2])
+    )
 
   def march_done(self, lane: Lane) -> Lane:
     """After the lane's marches: the first plan's path, or the replanning marches' LSC."""
@@ -468,11 +563,15 @@ class _Machine:
     )
     return _where(lane.first, first, again)
 
-  def sub_lsc(self, lane: Lane) -> Lane:
-    free, _ = self.checks(lane)
-    sub = jax.vmap(lambda c, p, n: contract_step(c, p, n, free))(
-      lane.sub, lane.sub_points, lane.sub_n
-    )
+  def sub_lsc_request(self, lane: Lane, active):
+    """One LSC step of each replanning march: `[R * (S + 2)]` rows."""
+    a, b, live = jax.vmap(contract_request)(lane.sub, lane.sub_points, lane.sub_n)
+    flat = lambda x: x.reshape(-1, *x.shape[2:])
+    return flat(a), flat(b), flat(live) & active
+
+  def sub_lsc_apply(self, lane: Lane, active, ok) -> Lane:
+    sees = ok.reshape(lane.sub_points.shape[:2])
+    sub = jax.vmap(contract_apply)(lane.sub, lane.sub_points, lane.sub_n, sees)
     checks = jnp.sum(jax.vmap(contract_checks)(lane.sub, lane.sub_n))
     return lane._replace(sub=sub, motion_checks=lane.motion_checks + checks)
 
@@ -501,9 +600,13 @@ class _Machine:
     out = out.at[dest_new].set(lane.sub.out[:, 1 : steps + 1], mode="drop")
     return lane._replace(phase=jnp.int32(DROP), points=out, n=lane.n + jnp.sum(inserted))
 
-  def drop(self, lane: Lane) -> Lane:
-    _, state_free = self.checks(lane)
-    points, n = drop_colliding(lane.points, lane.n, state_free, lane.goal)
+  def drop_request(self, lane: Lane, active):
+    """The interior states (zero-length segments) inside the bounds."""
+    live = active & _interior(lane.points, lane.n) & _inside(self.bounds(lane), lane.points)
+    return lane.points, lane.points, live
+
+  def drop_apply(self, lane: Lane, active, ok) -> Lane:
+    points, n = drop_apply(lane.points, lane.n, lane.goal, ok)
     return lane._replace(
       phase=jnp.int32(LSC),
       points=points,
@@ -512,20 +615,25 @@ class _Machine:
       state_checks=lane.state_checks + lane.n - 2,  # The interior states (n >= 2).
     )
 
-  def lsc(self, lane: Lane) -> Lane:
-    free, _ = self.checks(lane)
-    c = contract_step(lane.lsc, lane.points, lane.n, free)
+  def lsc_request(self, lane: Lane, active):
+    a, b, live = contract_request(lane.lsc, lane.points, lane.n)
+    return a, b, live & active
+
+  def lsc_apply(self, lane: Lane, active, ok) -> Lane:
+    c = contract_apply(lane.lsc, lane.points, lane.n, ok)
     lane = lane._replace(motion_checks=lane.motion_checks + contract_checks(lane.lsc, lane.n))
     done = c.i >= lane.n - 1
     finished = lane._replace(phase=jnp.int32(FLAGS), points=c.out, n=c.m, lsc=c)
     return _where(done, finished, lane._replace(lsc=c))
 
-  def flags(self, lane: Lane) -> Lane:
+  def flags_request(self, lane: Lane, active):
+    a, b, live = flags_request(lane.points, lane.n)
+    return a, b, live & active
+
+  def flags_apply(self, lane: Lane, active, flags) -> Lane:
     """The path's segment flags; then the next replanning round's marches (phase MARCH)."""
-    free, _ = self.checks(lane)
     w, r = self.opts.width, self.opts.replan_segments
     k = jnp.arange(w)
-    flags = segment_flags(lane.points, lane.n, free)
     feasible = jnp.all(flags | (k >= lane.n - 1))
     bad = ~flags & (k < lane.n - 1)
     (sel,) = jnp.nonzero(bad, size=r, fill_value=w - 1)
@@ -533,9 +641,10 @@ class _Machine:
     a, b = lane.points[sel], lane.points[jnp.minimum(sel + 1, w - 1)]
     keys = jax.random.split(jax.random.fold_in(lane.key_rounds, lane.rounds), r)
     limit = self.opts.replan_steps
-    marches = jax.vmap(lambda a, b, key, v: march_init(a, b, key, limit, v, free, self.size))(
-      a, b, keys, valid
-    )
+    # A march's first check is its segment's flag, just found colliding.
+    marches = jax.vmap(
+      lambda a, b, key, v: march_init(a, b, key, limit, v, None, self.size, connected=False)
+    )(a, b, keys, valid)
     replan = ~feasible & lane.ends_free & (lane.rounds < self.opts.num_replans)
     # The n - 1 segments, and the first check of each replanning march.
     checks = lane.n - 1 + jnp.where(replan, jnp.sum(valid), 0)
@@ -584,6 +693,7 @@ def plan_pool(
   params_table: Any = None,
   return_steps: bool = False,
   count: jax.typing.ArrayLike | None = None,
+  pool_collides: Callable | None = None,
 ) -> Plan | tuple[Plan, jax.Array]:
   """Plans a pool of queries on `lanes` lanes in one `lax.while_loop`.
 
@@ -608,12 +718,18 @@ def plan_pool(
     count: how many of the Q queries to plan (traced; None: all Q). The
       others are padding: never loaded, their `Plan`s left zero. One program
       then serves every pool of up to Q queries.
+    pool_collides: optional `(geometry, owner [N], a [N, D], b [N, D],
+      live [N]) -> [N] bool`, segment `i` in the geometry of lane
+      `owner[i]` (`geometry`: the lanes', leading `[L]`), False where not
+      live; a step's segments of every lane then go through it in one call
+      (`neural.robot_planner`'s tests only the states the live rows need).
+      None checks each lane with `make_checks`.
 
   Returns:
     The `Plan`s, with a leading `[Q]` axis, in the pool's order (and the
     steps, with `return_steps`).
   """
-  machine = _Machine(policy, make_checks, opts)
+  machine = _Machine(policy, make_checks, opts, pool_collides)
   index, encodings, starts, goals, geometry, keys = queries
   q, r = num_queries, opts.replan_segments
   count = q if count is None else jnp.minimum(jnp.asarray(count, jnp.int32), q)
@@ -651,6 +767,16 @@ def plan_pool(
     phase = jnp.where(qid < count, MARCH, IDLE).astype(jnp.int32)
     return machine.load(lane, jnp.minimum(qid, q).astype(jnp.int32), phase, query(qid))
 
+  def checked(request, apply):
+    """A kind of work that checks segments: every lane's rows in one check, then `apply`."""
+
+    def kind(mask, state):
+      a, b, live = jax.vmap(request)(state, mask)
+      ok = machine.free_lanes(state.geometry, a, b, live)
+      return _where_lanes(mask, jax.vmap(apply)(state, mask, ok), state)
+
+    return kind
+
   state = jax.vmap(blank)(jnp.arange(lanes))
   template = jax.eval_shape(machine.result, jax.tree_util.tree_map(lambda x: x[0], state))
   results = jax.tree_util.tree_map(lambda s: jnp.zeros((q, *s.shape), s.dtype), template)
@@ -665,7 +791,12 @@ def plan_pool(
     at = lambda tree, i, n: jax.tree_util.tree_map(lambda x: x[jnp.minimum(i, n - 1)], tree)
 
     def run(marches):
-      new = jax.vmap(machine.march)(at(marches, idx, lanes * r), at(state, idx // r, lanes))
+      m, owner = at(marches, idx, lanes * r), jnp.minimum(idx // r, lanes - 1)
+      call = lambda march, lane: march_move(march, machine.lane_policy(lane))
+      moved, on = jax.vmap(call)(m, at(state, owner, lanes))
+      on = on & (idx < lanes * r)
+      ok = machine.free_rows(state.geometry, owner, moved.end_a, moved.end_b, on)
+      new = jax.vmap(march_checked)(m, moved, on, ok)
       return jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y, mode="drop"), marches, new)
 
     marches = jax.lax.cond(jnp.any(active), run, lambda m: m, flat(state.marches))
@@ -675,18 +806,21 @@ def plan_pool(
     """`fn` on every lane, kept where `mask`."""
     return lambda mask, state, *args: _where_lanes(mask, jax.vmap(fn)(state, *args), state)
 
+  load_checks = checked(machine.load_request, machine.load_apply)
+
   def load_next(mask, state, next_id):
     qid = jnp.where(mask, next_id + jnp.cumsum(mask.astype(jnp.int32)) - 1, q)
-    return everywhere(load)(mask, state, qid.astype(jnp.int32))
+    loaded = everywhere(load)(mask, state, qid.astype(jnp.int32))
+    return load_checks(mask, loaded)
 
   kinds = (
     lambda mask, state: state._replace(marches=march_calls(state)),
     everywhere(machine.march_done),
-    everywhere(machine.sub_lsc),
+    checked(machine.sub_lsc_request, machine.sub_lsc_apply),
     everywhere(machine.splice),
-    everywhere(machine.drop),
-    everywhere(machine.lsc),
-    everywhere(machine.flags),
+    checked(machine.drop_request, machine.drop_apply),
+    checked(machine.lsc_request, machine.lsc_apply),
+    checked(machine.flags_request, machine.flags_apply),
   )
 
   def step(carry):

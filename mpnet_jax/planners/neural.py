@@ -68,6 +68,10 @@ SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
 # two ends), and of a batch (LSC's and the path's segments).
 _SINGLE_CHUNK = 64
 _BATCH_CHUNK = 128
+# A pool's check of N rows (of all its lanes) evaluates this many states per row per
+# iteration, within [_SINGLE_CHUNK, _POOL_CHUNK_MAX].
+_POOL_CHUNK_PER_ROW = 16
+_POOL_CHUNK_MAX = 256
 
 
 def robot_checker(robot: Robot, world: World, *, resolution: float | None = None) -> SegmentFn:
@@ -379,6 +383,7 @@ def _pool_planner(
   options,
   num_devices: int = 1,
   capacity: int = 0,
+  pool_collides: Callable | None = None,
 ) -> Callable:
   """The jitted `(params, encodings, starts, goals, geometry, keys) -> Plan` of a pool.
 
@@ -425,6 +430,7 @@ def _pool_planner(
       opts=opts,
       params_table=table,
       count=count,
+      pool_collides=pool_collides,
     )
 
   def flat_inputs(params, encodings, starts, goals, geometry, keys):
@@ -643,9 +649,17 @@ def robot_planner(
     checker = robot_checker(robot, world, resolution=resolution)
     return checker, jnp.asarray(limits, jnp.float32)
 
+  def pool_collides(lane_worlds, owner, a, b, live):
+    # Every lane's rows in one length-scaled check, each in its lane's world.
+    chunk = min(_POOL_CHUNK_MAX, max(_SINGLE_CHUNK, _POOL_CHUNK_PER_ROW * a.shape[0]))
+    return worlds.segments_collide_batch(
+      robot, lane_worlds, a, b, live, resolution=resolution, chunk=chunk, world_index=owner
+    )
+
   return _pool_planner(
     apply_fn, make_checks, stochastic=stochastic, params_axis=0 if per_query_params else None,
     lanes=lanes, options=options, num_devices=num_devices, capacity=capacity,
+    pool_collides=pool_collides,
   )  # fmt: skip
 
 

@@ -340,6 +340,7 @@ def segments_collide_batch(
   *,
   resolution: float | None = None,
   chunk: int = 256,
+  world_index: Any = None,
 ) -> Any:
   """`segment_collides` over a batch of segments, testing only the states each one needs.
 
@@ -356,19 +357,24 @@ def segments_collide_batch(
   has hit or is fully checked. Where the test is exact (a point robot among
   axis-aligned boxes and spheres) it is `segment_collides` on every row.
 
+  With `world_index`, the segments may lie in different worlds (one list for
+  the queries of a batch, each in its own scene).
+
   Args:
     robot: the robot.
-    world: the world.
+    world: the world, or with `world_index` worlds with a leading `[G]` axis
+      (`stack_worlds`); their `cloud` is not used.
     a: `[S, n]` start configurations.
     b: `[S, n]` end configurations.
     live: `[S]` bool, the rows to check; the others are False at no cost.
     resolution: as in `segment_collides`.
     chunk: states evaluated per iteration (static).
+    world_index: optional `[S]` int, the world of each segment.
 
   Returns:
-    `[S]` bool: `live & segment_collides(a, b)`. Jittable and vmappable
-    (under `vmap`, each iteration evaluates `chunk` states per batch row,
-    until every row's loop is done).
+    `[S]` bool: `live & segment_collides(a, b)` (in world `world_index[s]`).
+    Jittable and vmappable (under `vmap`, each iteration evaluates `chunk`
+    states per batch row, until every row's loop is done).
   """
   _check_q(robot, "a", a)
   _check_q(robot, "b", b)
@@ -382,10 +388,24 @@ def segments_collide_batch(
   live = jnp.asarray(live, bool)
   dtype = jnp.result_type(a.dtype, b.dtype, jnp.float32)
   a, b = a.astype(dtype), b.astype(dtype)
-  if exact_segments(robot, world):
-    return live & _segments_hit(jnp, robot, world, a, b, resolution)
-  num = num_segment_states(robot, resolution)
   size = a.shape[0]
+  if world_index is None:
+    probe = world
+    one = lambda q, seg: _states_hit(jnp, robot, world, q)
+  else:
+    if jnp.shape(world_index) != (size,):
+      raise ValueError(f"`world_index` has shape {jnp.shape(world_index)}, expected ({size},).")
+    world_index = jnp.asarray(world_index, jnp.int32)
+    table = jax.tree_util.tree_map(jnp.asarray, world.replace(cloud=None))
+    pick = lambda seg: jax.tree_util.tree_map(lambda x: x[world_index[seg]], table)
+    one = lambda q, seg: jax.vmap(lambda x, w: _states_hit(jnp, robot, w, x))(q, pick(seg))
+    probe = jax.tree_util.tree_map(lambda x: x[0], table)  # One world, for its kinds.
+  if exact_segments(robot, probe):
+    if world_index is None:
+      return live & _segments_hit(jnp, robot, world, a, b, resolution)
+    hits = jax.vmap(lambda x, y, w: _segments_hit(jnp, robot, w, x, y, resolution))
+    return live & hits(a, b, jax.tree_util.tree_map(lambda x: x[world_index], table))
+  num = num_segment_states(robot, resolution)
   finite = jnp.all(jnp.isfinite(a), axis=-1) & jnp.all(jnp.isfinite(b), axis=-1)
   lower = jnp.asarray(robot.lower, dtype)
   sa = jnp.where(finite[:, None], a, lower)
@@ -408,7 +428,7 @@ def segments_collide_batch(
     left = jnp.where(hit[cell_seg], 0, per_cell - done)  # [8S]
     ends = jnp.cumsum(left)
     begins = ends - left
-    cell = jnp.minimum(jnp.sum(ends[None, :] <= slots[:, None], axis=1), left.shape[0] - 1)
+    cell = jnp.minimum(jnp.searchsorted(ends, slots, side="right"), left.shape[0] - 1)
     used = slots < ends[-1]
     seg = cell_seg[cell]
     i = cell_res[cell] + _STRIDE * (done[cell] + slots - begins[cell])
@@ -416,7 +436,7 @@ def segments_collide_batch(
     t = jnp.where(i == count[seg] - 1, 1.0, t)
     states = sa[seg] + t[:, None] * d[seg]
     states = jnp.where((t == 1.0)[:, None], sb[seg], states)
-    new = _states_hit(jnp, robot, world, states) & used
+    new = one(states, seg) & used
     hit = hit | jnp.zeros((size,), bool).at[seg].max(new)
     done = done + jnp.clip(chunk - begins, 0, left)
     more = jnp.any(jnp.where(hit[cell_seg], 0, per_cell - done) > 0)

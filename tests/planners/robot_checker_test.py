@@ -258,3 +258,50 @@ def test_the_length_scaled_checks_plan_exactly_as_the_fixed_size_checks():
   np.testing.assert_allclose(got.points, want.points, atol=1e-6)
   jax.tree_util.tree_map(np.testing.assert_array_equal, got._replace(points=0), want._replace(points=0))
   assert 0 < int(np.sum(want.success)) < 6 and int(np.sum(want.num_replans)) > 0
+
+
+def test_robot_planner_pools_the_lanes_checks_and_plans_as_each_query_alone_with_fixed_checks():
+  """`robot_planner` checks every lane's rows in one length-scaled call, each in its own world.
+
+  Its `Plan`s equal `plan` on each query alone with a plain fixed-size checker
+  (no `.batch`) of that query's world: the pooled check changes the cost, not
+  a decision.
+  """
+  arm = planar_arm.arm()
+  bounds = np.array([[-4.0, 4.0], [-4.0, 4.0]])
+  scenes = [
+    _world(),
+    worlds.make_world(bounds, sphere_centers=[[1.2, -1.4], [-1.5, 1.0]], sphere_radii=[0.5, 0.4]),
+  ]
+  limits = np.stack([np.asarray(arm.lower), np.asarray(arm.upper)], axis=-1)
+
+  def apply_fn(params, x, key):  # A noisy step towards the target.
+    current, target = x[4:7], x[7:10]
+    return current + params * (target - current) + 0.6 * jax.random.normal(key, (3,))
+
+  options = dict(max_steps=8, num_replans=3, replan_steps=6)
+  rng = np.random.default_rng(6)
+  q = 9
+  owner = np.arange(q) % 2
+  starts = rng.uniform(-2.5, 2.5, (q, 3)).astype(np.float32)
+  goals = rng.uniform(-2.5, 2.5, (q, 3)).astype(np.float32)
+  keys = jax.random.split(jax.random.PRNGKey(7), q)
+  stacked = worlds.stack_worlds([scenes[i] for i in owner])
+  run = planners.robot_planner(apply_fn, arm, resolution=RESOLUTION, lanes=4, **options)
+  out = jax.device_get(run(jnp.float32(0.4), jnp.zeros((q, 4)), starts, goals, stacked, keys))
+  assert 0 < int(out.success.sum()) < q and int(out.num_replans.sum()) > 0
+  for i in range(q):
+    world = scenes[owner[i]]
+    fixed = lambda a, b, world=world: worlds.segment_collides(arm, world, a, b, resolution=RESOLUTION)
+    alone = planners.plan(
+      apply_fn, jnp.float32(0.4), jnp.zeros(4), starts[i], goals[i], segment_collides=fixed,
+      rng=keys[i], bounds=limits, **options,
+    )  # fmt: skip
+    row = jax.tree_util.tree_map(lambda a, i=i: np.asarray(a)[i], out)
+    np.testing.assert_allclose(row.points, alone.points, atol=1e-6, err_msg=f"query {i}")
+    for a, b in zip(
+      jax.tree_util.tree_leaves(row._replace(points=0)),
+      jax.tree_util.tree_leaves(alone._replace(points=0)),
+      strict=True,
+    ):
+      np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"query {i}")

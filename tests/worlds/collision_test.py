@@ -193,3 +193,39 @@ def test_the_batched_segment_check_finds_a_collision_at_any_single_state():
   for chunk in (1, 7, 100):
     got = worlds.segments_collide_batch(robot, world, a, b, live, resolution=res, chunk=chunk)
     np.testing.assert_array_equal(np.asarray(got), want, err_msg=f"chunk {chunk}")
+
+
+def test_the_batched_segment_check_takes_each_segment_in_its_own_world():
+  arm = planar_arm.arm()
+  bounds = np.array([[-4.0, 4.0], [-4.0, 4.0]])
+  scenes = [
+    _arm_world(),
+    worlds.make_world(bounds, sphere_centers=[[0.5, -1.6]], sphere_radii=[0.5]),
+    worlds.box_world(bounds, np.zeros((0, 2)), np.zeros((0, 2))),
+  ]
+  rng = np.random.default_rng(8)
+  a = rng.uniform(-3, 3, (60, 3)).astype(np.float32)
+  b = (a + rng.normal(size=a.shape)).astype(np.float32)
+  owner = rng.integers(0, 3, 60)
+  live = rng.uniform(size=60) < 0.9
+  want = np.array(
+    [
+      bool(worlds.segment_collides(arm, scenes[w], a[s], b[s], resolution=0.1)) and live[s]
+      for s, w in enumerate(owner)
+    ]
+  )
+  # The premise: which world a row is checked in matters (the empty world still has the
+  # limits and the self pairs).
+  empty = np.array(
+    [bool(worlds.segment_collides(arm, scenes[2], a[s], b[s], resolution=0.1)) for s in range(60)]
+  )
+  assert (want != (empty & live))[owner != 2].sum() >= 5
+  table = worlds.stack_worlds(scenes)
+  got = jax.jit(
+    lambda x, y, m, w: worlds.segments_collide_batch(
+      arm, table, x, y, m, resolution=0.1, chunk=16, world_index=w
+    )
+  )(a, b, live, owner)
+  np.testing.assert_array_equal(np.asarray(got), want)
+  with pytest.raises(ValueError, match="`world_index` has shape"):
+    worlds.segments_collide_batch(arm, table, a, b, live, resolution=0.1, world_index=owner[:3])
