@@ -344,8 +344,10 @@ def problem_clouds(config, problems: Sequence[Any]) -> np.ndarray:
 # MPNet's planner rows, in the order each problem's are written.
 MPNET_ROWS = ("MPNet NR", "MPNet NR (batched)", "MPNet HR")
 
-# Config fields that change no MPNet row (OMPL's, the problem selection, the workers).
+# Config fields that change no MPNet row (OMPL's, the problem selection, the workers; the
+# lanes change only the batch's time, and its rows record them).
 _MPNET_NEUTRAL = (
+  "planner.lanes",
   "planner.classical",
   "planner.classical_time",
   "planner.num_workers",
@@ -455,6 +457,7 @@ def mpnet_baselines(
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
   lanes = int(p.get("lanes", 0))  # 0: planners.default_lanes()
+  lanes_used = lanes or planners.default_lanes()
   devices = benchmark_planners.batch_devices(config)  # The batch: one pool per device.
   make = lambda own, n: planners.robot_planner(
     apply_fn, robot, resolution=resolution, per_query_params=own, lanes=lanes, num_devices=n,
@@ -485,6 +488,7 @@ def mpnet_baselines(
       and len({r.get("batch_id") for r in batch_rows}) == 1
       and all(r.get("batch_size") == len(problems) for r in batch_rows)
       and all(r.get("num_devices") == devices for r in batch_rows)
+      and all(r.get("lanes") == lanes_used for r in batch_rows)
     )
     single = [
       i for i, pr in enumerate(problems) if not (have("MPNet NR", pr) and have("MPNet HR", pr))
@@ -592,8 +596,9 @@ def mpnet_baselines(
         for i in everyone:
           b_i = jax.tree_util.tree_map(lambda a, i=i: a[i], batch)
           extra = dict(
-            batch_size=len(problems), batch_id=batch_id, compile_s=compile_s, num_devices=devices
-          )
+            batch_size=len(problems), batch_id=batch_id, compile_s=compile_s, num_devices=devices,
+            lanes=lanes_used,
+          )  # fmt: skip
           keep({**row_of("MPNet NR (batched)", i, b_i, batch_s), **extra})
         watchdog.kick(f"MPNet ({model.label}): the batch of {len(problems)} problems")
       if single:

@@ -397,9 +397,12 @@ def segments_collide_batch(
       raise ValueError(f"`world_index` has shape {jnp.shape(world_index)}, expected ({size},).")
     world_index = jnp.asarray(world_index, jnp.int32)
     table = jax.tree_util.tree_map(jnp.asarray, world.replace(cloud=None))
-    pick = lambda seg: jax.tree_util.tree_map(lambda x: x[world_index[seg]], table)
-    one = lambda q, seg: jax.vmap(lambda x, w: _states_hit(jnp, robot, w, x))(q, pick(seg))
     probe = jax.tree_util.tree_map(lambda x: x[0], table)  # One world, for its kinds.
+    if jax.tree_util.tree_leaves(table)[0].shape[0] == 1:  # One world: no gather per state.
+      one = lambda q, seg: _states_hit(jnp, robot, probe, q)
+    else:
+      pick = lambda seg: jax.tree_util.tree_map(lambda x: x[world_index[seg]], table)
+      one = lambda q, seg: jax.vmap(lambda x, w: _states_hit(jnp, robot, w, x))(q, pick(seg))
   if exact_segments(robot, probe):
     if world_index is None:
       return live & _segments_hit(jnp, robot, world, a, b, resolution)
