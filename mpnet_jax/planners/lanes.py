@@ -43,10 +43,13 @@ Each lane also counts its query's collision checks (`Plan.num_state_checks`
 and `Plan.num_motion_checks`): these count what the algorithm needs, not the
 padded rows and lanes that the vectorised code also evaluates.
 
-On a CPU the batch buys less than on an accelerator: a step's cost grows about
-linearly with the lanes there (the network with dropout, the segment checks),
-so a few lanes plan the most queries per second; `config.planner.lanes_sweep`
-measures it.
+On a CPU the batch buys less than on an accelerator: with a point robot's
+exact checks a step's cost grows about linearly with the lanes there (the
+network with dropout, the segment checks), so a few lanes plan the most
+queries per second; `config.planner.lanes_sweep` measures it. The arm, whose
+pooled checks cost the work and whose steps cost mostly their fixed
+overhead, is the other way: 32 lanes on each of two CPU devices planned 4.9x
+the single-problem rate (README, session 16).
 """
 
 from __future__ import annotations

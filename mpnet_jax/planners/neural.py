@@ -85,7 +85,12 @@ def robot_checker(robot: Robot, world: World, *, resolution: float | None = None
       `mpnet_jax.worlds.segment_collides`).
 
   Returns:
-    `segment_collides(a [n], b [n]) -> [] bool`, jittable.
+    `segment_collides(a [n], b [n]) -> [] bool`, jittable, with
+    `segment_collides.batch(a [S, n], b [S, n], live [S]) -> [S] bool`
+    (`mpnet_jax.worlds.segments_collide_batch`: only the states each live
+    segment needs), which the planner uses for LSC, the path's flags and
+    the dropped states. Both test exactly the states of
+    `mpnet_jax.worlds.segment_collides`.
   """
   exact = worlds.exact_segments(robot, world)
   if not exact:
@@ -622,7 +627,10 @@ def robot_planner(
   world (`worlds`: one `World` with a leading `[Q]` axis, from
   `mpnet_jax.worlds.stack_worlds`, so one padded shape serves every scene),
   checked by `robot_checker(robot, world, resolution=...)`. A state outside
-  the joint limits, or non-finite, collides. A batch of one is the
+  the joint limits, or non-finite, collides. Each step checks the segments
+  of every lane in one call (`mpnet_jax.worlds.segments_collide_batch`, each
+  row in its lane's world), which costs the states the live rows need, so
+  many lanes pay on a CPU too. A batch of one is the
   single-query planner; its decisions are those of the query's row of any
   batch.
 
