@@ -528,9 +528,7 @@ class _Machine:
 
   def load_apply(self, lane: Lane, active, ok) -> Lane:
     m = lane.marches
-    return lane._replace(
-      ends_free=ok[0] & ok[1], marches=m._replace(connected=m.valid & ok[2])
-    )
+    return lane._replace(ends_free=ok[0] & ok[1], marches=m._replace(connected=m.valid & ok[2]))
 
   def march_done(self, lane: Lane) -> Lane:
     """After the lane's marches: the first plan's path, or the replanning marches' LSC."""

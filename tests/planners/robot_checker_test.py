@@ -256,7 +256,8 @@ def test_the_length_scaled_checks_plan_exactly_as_the_fixed_size_checks():
   # The waypoints to float32 rounding (the two programs fuse the network differently),
   # every decision and count exactly.
   np.testing.assert_allclose(got.points, want.points, atol=1e-6)
-  jax.tree_util.tree_map(np.testing.assert_array_equal, got._replace(points=0), want._replace(points=0))
+  same = np.testing.assert_array_equal
+  jax.tree_util.tree_map(same, got._replace(points=0), want._replace(points=0))
   assert 0 < int(np.sum(want.success)) < 6 and int(np.sum(want.num_replans)) > 0
 
 
@@ -292,7 +293,9 @@ def test_robot_planner_pools_the_lanes_checks_and_plans_as_each_query_alone_with
   assert 0 < int(out.success.sum()) < q and int(out.num_replans.sum()) > 0
   for i in range(q):
     world = scenes[owner[i]]
-    fixed = lambda a, b, world=world: worlds.segment_collides(arm, world, a, b, resolution=RESOLUTION)
+    fixed = lambda a, b, world=world: worlds.segment_collides(
+      arm, world, a, b, resolution=RESOLUTION
+    )
     alone = planners.plan(
       apply_fn, jnp.float32(0.4), jnp.zeros(4), starts[i], goals[i], segment_collides=fixed,
       rng=keys[i], bounds=limits, **options,

@@ -157,7 +157,7 @@ def test_the_batched_segment_check_equals_the_fixed_size_one_and_vmaps():
   for chunk in (3, 32, 512):
     many = jax.jit(
       jax.vmap(
-        lambda x, y, m: worlds.segments_collide_batch(
+        lambda x, y, m, chunk=chunk: worlds.segments_collide_batch(
           arm, world, x, y, m, resolution=0.1, chunk=chunk
         )
       )

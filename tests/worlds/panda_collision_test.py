@@ -252,12 +252,13 @@ def test_the_batched_check_equals_the_fixed_size_check(robot, scenes, scene):
   a, b = a.astype(np.float32), b.astype(np.float32)
   live = rng.uniform(size=90) < 0.8
   live[45:48] = True
-  fixed = jax.jit(jax.vmap(lambda x, y: worlds.segment_collides(robot, world, x, y, resolution=0.05)))
+  one = lambda x, y: worlds.segment_collides(robot, world, x, y, resolution=0.05)
+  fixed = jax.jit(jax.vmap(one))
   want = np.asarray(fixed(a, b)) & live
   assert 10 < want.sum() < live.sum() - 10 and want[46] and want[47]
   for chunk in (1, 5, 64, 4096):
     got = jax.jit(
-      lambda x, y, m: worlds.segments_collide_batch(
+      lambda x, y, m, chunk=chunk: worlds.segments_collide_batch(
         robot, world, x, y, m, resolution=0.05, chunk=chunk
       )
     )(a, b, live)
