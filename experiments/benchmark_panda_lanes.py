@@ -27,7 +27,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import app, flags, logging
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("workdir", None, "A trained `panda.py:small` workdir (ENet and PNet).")
@@ -48,6 +48,7 @@ def main(argv):
   from mpnet_jax.stages import benchmark_mbm, benchmark_planners, train
 
   apply_cpu_workarounds()
+  logging.set_verbosity(logging.WARNING)  # Not the checkpoint reader's lines.
   if not FLAGS.workdir or not os.path.isdir(FLAGS.workdir):
     raise app.UsageError(
       f"--workdir must be a trained panda.py:small workdir, got {FLAGS.workdir!r}."
