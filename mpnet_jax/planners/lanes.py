@@ -180,20 +180,6 @@ def _inside(bounds, p):
   return jnp.all((p >= bounds[:, 0]) & (p <= bounds[:, 1]), axis=-1)
 
 
-def state_free_fn(free: SegmentFn, bounds: jax.Array | None) -> Callable[[jax.Array], jax.Array]:
-  """`state_free(p)`: the zero-length segment at `p` is free, and `p` is within `bounds`.
-
-  `state_free.batch(p [S, D], live [S])` is the same test on the live rows.
-  """
-  many = batch_of(free)
-
-  def state_free(p):
-    return free(p, p) & _inside(bounds, p)
-
-  state_free.batch = lambda p, live: many(p, p, live & _inside(bounds, p))
-  return state_free
-
-
 # ---------------------------------------------------------------------------
 # The bidirectional march, one network call at a time.
 
@@ -306,21 +292,13 @@ def compact(points: jax.Array, keep: jax.Array, fill: jax.Array) -> tuple[jax.Ar
   return out, n
 
 
-def drop_colliding(points, n, state_free, goal):
-  """Drops interior states that are in collision (or not finite)."""
-  interior = _interior(points, n)
-  many = getattr(state_free, "batch", None)
-  ok = many(points, interior) if many is not None else jax.vmap(state_free)(points)
-  return drop_apply(points, n, goal, ok)
-
-
 def _interior(points, n):
   k = jnp.arange(points.shape[0])
   return (k > 0) & (k < n - 1)
 
 
 def drop_apply(points, n, goal, ok):
-  """`drop_colliding` given `ok [W]`, the interior states found free."""
+  """Drops the interior states not `ok [W]` (in collision, or not finite)."""
   k = jnp.arange(points.shape[0])
   keep = (k < n) & ((k == 0) | (k == n - 1) | ok)
   return compact(points, keep, goal)
@@ -383,11 +361,6 @@ def march(policy, free, a, b, key, num_steps: int):
   m = jax.lax.while_loop(march_active, lambda m: march_step(m, policy, free), m)
   pts, count, connected = march_points(m)
   return pts, count, connected, m.step
-
-
-def segment_flags(points, n, free):
-  """`[W]` bool: the segment from real waypoint k to k + 1 is free."""
-  return batch_of(free)(*flags_request(points, n))
 
 
 def flags_request(points, n):
