@@ -103,8 +103,7 @@ def _panda() -> ml_collections.ConfigDict:
   config.planner.resolution = 0.05  # The motion validator's joint-space step (rad).
   config.planner.mbm_per_family = 0  # Problems per family; 0: all 100.
   # Lanes of each device's pool in the batched rows: the arm's pooled checks make a step
-  # with many lanes cost their own work (112 problems on 2 CPU devices: 23 problems/s at
-  # 32 lanes, 6.7 at 1; session 16).
+  # with many lanes cost their own work, so many lanes pay (README: the lanes table).
   config.planner.lanes = 32
   # The families whose problems are benchmarked; (): `data.mbm_families`.
   config.planner.mbm_families = ()

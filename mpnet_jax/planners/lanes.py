@@ -48,8 +48,8 @@ exact checks a step's cost grows about linearly with the lanes there (the
 network with dropout, the segment checks), so a few lanes plan the most
 queries per second; `config.planner.lanes_sweep` measures it. The arm, whose
 pooled checks cost the work and whose steps cost mostly their fixed
-overhead, is the other way: 32 lanes on each of two CPU devices planned 4.9x
-the single-problem rate (README, session 16).
+overhead, is the other way: there many lanes plan several times the
+single-problem rate (the README's lanes table).
 """
 
 from __future__ import annotations
@@ -206,8 +206,11 @@ class March(NamedTuple):
 def march_init(a, b, key, limit, valid, free, size: int, *, connected=None) -> March:
   """A march with buffers for `size` calls, connected at once when `a` sees `b`.
 
-  `connected`, when given, is that check's result already (`free` is not called).
+  `connected`, when given, is that check's result already (`free` is not called,
+  and may be None).
   """
+  if connected is None and free is None:
+    raise ValueError("`march_init` needs `free` or `connected`.")
   dim = a.shape[0]
   one = jnp.ones((), jnp.int32)
   return March(
@@ -418,10 +421,11 @@ class _Machine:
 
   A kind of work that checks segments is a pair: `*_request(lane, active)`
   returns the rows `(a [S, D], b [S, D], live [S])` it needs (none live
-  unless `active`), and `*_apply(lane, active, ok)` takes their results
-  (`ok`: live and free). The pool checks every lane's rows at once
-  (`free_lanes`, `free_rows`), so a batched checker costs the states the
-  live rows need, whatever the lanes.
+  unless `active`), and `*_apply(lane, ok)` takes their results (`ok`: live
+  and free; the pool keeps the result only on the lanes that took part).
+  The pool checks every lane's rows at once (`free_lanes`, `free_rows`), so
+  a batched checker costs the states the live rows need, whatever the
+  lanes.
   """
 
   def __init__(self, policy, make_checks, opts: Options, pool_collides=None):
@@ -499,7 +503,7 @@ class _Machine:
     live = jnp.stack([on & _inside(bounds, start), on & _inside(bounds, goal), on])
     return jnp.stack([start, goal, start]), jnp.stack([start, goal, goal]), live
 
-  def load_apply(self, lane: Lane, active, ok) -> Lane:
+  def load_apply(self, lane: Lane, ok) -> Lane:
     m = lane.marches
     return lane._replace(ends_free=ok[0] & ok[1], marches=m._replace(connected=m.valid & ok[2]))
 
@@ -543,7 +547,7 @@ class _Machine:
     flat = lambda x: x.reshape(-1, *x.shape[2:])
     return flat(a), flat(b), flat(live) & active
 
-  def sub_lsc_apply(self, lane: Lane, active, ok) -> Lane:
+  def sub_lsc_apply(self, lane: Lane, ok) -> Lane:
     sees = ok.reshape(lane.sub_points.shape[:2])
     sub = jax.vmap(contract_apply)(lane.sub, lane.sub_points, lane.sub_n, sees)
     checks = jnp.sum(jax.vmap(contract_checks)(lane.sub, lane.sub_n))
@@ -579,7 +583,7 @@ class _Machine:
     live = active & _interior(lane.points, lane.n) & _inside(self.bounds(lane), lane.points)
     return lane.points, lane.points, live
 
-  def drop_apply(self, lane: Lane, active, ok) -> Lane:
+  def drop_apply(self, lane: Lane, ok) -> Lane:
     points, n = drop_apply(lane.points, lane.n, lane.goal, ok)
     return lane._replace(
       phase=jnp.int32(LSC),
@@ -593,7 +597,7 @@ class _Machine:
     a, b, live = contract_request(lane.lsc, lane.points, lane.n)
     return a, b, live & active
 
-  def lsc_apply(self, lane: Lane, active, ok) -> Lane:
+  def lsc_apply(self, lane: Lane, ok) -> Lane:
     c = contract_apply(lane.lsc, lane.points, lane.n, ok)
     lane = lane._replace(motion_checks=lane.motion_checks + contract_checks(lane.lsc, lane.n))
     done = c.i >= lane.n - 1
@@ -604,7 +608,7 @@ class _Machine:
     a, b, live = flags_request(lane.points, lane.n)
     return a, b, live & active
 
-  def flags_apply(self, lane: Lane, active, flags) -> Lane:
+  def flags_apply(self, lane: Lane, flags) -> Lane:
     """The path's segment flags; then the next replanning round's marches (phase MARCH)."""
     w, r = self.opts.width, self.opts.replan_segments
     k = jnp.arange(w)
@@ -620,7 +624,8 @@ class _Machine:
       lambda a, b, key, v: march_init(a, b, key, limit, v, None, self.size, connected=False)
     )(a, b, keys, valid)
     replan = ~feasible & lane.ends_free & (lane.rounds < self.opts.num_replans)
-    # The n - 1 segments, and the first check of each replanning march.
+    # The n - 1 segments, and the first check of each replanning march (counted as the
+    # algorithm makes it, though its result is the flag just computed).
     checks = lane.n - 1 + jnp.where(replan, jnp.sum(valid), 0)
     return lane._replace(
       phase=jnp.where(replan, MARCH, LOAD).astype(jnp.int32),  # LOAD: done, to be stored.
@@ -747,7 +752,7 @@ def plan_pool(
     def kind(mask, state):
       a, b, live = jax.vmap(request)(state, mask)
       ok = machine.free_lanes(state.geometry, a, b, live)
-      return _where_lanes(mask, jax.vmap(apply)(state, mask, ok), state)
+      return _where_lanes(mask, jax.vmap(apply)(state, ok), state)
 
     return kind
 

@@ -68,8 +68,8 @@ SegmentFn = Callable[[jax.Array, jax.Array], jax.Array]
 # two ends), and of a batch (LSC's and the path's segments).
 _SINGLE_CHUNK = 64
 _BATCH_CHUNK = 128
-# A pool's check of N rows (of all its lanes) evaluates this many states per row per
-# iteration, within [_SINGLE_CHUNK, _POOL_CHUNK_MAX].
+# A pool's check of N rows (of all its lanes) evaluates 16 states a row per iteration,
+# clamped to [_SINGLE_CHUNK, _POOL_CHUNK_MAX] states in all.
 _POOL_CHUNK_PER_ROW = 16
 _POOL_CHUNK_MAX = 256
 

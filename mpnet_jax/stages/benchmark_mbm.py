@@ -457,8 +457,9 @@ def mpnet_baselines(
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
   lanes = int(p.get("lanes", 0))  # 0: planners.default_lanes()
-  lanes_used = lanes or planners.default_lanes()
   devices = benchmark_planners.batch_devices(config)  # The batch: one pool per device.
+  # The lanes each pool runs (at most its share of the problems).
+  lanes_used = min(lanes or planners.default_lanes(), -(-len(problems) // devices))
   make = lambda own, n: planners.robot_planner(
     apply_fn, robot, resolution=resolution, per_query_params=own, lanes=lanes, num_devices=n,
     **options,

@@ -326,7 +326,8 @@ def segment_collides(
 
 
 # The batched check's order within a segment: every 8th state first (residue 0), then
-# the residues 4, 2, 6, 1, 5, 3, 7 (coarse to fine, as `_host_segments_hit`).
+# the residues 4, 2, 6, 1, 5, 3, 7 (coarse to fine, like `_host_segments_hit`, whose
+# order differs).
 _STRIDE = 8
 _RESIDUES = (0, 4, 2, 6, 1, 5, 3, 7)
 
@@ -383,12 +384,14 @@ def segments_collide_batch(
     raise ValueError(
       f"`a` {a.shape}, `b` {b.shape} and `live` {jnp.shape(live)} must be [S, n], [S, n], [S]."
     )
-  if not (isinstance(chunk, int) and chunk > 0):
+  if isinstance(chunk, bool) or not (isinstance(chunk, int) and chunk > 0):
     raise ValueError(f"`chunk` must be an int > 0, got {chunk!r}.")
   live = jnp.asarray(live, bool)
   dtype = jnp.result_type(a.dtype, b.dtype, jnp.float32)
   a, b = a.astype(dtype), b.astype(dtype)
   size = a.shape[0]
+  if size == 0:
+    return jnp.zeros((0,), bool)
   if world_index is None:
     probe = world
     one = lambda q, seg: _states_hit(jnp, robot, world, q)
@@ -417,7 +420,8 @@ def segments_collide_batch(
   span = jnp.max(jnp.abs(d), axis=-1)
   steps = jnp.maximum(jnp.ceil(span / resolution), 1.0)  # [S], as in `_segments_hit`
   # States i = 0 .. count - 1; the last is the end itself (a zero-length segment has one).
-  count = jnp.where(span == 0, 1, jnp.minimum(steps.astype(jnp.int32) + 1, num))
+  # (Clamped before the cast: a span of 2**31 steps or more, or inf, must not wrap.)
+  count = jnp.where(span == 0, 1, jnp.minimum(steps, num - 1).astype(jnp.int32) + 1)
   count = jnp.where(live & finite, count, 0)
   res = jnp.asarray(_RESIDUES, jnp.int32)
   # States per cell (residue r, segment s): those i < count with i % 8 == r. [8 * S]

@@ -229,3 +229,47 @@ def test_the_batched_segment_check_takes_each_segment_in_its_own_world():
   np.testing.assert_array_equal(np.asarray(got), want)
   with pytest.raises(ValueError, match="`world_index` has shape"):
     worlds.segments_collide_batch(arm, table, a, b, live, resolution=0.1, world_index=owner[:3])
+
+
+def test_the_batched_segment_check_on_huge_spans_empty_batches_and_exact_worlds():
+  arm, world = planar_arm.arm(), _arm_world()
+  # Spans past the limits (the capped state count), of 1e8-1e10 steps, and one whose
+  # difference overflows float32: all collide, as in the fixed-size check.
+  a = np.zeros((6, 3), np.float32)
+  b = np.zeros((6, 3), np.float32)
+  b[0, 0], b[1, 0], b[2, 0], b[3, 0] = 7.0, 1e8, 3e8, 1e10
+  a[4, 0], b[4, 0] = 3e38, -3e38
+  b[5, 0] = 0.05  # A short free segment, for contrast.
+  live = np.ones(6, bool)
+  fixed = jax.vmap(lambda x, y: worlds.segment_collides(arm, world, x, y, resolution=0.1))
+  want = np.asarray(fixed(a, b))
+  assert want.tolist() == [True] * 5 + [False]
+  for chunk in (4, 256):
+    got = worlds.segments_collide_batch(arm, world, a, b, live, resolution=0.1, chunk=chunk)
+    np.testing.assert_array_equal(np.asarray(got), want)
+  empty = worlds.segments_collide_batch(arm, world, a[:0], b[:0], live[:0], resolution=0.1)
+  assert np.shape(empty) == (0,)
+  with pytest.raises(ValueError, match="`chunk` must be an int > 0"):
+    worlds.segments_collide_batch(arm, world, a, b, live, resolution=0.1, chunk=True)
+  # A point robot among axis-aligned boxes (the exact test), each row in its own world.
+  bounds = np.array([[-4.0, 4.0], [-4.0, 4.0]])
+  scenes = [
+    worlds.box_world(bounds, [[0.0, 0.0]], [[1.0, 1.0]]),
+    worlds.box_world(bounds, [[2.0, 2.0]], [[1.0, 3.0]]),
+  ]
+  point = robots.point_robot(bounds)
+  rng = np.random.default_rng(9)
+  pa = rng.uniform(-3.5, 3.5, (80, 2)).astype(np.float32)
+  pb = rng.uniform(-3.5, 3.5, (80, 2)).astype(np.float32)
+  owner = rng.integers(0, 2, 80)
+  want = np.array(
+    [bool(worlds.segment_collides(point, scenes[w], pa[s], pb[s])) for s, w in enumerate(owner)]
+  )
+  other = np.array(
+    [bool(worlds.segment_collides(point, scenes[1 - w], pa[s], pb[s])) for s, w in enumerate(owner)]
+  )
+  assert (want != other).sum() >= 5
+  got = worlds.segments_collide_batch(
+    point, worlds.stack_worlds(scenes), pa, pb, np.ones(80, bool), world_index=owner
+  )
+  np.testing.assert_array_equal(np.asarray(got), want)
