@@ -242,12 +242,30 @@ def num_segment_states(robot: Robot, resolution: float) -> int:
   return int(math.ceil(span / resolution)) + 2
 
 
-def _segments_hit(xp, robot: Robot, world: World, a: Any, b: Any, resolution: float | None) -> Any:
-  """`[...]` bool for segments `a -> b` (`[..., n]` each)."""
+def _safe_ends(xp, robot: Robot, a: Any, b: Any) -> tuple[Any, Any, Any]:
+  """`(finite [...], a, b)`: a segment with a non-finite end becomes the lower limit's point."""
   finite = xp.all(xp.isfinite(a), axis=-1) & xp.all(xp.isfinite(b), axis=-1)
   lower = _cast(xp, robot.lower, a.dtype)
-  sa = xp.where(finite[..., None], a, lower)
-  sb = xp.where(finite[..., None], b, lower)
+  return finite, xp.where(finite[..., None], a, lower), xp.where(finite[..., None], b, lower)
+
+
+def _steps(xp, sa: Any, sb: Any, resolution: float) -> tuple[Any, Any, Any]:
+  """`(d, span, steps)` of segments `sa -> sb`: states `t = i / steps` are at most
+  `resolution` apart (max-norm)."""
+  d = sb - sa
+  span = xp.max(xp.abs(d), axis=-1)
+  return d, span, xp.maximum(xp.ceil(span / resolution), 1.0)
+
+
+def _states_at(xp, sa: Any, sb: Any, d: Any, t: Any) -> Any:
+  """The states `sa + t d` (`t [..., N]`), exactly `sb` where `t` is 1."""
+  states = sa[..., None, :] + t[..., None] * d[..., None, :]
+  return xp.where((t == 1.0)[..., None], sb[..., None, :], states)
+
+
+def _segments_hit(xp, robot: Robot, world: World, a: Any, b: Any, resolution: float | None) -> Any:
+  """`[...]` bool for segments `a -> b` (`[..., n]` each)."""
+  finite, sa, sb = _safe_ends(xp, robot, a, b)
   if exact_segments(robot, world):
     dtype = a.dtype
     # The limits are a box, so the segment stays inside exactly when both ends do.
@@ -263,15 +281,12 @@ def _segments_hit(xp, robot: Robot, world: World, a: Any, b: Any, resolution: fl
       hit = hit | xp.any(geometry.segment_sphere_hits(xp, sa, sb, centers, radii), axis=-1)
     return hit
   num = num_segment_states(robot, resolution)
-  d = sb - sa
-  span = xp.max(xp.abs(d), axis=-1)  # [...]
-  steps = xp.maximum(xp.ceil(span / resolution), 1.0)
+  d, _, steps = _steps(xp, sa, sb, resolution)
   i = xp.arange(num, dtype=a.dtype)
   t = xp.minimum(i / steps[..., None], 1.0)  # [..., N]
   # The last state is always the end itself (a longer segment leaves the limits anyway).
   t = xp.where(i == num - 1, 1.0, t)
-  states = sa[..., None, :] + t[..., None] * d[..., None, :]
-  states = xp.where((t == 1.0)[..., None], sb[..., None, :], states)
+  states = _states_at(xp, sa, sb, d, t)
   return ~finite | xp.any(_states_hit(xp, robot, world, states), axis=-1)
 
 
@@ -412,13 +427,8 @@ def segments_collide_batch(
     hits = jax.vmap(lambda x, y, w: _segments_hit(jnp, robot, w, x, y, resolution))
     return live & hits(a, b, jax.tree_util.tree_map(lambda x: x[world_index], table))
   num = num_segment_states(robot, resolution)
-  finite = jnp.all(jnp.isfinite(a), axis=-1) & jnp.all(jnp.isfinite(b), axis=-1)
-  lower = jnp.asarray(robot.lower, dtype)
-  sa = jnp.where(finite[:, None], a, lower)
-  sb = jnp.where(finite[:, None], b, lower)
-  d = sb - sa
-  span = jnp.max(jnp.abs(d), axis=-1)
-  steps = jnp.maximum(jnp.ceil(span / resolution), 1.0)  # [S], as in `_segments_hit`
+  finite, sa, sb = _safe_ends(jnp, robot, a, b)
+  d, span, steps = _steps(jnp, sa, sb, resolution)  # As in `_segments_hit`.
   # States i = 0 .. count - 1; the last is the end itself (a zero-length segment has one).
   # (Clamped before the cast: a span of 2**31 steps or more, or inf, must not wrap.)
   count = jnp.where(span == 0, 1, jnp.minimum(steps, num - 1).astype(jnp.int32) + 1)
@@ -441,8 +451,7 @@ def segments_collide_batch(
     i = cell_res[cell] + _STRIDE * (done[cell] + slots - begins[cell])
     t = jnp.minimum(i.astype(dtype) / steps[seg], 1.0)
     t = jnp.where(i == count[seg] - 1, 1.0, t)
-    states = sa[seg] + t[:, None] * d[seg]
-    states = jnp.where((t == 1.0)[:, None], sb[seg], states)
+    states = _states_at(jnp, sa[seg], sb[seg], d[seg], t[:, None])[:, 0]
     new = one(states, seg) & used
     hit = hit | jnp.zeros((size,), bool).at[seg].max(new)
     done = done + jnp.clip(chunk - begins, 0, left)
