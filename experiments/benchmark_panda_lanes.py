@@ -25,7 +25,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from absl import app, flags, logging
 
@@ -42,10 +41,8 @@ def main(argv):
   del argv
   from experiments.configs import panda as panda_config
   from mpnet_jax import apply_cpu_workarounds, planners
-  from mpnet_jax import worlds as worlds_lib
   from mpnet_jax.experiment import builders
-  from mpnet_jax.runtime import seeds
-  from mpnet_jax.stages import benchmark_mbm, benchmark_planners, train
+  from mpnet_jax.stages import benchmark_mbm, benchmark_planners
 
   apply_cpu_workarounds()
   logging.set_verbosity(logging.WARNING)  # Not the checkpoint reader's lines.
@@ -57,30 +54,12 @@ def main(argv):
   config.planner.mbm_per_family = FLAGS.per_family
   problems = benchmark_mbm.test_problems(config)
   robot = benchmark_mbm.panda_robot(config)
-  clouds = benchmark_mbm.problem_clouds(config, problems)
-  encodings = train.encode_clouds(config, FLAGS.workdir, clouds)
-  stacked = worlds_lib.stack_worlds([p.world for p in problems])
+  inputs = benchmark_mbm.planner_inputs(config, FLAGS.workdir, problems)
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
   (model,) = benchmark_planners.load_models(config, FLAGS.workdir, ("pnet",))
-  base = seeds.planner_key(config.seed)
-  pids = jnp.asarray([benchmark_mbm.problem_id(p) for p in problems], jnp.int32)
-  keys = jax.vmap(lambda pid: jax.random.fold_in(base, pid))(pids)
-  starts = jnp.asarray(np.stack([p.start for p in problems]), jnp.float32)
-  goals = jnp.asarray(np.stack([p.goal for p in problems]), jnp.float32)
   resolution = float(config.planner.resolution)
-
-  def args(idx):
-    sel = jnp.asarray(idx)
-    geometry = jax.tree_util.tree_map(lambda a: a[sel], stacked)
-    return (
-      model.params,
-      jnp.asarray(encodings[np.asarray(idx)]),
-      starts[sel],
-      goals[sel],
-      geometry,
-      keys[sel],
-    )
+  args = lambda idx: inputs.args(model.params, idx)
 
   make = lambda lanes, devices: planners.robot_planner(
     apply_fn, robot, resolution=resolution, lanes=lanes, num_devices=devices, **options

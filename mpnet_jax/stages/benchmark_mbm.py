@@ -29,7 +29,7 @@ import multiprocessing
 import os
 from collections.abc import Sequence
 from concurrent import futures
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from absl import logging
@@ -341,6 +341,63 @@ def problem_clouds(config, problems: Sequence[Any]) -> np.ndarray:
   return np.stack(out).astype(np.float32)
 
 
+class PlannerInputs(NamedTuple):
+  """What MPNet's planner reads of a selection of problems, each field indexed like it.
+
+  Attributes:
+    clouds: `[P, M, 3]` float32, `problem_clouds`.
+    encodings: `[P, L]` the clouds through the workdir's ENet.
+    worlds: the problems' worlds, stacked (`worlds.stack_worlds`).
+    starts: `[P, dof]` float32.
+    goals: `[P, dof]` float32.
+    keys: `[P]` planner keys, each folded from its problem's id, so a problem plans the
+      same whatever else is selected.
+  """
+
+  clouds: np.ndarray
+  encodings: np.ndarray
+  worlds: Any
+  starts: Any
+  goals: Any
+  keys: Any
+
+  def args(self, params, idx: Sequence[int]) -> tuple:
+    """`robot_planner`'s arguments for the problems `idx`, with `params` as given."""
+    import jax
+    import jax.numpy as jnp
+
+    sel = jnp.asarray(idx)
+    return (
+      params,
+      jnp.asarray(self.encodings[np.asarray(idx)]),
+      self.starts[sel],
+      self.goals[sel],
+      jax.tree_util.tree_map(lambda a: a[sel], self.worlds),
+      self.keys[sel],
+    )
+
+
+def planner_inputs(config, workdir: str, problems: Sequence[Any]) -> PlannerInputs:
+  """`PlannerInputs` of `problems`: clouds sampled, encoded by `workdir`'s ENet, keyed by id."""
+  import jax
+  import jax.numpy as jnp
+
+  from mpnet_jax.runtime import seeds
+  from mpnet_jax.stages import train
+
+  clouds = problem_clouds(config, problems)
+  base = seeds.planner_key(config.seed)
+  pids = jnp.asarray([problem_id(pr) for pr in problems], jnp.int32)
+  return PlannerInputs(
+    clouds=clouds,
+    encodings=np.asarray(train.encode_clouds(config, workdir, clouds)),
+    worlds=worlds_lib.stack_worlds([pr.world for pr in problems]),
+    starts=jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32),
+    goals=jnp.asarray(np.stack([pr.goal for pr in problems]), jnp.float32),
+    keys=jax.vmap(lambda pid: jax.random.fold_in(base, pid))(pids),
+  )
+
+
 # MPNet's planner rows, in the order each problem's are written.
 MPNET_ROWS = ("MPNet NR", "MPNet NR (batched)", "MPNet HR")
 
@@ -444,16 +501,15 @@ def mpnet_baselines(
   from mpnet_jax.core import adaptation
   from mpnet_jax.experiment import builders, layout
   from mpnet_jax.runtime import seeds
-  from mpnet_jax.stages import benchmark_planners, train
+  from mpnet_jax.stages import benchmark_planners
 
   p = config.planner
   resolution = float(p.resolution)
   rows_path = rows_path or layout.results_path(workdir, "mbm_mpnet_rows.jsonl")
   os.makedirs(os.path.dirname(os.path.abspath(rows_path)), exist_ok=True)
   _end_last_line(rows_path)
-  clouds = problem_clouds(config, problems)
-  encodings = train.encode_clouds(config, workdir, clouds)
-  stacked = worlds_lib.stack_worlds([pr.world for pr in problems])
+  inputs = planner_inputs(config, workdir, problems)
+  clouds, encodings = inputs.clouds, inputs.encodings
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
   lanes = int(p.get("lanes", 0))  # 0: planners.default_lanes()
@@ -466,13 +522,9 @@ def mpnet_baselines(
   )  # fmt: skip
   # (batch, single problem) programs, with shared or per-problem parameters.
   shared, own = (make(False, devices), make(False, 1)), (make(True, devices), make(True, 1))
-  # Each problem's key and fallback seed follow its id, so a row is the same whatever else
-  # is selected (`planner.mbm_families`, `planner.mbm_per_family`).
+  # Each problem's key and fallback seed follow its id (`planner_inputs`), so a row is the
+  # same whatever else is selected (`planner.mbm_families`, `planner.mbm_per_family`).
   pids = [problem_id(pr) for pr in problems]
-  base = seeds.planner_key(config.seed)
-  keys = jax.vmap(lambda pid: jax.random.fold_in(base, pid))(jnp.asarray(pids, jnp.int32))
-  starts = jnp.asarray(np.stack([pr.start for pr in problems]), jnp.float32)
-  goals = jnp.asarray(np.stack([pr.goal for pr in problems]), jnp.float32)
   models = benchmark_planners.load_models(config, workdir, p.models)
   row_key = lambda name, model, pr: f"{name}/{model.key}/{pr.family}/{pr.index}"
   reasons = [_ends_reason(robot, pr.world, pr.start, pr.goal) for pr in problems]
@@ -530,20 +582,12 @@ def mpnet_baselines(
 
     def args(idx):
       """The planner's arguments for the problems `idx` (a list of indices)."""
-      sel = jnp.asarray(idx)
       params = (
         per_problem[idx[0]]
         if shared_params
         else jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[per_problem[i] for i in idx])
       )
-      return (
-        params,
-        jnp.asarray(encodings[np.asarray(idx)]),
-        starts[sel],
-        goals[sel],
-        jax.tree_util.tree_map(lambda a: a[sel], stacked),
-        keys[sel],
-      )
+      return inputs.args(params, idx)
 
     with open(rows_path, "a") as out:
 

@@ -5,6 +5,7 @@ import json
 import math
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -516,3 +517,30 @@ def test_mpnet_rows_count_their_collision_checks(problems, robot, monkeypatch, t
   nr_all = next(r for r in records if r["planner"] == "MPNet NR" and r["family"] == "all")
   line = next(x for x in table.splitlines() if x.startswith("| MPNet NR | PNet | all |"))
   assert line.rstrip(" |").endswith(f"{nr_all['motion_checks_mean']:.4g}")
+
+
+def test_planner_inputs_follow_each_problem_not_its_place(problems, monkeypatch):
+  # A problem's cloud, encoding, key, ends and world are the same whichever problems are
+  # selected with it and wherever it stands; `args` picks the rows asked for.
+  from mpnet_jax.stages import train
+
+  monkeypatch.setattr(train, "encode_clouds", lambda config, workdir, clouds: clouds.mean(1))
+  config = _config()
+  full = benchmark_mbm.planner_inputs(config, "unused", problems)
+  alone = benchmark_mbm.planner_inputs(config, "unused", problems[::-1][:1])  # The last one.
+  n = len(problems)
+  assert full.clouds.shape == (n, config.data.cloud_size, 3)
+  assert full.encodings.shape == (n, 3) and full.keys.shape[0] == n
+  np.testing.assert_array_equal(full.clouds[-1], alone.clouds[0])
+  np.testing.assert_array_equal(full.encodings[-1], alone.encodings[0])
+  np.testing.assert_array_equal(full.keys[-1], alone.keys[0])
+  assert len({tuple(np.asarray(k).ravel()) for k in full.keys}) == n
+  params, enc, starts, goals, world, keys = full.args("params", [n - 1, 0])
+  assert params == "params"
+  np.testing.assert_array_equal(enc, full.encodings[[n - 1, 0]])
+  np.testing.assert_array_equal(starts[0], np.float32(problems[-1].start))
+  np.testing.assert_array_equal(goals[1], np.float32(problems[0].goal))
+  last = jax.tree_util.tree_map(lambda a: a[n - 1], full.worlds)
+  for got, want in zip(jax.tree_util.tree_leaves(world), jax.tree_util.tree_leaves(last)):
+    np.testing.assert_array_equal(np.asarray(got)[0], np.asarray(want))
+  np.testing.assert_array_equal(keys, full.keys[np.asarray([n - 1, 0])])
