@@ -373,19 +373,29 @@ def _cached_model(directory: str, family: str) -> FamilyModel:
   return _MODELS[(directory, family)]
 
 
-def spec_world(spec: Mapping[str, Any], env_id: int) -> Any:
-  """Environment `env_id`'s scene (with its cloud), from the spec's seeds."""
+def spec_world(spec: Mapping[str, Any], env_id: int, draw: int = 0) -> Any:
+  """Environment `env_id`'s scene (with its cloud), from the spec's seeds.
+
+  `draw` > 0 is a fresh scene for the same environment (`generate_environment` draws one
+  where the expert found too few paths); its env file records it as `scene_draw`.
+  """
   data = spec["data"]
   model = _cached_model(data["mbm_dir"], env_family(spec, env_id))
-  rng = np.random.default_rng(seeds.env_sequence(data["env_seed"], env_id, "scene"))
+  rng = np.random.default_rng(seeds.env_sequence(data["env_seed"], env_id, "scene", draw))
   world = sample_world(model, rng, spread=data["scene_spread"], margin=data["margin"])
   cloud = mbm.sample_cloud(
     world,
     data["cloud_size"],
-    seed=int(seeds.env_sequence(spec["seed"], env_id, "cloud").generate_state(1)[0]),
+    seed=int(seeds.env_sequence(spec["seed"], env_id, "cloud", draw).generate_state(1)[0]),
     camera=data["camera"] or None,
   )
   return world.with_cloud(cloud)
+
+
+# Scenes drawn for one environment before generation gives up on it: a random scene can
+# leave the family's starts or goals no valid neighbour (an object over the arm's base),
+# and then a fresh scene replaces it.
+SCENE_DRAWS = 8
 
 
 def world_arrays(world: Any) -> dict[str, np.ndarray]:
@@ -426,21 +436,40 @@ def generate_environment(
   Queries are drawn with `sample_query`; the expert plans each; a path is
   kept when it has at most `max_waypoints` waypoints (OMPL's simplified
   paths are short) and passes the float64 segment re-check in float32 too
-  (the stored precision).
+  (the stored precision). A scene where `20 * paths` queries give too few
+  paths is replaced by a fresh draw (`spec_world(..., draw)`, with fresh query
+  and expert seeds), up to `SCENE_DRAWS` scenes; the arrays' `scene_draw` says
+  which draw was kept (0: the first, as before redraws existed).
 
   Raises:
-    RuntimeError: if the expert keeps failing in this scene.
+    RuntimeError: if the expert keeps failing in `SCENE_DRAWS` scenes of this environment.
   """
-  from mpnet_jax.data import datasets
+  need = int(sum(counts))
+  failures = []
+  for draw in range(SCENE_DRAWS):
+    world, kept, attempts = _scene_paths(spec, env_id, need, draw)
+    if len(kept) >= need:
+      return _env_arrays(spec, env_id, counts, world, kept, draw)
+    failures.append(f"{len(kept)} of {need} paths after {attempts} queries")
+  raise RuntimeError(
+    f"The {spec['data']['expert']} expert found too few paths in {SCENE_DRAWS} draws of Panda "
+    f"scene {env_id} ({env_family(spec, env_id)}): " + "; ".join(failures) + "."
+  )
+
+
+def _scene_paths(
+  spec: Mapping[str, Any], env_id: int, need: int, draw: int
+) -> tuple[Any, list[np.ndarray], int]:
+  """`(world, paths, queries)`: draw `draw` of the scene and the expert paths found in it."""
   from mpnet_jax.planners import classical
 
   data = spec["data"]
   robot = spec_robot(spec)
   model = _cached_model(data["mbm_dir"], env_family(spec, env_id))
-  world = spec_world(spec, env_id)
-  rng = np.random.default_rng(seeds.env_sequence(spec["seed"], env_id, "query"))
-  expert_seed = int(seeds.env_sequence(spec["seed"], env_id, "expert").generate_state(1)[0])
-  need, width = int(sum(counts)), int(data["max_waypoints"])
+  world = spec_world(spec, env_id, draw)
+  rng = np.random.default_rng(seeds.env_sequence(spec["seed"], env_id, "query", draw))
+  expert_seed = int(seeds.env_sequence(spec["seed"], env_id, "expert", draw).generate_state(1)[0])
+  width = int(data["max_waypoints"])
   kept: list[np.ndarray] = []
   attempts = 0
   while len(kept) < need and attempts < 20 * max(need, 1):
@@ -467,11 +496,14 @@ def generate_environment(
     )
     if not hit.any():
       kept.append(path)
-  if len(kept) < need:
-    raise RuntimeError(
-      f"The {data['expert']} expert found only {len(kept)} of {need} paths in Panda scene "
-      f"{env_id} ({env_family(spec, env_id)}) after {attempts} queries."
-    )
+  return world, kept, attempts
+
+
+def _env_arrays(spec, env_id, counts, world, kept, draw) -> dict[str, np.ndarray]:
+  """The env file's arrays of a scene and its `sum(counts)` expert paths."""
+  from mpnet_jax.data import datasets
+
+  need, width = int(sum(counts)), int(spec["data"]["max_waypoints"])
   paths = np.zeros((need, width, 7), np.float32)
   lengths = np.zeros(need, np.int32)
   for j, path in enumerate(kept):
@@ -484,5 +516,6 @@ def generate_environment(
     "paths": paths,
     "path_lengths": lengths,
     "split_counts": np.asarray(counts, np.int32),
+    "scene_draw": np.int64(draw),
     **world_arrays(world),
   }

@@ -61,9 +61,16 @@ def sample_seed(seed: int, name: str) -> int:
   return int(seed) + _lookup(SAMPLE_OFFSETS, name, "sample")
 
 
-def env_sequence(seed: int, env_id: int, name: str) -> np.random.SeedSequence:
-  """`SeedSequence([seed, env_id, stream])` of one environment's stream `name`."""
-  return np.random.SeedSequence([int(seed), int(env_id), _lookup(ENV_STREAMS, name, "env")])
+def env_sequence(seed: int, env_id: int, name: str, draw: int = 0) -> np.random.SeedSequence:
+  """`SeedSequence([seed, env_id, stream])` of one environment's stream `name`.
+
+  `draw` > 0 names a fresh draw of the same environment (`[seed, env_id, stream, draw]`),
+  for an environment drawn again; draw 0 is the environment's first.
+  """
+  entropy = [int(seed), int(env_id), _lookup(ENV_STREAMS, name, "env")]
+  if int(draw) < 0:
+    raise ValueError(f"`draw` must be >= 0, got {draw!r}.")
+  return np.random.SeedSequence(entropy + ([int(draw)] if int(draw) else []))
 
 
 def epoch_rng(seed: int, index: int) -> np.random.Generator:

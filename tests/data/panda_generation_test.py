@@ -89,7 +89,9 @@ def test_shapes_worlds_and_clouds(tiny):
   for row, (env_id, world) in enumerate(zip(ds.env_ids, ds.worlds, strict=True)):
     np.testing.assert_array_equal(world.cloud, ds.clouds[row])
     assert world.margin == 0 and len(world.box_sizes) + len(world.cylinder_radii) == 12
-    want = mbm_scenes.spec_world(ds.config, int(env_id))
+    with np.load(datasets.env_file(directory, env_id)) as z:
+      draw = int(z["scene_draw"])
+    want = mbm_scenes.spec_world(ds.config, int(env_id), draw)
     np.testing.assert_array_equal(world.box_centers, want.box_centers)
     np.testing.assert_array_equal(world.cylinder_rotations, want.cylinder_rotations)
     np.testing.assert_array_equal(world.cloud, want.cloud.astype(np.float32))
@@ -294,3 +296,29 @@ def _make_plain(tmp_path):
   assert len(ds.held_out_envs) == 0
   np.testing.assert_array_equal(ds.split("test", "unseen").env_ids, ds.unseen_envs)
   return directory
+
+
+def test_a_scene_without_enough_paths_is_drawn_again(monkeypatch):
+  # Draw 0 of scene 0 yields no path (as a scene whose objects leave the family's starts no
+  # valid neighbour): generation keeps the next draw, records it, and the stored scene is
+  # that draw's, not the first's. Every draw failing names each in the error.
+  spec = generation._generation_spec(_config())
+  real = mbm_scenes._scene_paths
+  seen = []
+
+  def first_fails(spec, env_id, need, draw):
+    seen.append(draw)
+    world, kept, attempts = real(spec, env_id, need, draw)
+    return (world, [], attempts) if draw == 0 else (world, kept, attempts)
+
+  monkeypatch.setattr(mbm_scenes, "_scene_paths", first_fails)
+  arrays = mbm_scenes.generate_environment(spec, 0, (1, 0, 0))
+  assert seen == [0, 1] and int(arrays["scene_draw"]) == 1
+  first, second = mbm_scenes.spec_world(spec, 0), mbm_scenes.spec_world(spec, 0, 1)
+  assert not np.array_equal(first.box_centers, second.box_centers)
+  np.testing.assert_array_equal(arrays["world_box_centers"], second.box_centers)
+  np.testing.assert_array_equal(arrays["cloud"], second.cloud.astype(np.float32))
+
+  monkeypatch.setattr(mbm_scenes, "_scene_paths", lambda spec, e, need, draw: (None, [], 7))
+  with pytest.raises(RuntimeError, match=f"{mbm_scenes.SCENE_DRAWS} draws of Panda scene 0"):
+    mbm_scenes.generate_environment(spec, 0, (1, 0, 0))

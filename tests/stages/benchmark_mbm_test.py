@@ -541,6 +541,7 @@ def test_planner_inputs_follow_each_problem_not_its_place(problems, monkeypatch)
   np.testing.assert_array_equal(starts[0], np.float32(problems[-1].start))
   np.testing.assert_array_equal(goals[1], np.float32(problems[0].goal))
   last = jax.tree_util.tree_map(lambda a: a[n - 1], full.worlds)
-  for got, want in zip(jax.tree_util.tree_leaves(world), jax.tree_util.tree_leaves(last)):
+  leaves = jax.tree_util.tree_leaves
+  for got, want in zip(leaves(world), leaves(last), strict=True):
     np.testing.assert_array_equal(np.asarray(got)[0], np.asarray(want))
   np.testing.assert_array_equal(keys, full.keys[np.asarray([n - 1, 0])])
