@@ -13,7 +13,9 @@
   target is the next dense state instead of the next corner;
 - `--reverse`: each path also backwards (the planner marches from both ends);
 - `--interp=K`: K states along each segment as extra inputs, with the segment's end
-  as target.
+  as target;
+- `--min_waypoints=K`: only the training paths of at least K waypoints (3: no
+  straight lines, which the planner's direct connection checks solve anyway).
 """
 
 import os
@@ -30,6 +32,7 @@ flags.DEFINE_bool("reverse", False, "Also train on every path backwards.")
 flags.DEFINE_integer("interp", 0, "States along each segment added as inputs.")
 flags.DEFINE_integer("keep_paths", 0, "Training paths kept per scene (0: all).")
 flags.DEFINE_float("dense", 0.0, "Resample each path with steps of at most this (rad).")
+flags.DEFINE_integer("min_waypoints", 0, "Drop training paths with fewer waypoints.")
 
 
 def densify(paths, lengths, step):
@@ -64,6 +67,8 @@ def transformed(samples):
   def fn(encodings, paths, path_lengths):
     if FLAGS.keep_paths and paths.shape[1] > 5:  # The training split, not validation's.
       paths, path_lengths = paths[:, : FLAGS.keep_paths], path_lengths[:, : FLAGS.keep_paths]
+    if FLAGS.min_waypoints and paths.shape[1] > 5:
+      path_lengths = np.where(path_lengths >= FLAGS.min_waypoints, path_lengths, 0)
     if FLAGS.dense:
       paths, path_lengths = densify(paths, path_lengths, FLAGS.dense)
     w = paths.shape[2]
