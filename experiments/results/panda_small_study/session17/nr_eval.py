@@ -69,6 +69,10 @@ def main(argv):
   row["training"] = float(success[training].mean())
   row["held_out"] = float(success[~training].mean()) if (~training).any() else float("nan")
   row.update(all=float(success.mean()), seconds=seconds, n=len(problems))
+  row.update(
+    mean_calls=float(np.mean(plans.num_calls)),
+    mean_motion_checks=float(np.mean(plans.num_motion_checks)),
+  )
   print(json.dumps(row))
   if FLAGS.out:
     extra = dict(workdir=FLAGS.workdir, model=FLAGS.model, planner=config.planner.to_dict())
