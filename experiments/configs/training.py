@@ -78,6 +78,12 @@ def add_training_configs(config: ml_collections.ConfigDict) -> ml_collections.Co
   config.pnet.optimizer = "adagrad"  # As MPNet; 'adam' also works.
   config.pnet.learning_rate = 1e-2
   config.pnet.checkpoint_every = 10
+  # A mixture-density head: K next-waypoint modes (means and logits) trained by their
+  # negative log-likelihood at a fixed standard deviation; the planner draws a mode by its
+  # weight in each stochastic call, rollouts take the most likely. 0: the seed's single
+  # MSE regression. A departure from the seed when > 0 (README: "A mixture PNet").
+  config.pnet.mixture_components = 0
+  config.pnet.mixture_sigma = 0.3  # Each mode's standard deviation, in the paths' units.
 
   config.rollout = ml_collections.ConfigDict()
   config.rollout.num_steps = 50

@@ -282,6 +282,44 @@ def pnet_mse(
   return jnp.sum(sq * weights) / jnp.maximum(jnp.sum(weights), 1.0)
 
 
+def pnet_mixture_nll(
+  out: jax.typing.ArrayLike,
+  target: jax.typing.ArrayLike,
+  *,
+  components: int,
+  sigma: float,
+) -> jax.Array:
+  """A mixture-density PNet's negative log-likelihood of the expert's next waypoints.
+
+  The next waypoint is a mixture of `components` isotropic Gaussians of fixed
+  standard deviation `sigma`, whose means and logits are PNet's outputs
+  (`models.mixture_modes`):
+  `-mean_b logsumexp_k(log softmax(logits_b)_k - ||y_b - mu_bk||^2 / (2 sigma^2))`,
+  without the constant `D log(sigma sqrt(2 pi))`. With one component it is the squared
+  error over `2 sigma^2`, so the seed's MSE regression up to scale.
+
+  Args:
+    out: `[B, K * (D + 1)]` PNet outputs.
+    target: `[B, D]` expert next waypoints.
+    components: K >= 1.
+    sigma: > 0.
+
+  Returns:
+    `[]` the mean over samples.
+  """
+  from mpnet_jax.core import models
+
+  _checks.check_rank("out", out, 2)
+  _checks.check_rank("target", target, 2)
+  _checks.check_finite("out", out)
+  _checks.check_finite("target", target)
+  if not sigma > 0:
+    raise ValueError(f"`sigma` must be > 0, got {sigma!r}.")
+  means, logits = models.mixture_modes(out, jnp.shape(target)[-1], components)
+  sq = jnp.sum(jnp.square(means - jnp.asarray(target)[:, None]), -1) / (2.0 * sigma**2)
+  return -jnp.mean(jax.nn.logsumexp(jax.nn.log_softmax(logits, -1) - sq, -1))
+
+
 def enet_loss(
   reconstruction: jax.typing.ArrayLike,
   target: jax.typing.ArrayLike,

@@ -316,6 +316,34 @@ def pnet_layers(params: Mapping[str, Any]) -> rollout.MLP:
   )
 
 
+def mixture_modes(out: jax.typing.ArrayLike, dim: int, components: int):
+  """`(means [..., K, D], logits [..., K])` of a mixture-density PNet's `[..., K * (D + 1)]` out.
+
+  Raises:
+    ValueError: if the last axis is not `components * (dim + 1)` wide.
+  """
+  out = jnp.asarray(out)
+  k, d = int(components), int(dim)
+  if k < 1 or d < 1 or out.shape[-1] != k * (d + 1):
+    raise ValueError(
+      f"A mixture PNet of {components} components in {dim} dimensions has "
+      f"{k * (d + 1)} outputs, got an output of shape {out.shape}."
+    )
+  return out[..., : k * d].reshape(out.shape[:-1] + (k, d)), out[..., k * d :]
+
+
+def mixture_pick(out: jax.typing.ArrayLike, dim: int, components: int, key=None) -> jax.Array:
+  """`[..., D]`: one mode's mean of a mixture-density PNet's output.
+
+  Without `key`, the most likely mode (deterministic, as rollouts and adaptation use
+  it); with `key`, a mode drawn by its weight, independently for each row (the
+  planner's stochastic replanning: each round may try another mode).
+  """
+  means, logits = mixture_modes(out, dim, components)
+  pick = jnp.argmax(logits, -1) if key is None else jax.random.categorical(key, logits, -1)
+  return jnp.take_along_axis(means, pick[..., None, None], -2)[..., 0, :]
+
+
 def pnet_default(out_dim: int, **kwargs: Any) -> PNet:
   """MPNet's PNet for a `out_dim`-dimensional workspace.
 

@@ -145,9 +145,30 @@ def build_enet(config: ml_collections.ConfigDict) -> models.ENet:
   return models.ENet(hidden=tuple(config.enet.hidden), latent=config.enet.latent)
 
 
+def pnet_mixture(config: ml_collections.ConfigDict) -> tuple[int, float]:
+  """`(components, sigma)` of `config.pnet`'s mixture-density head; components 0: none.
+
+  0 is the seed's PNet (one next waypoint, MSE). K > 0 makes PNet output K modes
+  (means and logits) trained by `losses.pnet_mixture_nll` with standard deviation
+  `sigma`; planning draws a mode by its weight with the dropout key, rollouts and
+  adaptation take the most likely one (`models.mixture_pick`).
+
+  Raises:
+    ValueError: for a negative or non-integer count, or a sigma that is not > 0.
+  """
+  k = config.pnet.get("mixture_components", 0)
+  sigma = config.pnet.get("mixture_sigma", 0.3)
+  if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+    raise ValueError(f"config.pnet.mixture_components must be an int >= 0, got {k!r}.")
+  if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not sigma > 0:
+    raise ValueError(f"config.pnet.mixture_sigma must be > 0, got {sigma!r}.")
+  return k, float(sigma)
+
+
 def build_pnet(config: ml_collections.ConfigDict) -> models.PNet:
+  k, _ = pnet_mixture(config)
   return models.PNet(
-    out_dim=config.dim,
+    out_dim=config.dim * k + k if k else config.dim,
     hidden=tuple(config.pnet.hidden),
     dropout_rate=config.pnet.dropout_rate,
     num_dropout_layers=config.pnet.num_dropout_layers,
@@ -308,7 +329,9 @@ def rollout_spec(
     order=r.order,
     remat=remat,
     merge_fraction=r.merge_fraction,
-    layers=models.pnet_layers if batched else None,
+    # `rollout_mlp` rolls out the plain MLP; a mixture head's mode pick goes through
+    # autodiff of the scanned `apply_fn`.
+    layers=models.pnet_layers if batched and not pnet_mixture(config)[0] else None,
   )
 
 
@@ -319,11 +342,16 @@ def pnet_apply_fn(config: ml_collections.ConfigDict) -> Callable[..., jax.Array]
   stochastic replanning passes a dropout key.
   """
   pnet = build_pnet(config)
+  k, _ = pnet_mixture(config)
 
   def apply_fn(params, x, key=None):
     if key is None:
-      return pnet.apply({"params": params}, x)
-    return pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
+      out = pnet.apply({"params": params}, x)
+      return models.mixture_pick(out, config.dim, k) if k else out
+    if k:
+      key, mode_key = jax.random.split(key)
+    out = pnet.apply({"params": params}, x, deterministic=False, rngs={"dropout": key})
+    return models.mixture_pick(out, config.dim, k, mode_key) if k else out
 
   return apply_fn
 

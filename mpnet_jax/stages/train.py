@@ -279,20 +279,30 @@ def make_enet_step(enet: models.ENet, tx: optax.GradientTransformation, *, penal
   return make_train_step(loss_fn, tx), loss_fn
 
 
-def make_pnet_step(pnet: models.PNet, tx: optax.GradientTransformation):
+def make_pnet_step(
+  pnet: models.PNet, tx: optax.GradientTransformation, *, mixture: tuple[int, float] = (0, 1.0)
+):
   """`(train_step(state, (inputs [B, F], targets [B, D])), eval_loss)` for PNet.
 
-  Dropout is on during training; each step folds the step count into the key.
+  Dropout is on during training; each step folds the step count into the key. The
+  loss is the MSE, or with `mixture = (components > 0, sigma)` the mixture's negative
+  log-likelihood (`losses.pnet_mixture_nll`; `builders.pnet_mixture`).
   """
+  components, sigma = mixture
+
+  def loss(out, targets):
+    if components:
+      return losses.pnet_mixture_nll(out, targets, components=components, sigma=sigma)
+    return losses.pnet_mse(out, targets)
 
   def loss_fn(params, batch, key):
     inputs, targets = batch
-    pred = pnet.apply({"params": params}, inputs, deterministic=False, rngs={"dropout": key})
-    return losses.pnet_mse(pred, targets)
+    out = pnet.apply({"params": params}, inputs, deterministic=False, rngs={"dropout": key})
+    return loss(out, targets)
 
   def eval_loss(params, batch):
     inputs, targets = batch
-    return losses.pnet_mse(pnet.apply({"params": params}, inputs), targets)
+    return loss(pnet.apply({"params": params}, inputs), targets)
 
   return make_train_step(loss_fn, tx, dropout=True), eval_loss
 
@@ -573,13 +583,18 @@ def pretrain_enet(config: ml_collections.ConfigDict, workdir: str) -> TrainState
 def pretrain_pnet(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
   """Trains PNet on every transition of the training paths (MSE, dropout on).
 
+  With `config.pnet.mixture_components` > 0, the mixture's negative log-likelihood
+  instead (`builders.pnet_mixture`); the logged losses are then that.
+
   Validation MSE (dropout off) on the seen environments' validation paths is
   logged each epoch. Writes `DIR/checkpoints/pnet/`, `logs/pnet.jsonl`
   and `plots/pnet_curve.png`.
   """
   ds = layout.workdir_dataset(config, workdir)
   tx = builders.make_optimizer(config.pnet)
-  train_step, eval_loss = make_pnet_step(builders.build_pnet(config), tx)
+  train_step, eval_loss = make_pnet_step(
+    builders.build_pnet(config), tx, mixture=builders.pnet_mixture(config)
+  )
 
   def samples(split):
     codes = load_encodings(config, workdir, split.env_ids)

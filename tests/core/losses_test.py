@@ -218,3 +218,38 @@ def test_safe_norm_is_zero_at_zero_and_keeps_nan():
   with pytest.raises(ValueError, match="`points` must be finite"):
     losses.path_length(pts)
   assert np.isnan(float(jax.jit(losses.path_length)(pts)))
+
+
+def test_pnet_mixture_nll_matches_a_float64_reference_and_reduces_to_mse():
+  # The mixture's negative log-likelihood (without its constant) against NumPy in float64;
+  # one component is the squared error over 2 sigma^2; its gradient matches finite
+  # differences.
+  rng = np.random.default_rng(0)
+  b, k, d, sigma = 6, 3, 4, 0.4
+  out = rng.normal(size=(b, k * (d + 1)))
+  target = rng.normal(size=(b, d))
+  means, logits = out[:, : k * d].reshape(b, k, d), out[:, k * d :]
+  log_w = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+  terms = log_w - ((means - target[:, None]) ** 2).sum(-1) / (2 * sigma**2)
+  want = -np.mean(np.log(np.exp(terms).sum(-1)))
+  got = losses.pnet_mixture_nll(jnp.asarray(out, jnp.float32), target, components=k, sigma=sigma)
+  chex.assert_shape(got, ())
+  np.testing.assert_allclose(float(got), want, rtol=1e-5)
+  one = rng.normal(size=(b, d + 1))
+  np.testing.assert_allclose(
+    float(losses.pnet_mixture_nll(one, target, components=1, sigma=sigma)),
+    float(losses.pnet_mse(one[:, :d], target)) * d / (2 * sigma**2),
+    rtol=1e-5,
+  )
+  with jax.enable_x64(True):
+    x = jnp.asarray(out, jnp.float64)
+    f = lambda o: losses.pnet_mixture_nll(o, jnp.asarray(target), components=k, sigma=sigma)
+    grad = np.asarray(jax.grad(f)(x))
+    v = jnp.asarray(rng.normal(size=x.shape))  # A random direction.
+    eps = 1e-6
+    fd = (f(x + eps * v) - f(x - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(np.sum(grad * np.asarray(v)), float(fd), rtol=1e-6)
+  with pytest.raises(ValueError, match="sigma"):
+    losses.pnet_mixture_nll(out, target, components=k, sigma=0.0)
+  with pytest.raises(ValueError, match="20 outputs"):
+    losses.pnet_mixture_nll(out, target, components=4, sigma=sigma)  # 15 wide, not 4 * 5.

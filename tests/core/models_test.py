@@ -445,3 +445,22 @@ def test_point_net_errors():
     init(jnp.zeros((4, 3)), jnp.zeros((5, 2)), jnp.zeros(2))
   with pytest.raises(ValueError, match="encoding"):
     init(jnp.float32(0.0), jnp.zeros((5, 2)), jnp.zeros(2))
+
+
+def test_mixture_pick_takes_the_likeliest_mode_or_draws_by_weight():
+  # Without a key the most likely mode's mean; with a key each row draws its own mode
+  # with the softmax weights (10,000 rows: frequencies within 0.02).
+  k, d, rows = 3, 2, 10_000
+  means = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]], np.float32)
+  logits = np.log(np.array([0.2, 0.5, 0.3], np.float32))
+  out = np.tile(np.concatenate([means.ravel(), logits]), (rows, 1))
+  m, lg = models.mixture_modes(out, d, k)
+  chex.assert_shape((m, lg), ((rows, k, d), (rows, k)))
+  best = models.mixture_pick(out[:4], d, k)
+  chex.assert_shape(best, (4, d))
+  np.testing.assert_array_equal(best, np.ones((4, d)))
+  drawn = np.asarray(models.mixture_pick(out, d, k, jax.random.PRNGKey(0)))[:, 0]
+  freq = np.array([np.mean(drawn == v) for v in (0.0, 1.0, 2.0)])
+  np.testing.assert_allclose(freq, [0.2, 0.5, 0.3], atol=0.02)
+  with pytest.raises(ValueError, match="9 outputs"):
+    models.mixture_modes(out[:, :-1], d, k)

@@ -9,6 +9,7 @@ import os
 import re
 import shutil
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -390,3 +391,48 @@ def test_resume_refuses_a_changed_config_unless_allowed(tmp_path):
   changed["eval"]["num_points_l2"] = 7
   changed["pnet"]["checkpoint_every"] = 3
   assert int(run(changed, 5).epoch) == 5
+
+
+def test_a_mixture_pnet_keeps_both_modes_that_mse_averages():
+  # The same input goes to (+1, 0) or (-1, 0) at random, as a detour may go either way
+  # around an obstacle. The seed's MSE PNet learns their mean (0, 0), a point of neither
+  # path; a 2-mode mixture PNet (`pnet.mixture_components`) learns both, and the
+  # planner's keyed calls return each about half the time.
+  from experiments.configs import simple2d
+
+  def trained(components):
+    config = simple2d.get_config("tiny")
+    config.pnet.update(
+      hidden=(32, 32), num_dropout_layers=0, optimizer="adam", learning_rate=1e-2,
+      mixture_components=components, mixture_sigma=0.1,
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    width = config.enet.latent + 2 * config.dim
+    x = jnp.asarray(np.tile(rng.normal(size=(1, width)), (256, 1)), jnp.float32)
+    y = jnp.asarray(np.stack([rng.choice([-1.0, 1.0], 256), np.zeros(256)], -1), jnp.float32)
+    pnet = builders.build_pnet(config)
+    tx = builders.make_optimizer(config.pnet)
+    state = builders.init_state(pnet, (x[:1],), tx, jax.random.PRNGKey(0))
+    step, _ = train.make_pnet_step(pnet, tx, mixture=builders.pnet_mixture(config))
+    step = jax.jit(step)
+    for _ in range(300):
+      state, _ = step(state, (x, y))
+    return builders.pnet_apply_fn(config), state.params, x
+
+  apply_fn, params, x = trained(0)
+  np.testing.assert_allclose(apply_fn(params, x[:1])[0], [0.0, 0.0], atol=0.1)
+  apply_fn, params, x = trained(2)
+  keys = jax.random.split(jax.random.PRNGKey(1), 400)
+  drawn = np.asarray(jax.vmap(lambda k: apply_fn(params, x[:1], k)[0])(keys))
+  np.testing.assert_allclose(np.abs(drawn[:, 0]), 1.0, atol=0.1)  # Always on a mode.
+  assert 0.35 < np.mean(drawn[:, 0] > 0) < 0.65  # Both modes, about half each.
+  chex.assert_shape(apply_fn(params, x), x.shape[:1] + (2,))  # Deterministic: [B, D].
+  # Rollouts roll a mixture PNet out through `apply_fn` (its likeliest mode), not through
+  # the plain MLP's `rollout_mlp`.
+  config = simple2d.get_config("tiny")
+  assert builders.rollout_spec(config).layers is not None
+  config.pnet.mixture_components = 2
+  assert builders.rollout_spec(config).layers is None
+  with pytest.raises(ValueError, match="mixture_components"):
+    config.pnet.mixture_components = -1
+    builders.build_pnet(config)
