@@ -12,7 +12,8 @@ requests, and OMPL's simplified RRT-Connect paths. `--mode=pretrain_enet` and
 `--mode=pretrain_pnet` pre-train MPNet on it through the point worlds' code,
 with the training sub-configs of `experiments.configs.training`: ENet encodes
 the `[M, 3]` cloud (`workspace_dim` = 3, MPNet's 3D widths), PNet maps
-`[encoding, q, q_goal]` to the next of the 7 joints (`dim` = 7). The Panda
+`[encoding, q, q_goal]` to the next of the 7 joints (`dim` = 7), as a mixture
+of 16 modes (`pnet.mixture_components`; 0 gives the seed's MSE PNet). The Panda
 has no ENet cloud set yet, so ENet trains on the seen scenes' clouds
 (`enet.train_clouds = 'seen'`). `--mode=adapt_eval`, `meta_train` and
 `evaluate` run the seed's study in joint space: `L_adapt` sums the collision
@@ -129,6 +130,12 @@ def _with_training(config: ml_collections.ConfigDict, shrink) -> ml_collections.
   # The length (m) over which a sphere's collision cost sigmoid(-clearance / length) falls;
   # 1, the seed's sigmoid(-d), is nearly flat across the arm's reach.
   config.adapt.collision_length = 1.0
+  # A mixture-density PNet of 16 modes (the seed: one MSE regression, 0). The next corner
+  # of a detour around an obstacle is multimodal, and one regression averages the modes;
+  # drawing a mode per replanning call raised NR on MotionBenchMaker from 37-44% to
+  # 46-55% of the training families' problems over three seeds, with fewer motion checks
+  # (README: "What limits NR on the arm").
+  config.pnet.mixture_components = 16
   return config
 
 

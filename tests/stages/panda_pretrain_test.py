@@ -88,7 +88,9 @@ def test_enet_and_pnet_widths_and_checkpoints(trained):
   assert enet["decoder"][f"dense_{len(config.enet.hidden)}"]["kernel"].shape[1] == CLOUD_SIZE * 3
   pnet = layout.restore_pnet(config, workdir)
   assert pnet["dense_0"]["kernel"].shape[0] == config.enet.latent + 14
-  assert pnet["output"]["kernel"].shape[1] == 7
+  # `panda.py`'s PNet is a mixture of K modes: K means of the 7 joints and K logits.
+  k = config.pnet.mixture_components
+  assert k == 16 and pnet["output"]["kernel"].shape[1] == k * (7 + 1)
   with np.load(layout.encodings_path(workdir)) as z:
     assert z["encodings"].shape == (3, config.enet.latent)
     assert np.isfinite(z["encodings"]).all()

@@ -15,6 +15,7 @@ import json
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
@@ -32,7 +33,9 @@ flags.DEFINE_string("out", "", "A JSON-lines file to append the row to.")
 def main(argv):
   del argv
   from mpnet_jax import apply_cpu_workarounds, planners
+  from mpnet_jax.core import adaptation
   from mpnet_jax.experiment import builders
+  from mpnet_jax.runtime.progress import bar as progress_bar
   from mpnet_jax.stages import benchmark_mbm, benchmark_planners
 
   apply_cpu_workarounds()
@@ -51,16 +54,34 @@ def main(argv):
         perm[ix] = rng.permutation(ix)
     inputs = inputs._replace(encodings=inputs.encodings[perm])
   (model,) = benchmark_planners.load_models(config, FLAGS.workdir, (FLAGS.model,))
+  params, adapt_seconds = model.params, 0.0
+  if model.env_params is not None:  # Adapt on each problem's own start and goal.
+    own, bar = [], progress_bar(total=len(problems), desc=f"Adapting {model.label}")
+    for i, pr in enumerate(problems):
+      task = adaptation.PathTask(
+        jnp.asarray(inputs.encodings[i]),
+        jnp.asarray(inputs.clouds[i]),
+        jnp.asarray(pr.start[None], jnp.float32),
+        jnp.asarray(pr.goal[None], jnp.float32),
+      )
+      if i == 1:  # The first call compiled; time the rest and scale.
+        t0 = time.perf_counter()
+      own.append(jax.block_until_ready(model.env_params(task)))
+      bar.update(1)
+    bar.close()
+    adapt_seconds = (time.perf_counter() - t0) * len(problems) / max(len(problems) - 1, 1)
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *own)
   program = planners.robot_planner(
     builders.pnet_apply_fn(config),
     robot,
     resolution=float(config.planner.resolution),
+    per_query_params=model.env_params is not None,
     lanes=FLAGS.lanes,
     num_devices=FLAGS.devices,
     **benchmark_planners.plan_options(config),
   )
   t0 = time.perf_counter()
-  args = inputs.args(model.params, list(range(len(problems))))
+  args = inputs.args(params, list(range(len(problems))))
   plans = jax.device_get(jax.block_until_ready(program(*args)))
   seconds = time.perf_counter() - t0
   success = np.asarray(plans.success)
@@ -72,6 +93,7 @@ def main(argv):
   row.update(
     mean_calls=float(np.mean(plans.num_calls)),
     mean_motion_checks=float(np.mean(plans.num_motion_checks)),
+    adapt_seconds=adapt_seconds,
   )
   print(json.dumps(row))
   if FLAGS.out:
