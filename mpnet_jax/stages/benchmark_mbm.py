@@ -376,6 +376,19 @@ class PlannerInputs(NamedTuple):
       self.keys[sel],
     )
 
+  def task(self, i: int):
+    """Problem `i` as an `adaptation.PathTask` (its one start and goal) to adapt a model on."""
+    import jax.numpy as jnp
+
+    from mpnet_jax.core import adaptation
+
+    return adaptation.PathTask(
+      jnp.asarray(self.encodings[i]),
+      jnp.asarray(self.clouds[i]),
+      self.starts[i][None],
+      self.goals[i][None],
+    )
+
 
 def planner_inputs(config, workdir: str, problems: Sequence[Any]) -> PlannerInputs:
   """`PlannerInputs` of `problems`: clouds sampled, encoded by `workdir`'s ENet, keyed by id."""
@@ -498,7 +511,6 @@ def mpnet_baselines(
   import jax.numpy as jnp
 
   from mpnet_jax import planners
-  from mpnet_jax.core import adaptation
   from mpnet_jax.experiment import builders, layout
   from mpnet_jax.runtime import seeds
   from mpnet_jax.stages import benchmark_planners
@@ -509,7 +521,7 @@ def mpnet_baselines(
   os.makedirs(os.path.dirname(os.path.abspath(rows_path)), exist_ok=True)
   _end_last_line(rows_path)
   inputs = planner_inputs(config, workdir, problems)
-  clouds, encodings = inputs.clouds, inputs.encodings
+  encodings = inputs.encodings
   apply_fn = builders.pnet_apply_fn(config)
   options = benchmark_planners.plan_options(config)
   lanes = int(p.get("lanes", 0))  # 0: planners.default_lanes()
@@ -557,23 +569,17 @@ def mpnet_baselines(
       )
     shared_params = model.env_params is None
     per_problem, adapt_s = {}, {}
-    task_of = lambda i: adaptation.PathTask(
-      jnp.asarray(encodings[i]),
-      jnp.asarray(clouds[i]),
-      jnp.asarray(problems[i].start[None], jnp.float32),
-      jnp.asarray(problems[i].goal[None], jnp.float32),
-    )
     if shared_params:
       per_problem = {i: model.params for i in todo}
       adapt_s = {i: 0.0 for i in todo}
     elif todo:
-      jax.block_until_ready(model.env_params(task_of(todo[0])))  # Compiles; not timed.
+      jax.block_until_ready(model.env_params(inputs.task(todo[0])))  # Compiles; not timed.
       bar = progress_bar(
         total=len(todo), desc=f"Adapting {model.label}", disable=not progress, unit="problem"
       )
       for i in todo:
         t0 = time.perf_counter()
-        per_problem[i] = jax.block_until_ready(model.env_params(task_of(i)))
+        per_problem[i] = jax.block_until_ready(model.env_params(inputs.task(i)))
         adapt_s[i] = time.perf_counter() - t0
         bar.update(1)
         watchdog.kick(f"adapting {model.label}: problem {i + 1} of {len(problems)}")

@@ -33,7 +33,6 @@ flags.DEFINE_string("out", "", "A JSON-lines file to append the row to.")
 def main(argv):
   del argv
   from mpnet_jax import apply_cpu_workarounds, planners
-  from mpnet_jax.core import adaptation
   from mpnet_jax.experiment import builders
   from mpnet_jax.runtime.progress import bar as progress_bar
   from mpnet_jax.stages import benchmark_mbm, benchmark_planners
@@ -56,20 +55,14 @@ def main(argv):
   (model,) = benchmark_planners.load_models(config, FLAGS.workdir, (FLAGS.model,))
   params, adapt_seconds = model.params, 0.0
   if model.env_params is not None:  # Adapt on each problem's own start and goal.
+    jax.block_until_ready(model.env_params(inputs.task(0)))  # Compiles; not timed.
     own, bar = [], progress_bar(total=len(problems), desc=f"Adapting {model.label}")
-    for i, pr in enumerate(problems):
-      task = adaptation.PathTask(
-        jnp.asarray(inputs.encodings[i]),
-        jnp.asarray(inputs.clouds[i]),
-        jnp.asarray(pr.start[None], jnp.float32),
-        jnp.asarray(pr.goal[None], jnp.float32),
-      )
-      if i == 1:  # The first call compiled; time the rest and scale.
-        t0 = time.perf_counter()
-      own.append(jax.block_until_ready(model.env_params(task)))
+    t0 = time.perf_counter()
+    for i in range(len(problems)):
+      own.append(jax.block_until_ready(model.env_params(inputs.task(i))))
       bar.update(1)
     bar.close()
-    adapt_seconds = (time.perf_counter() - t0) * len(problems) / max(len(problems) - 1, 1)
+    adapt_seconds = time.perf_counter() - t0
     params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *own)
   program = planners.robot_planner(
     builders.pnet_apply_fn(config),

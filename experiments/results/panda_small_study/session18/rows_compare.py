@@ -1,6 +1,6 @@
 """MPNet's rows of a benchmark workdir on the first 20 problems of each family, per config.
 
-    python experiments/results/panda_small_study/session18/rows_compare.py \
+    PYTHONPATH=. .venv/bin/python experiments/results/panda_small_study/session18/rows_compare.py \
       DIR/results/mbm_mpnet_rows.jsonl
 
 Groups `mbm_mpnet_rows.jsonl`'s rows by (config hash, planner, model), so runs
@@ -16,7 +16,9 @@ import sys
 
 import numpy as np
 
-HELD_OUT = {"cage", "bookshelf_thin"}
+from experiments.configs import panda
+
+HELD_OUT = set(panda.SMALL_HELD_OUT)
 
 
 def main(path: str) -> None:
